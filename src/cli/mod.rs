@@ -1,0 +1,107 @@
+//! Command-line parsing (clap) and dispatch.
+
+mod check;
+mod fmt;
+mod jacobian;
+
+use clap::{Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+
+/// Exit codes (docs/cli.md).
+pub mod exit {
+    pub const OK: i32 = 0;
+    /// The model has errors.
+    pub const MODEL: i32 = 1;
+    /// The data (or a data-like request such as an unknown stage) is bad.
+    pub const DATA: i32 = 2;
+    /// A stage did not converge.
+    pub const NOT_CONVERGED: i32 = 3;
+    /// The command line itself is wrong.
+    pub const USAGE: i32 = 64;
+}
+
+#[derive(Parser)]
+#[command(name = "calc", version, about = "Declarative inertial-sensor calibration")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Format {
+    Table,
+    Json,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DiagFormat {
+    Text,
+    Json,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Point {
+    Initial,
+    Truth,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Parse and check models; report every error.
+    Check {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        #[arg(long, value_enum, default_value = "text")]
+        format: DiagFormat,
+    },
+    /// Print the derived Jacobian of a stage's residuals.
+    Jacobian {
+        file: PathBuf,
+        #[arg(long)]
+        stage: String,
+        /// Parameter values to evaluate at (data are simulated noise-free at the truth).
+        #[arg(long, value_enum, default_value = "truth")]
+        at: Point,
+        #[arg(long, value_enum, default_value = "table")]
+        format: Format,
+        /// For time-series stages: sample times, e.g. `0h,6h,12h` or `3600s`.
+        #[arg(long, value_delimiter = ',')]
+        times: Vec<String>,
+    },
+}
+
+pub fn main() -> i32 {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = match e.kind() {
+                clap::error::ErrorKind::DisplayHelp | clap::error::ErrorKind::DisplayVersion => exit::OK,
+                _ => exit::USAGE,
+            };
+            let _ = e.print();
+            return code;
+        }
+    };
+    match cli.command {
+        Command::Check { files, format } => check::run(&files, format),
+        Command::Jacobian { file, stage, at, format, times } => jacobian::run(&file, &stage, at, format, &times),
+    }
+}
+
+/// Loads a model, printing its diagnostics on failure.
+pub fn load_or_report(file: &std::path::Path) -> Result<(calc::source::Sources, calc::Model), i32> {
+    let loaded = calc::load(file);
+    match loaded.result {
+        Ok(m) => Ok((loaded.sources, m)),
+        Err(diags) => {
+            eprint!("{}", calc::diagnostic::render_all(&diags, &loaded.sources));
+            eprintln!("{}", summary(&diags));
+            Err(exit::MODEL)
+        }
+    }
+}
+
+pub fn summary(diags: &[calc::Diagnostic]) -> String {
+    let n = diags.iter().filter(|d| d.is_error()).count();
+    format!("{n} error{} found", if n == 1 { "" } else { "s" })
+}

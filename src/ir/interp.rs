@@ -1,0 +1,555 @@
+//! The meaning of checked expressions, written once.
+//!
+//! [`Interp`] walks an [`Expr`] and expresses every shaped operation
+//! (matrix products, inverses, rotations...) as scalar operations on an
+//! [`Emit`] target. With [`F64`] that computes a number; with the tape
+//! builder it records a flat tape. Nothing else in calc knows what `rz` or
+//! `inv` mean.
+
+use super::{BinOp, Builtin, Env, Expr, Input, Op1, Op2, Val};
+
+/// A target for scalar operations.
+pub trait Emit {
+    type S: Copy;
+    fn num(&mut self, v: f64) -> Self::S;
+    fn op1(&mut self, op: Op1, a: Self::S) -> Self::S;
+    fn op2(&mut self, op: Op2, a: Self::S, b: Self::S) -> Self::S;
+    /// The value of an input, or `None` where inputs are unavailable
+    /// (constant evaluation).
+    fn input(&mut self, i: Input) -> Option<Self::S>;
+    /// The value of `s` when it is a known constant.
+    fn as_const(&self, s: Self::S) -> Option<f64>;
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum EvalError {
+    /// The expression reads an input where only constants are allowed.
+    NotConstant(Input),
+    /// A shape mismatch the checker should have caught.
+    Bug(String),
+}
+
+type R<T> = Result<T, EvalError>;
+
+fn bug<T>(m: impl Into<String>) -> R<T> {
+    Err(EvalError::Bug(m.into()))
+}
+
+struct Frame<S> {
+    fn_id: usize,
+    args: Vec<Val<S>>,
+    lets: Vec<Option<Val<S>>>,
+}
+
+/// Evaluates expressions against one [`Emit`] target. `let` bindings are
+/// evaluated once per interpreter and shared by every use.
+pub struct Interp<'a, E: Emit> {
+    pub emit: &'a mut E,
+    env: Env<'a>,
+    lets: Vec<Option<Val<E::S>>>,
+    frames: Vec<Frame<E::S>>,
+}
+
+impl<'a, E: Emit> Interp<'a, E> {
+    pub fn new(emit: &'a mut E, env: Env<'a>) -> Self {
+        Interp { emit, env, lets: vec![None; env.lets.len()], frames: Vec::new() }
+    }
+
+    /// Forgets memoised `let` values (call when inputs change meaning).
+    pub fn reset_lets(&mut self) {
+        self.lets.iter_mut().for_each(|l| *l = None);
+    }
+
+    pub fn eval(&mut self, e: &Expr) -> R<Val<E::S>> {
+        Ok(match e {
+            Expr::Lit(v) => v.map(|x| self.emit.num(x)),
+            Expr::Params { first, len, scalar } => self.inputs(*len, *scalar, |k| Input::Param(first + k))?,
+            Expr::Input(i) => Val::Scalar(self.input(*i)?),
+            Expr::Channel { id, len, scalar } => self.inputs(*len, *scalar, |k| Input::Channel(*id, k))?,
+            Expr::Estimates { stage, first, len, scalar } => {
+                self.inputs(*len, *scalar, |k| Input::Estimate(*stage, first + k))?
+            }
+            Expr::Let(i) => {
+                if let Some(Some(v)) = self.lets.get(*i) {
+                    return Ok(v.clone());
+                }
+                let env = self.env;
+                let Some(def) = env.lets.get(*i) else { return bug("unknown let") };
+                let v = self.eval(def)?;
+                self.lets[*i] = Some(v.clone());
+                v
+            }
+            Expr::Arg(i) => match self.frames.last().and_then(|f| f.args.get(*i)) {
+                Some(v) => v.clone(),
+                None => return bug("argument outside a function"),
+            },
+            Expr::FnLet(i) => {
+                let Some(frame) = self.frames.last() else { return bug("fn let outside a function") };
+                if let Some(Some(v)) = frame.lets.get(*i) {
+                    return Ok(v.clone());
+                }
+                let env = self.env;
+                let Some(def) = env.fns.get(frame.fn_id).and_then(|f| f.lets.get(*i)) else {
+                    return bug("unknown fn let");
+                };
+                let v = self.eval(def)?;
+                if let Some(slot) = self.frames.last_mut().and_then(|f| f.lets.get_mut(*i)) {
+                    *slot = Some(v.clone());
+                }
+                v
+            }
+            Expr::Vector(es) => {
+                let vals = es.iter().map(|x| self.eval(x)).collect::<R<Vec<_>>>()?;
+                match vals.first() {
+                    Some(Val::Vector(first)) => {
+                        let cols = first.len();
+                        let mut data = Vec::with_capacity(cols * vals.len());
+                        for v in &vals {
+                            match v {
+                                Val::Vector(r) if r.len() == cols => data.extend_from_slice(r),
+                                _ => return bug("ragged matrix literal"),
+                            }
+                        }
+                        Val::Matrix { rows: vals.len(), cols, data }
+                    }
+                    _ => Val::Vector(
+                        vals.iter()
+                            .map(|v| v.as_scalar().ok_or_else(|| EvalError::Bug("bad vector".into())))
+                            .collect::<R<_>>()?,
+                    ),
+                }
+            }
+            Expr::Neg(x) => {
+                let v = self.eval(x)?;
+                v.map(|s| self.emit.op1(Op1::Neg, s))
+            }
+            Expr::Not(x) => {
+                let v = self.eval(x)?;
+                v.map(|s| self.emit.op1(Op1::Not, s))
+            }
+            Expr::Binary(op, a, b) => {
+                let a = self.eval(a)?;
+                let b = self.eval(b)?;
+                self.binary(*op, a, b)?
+            }
+            Expr::Builtin(f, args) => {
+                let args = args.iter().map(|x| self.eval(x)).collect::<R<Vec<_>>>()?;
+                self.builtin(*f, args)?
+            }
+            Expr::Call(fi, args) => {
+                let args = args.iter().map(|x| self.eval(x)).collect::<R<Vec<_>>>()?;
+                let env = self.env;
+                let Some(def) = env.fns.get(*fi) else { return bug("unknown function") };
+                if self.frames.len() > 64 {
+                    return bug("function calls nested too deep");
+                }
+                self.frames.push(Frame { fn_id: *fi, args, lets: vec![None; def.lets.len()] });
+                let r = self.eval(&def.body);
+                self.frames.pop();
+                r?
+            }
+            Expr::Index(x, idx) => {
+                let v = self.eval(x)?;
+                match (&v, idx.as_slice()) {
+                    (Val::Vector(d), [i]) => Val::Scalar(*d.get(*i).ok_or_else(|| EvalError::Bug("index".into()))?),
+                    (Val::Matrix { rows, cols, data }, [i, j]) if i < rows && j < cols => {
+                        Val::Scalar(data[i * cols + j])
+                    }
+                    (Val::Matrix { rows, cols, data }, [i]) if i < rows => {
+                        Val::Vector(data[i * cols..(i + 1) * cols].to_vec())
+                    }
+                    _ => return bug("bad index"),
+                }
+            }
+            Expr::Transpose(x) => {
+                let v = self.eval(x)?;
+                transpose(v)?
+            }
+        })
+    }
+
+    fn input(&mut self, i: Input) -> R<E::S> {
+        self.emit.input(i).ok_or(EvalError::NotConstant(i))
+    }
+
+    fn inputs(&mut self, len: usize, scalar: bool, f: impl Fn(usize) -> Input) -> R<Val<E::S>> {
+        if scalar {
+            return Ok(Val::Scalar(self.input(f(0))?));
+        }
+        Ok(Val::Vector((0..len).map(|k| self.input(f(k))).collect::<R<_>>()?))
+    }
+
+    fn add(&mut self, a: E::S, b: E::S) -> E::S {
+        self.emit.op2(Op2::Add, a, b)
+    }
+
+    fn mul(&mut self, a: E::S, b: E::S) -> E::S {
+        self.emit.op2(Op2::Mul, a, b)
+    }
+
+    fn sub(&mut self, a: E::S, b: E::S) -> E::S {
+        self.emit.op2(Op2::Sub, a, b)
+    }
+
+    fn zip(&mut self, op: Op2, a: Val<E::S>, b: Val<E::S>) -> R<Val<E::S>> {
+        match (&a, &b) {
+            (Val::Scalar(x), _) if !matches!(b, Val::Scalar(_)) => {
+                let x = *x;
+                Ok(b.map(|y| self.emit.op2(op, x, y)))
+            }
+            (_, Val::Scalar(y)) => {
+                let y = *y;
+                Ok(a.map(|x| self.emit.op2(op, x, y)))
+            }
+            _ if a.shape() == b.shape() => {
+                let ys = b.elems().to_vec();
+                let mut k = 0;
+                Ok(a.map(|x| {
+                    let r = self.emit.op2(op, x, ys[k]);
+                    k += 1;
+                    r
+                }))
+            }
+            _ => bug(format!("shape mismatch in {op:?}")),
+        }
+    }
+
+    fn dot(&mut self, a: &[E::S], b: &[E::S]) -> E::S {
+        let mut acc = self.mul(a[0], b[0]);
+        for k in 1..a.len() {
+            let p = self.mul(a[k], b[k]);
+            acc = self.add(acc, p);
+        }
+        acc
+    }
+
+    fn binary(&mut self, op: BinOp, a: Val<E::S>, b: Val<E::S>) -> R<Val<E::S>> {
+        match op {
+            BinOp::Add => self.zip(Op2::Add, a, b),
+            BinOp::Sub => self.zip(Op2::Sub, a, b),
+            BinOp::ElemMul => self.zip(Op2::Mul, a, b),
+            BinOp::ElemDiv => self.zip(Op2::Div, a, b),
+            BinOp::Cmp(c) => self.zip(c, a, b),
+            BinOp::And => self.zip(Op2::And, a, b),
+            BinOp::Or => self.zip(Op2::Or, a, b),
+            BinOp::Div => match b {
+                Val::Scalar(_) => self.zip(Op2::Div, a, b),
+                _ => bug("division by a non-scalar"),
+            },
+            BinOp::Pow | BinOp::ElemPow => {
+                let Val::Scalar(e) = b else { return bug("non-scalar exponent") };
+                Ok(match self.emit.as_const(e) {
+                    Some(c) if c == c.round() && c.abs() <= 64.0 => {
+                        let n = c as i32;
+                        a.map(|x| match n {
+                            1 => x,
+                            _ => self.emit.op1(Op1::Powi(n), x),
+                        })
+                    }
+                    Some(c) if c == 0.5 => a.map(|x| self.emit.op1(Op1::Sqrt, x)),
+                    Some(c) => a.map(|x| self.emit.op1(Op1::Powf(c), x)),
+                    None => a.map(|x| self.emit.op2(Op2::Pow, x, e)),
+                })
+            }
+            BinOp::Mul => match (a, b) {
+                (a @ Val::Scalar(_), b) | (b, a @ Val::Scalar(_)) => self.zip(Op2::Mul, a, b),
+                (Val::Matrix { rows, cols, data }, Val::Vector(v)) if v.len() == cols => {
+                    let out = (0..rows).map(|i| self.dot(&data[i * cols..(i + 1) * cols], &v)).collect();
+                    Ok(Val::Vector(out))
+                }
+                (Val::Matrix { rows, cols, data: x }, Val::Matrix { rows: r2, cols: c2, data: y }) if cols == r2 => {
+                    let mut out = Vec::with_capacity(rows * c2);
+                    for i in 0..rows {
+                        for j in 0..c2 {
+                            let col: Vec<E::S> = (0..r2).map(|k| y[k * c2 + j]).collect();
+                            out.push(self.dot(&x[i * cols..(i + 1) * cols], &col));
+                        }
+                    }
+                    Ok(Val::Matrix { rows, cols: c2, data: out })
+                }
+                _ => bug("shape mismatch in product"),
+            },
+        }
+    }
+
+    fn builtin(&mut self, f: Builtin, mut args: Vec<Val<E::S>>) -> R<Val<E::S>> {
+        if let Some(op) = f.elementwise() {
+            let a = args.pop().ok_or_else(|| EvalError::Bug("missing argument".into()))?;
+            return Ok(a.map(|x| self.emit.op1(op, x)));
+        }
+        let scalar = |v: &Val<E::S>| v.as_scalar().ok_or_else(|| EvalError::Bug(format!("{f:?} needs a scalar")));
+        let vector = |v: &Val<E::S>| match v {
+            Val::Vector(x) => Ok(x.clone()),
+            _ => Err(EvalError::Bug(format!("{f:?} needs a vector"))),
+        };
+        Ok(match f {
+            Builtin::Atan2 | Builtin::Min | Builtin::Max => {
+                let op = match f {
+                    Builtin::Atan2 => Op2::Atan2,
+                    Builtin::Min => Op2::Min,
+                    _ => Op2::Max,
+                };
+                let b = args.pop().ok_or_else(|| EvalError::Bug("arg".into()))?;
+                let a = args.pop().ok_or_else(|| EvalError::Bug("arg".into()))?;
+                self.zip(op, a, b)?
+            }
+            Builtin::Norm => {
+                let v = vector(&args[0])?;
+                let d = self.dot(&v, &v);
+                Val::Scalar(self.emit.op1(Op1::Sqrt, d))
+            }
+            Builtin::Dot => {
+                let (a, b) = (vector(&args[0])?, vector(&args[1])?);
+                if a.len() != b.len() {
+                    return bug("dot of different lengths");
+                }
+                Val::Scalar(self.dot(&a, &b))
+            }
+            Builtin::Sum => {
+                let v = args[0].elems().to_vec();
+                let mut acc = v[0];
+                for x in &v[1..] {
+                    acc = self.add(acc, *x);
+                }
+                Val::Scalar(acc)
+            }
+            Builtin::Cross => {
+                let (a, b) = (vector(&args[0])?, vector(&args[1])?);
+                if a.len() != 3 || b.len() != 3 {
+                    return bug("cross of non-3-vectors");
+                }
+                let c = |s: &mut Self, i: usize, j: usize| {
+                    let p = s.mul(a[i], b[j]);
+                    let q = s.mul(a[j], b[i]);
+                    s.sub(p, q)
+                };
+                Val::Vector(vec![c(self, 1, 2), c(self, 2, 0), c(self, 0, 1)])
+            }
+            Builtin::Skew => {
+                let v = vector(&args[0])?;
+                let z = self.emit.num(0.0);
+                let n = |s: &mut Self, x| s.emit.op1(Op1::Neg, x);
+                let (nx, ny, nz) = (n(self, v[0]), n(self, v[1]), n(self, v[2]));
+                Val::Matrix { rows: 3, cols: 3, data: vec![z, nz, v[1], v[2], z, nx, ny, v[0], z] }
+            }
+            Builtin::Transpose => transpose(args.pop().ok_or_else(|| EvalError::Bug("arg".into()))?)?,
+            Builtin::Det => {
+                let Val::Matrix { rows, data, .. } = &args[0] else { return bug("det of non-matrix") };
+                let d = data.clone();
+                Val::Scalar(self.det(*rows, &d)?)
+            }
+            Builtin::Inv => {
+                let Val::Matrix { rows, data, .. } = &args[0] else { return bug("inv of non-matrix") };
+                let (n, d) = (*rows, data.clone());
+                self.inv(n, &d)?
+            }
+            Builtin::Rx | Builtin::Ry | Builtin::Rz => {
+                let a = scalar(&args[0])?;
+                let (c, s) = (self.emit.op1(Op1::Cos, a), self.emit.op1(Op1::Sin, a));
+                let (o, z) = (self.emit.num(1.0), self.emit.num(0.0));
+                let ns = self.emit.op1(Op1::Neg, s);
+                // Passive (frame) rotations, see docs/language.md.
+                let data = match f {
+                    Builtin::Rx => vec![o, z, z, z, c, s, z, ns, c],
+                    Builtin::Ry => vec![c, z, ns, z, o, z, s, z, c],
+                    _ => vec![c, s, z, ns, c, z, z, z, o],
+                };
+                Val::Matrix { rows: 3, cols: 3, data }
+            }
+            Builtin::Rot => {
+                let axis = vector(&args[0])?;
+                let a = scalar(&args[1])?;
+                let d = self.dot(&axis, &axis);
+                let n = self.emit.op1(Op1::Sqrt, d);
+                let u: Vec<E::S> = axis.iter().map(|x| self.emit.op2(Op2::Div, *x, n)).collect();
+                let (c, s) = (self.emit.op1(Op1::Cos, a), self.emit.op1(Op1::Sin, a));
+                let one = self.emit.num(1.0);
+                let omc = self.sub(one, c);
+                // C = c I + (1 - c) u u' - s [u x]  (passive rotation about u)
+                let mut data = Vec::with_capacity(9);
+                let sk = [
+                    [None, Some((2, -1.0)), Some((1, 1.0))],
+                    [Some((2, 1.0)), None, Some((0, -1.0))],
+                    [Some((1, -1.0)), Some((0, 1.0)), None],
+                ];
+                for (i, row) in sk.iter().enumerate() {
+                    for (j, entry) in row.iter().enumerate() {
+                        let uu = self.mul(u[i], u[j]);
+                        let mut e = self.mul(omc, uu);
+                        if i == j {
+                            e = self.add(e, c);
+                        }
+                        if let Some((k, sign)) = entry {
+                            let su = self.mul(s, u[*k]);
+                            // -s [u x]_ij with [u x]_ij = sign * u_k
+                            e = if *sign > 0.0 { self.sub(e, su) } else { self.add(e, su) };
+                        }
+                        data.push(e);
+                    }
+                }
+                Val::Matrix { rows: 3, cols: 3, data }
+            }
+            Builtin::Eye => {
+                let n = scalar(&args[0])?;
+                let Some(n) = self.emit.as_const(n) else { return bug("eye of a non-constant") };
+                let n = n as usize;
+                let (o, z) = (self.emit.num(1.0), self.emit.num(0.0));
+                let data = (0..n * n).map(|k| if k / n == k % n { o } else { z }).collect();
+                Val::Matrix { rows: n, cols: n, data }
+            }
+            Builtin::Diag => {
+                let v = vector(&args[0])?;
+                let n = v.len();
+                let z = self.emit.num(0.0);
+                let data = (0..n * n).map(|k| if k / n == k % n { v[k / n] } else { z }).collect();
+                Val::Matrix { rows: n, cols: n, data }
+            }
+            Builtin::Sigma => return bug("sigma() is resolved during checking"),
+            _ => return bug(format!("unhandled builtin {f:?}")),
+        })
+    }
+
+    fn det(&mut self, n: usize, m: &[E::S]) -> R<E::S> {
+        Ok(match n {
+            1 => m[0],
+            2 => {
+                let a = self.mul(m[0], m[3]);
+                let b = self.mul(m[1], m[2]);
+                self.sub(a, b)
+            }
+            3 => {
+                let c0 = self.minor(m, 4, 8, 5, 7);
+                let c1 = self.minor(m, 5, 6, 3, 8);
+                let c2 = self.minor(m, 3, 7, 4, 6);
+                let t0 = self.mul(m[0], c0);
+                let t1 = self.mul(m[1], c1);
+                let t2 = self.mul(m[2], c2);
+                let s = self.add(t0, t1);
+                self.add(s, t2)
+            }
+            _ => return bug("det of a matrix larger than 3x3"),
+        })
+    }
+
+    /// `m[a] m[b] - m[c] m[d]`
+    fn minor(&mut self, m: &[E::S], a: usize, b: usize, c: usize, d: usize) -> E::S {
+        let p = self.mul(m[a], m[b]);
+        let q = self.mul(m[c], m[d]);
+        self.sub(p, q)
+    }
+
+    fn inv(&mut self, n: usize, m: &[E::S]) -> R<Val<E::S>> {
+        let det = self.det(n, m)?;
+        let r = self.emit.op1(Op1::Recip, det);
+        let adj: Vec<E::S> = match n {
+            1 => vec![self.emit.num(1.0)],
+            2 => {
+                let (a, b) = (self.emit.op1(Op1::Neg, m[1]), self.emit.op1(Op1::Neg, m[2]));
+                vec![m[3], a, b, m[0]]
+            }
+            3 => vec![
+                self.minor(m, 4, 8, 5, 7),
+                self.minor(m, 2, 7, 1, 8),
+                self.minor(m, 1, 5, 2, 4),
+                self.minor(m, 5, 6, 3, 8),
+                self.minor(m, 0, 8, 2, 6),
+                self.minor(m, 2, 3, 0, 5),
+                self.minor(m, 3, 7, 4, 6),
+                self.minor(m, 1, 6, 0, 7),
+                self.minor(m, 0, 4, 1, 3),
+            ],
+            _ => return bug("inv of a matrix larger than 3x3"),
+        };
+        let data = adj.into_iter().map(|x| self.mul(x, r)).collect();
+        Ok(Val::Matrix { rows: n, cols: n, data })
+    }
+}
+
+fn transpose<S: Copy>(v: Val<S>) -> R<Val<S>> {
+    match v {
+        Val::Matrix { rows, cols, data } => {
+            let t = (0..rows * cols).map(|k| data[(k % rows) * cols + k / rows]).collect();
+            Ok(Val::Matrix { rows: cols, cols: rows, data: t })
+        }
+        _ => bug("transpose of a non-matrix"),
+    }
+}
+
+/// Direct evaluation in `f64`. Inputs come from a closure; the constant
+/// evaluator passes one that returns `None`.
+pub struct F64<F: FnMut(Input) -> Option<f64>> {
+    pub inputs: F,
+}
+
+/// Evaluates one scalar operation (shared by [`F64`] and the tape evaluator's
+/// `f64` path, so both agree bit for bit).
+pub fn apply1(op: Op1, a: f64) -> f64 {
+    match op {
+        Op1::Neg => -a,
+        Op1::Sin => a.sin(),
+        Op1::Cos => a.cos(),
+        Op1::Tan => a.tan(),
+        Op1::Asin => a.asin(),
+        Op1::Acos => a.acos(),
+        Op1::Atan => a.atan(),
+        Op1::Sqrt => a.sqrt(),
+        Op1::Exp => a.exp(),
+        Op1::Ln => a.ln(),
+        Op1::Abs => a.abs(),
+        Op1::Recip => 1.0 / a,
+        Op1::Powi(n) => a.powi(n),
+        Op1::Powf(p) => a.powf(p),
+        Op1::Not => bool_f(a == 0.0),
+    }
+}
+
+pub fn apply2(op: Op2, a: f64, b: f64) -> f64 {
+    match op {
+        Op2::Add => a + b,
+        Op2::Sub => a - b,
+        Op2::Mul => a * b,
+        Op2::Div => a / b,
+        Op2::Pow => a.powf(b),
+        Op2::Atan2 => a.atan2(b),
+        Op2::Min => a.min(b),
+        Op2::Max => a.max(b),
+        Op2::Lt => bool_f(a < b),
+        Op2::Le => bool_f(a <= b),
+        Op2::Gt => bool_f(a > b),
+        Op2::Ge => bool_f(a >= b),
+        Op2::Eq => bool_f(a == b),
+        Op2::Ne => bool_f(a != b),
+        Op2::And => bool_f(a != 0.0 && b != 0.0),
+        Op2::Or => bool_f(a != 0.0 || b != 0.0),
+    }
+}
+
+fn bool_f(b: bool) -> f64 {
+    if b { 1.0 } else { 0.0 }
+}
+
+impl<F: FnMut(Input) -> Option<f64>> Emit for F64<F> {
+    type S = f64;
+    fn num(&mut self, v: f64) -> f64 {
+        v
+    }
+    fn op1(&mut self, op: Op1, a: f64) -> f64 {
+        apply1(op, a)
+    }
+    fn op2(&mut self, op: Op2, a: f64, b: f64) -> f64 {
+        apply2(op, a, b)
+    }
+    fn input(&mut self, i: Input) -> Option<f64> {
+        (self.inputs)(i)
+    }
+    fn as_const(&self, s: f64) -> Option<f64> {
+        Some(s)
+    }
+}
+
+/// Evaluates an expression that must not read any input.
+pub fn eval_const(e: &Expr, env: Env) -> Result<Val<f64>, EvalError> {
+    let mut emit = F64 { inputs: |_| None };
+    let mut it = Interp::new(&mut emit, env);
+    it.eval(e)
+}

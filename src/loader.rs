@@ -1,0 +1,185 @@
+//! Loading a model: the root file and its imports, parsed and checked.
+//!
+//! Imports are resolved relative to the importing file and must stay inside
+//! the root file's folder tree; a file imported twice is loaded once, and a
+//! cycle of imports is an error that names the cycle.
+
+use crate::check;
+use crate::diagnostic::{Diagnostic, Kind};
+use crate::model::Model;
+use crate::source::{FileId, Sources, Span};
+use crate::syntax::{self, ast};
+use std::path::{Path, PathBuf};
+
+/// A model with the sources its diagnostics point into.
+#[derive(Debug)]
+pub struct Loaded {
+    pub sources: Sources,
+    pub result: Result<Model, Vec<Diagnostic>>,
+}
+
+impl Loaded {
+    pub fn diagnostics(&self) -> &[Diagnostic] {
+        match &self.result {
+            Ok(_) => &[],
+            Err(d) => d,
+        }
+    }
+}
+
+/// Loads, parses and checks the model in `path`.
+pub fn load(path: &Path) -> Loaded {
+    let mut sources = Sources::new();
+    let mut diags = Vec::new();
+    let root_dir = match path.canonicalize() {
+        Ok(p) => p.parent().map(Path::to_path_buf).unwrap_or_default(),
+        Err(e) => {
+            diags.push(Diagnostic::error(Kind::Io, format!("cannot read `{}`: {e}", path.display())));
+            return Loaded { sources, result: Err(diags) };
+        }
+    };
+    let mut files = Vec::new();
+    let mut poisoned = Vec::new();
+    let mut stack = Vec::new();
+    let display = path.display().to_string();
+    visit(path, display, None, &root_dir, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
+    finish(sources, files, diags, poisoned)
+}
+
+/// Parses and checks a model given as text (imports resolve against `dir`).
+pub fn load_str(name: &str, text: &str, dir: &Path) -> Loaded {
+    let mut sources = Sources::new();
+    let mut diags = Vec::new();
+    let mut files = Vec::new();
+    let mut poisoned = Vec::new();
+    let root_dir = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+    let id = sources.add(root_dir.join(name), name, text);
+    let mut stack = vec![root_dir.join(name)];
+    parse_and_follow(id, &root_dir, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
+    finish(sources, files, diags, poisoned)
+}
+
+fn finish(sources: Sources, files: Vec<ast::File>, mut diags: Vec<Diagnostic>, poisoned: Vec<String>) -> Loaded {
+    match check::check_with(&sources, &files, &poisoned) {
+        Ok(model) if diags.is_empty() => Loaded { sources, result: Ok(model) },
+        Ok(_) => Loaded { sources, result: Err(diags) },
+        Err(more) => {
+            diags.extend(more);
+            Loaded { sources, result: Err(diags) }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn visit(
+    path: &Path,
+    display: String,
+    from: Option<Span>,
+    root_dir: &Path,
+    sources: &mut Sources,
+    files: &mut Vec<ast::File>,
+    stack: &mut Vec<PathBuf>,
+    diags: &mut Vec<Diagnostic>,
+    poisoned: &mut Vec<String>,
+) {
+    let canon = match path.canonicalize() {
+        Ok(p) => p,
+        Err(e) => {
+            let mut d = Diagnostic::error(Kind::Import, format!("cannot find `{display}`: {e}"));
+            if let Some(s) = from {
+                d = d.at(s, "imported here");
+            }
+            diags.push(d);
+            return;
+        }
+    };
+    if let Some(pos) = stack.iter().position(|p| *p == canon) {
+        let chain: Vec<String> =
+            stack[pos..].iter().chain(std::iter::once(&canon)).map(|p| short(p, root_dir)).collect();
+        let mut d =
+            Diagnostic::error(Kind::Import, "cyclic import").with_note(format!("import chain: {}", chain.join(" -> ")));
+        if let Some(s) = from {
+            d = d.at(s, "this import closes the cycle");
+        }
+        diags.push(d);
+        return;
+    }
+    if sources.find_path(&canon).is_some() {
+        return; // already loaded through another import
+    }
+    if !canon.starts_with(root_dir) {
+        let mut d = Diagnostic::error(Kind::Import, format!("`{display}` is outside the model's folder"))
+            .with_note(format!("imports must stay inside {}", root_dir.display()));
+        if let Some(s) = from {
+            d = d.at(s, "escapes the root folder");
+        }
+        diags.push(d);
+        return;
+    }
+    let text = match std::fs::read_to_string(&canon) {
+        Ok(t) => t,
+        Err(e) => {
+            let mut d = Diagnostic::error(Kind::Io, format!("cannot read `{display}`: {e}"));
+            if let Some(s) = from {
+                d = d.at(s, "imported here");
+            }
+            diags.push(d);
+            return;
+        }
+    };
+    let id = sources.add(canon.clone(), display, text);
+    stack.push(canon);
+    parse_and_follow(id, root_dir, sources, files, stack, diags, poisoned);
+}
+
+fn parse_and_follow(
+    id: FileId,
+    root_dir: &Path,
+    sources: &mut Sources,
+    files: &mut Vec<ast::File>,
+    stack: &mut Vec<PathBuf>,
+    diags: &mut Vec<Diagnostic>,
+    poisoned: &mut Vec<String>,
+) {
+    let (text, path) = match sources.get(id) {
+        Some(f) => (f.text.clone(), f.path.clone()),
+        None => return,
+    };
+    let (file, syntax_errors) = syntax::parse(id, &text);
+    if !syntax_errors.is_empty() {
+        poisoned.extend(declared_words(&text));
+    }
+    diags.extend(syntax_errors);
+    let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+    for item in &file.items {
+        if let ast::Item::Import { path: p, span } = item {
+            let target = dir.join(p);
+            visit(&target, p.clone(), Some(*span), root_dir, sources, files, stack, diags, poisoned);
+        }
+    }
+    stack.pop();
+    files.push(file);
+}
+
+/// Names that lines of a file declare, read without the parser: used after
+/// a syntax error so that references to a broken declaration stay silent.
+fn declared_words(text: &str) -> Vec<String> {
+    const DECL: &[&str] = &["const", "param", "let", "fn", "measure", "control", "schedule", "stage"];
+    let mut out = Vec::new();
+    for line in text.lines() {
+        let mut words = line.split(|c: char| !(c.is_ascii_alphanumeric() || c == '_')).filter(|w| !w.is_empty());
+        if let (Some(kw), Some(name)) = (words.next(), words.next()) {
+            if DECL.contains(&kw) {
+                out.push(name.to_string());
+                if kw == "control" {
+                    out.extend(words.take_while(|w| *w != "rad").map(str::to_string));
+                }
+            }
+        }
+    }
+    out
+}
+
+fn short(p: &Path, root: &Path) -> String {
+    p.strip_prefix(root).unwrap_or(p).display().to_string()
+}

@@ -1,0 +1,263 @@
+//! The checked model: plain data, every name resolved, every constant in SI.
+//!
+//! This is what checking produces and what everything downstream (tapes,
+//! simulation, solvers, analysis) reads. It holds no syntax and no spans
+//! beyond those kept for later diagnostics.
+
+use crate::ir::{Env, Expr, FnDef, Slot, Val};
+use crate::settings::SolverSpec;
+use crate::source::Span;
+use crate::units::{Dim, Unit};
+
+#[derive(Debug, Clone)]
+pub struct Model {
+    pub name: String,
+    pub consts: Vec<ConstDef>,
+    pub groups: Vec<ParamGroup>,
+    /// One entry per parameter scalar, in slot order.
+    pub slots: Vec<SlotInfo>,
+    pub controls: Vec<Control>,
+    pub channels: Vec<Channel>,
+    /// Every `let` (model- and stage-level), indexed by [`Expr::Let`].
+    pub lets: Vec<Expr>,
+    pub fns: Vec<FnDef>,
+    pub schedules: Vec<Schedule>,
+    pub stages: Vec<Stage>,
+    pub simulate: Simulate,
+}
+
+impl Model {
+    pub fn env(&self) -> Env<'_> {
+        Env { lets: &self.lets, fns: &self.fns }
+    }
+
+    pub fn stage(&self, name: &str) -> Option<usize> {
+        self.stages.iter().position(|s| s.name == name)
+    }
+
+    pub fn group(&self, name: &str) -> Option<&ParamGroup> {
+        self.groups.iter().find(|g| g.name == name)
+    }
+
+    /// The slot of `name` or `name[label]`.
+    pub fn slot(&self, name: &str) -> Option<Slot> {
+        self.slots.iter().position(|s| s.name == name)
+    }
+
+    pub fn initial_values(&self) -> Vec<f64> {
+        self.slots.iter().map(|s| s.init).collect()
+    }
+
+    pub fn truth_values(&self) -> Vec<f64> {
+        self.simulate.truth.clone()
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct ConstDef {
+    pub name: String,
+    pub value: Val<f64>,
+    pub dim: Dim,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct ParamGroup {
+    pub name: String,
+    /// Element labels; empty for a scalar parameter.
+    pub labels: Vec<String>,
+    pub first: Slot,
+    pub len: usize,
+    pub dim: Dim,
+    /// The unit estimates are shown in.
+    pub show: Unit,
+    pub fixed: bool,
+    /// The stage that declares it, for stage-local parameters.
+    pub stage: Option<usize>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct SlotInfo {
+    /// `b[x]`, or `c` for a scalar parameter.
+    pub name: String,
+    pub group: usize,
+    pub init: f64,
+    pub prior_sigma: Option<f64>,
+    pub bounds: Option<(f64, f64)>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Control {
+    pub name: String,
+    pub dim: Dim,
+    pub unit: Unit,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct Noise {
+    /// Standard deviation of one sample, SI.
+    pub sigma: f64,
+    /// Sample rate, Hz.
+    pub rate: f64,
+}
+
+/// A measured quantity and its forward model.
+#[derive(Debug, Clone)]
+pub struct Channel {
+    pub name: String,
+    pub labels: Vec<String>,
+    /// The unit of data files (and of display).
+    pub unit: Unit,
+    /// Forward model in terms of parameters and controls.
+    pub model: Expr,
+    pub noise: Option<Noise>,
+    pub span: Span,
+}
+
+impl Channel {
+    pub fn len(&self) -> usize {
+        self.labels.len().max(1)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// `N[x]`, or `N` for a scalar channel.
+    pub fn component_name(&self, k: usize) -> String {
+        if self.labels.is_empty() { self.name.clone() } else { format!("{}[{}]", self.name, self.labels[k]) }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Schedule {
+    pub name: String,
+    /// Control index of each column.
+    pub columns: Vec<usize>,
+    pub rows: Vec<ScheduleRow>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct ScheduleRow {
+    pub label: String,
+    /// SI values, one per column, "unchanged" marks already filled in.
+    pub values: Vec<f64>,
+    /// Dwell time in seconds, if the row or the schedule declares one.
+    pub dwell: Option<f64>,
+}
+
+#[derive(Debug, Clone)]
+pub enum StageSource {
+    /// One row of data per schedule position.
+    Schedule { schedule: usize, dwell: Option<f64> },
+    /// A time series: samples at `start + k * step` up to `end`.
+    Time { start: f64, end: f64, step: f64 },
+    /// No data of its own: observations read earlier stages' estimates.
+    Estimates,
+}
+
+impl StageSource {
+    pub fn is_time(&self) -> bool {
+        matches!(self, StageSource::Time { .. })
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Observation {
+    pub name: String,
+    /// The residual: model minus measurement, or `lhs - rhs`.
+    pub residual: Expr,
+    /// Number of scalar residuals.
+    pub len: usize,
+    pub dim: Dim,
+    /// Explicit standard deviation of the residual, if declared.
+    pub sigma: Option<Expr>,
+    /// `observe N`: the residual is channel N's model minus its data.
+    pub channel: Option<usize>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GaugeKind {
+    /// Among equally good solutions, the smallest change of these slots.
+    MinNorm,
+}
+
+#[derive(Debug, Clone)]
+pub struct Gauge {
+    pub kind: GaugeKind,
+    pub slots: Vec<Slot>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConstraintKind {
+    /// `expr == 0`
+    Eq,
+    /// `expr <= 0`
+    Le,
+}
+
+#[derive(Debug, Clone)]
+pub struct Constraint {
+    pub expr: Expr,
+    pub kind: ConstraintKind,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct Repeat {
+    pub max: u64,
+    /// Evaluated after each solve; stop when true.
+    pub until: Expr,
+    /// Control offsets added before the next pass: (control, amount).
+    pub adjust: Vec<(usize, Expr)>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Samples {
+    /// One averaged row per position (noise sigma / sqrt(rate * dwell)).
+    Averaged,
+    /// Every sample is its own row.
+    Kept,
+}
+
+#[derive(Debug, Clone)]
+pub struct Stage {
+    pub name: String,
+    pub source: StageSource,
+    /// Stages whose estimates this one starts from, in order.
+    pub from: Vec<usize>,
+    /// Stages whose covariance becomes this stage's prior.
+    pub prior_from: Vec<usize>,
+    /// Controls the stage defines (for time series, functions of time).
+    pub controls: Vec<(usize, Expr)>,
+    pub observations: Vec<Observation>,
+    /// Slots estimated, in declaration order.
+    pub estimate: Vec<Slot>,
+    /// Slots held fixed, with the value to hold them at if given.
+    pub fixes: Vec<(Slot, Option<f64>)>,
+    pub gauges: Vec<Gauge>,
+    pub solver: SolverSpec,
+    pub repeat: Option<Repeat>,
+    pub constraints: Vec<Constraint>,
+    /// Noise overrides for simulation in this stage: (channel, noise).
+    pub noise: Vec<(usize, Noise)>,
+    pub samples: Option<Samples>,
+    /// Channels the stage's observations read as data.
+    pub channels: Vec<usize>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct Simulate {
+    /// Truth value of every slot (the initial value unless declared).
+    pub truth: Vec<f64>,
+    /// Which slots had a declared truth.
+    pub declared: Vec<bool>,
+    pub noise: Vec<(usize, Noise)>,
+    pub seed: u64,
+    pub samples: Samples,
+}

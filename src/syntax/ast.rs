@@ -1,0 +1,368 @@
+//! The spanned syntax tree of a `.cal` file: exactly what was written,
+//! nothing resolved. Checking turns it into [`crate::model`].
+
+use crate::source::Span;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ident {
+    pub name: String,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct File {
+    pub items: Vec<Item>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Item {
+    Model { name: String, span: Span },
+    Import { path: String, span: Span },
+    Const(ConstDecl),
+    Let(LetDecl),
+    Param(ParamDecl),
+    Control(ControlDecl),
+    Measure(MeasureDecl),
+    Fn(FnDecl),
+    Schedule(ScheduleDecl),
+    Stage(StageDecl),
+    Simulate(SimulateDecl),
+}
+
+impl Item {
+    /// The name the item declares, if any (used for name collection).
+    pub fn declared_names(&self) -> Vec<&Ident> {
+        match self {
+            Item::Const(c) => vec![&c.name],
+            Item::Let(l) => vec![&l.name],
+            Item::Param(p) => vec![&p.name],
+            Item::Control(c) => c.names.iter().collect(),
+            Item::Measure(m) => vec![&m.name],
+            Item::Fn(f) => vec![&f.name],
+            Item::Schedule(s) => vec![&s.name],
+            Item::Stage(s) => vec![&s.name],
+            Item::Model { .. } | Item::Import { .. } | Item::Simulate(_) => vec![],
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConstDecl {
+    pub name: Ident,
+    pub value: Expr,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct LetDecl {
+    pub name: Ident,
+    pub value: Expr,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Labels {
+    List(Vec<Ident>),
+    /// `[1..5]`: integer labels, inclusive.
+    Range {
+        start: i64,
+        end: i64,
+        span: Span,
+    },
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamDecl {
+    pub name: Ident,
+    pub labels: Option<Labels>,
+    pub init: Expr,
+    pub show: Option<UnitExpr>,
+    pub prior: Option<Expr>,
+    pub bounds: Option<(Expr, Expr, Span)>,
+    pub fixed: Option<Span>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlDecl {
+    pub names: Vec<Ident>,
+    pub unit: UnitExpr,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct MeasureDecl {
+    pub name: Ident,
+    pub labels: Option<Labels>,
+    pub unit: UnitExpr,
+    pub value: Expr,
+    /// `noise SIGMA at RATE`: white noise, standard deviation of one sample
+    /// taken at RATE.
+    pub noise: Option<(Expr, Expr)>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct FnDecl {
+    pub name: Ident,
+    pub params: Vec<Ident>,
+    pub lets: Vec<LetDecl>,
+    pub body: Expr,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScheduleDecl {
+    pub name: Ident,
+    pub columns: Vec<Ident>,
+    pub unit: Option<Expr>,
+    pub dwell: Option<Expr>,
+    pub items: Vec<SchedItem>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum SchedItem {
+    Row(Row),
+    For(Generator),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum RowLabel {
+    Int(i64),
+    Name(String),
+    /// A string; may contain `{var}` interpolations of loop variables.
+    Text(String),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    pub label: RowLabel,
+    pub label_span: Span,
+    pub cells: Vec<Cell>,
+    pub dwell: Option<Expr>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Cell {
+    /// `.`: the previous row's value.
+    Keep(Span),
+    Value(Expr),
+}
+
+impl Cell {
+    pub fn span(&self) -> Span {
+        match self {
+            Cell::Keep(s) => *s,
+            Cell::Value(e) => e.span,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Generator {
+    pub vars: Vec<(Ident, Vec<i64>, Span)>,
+    pub items: Vec<SchedItem>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum StageSource {
+    Schedule { name: Ident, dwell: Option<Expr> },
+    Time { var: Ident, start: Expr, end: Expr, step: Expr },
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageDecl {
+    pub name: Ident,
+    pub source: Option<StageSource>,
+    pub from: Vec<Ident>,
+    pub items: Vec<StageItem>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamRef {
+    pub name: Ident,
+    /// `theta0[2, 3]`: the listed elements; empty means the whole group.
+    pub labels: Vec<Ident>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Setting {
+    pub name: Ident,
+    pub value: Expr,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum StageItem {
+    Control(Vec<(Ident, Expr)>, Span),
+    Let(LetDecl),
+    Param(ParamDecl),
+    Observe { name: Option<Ident>, lhs: Expr, rhs: Option<Expr>, sigma: Option<Expr>, span: Span },
+    Estimate(Vec<ParamRef>, Span),
+    Fix(Vec<(ParamRef, Option<Expr>)>, Span),
+    Gauge { kind: Ident, params: Vec<ParamRef>, span: Span },
+    Solve { solver: Ident, settings: Vec<Setting>, span: Span },
+    Repeat { max: u64, max_span: Span, until: Expr, adjust: Vec<(Ident, Expr)>, span: Span },
+    Constraint(Expr, Span),
+    PriorFrom(Vec<Ident>, Span),
+    Simulate(SimulateDecl),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimulateDecl {
+    pub items: Vec<SimItem>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum SimItem {
+    Truth(ParamRef, Expr),
+    Noise { channel: Ident, sigma: Expr, rate: Expr, span: Span },
+    Seed(u64, Span),
+    Samples(Ident),
+}
+
+// ------------------------------------------------------------ expressions
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Expr {
+    pub kind: ExprKind,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BinOp {
+    Add,
+    Sub,
+    Mul,
+    Div,
+    ElemMul,
+    ElemDiv,
+    Pow,
+    ElemPow,
+    Lt,
+    Le,
+    Gt,
+    Ge,
+    Eq,
+    Ne,
+    And,
+    Or,
+}
+
+impl BinOp {
+    pub fn symbol(self) -> &'static str {
+        match self {
+            BinOp::Add => "+",
+            BinOp::Sub => "-",
+            BinOp::Mul => "*",
+            BinOp::Div => "/",
+            BinOp::ElemMul => ".*",
+            BinOp::ElemDiv => "./",
+            BinOp::Pow => "^",
+            BinOp::ElemPow => ".^",
+            BinOp::Lt => "<",
+            BinOp::Le => "<=",
+            BinOp::Gt => ">",
+            BinOp::Ge => ">=",
+            BinOp::Eq => "==",
+            BinOp::Ne => "!=",
+            BinOp::And => "and",
+            BinOp::Or => "or",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UnOp {
+    Neg,
+    Not,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum ExprKind {
+    Number {
+        value: f64,
+        unit: Option<UnitExpr>,
+    },
+    /// A name, or `stage.name` for an earlier stage's estimate.
+    Name {
+        qualifier: Option<Ident>,
+        name: Ident,
+    },
+    Vector {
+        elems: Vec<Expr>,
+        unit: Option<UnitExpr>,
+    },
+    Unary {
+        op: UnOp,
+        expr: Box<Expr>,
+    },
+    Binary {
+        op: BinOp,
+        op_span: Span,
+        lhs: Box<Expr>,
+        rhs: Box<Expr>,
+    },
+    Call {
+        func: Box<Expr>,
+        args: Vec<Expr>,
+    },
+    Index {
+        base: Box<Expr>,
+        indices: Vec<Expr>,
+    },
+    Transpose(Box<Expr>),
+    Paren(Box<Expr>),
+}
+
+/// A unit as written: `m/s^2`, `ug/sqrt(Hz)`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UnitExpr {
+    pub terms: Vec<UnitTerm>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct UnitTerm {
+    /// True for a term after `/`.
+    pub divide: bool,
+    pub base: UnitBase,
+    pub power: f64,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum UnitBase {
+    Name(String),
+    Sqrt(Box<UnitExpr>),
+}
+
+impl UnitExpr {
+    /// The unit as the user wrote it, normalised spacing.
+    pub fn text(&self) -> String {
+        let mut s = String::new();
+        for (i, t) in self.terms.iter().enumerate() {
+            if i > 0 {
+                s.push(if t.divide { '/' } else { '*' });
+            }
+            match &t.base {
+                UnitBase::Name(n) => s.push_str(n),
+                UnitBase::Sqrt(u) => {
+                    s.push_str("sqrt(");
+                    s.push_str(&u.text());
+                    s.push(')');
+                }
+            }
+            if t.power != 1.0 {
+                s.push('^');
+                s.push_str(&crate::units::fmt_power(t.power));
+            }
+        }
+        s
+    }
+}
