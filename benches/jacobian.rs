@@ -1,1 +1,317 @@
-fn main() {}
+//! Derived (num-dual over a compiled tape) versus hand-written Jacobians of
+//! the space-stable INS model's coarse residual, 18 positions at the truth.
+//!
+//! Groups:
+//! * `coarse_18pos/derived`: `Plan::eval` per row into one 54x14 buffer,
+//!   inputs precomputed outside the timed loop;
+//! * `coarse_18pos/hand_written`: the same residual and Jacobian written out
+//!   analytically in `f64` (the speed limit);
+//! * `stage_jacobian/coarse`: `calc::jacobian::stage_jacobian`, which also
+//!   compiles the tape, plans, allocates and labels (for reference);
+//! * `fine_18pos/derived`: the fine stage's derived Jacobian (18 x 15).
+//!
+//! Setup asserts that the hand-written residuals and Jacobian equal the
+//! derived ones to 1e-12 relative (per entry, relative to the column's
+//! largest magnitude).
+
+use calc::Model;
+use calc::data::{ChannelLayout, Rows, noise_free_rows};
+use calc::jacobian::{StageResiduals, stage_jacobian, stage_point};
+use calc::tape::jac::Workspace;
+use criterion::{Criterion, criterion_group, criterion_main};
+use std::hint::black_box;
+use std::path::Path;
+
+const G: f64 = 9.8;
+const N_POS: usize = 18;
+const N_RES: usize = 3;
+const N_FREE: usize = 14;
+
+/// Names of the coarse stage's free parameters, in the column order the
+/// hand-written Jacobian assumes.
+const COARSE_FREE: [&str; N_FREE] = [
+    "dK[x]",
+    "dK[y]",
+    "dK[z]",
+    "b[x]",
+    "b[y]",
+    "b[z]",
+    "beta[xz]",
+    "beta[xy]",
+    "beta[yz]",
+    "beta[yx]",
+    "beta[zy]",
+    "beta[zx]",
+    "theta0[2]",
+    "theta0[3]",
+];
+
+fn load_model() -> Model {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/space_stable_18pos.cal");
+    let loaded = calc::load(&path);
+    match loaded.result {
+        Ok(m) => m,
+        Err(d) => panic!("{} does not load: {d:?}", path.display()),
+    }
+}
+
+/// A stage compiled for benchmarking: residuals, rows and the per-row tape
+/// inputs.
+struct Compiled {
+    sr: StageResiduals,
+    rows: Rows,
+    point: Vec<f64>,
+    inputs: Vec<Vec<f64>>,
+}
+
+fn compile(model: &Model, name: &str, truth: &[f64]) -> Compiled {
+    let si = model.stage(name).unwrap_or_else(|| panic!("no stage `{name}`"));
+    let stage = &model.stages[si];
+    let rows = noise_free_rows(model, stage, truth, None).expect("rows simulate");
+    let point = stage_point(stage, truth);
+    let sr = StageResiduals::new(model, stage, &stage.estimate, &point).expect("the stage compiles");
+    let estimates = |_: usize, s: usize| point[s];
+    let inputs = (0..rows.len())
+        .map(|r| {
+            let mut buf = Vec::new();
+            sr.inputs(&rows, r, &point, &estimates, &mut buf);
+            buf
+        })
+        .collect();
+    let names: Vec<&str> = sr.free.iter().map(|s| model.slots[*s].name.as_str()).collect();
+    eprintln!(
+        "stage {name}: {} rows x {} outputs, free = [{}], tape: {} nodes, {} ops, {} inputs; pass widths {:?}",
+        rows.len(),
+        sr.plan.n_outputs(),
+        names.join(", "),
+        sr.tape.nodes.len(),
+        sr.tape.n_ops(),
+        sr.tape.inputs.len(),
+        sr.plan.pass_widths()
+    );
+    Compiled { sr, rows, point, inputs }
+}
+
+/// Evaluates the derived residuals and Jacobian of every row into `res`
+/// (rows x outputs) and `jac` (rows*outputs x free, row-major).
+fn derived(c: &Compiled, ws: &mut Workspace, res: &mut [f64], jac: &mut [f64]) {
+    let no = c.sr.plan.n_outputs();
+    let nj = no * c.sr.plan.n_free();
+    for (r, inp) in c.inputs.iter().enumerate() {
+        c.sr.plan.eval(ws, inp, &mut res[r * no..(r + 1) * no], &mut jac[r * nj..(r + 1) * nj]);
+    }
+}
+
+/// The data the hand-written Jacobian reads for one position.
+#[derive(Debug, Clone, Copy)]
+struct Position {
+    /// Gimbal angle readings t1, t2, t3.
+    t: [f64; 3],
+    /// Measured N.
+    n: [f64; 3],
+}
+
+/// The coarse stage's parameters: free ones in [`COARSE_FREE`] order and the
+/// held-fixed `theta0[1]`.
+#[derive(Debug, Clone, Copy)]
+struct CoarseParams {
+    p: [f64; N_FREE],
+    theta01: f64,
+}
+
+/// Hand-written residual r = (1 + dK) .* (C f) + b - N and its 3x14 Jacobian
+/// for every position. `res` is 18x3, `jac` 54x14 row-major.
+#[inline(never)]
+fn hand_written(prm: &CoarseParams, pos: &[Position; N_POS], res: &mut [f64], jac: &mut [f64]) {
+    let p = &prm.p;
+    let k = [1.0 + p[0], 1.0 + p[1], 1.0 + p[2]];
+    let b = [p[3], p[4], p[5]];
+    let (bxz, bxy, byz, byx, bzy, bzx) = (p[6], p[7], p[8], p[9], p[10], p[11]);
+    let (th2, th3) = (p[12], p[13]);
+    // fa = C f with C = I + E.
+    let c_mul =
+        |v: [f64; 3]| [v[0] + bxz * v[1] - bxy * v[2], -byz * v[0] + v[1] + byx * v[2], bzy * v[0] - bzx * v[1] + v[2]];
+    for (r, ps) in pos.iter().enumerate() {
+        let (s1, c1) = (ps.t[0] + prm.theta01).sin_cos();
+        let (s2, c2) = (ps.t[1] + th2).sin_cos();
+        let (s3, c3) = (ps.t[2] + th3).sin_cos();
+        // v = ry(a3) [0,0,-g], w = rx(a2) v, f = rz(a1) w; and derivatives.
+        let w = [G * s3, -G * s2 * c3, -G * c2 * c3];
+        let dw2 = [0.0, -G * c2 * c3, G * s2 * c3];
+        let dw3 = [G * c3, G * s2 * s3, G * c2 * s3];
+        let rz = |w: [f64; 3]| [c1 * w[0] + s1 * w[1], -s1 * w[0] + c1 * w[1], w[2]];
+        let f = rz(w);
+        let fa = c_mul(f);
+        let ga2 = c_mul(rz(dw2));
+        let ga3 = c_mul(rz(dw3));
+        let out = &mut res[r * N_RES..(r + 1) * N_RES];
+        for i in 0..N_RES {
+            out[i] = k[i] * fa[i] + b[i] - ps.n[i];
+        }
+        let j = &mut jac[r * N_RES * N_FREE..(r + 1) * N_RES * N_FREE];
+        let (kx, ky, kz) = (k[0], k[1], k[2]);
+        j[..N_FREE].copy_from_slice(&[
+            fa[0],
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+            0.0,
+            kx * f[1],
+            -kx * f[2],
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            kx * ga2[0],
+            kx * ga3[0],
+        ]);
+        j[N_FREE..2 * N_FREE].copy_from_slice(&[
+            0.0,
+            fa[1],
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+            0.0,
+            0.0,
+            -ky * f[0],
+            ky * f[2],
+            0.0,
+            0.0,
+            ky * ga2[1],
+            ky * ga3[1],
+        ]);
+        j[2 * N_FREE..3 * N_FREE].copy_from_slice(&[
+            0.0,
+            0.0,
+            fa[2],
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            kz * f[0],
+            -kz * f[1],
+            kz * ga2[2],
+            kz * ga3[2],
+        ]);
+    }
+}
+
+/// Asserts `a` equals `b` (row-major, `ncols` columns) per entry to `tol`
+/// relative to the column's largest magnitude, or to `floor[col]` if that is
+/// larger. Returns the largest error relative to the column's magnitude alone.
+fn assert_close(what: &str, a: &[f64], b: &[f64], ncols: usize, tol: f64, floor: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len(), "{what}: sizes differ");
+    let nrows = a.len() / ncols;
+    let mut worst: f64 = 0.0;
+    for col in 0..ncols {
+        let own = (0..nrows).map(|r| a[r * ncols + col].abs().max(b[r * ncols + col].abs())).fold(0.0, f64::max);
+        let scale = own.max(floor.get(col).copied().unwrap_or(0.0));
+        for r in 0..nrows {
+            let (x, y) = (a[r * ncols + col], b[r * ncols + col]);
+            if own > 0.0 {
+                worst = worst.max((x - y).abs() / own);
+            }
+            assert!(
+                (x - y).abs() <= tol * scale,
+                "{what}: entry ({r}, {col}) differs: derived {x:e}, hand-written {y:e} (column scale {scale:e})"
+            );
+        }
+    }
+    worst
+}
+
+fn benches(c: &mut Criterion) {
+    let model = load_model();
+    let truth = model.truth_values();
+
+    // --- coarse: derived -------------------------------------------------
+    let coarse = compile(&model, "coarse", &truth);
+    let names: Vec<&str> = coarse.sr.free.iter().map(|s| model.slots[*s].name.as_str()).collect();
+    assert_eq!(names, COARSE_FREE, "the coarse stage's column order");
+    assert_eq!(coarse.rows.len(), N_POS);
+    assert_eq!(coarse.sr.plan.n_outputs(), N_RES);
+    let mut ws = Workspace::default();
+    let mut res_d = vec![0.0; N_POS * N_RES];
+    let mut jac_d = vec![0.0; N_POS * N_RES * N_FREE];
+    derived(&coarse, &mut ws, &mut res_d, &mut jac_d);
+
+    // --- coarse: hand-written --------------------------------------------
+    let ctl = |name: &str| model.controls.iter().position(|c| c.name == name).expect("control");
+    let (c1, c2, c3) = (ctl("t1"), ctl("t2"), ctl("t3"));
+    let n_ch = model.channels.iter().position(|c| c.name == "N").expect("channel N");
+    let n_off = ChannelLayout::new(&model).offsets[n_ch];
+    let pos: [Position; N_POS] = std::array::from_fn(|r| {
+        let ct = &coarse.rows.controls[r];
+        let d = &coarse.rows.data[r];
+        Position { t: [ct[c1], ct[c2], ct[c3]], n: [d[n_off], d[n_off + 1], d[n_off + 2]] }
+    });
+    let slot = |name: &str| model.slot(name).expect("slot");
+    let prm = CoarseParams {
+        p: std::array::from_fn(|i| coarse.point[slot(COARSE_FREE[i])]),
+        theta01: coarse.point[slot("theta0[1]")],
+    };
+    assert_eq!(prm.theta01, 0.0, "theta0[1] is the coarse stage's gauge");
+    assert!(["K2[x]", "K2[y]", "K2[z]"].iter().all(|n| coarse.point[slot(n)] == 0.0), "K2 is held at 0");
+    let mut res_h = vec![0.0; N_POS * N_RES];
+    let mut jac_h = vec![0.0; N_POS * N_RES * N_FREE];
+    hand_written(&prm, &pos, &mut res_h, &mut jac_h);
+    let worst_jac = assert_close("coarse Jacobian", &jac_d, &jac_h, N_FREE, 1e-12, &[]);
+    // A residual is model minus data: terms of ~g cancelling to ~1e-4 m/s^2
+    // (K2 and theta0[1] are held at 0 while the data carry their truth), so
+    // rounding in the terms (~1e-15 m/s^2) is ~1e-11 of the residual itself.
+    // Its scale is therefore at least that of the data it cancels against.
+    let n_scale: Vec<f64> = (0..N_RES).map(|i| pos.iter().map(|p| p.n[i].abs()).fold(0.0, f64::max)).collect();
+    let worst_res = assert_close("coarse residuals", &res_d, &res_h, N_RES, 1e-12, &n_scale);
+    eprintln!(
+        "coarse: hand-written equals derived to 1e-12 relative (largest error relative to the column's max: \
+         Jacobian {worst_jac:.1e}, residuals {worst_res:.1e}; residuals checked against max |N| per axis)"
+    );
+
+    let mut g = c.benchmark_group("coarse_18pos");
+    g.bench_function("derived", |bch| {
+        bch.iter(|| {
+            derived(black_box(&coarse), &mut ws, &mut res_d, &mut jac_d);
+            black_box((&res_d, &jac_d));
+        })
+    });
+    g.bench_function("hand_written", |bch| {
+        bch.iter(|| {
+            hand_written(black_box(&prm), black_box(&pos), &mut res_h, &mut jac_h);
+            black_box((&res_h, &jac_h));
+        })
+    });
+    g.finish();
+
+    // --- coarse through stage_jacobian (compiles, plans, allocates) --------
+    let si = model.stage("coarse").expect("coarse");
+    let table = stage_jacobian(&model, si, &truth, None, &coarse.rows).expect("stage_jacobian");
+    assert_eq!(table.values, jac_d, "stage_jacobian agrees with Plan::eval");
+    let mut g = c.benchmark_group("stage_jacobian");
+    g.bench_function("coarse", |bch| {
+        bch.iter(|| black_box(stage_jacobian(&model, si, black_box(&truth), None, &coarse.rows)))
+    });
+    g.finish();
+
+    // --- fine: derived only ------------------------------------------------
+    let fine = compile(&model, "fine", &truth);
+    assert_eq!(fine.rows.len(), N_POS);
+    let (no, nf) = (fine.sr.plan.n_outputs(), fine.sr.plan.n_free());
+    let mut res_f = vec![0.0; fine.rows.len() * no];
+    let mut jac_f = vec![0.0; fine.rows.len() * no * nf];
+    let mut g = c.benchmark_group("fine_18pos");
+    g.bench_function("derived", |bch| {
+        bch.iter(|| {
+            derived(black_box(&fine), &mut ws, &mut res_f, &mut jac_f);
+            black_box((&res_f, &jac_f));
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(jacobian, benches);
+criterion_main!(jacobian);
