@@ -12,7 +12,13 @@ struct CalParser;
 
 /// Deepest bracket nesting accepted; deeper input is refused before parsing
 /// so that no recursive phase can exhaust the stack.
-pub const MAX_NESTING: usize = 64;
+pub const MAX_NESTING: usize = 32;
+
+/// Most operands in one chain (`a + b + ...`) and most prefix or postfix
+/// operators on one operand. With [`MAX_NESTING`] these bound the depth of
+/// any syntax tree, so no recursive phase (or drop) can exhaust the stack.
+pub const MAX_CHAIN: usize = 100;
+pub const MAX_AFFIX: usize = 8;
 
 /// Words that start a top-level declaration: parsing resumes at a line that
 /// starts with one of them after a syntax error.
@@ -37,7 +43,7 @@ pub fn parse(file: FileId, text: &str) -> (File, Vec<Diagnostic>) {
                 let Some(entry) = pairs.next() else { break };
                 let Some(item) = entry.into_inner().next() else { break };
                 let end = pos + item.as_span().end();
-                let b = Builder { file, offset: pos };
+                let b = Builder { file, offset: pos, depth: std::cell::Cell::new(0) };
                 match b.item(item) {
                     Ok(it) => items.push(it),
                     Err(d) => diags.push(d),
@@ -89,6 +95,12 @@ fn check_nesting(file: FileId, text: &str) -> Option<Diagnostic> {
         }
     }
     None
+}
+
+fn too_long(span: Span, what: &str, max: usize) -> Diagnostic {
+    Diagnostic::error(Kind::Syntax, format!("expression too long: more than {max} {what}"))
+        .at(span, "too long")
+        .with_help("split it with `let` bindings")
 }
 
 /// Skips whitespace and comments.
@@ -297,6 +309,8 @@ fn rule_name(r: Rule) -> &'static str {
 struct Builder {
     file: FileId,
     offset: usize,
+    /// Current recursion depth of [`Builder::expr`].
+    depth: std::cell::Cell<usize>,
 }
 
 type Res<T> = Result<T, Diagnostic>;
@@ -781,6 +795,17 @@ impl Builder {
     // -------------------------------------------------------- expressions
 
     fn expr(&self, p: Pair<Rule>) -> Res<Expr> {
+        let d = self.depth.get();
+        if d > 4 * MAX_NESTING * 12 {
+            return Err(too_long(self.span(&p), "levels of nesting", MAX_NESTING));
+        }
+        self.depth.set(d + 1);
+        let r = self.expr_inner(p);
+        self.depth.set(d);
+        r
+    }
+
+    fn expr_inner(&self, p: Pair<Rule>) -> Res<Expr> {
         let span = self.span(&p);
         let rule = p.as_rule();
         match rule {
@@ -821,6 +846,9 @@ impl Builder {
             }
             Rule::unary => {
                 let parts: Vec<Pair<Rule>> = p.into_inner().collect();
+                if parts.len() > MAX_AFFIX + 1 {
+                    return Err(too_long(span, "prefix operators", MAX_AFFIX));
+                }
                 let Some((last, ops)) = parts.split_last() else {
                     return Err(Diagnostic::bug("empty unary"));
                 };
@@ -850,6 +878,9 @@ impl Builder {
                 }
             }
             Rule::postfix => {
+                if p.clone().into_inner().count() > MAX_AFFIX + 1 {
+                    return Err(too_long(span, "calls, indexes or transposes in a row", MAX_AFFIX));
+                }
                 let mut it = p.into_inner();
                 let mut e = self.expr(next(&mut it, "operand")?)?;
                 for q in it {
@@ -907,6 +938,10 @@ impl Builder {
 
     /// Left-associative chains: `a + b - c`, `a * b`, `a and b`, `a or b`.
     fn left_chain(&self, p: Pair<Rule>) -> Res<Expr> {
+        let span = self.span(&p);
+        if p.clone().into_inner().count() > 2 * MAX_CHAIN {
+            return Err(too_long(span, "operands", MAX_CHAIN));
+        }
         let mut it = p.into_inner();
         let mut lhs = self.expr(next(&mut it, "operand")?)?;
         while let Some(op) = it.next() {
