@@ -188,7 +188,7 @@ fn severity_word(s: Severity) -> &'static str {
     }
 }
 
-/// Renders many diagnostics, each followed by a blank line, plus a summary.
+/// Renders many diagnostics, each followed by a blank line.
 pub fn render_all(diags: &[Diagnostic], sources: &Sources) -> String {
     let mut out = String::new();
     for d in diags {

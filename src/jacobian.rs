@@ -140,13 +140,13 @@ pub fn stage_jacobian(
         stage: stage.name.clone(),
         rows: Vec::new(),
         columns: free.iter().map(|s| model.slots[*s].name.clone()).collect(),
-        column_units: free.iter().map(|s| model.groups[model.slots[*s].group].dim.to_string()).collect(),
+        column_units: free.iter().map(|s| format!("{:#}", model.groups[model.slots[*s].group].dim)).collect(),
         row_units: Vec::new(),
         residuals: Vec::new(),
         values: Vec::new(),
     };
     let units: Vec<String> =
-        stage.observations.iter().flat_map(|o| std::iter::repeat_n(o.dim.to_string(), o.len)).collect();
+        stage.observations.iter().flat_map(|o| std::iter::repeat_n(format!("{:#}", o.dim), o.len)).collect();
     let estimates = |_: usize, s: Slot| point[s];
     for r in 0..rows.len() {
         sr.inputs(rows, r, &point, &estimates, &mut inputs);

@@ -34,7 +34,7 @@ pub fn load(path: &Path) -> Loaded {
     let root_dir = match path.canonicalize() {
         Ok(p) => p.parent().map(Path::to_path_buf).unwrap_or_default(),
         Err(e) => {
-            diags.push(Diagnostic::error(Kind::Io, format!("cannot read `{}`: {e}", path.display())));
+            diags.push(Diagnostic::error(Kind::Io, format!("cannot read `{}` ({})", path.display(), e.kind())));
             return Loaded { sources, result: Err(diags) };
         }
     };
@@ -42,7 +42,8 @@ pub fn load(path: &Path) -> Loaded {
     let mut poisoned = Vec::new();
     let mut stack = Vec::new();
     let display = path.display().to_string();
-    visit(path, display, None, &root_dir, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
+    let names = Names { root_dir: root_dir.clone(), shown_dir: path.parent().map(Path::to_path_buf).unwrap_or_default() };
+    visit(path, display, None, &names, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
     finish(sources, files, diags, poisoned)
 }
 
@@ -55,7 +56,8 @@ pub fn load_str(name: &str, text: &str, dir: &Path) -> Loaded {
     let root_dir = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
     let id = sources.add(root_dir.join(name), name, text);
     let mut stack = vec![root_dir.join(name)];
-    parse_and_follow(id, &root_dir, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
+    let names = Names { root_dir: root_dir.clone(), shown_dir: dir.to_path_buf() };
+    parse_and_follow(id, &names, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
     finish(sources, files, diags, poisoned)
 }
 
@@ -70,22 +72,65 @@ fn finish(sources: Sources, files: Vec<ast::File>, mut diags: Vec<Diagnostic>, p
     }
 }
 
+/// The root folder, and how to show paths inside it: relative to the folder
+/// the root file was named from, so that every file of a model is shown the
+/// same way.
+struct Names {
+    root_dir: PathBuf,
+    shown_dir: PathBuf,
+}
+
+impl Names {
+    fn show(&self, canon: &Path) -> String {
+        match canon.strip_prefix(&self.root_dir) {
+            Ok(rel) => self.shown_dir.join(rel).display().to_string(),
+            Err(_) => canon.display().to_string(),
+        }
+    }
+}
+
+/// Resolves `.` and `..` without touching the file system.
+fn lexical(p: &Path) -> PathBuf {
+    let mut out = PathBuf::new();
+    for c in p.components() {
+        match c {
+            std::path::Component::ParentDir => {
+                out.pop();
+            }
+            std::path::Component::CurDir => {}
+            c => out.push(c),
+        }
+    }
+    out
+}
+
 #[allow(clippy::too_many_arguments)]
 fn visit(
     path: &Path,
     display: String,
     from: Option<Span>,
-    root_dir: &Path,
+    names: &Names,
     sources: &mut Sources,
     files: &mut Vec<ast::File>,
     stack: &mut Vec<PathBuf>,
     diags: &mut Vec<Diagnostic>,
     poisoned: &mut Vec<String>,
 ) {
+    let root_dir = names.root_dir.as_path();
+    // Refuse paths that leave the root folder before asking the file system
+    // anything about them.
+    if from.is_some() {
+        let abs = if path.is_absolute() { path.to_path_buf() } else { std::env::current_dir().unwrap_or_default().join(path) };
+        if !lexical(&abs).starts_with(root_dir) {
+            let d = escape_error(&display, from, names);
+            diags.push(d);
+            return;
+        }
+    }
     let canon = match path.canonicalize() {
         Ok(p) => p,
         Err(e) => {
-            let mut d = Diagnostic::error(Kind::Import, format!("cannot find `{display}`: {e}"));
+            let mut d = Diagnostic::error(Kind::Import, format!("cannot find `{display}` ({})", e.kind()));
             if let Some(s) = from {
                 d = d.at(s, "imported here");
             }
@@ -95,7 +140,7 @@ fn visit(
     };
     if let Some(pos) = stack.iter().position(|p| *p == canon) {
         let chain: Vec<String> =
-            stack[pos..].iter().chain(std::iter::once(&canon)).map(|p| short(p, root_dir)).collect();
+            stack[pos..].iter().chain(std::iter::once(&canon)).map(|p| names.show(p)).collect();
         let mut d =
             Diagnostic::error(Kind::Import, "cyclic import").with_note(format!("import chain: {}", chain.join(" -> ")));
         if let Some(s) = from {
@@ -108,18 +153,13 @@ fn visit(
         return; // already loaded through another import
     }
     if !canon.starts_with(root_dir) {
-        let mut d = Diagnostic::error(Kind::Import, format!("`{display}` is outside the model's folder"))
-            .with_note(format!("imports must stay inside {}", root_dir.display()));
-        if let Some(s) = from {
-            d = d.at(s, "escapes the root folder");
-        }
-        diags.push(d);
+        diags.push(escape_error(&display, from, names));
         return;
     }
     let text = match std::fs::read_to_string(&canon) {
         Ok(t) => t,
         Err(e) => {
-            let mut d = Diagnostic::error(Kind::Io, format!("cannot read `{display}`: {e}"));
+            let mut d = Diagnostic::error(Kind::Io, format!("cannot read `{display}` ({})", e.kind()));
             if let Some(s) = from {
                 d = d.at(s, "imported here");
             }
@@ -127,14 +167,25 @@ fn visit(
             return;
         }
     };
-    let id = sources.add(canon.clone(), display, text);
+    let shown = if from.is_some() { names.show(&canon) } else { display };
+    let id = sources.add(canon.clone(), shown, text);
     stack.push(canon);
-    parse_and_follow(id, root_dir, sources, files, stack, diags, poisoned);
+    parse_and_follow(id, names, sources, files, stack, diags, poisoned);
+}
+
+fn escape_error(display: &str, from: Option<Span>, names: &Names) -> Diagnostic {
+    let shown = if names.shown_dir.as_os_str().is_empty() { ".".to_string() } else { names.shown_dir.display().to_string() };
+    let mut d = Diagnostic::error(Kind::Import, format!("`{display}` is outside the model's folder"))
+        .with_note(format!("imports must stay inside the folder of the root model ({shown})"));
+    if let Some(s) = from {
+        d = d.at(s, "escapes the root folder");
+    }
+    d
 }
 
 fn parse_and_follow(
     id: FileId,
-    root_dir: &Path,
+    names: &Names,
     sources: &mut Sources,
     files: &mut Vec<ast::File>,
     stack: &mut Vec<PathBuf>,
@@ -154,7 +205,7 @@ fn parse_and_follow(
     for item in &file.items {
         if let ast::Item::Import { path: p, span } = item {
             let target = dir.join(p);
-            visit(&target, p.clone(), Some(*span), root_dir, sources, files, stack, diags, poisoned);
+            visit(&target, p.clone(), Some(*span), names, sources, files, stack, diags, poisoned);
         }
     }
     stack.pop();
@@ -178,8 +229,4 @@ fn declared_words(text: &str) -> Vec<String> {
         }
     }
     out
-}
-
-fn short(p: &Path, root: &Path) -> String {
-    p.strip_prefix(root).unwrap_or(p).display().to_string()
 }

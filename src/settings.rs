@@ -121,11 +121,18 @@ impl SolverSpec {
     /// Checks one value against its spec; the error says what is allowed.
     pub fn validate(spec: &SettingSpec, v: f64) -> Result<(), String> {
         if !v.is_finite() || v < spec.min || v > spec.max {
-            return Err(format!("`{}` must be between {} and {}", spec.name, spec.min, spec.max));
+            return Err(format!("`{}` must be between {} and {}", spec.name, short(spec.min), short(spec.max)));
         }
         if spec.integer && v != v.round() {
             return Err(format!("`{}` must be a whole number", spec.name));
         }
         Ok(())
     }
+}
+
+/// A number in its shortest readable form (`1e-16`, `0.01`, `50`).
+fn short(x: f64) -> String {
+    let plain = format!("{x}");
+    let sci = format!("{x:e}");
+    if sci.len() < plain.len() { sci } else { plain }
 }

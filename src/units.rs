@@ -67,6 +67,10 @@ impl fmt::Display for Dim {
         };
         let num: Vec<String> = (0..4).filter(|&i| self.0[i] > 0).map(|i| term(i, self.0[i])).collect();
         let den: Vec<String> = (0..4).filter(|&i| self.0[i] < 0).map(|i| term(i, self.0[i])).collect();
+        if num.is_empty() && den.is_empty() {
+            // `{}` prints "1 (dimensionless)"; `{:#}` just "1" (for tables).
+            return if f.alternate() { write!(f, "1") } else { write!(f, "1 (dimensionless)") };
+        }
         let n = if num.is_empty() { "1".to_string() } else { num.join("*") };
         if den.is_empty() { write!(f, "{n}") } else { write!(f, "{n}/{}", den.join("/")) }
     }
@@ -134,7 +138,7 @@ pub struct Unit {
 
 impl Unit {
     pub fn si(dim: Dim) -> Unit {
-        Unit { text: dim.to_string(), scale: 1.0, dim }
+        Unit { text: format!("{dim:#}"), scale: 1.0, dim }
     }
 }
 
@@ -174,7 +178,8 @@ mod tests {
         assert_eq!(ACC.inv().mul(Dim::NONE).to_string(), "s^2/m");
         assert_eq!(FREQ.to_string(), "1/s");
         assert_eq!(FREQ.pow(0.5).unwrap().to_string(), "1/s^0.5");
-        assert_eq!(Dim::NONE.to_string(), "1");
+        assert_eq!(format!("{:#}", Dim::NONE), "1");
+        assert_eq!(Dim::NONE.to_string(), "1 (dimensionless)");
     }
 
     #[test]

@@ -205,7 +205,7 @@ impl<'a> Checker<'a> {
     }
 
     fn not_allowed(&mut self, name: &ast::Ident, scope: &Scope, what: &str) {
-        let d = Diagnostic::error(Kind::Value, format!("{} cannot use {what}", capitalise(scope.what)))
+        let d = Diagnostic::error(Kind::Value, format!("{} cannot depend on {what} such as `{}`", scope.what, name.name))
             .at(name.span, format!("`{}` is not a constant", name.name));
         self.err(d);
     }
@@ -364,7 +364,7 @@ impl<'a> Checker<'a> {
                     } else {
                         None
                     };
-                    return shape_err(self, format!("cannot {verb} {} and {}", rt.shape, lt.shape), help);
+                    return shape_err(self, format!("cannot {verb} {} and {}", lt.shape, rt.shape), help);
                 }
                 if !lt.fits(rt.dim) && !rt.fits(lt.dim) {
                     let verb = if op == BinOp::Add { "add" } else { "subtract" };
@@ -596,7 +596,8 @@ impl<'a> Checker<'a> {
             // Point from the body's error back to this call.
             let last = self.sink.diags.len() - 1;
             let d = &mut self.sink.diags[last];
-            if !d.secondary.iter().any(|l| l.span == e.span) {
+            let seen = d.secondary.iter().chain(d.primary.iter()).any(|l| l.span == e.span);
+            if !seen {
                 let desc: Vec<String> = tys.iter().flatten().map(|t| t.describe()).collect();
                 d.secondary.push(crate::diagnostic::Label {
                     span: e.span,
@@ -990,12 +991,4 @@ pub(super) fn shape_of(v: &Val<f64>) -> Shape {
 
 fn plural(n: usize) -> &'static str {
     if n == 1 { "" } else { "s" }
-}
-
-fn capitalise(s: &str) -> String {
-    let mut c = s.chars();
-    match c.next() {
-        Some(f) => f.to_uppercase().collect::<String>() + c.as_str(),
-        None => String::new(),
-    }
 }

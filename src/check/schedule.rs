@@ -32,12 +32,11 @@ impl<'a> Checker<'a> {
                 }
                 None => {
                     let cands: Vec<String> = self.controls.iter().map(|c| c.name.clone()).collect();
-                    let mut d = Diagnostic::error(Kind::Schedule, format!("unknown control `{}`", c.name))
-                        .at(c.span, "not declared")
-                        .with_help(format!("declare it with `control {} : rad`", c.name));
-                    if let Some(x) = suggest::closest(&c.name, cands.iter().map(|s| s.as_str())) {
-                        d = d.with_help(format!("did you mean `{x}`?"));
-                    }
+                    let mut d = Diagnostic::error(Kind::Schedule, format!("unknown control `{}`", c.name)).at(c.span, "not declared");
+                    d = match suggest::closest(&c.name, cands.iter().map(|s| s.as_str())) {
+                        Some(x) => d.with_help(format!("did you mean `{x}`? (or declare it with `control {} : rad`)", c.name)),
+                        None => d.with_help(format!("declare it with `control {} : rad`", c.name)),
+                    };
                     self.err(d);
                     ok = false;
                 }
@@ -256,10 +255,8 @@ impl<'a> Checker<'a> {
                     }
                     if dim != ctl_dim {
                         let name = &self.controls[columns[k]].name;
-                        let mut d = Diagnostic::error(
-                            Kind::Unit,
-                            format!("column `{name}` takes values in {ctl_dim}, found {dim}"),
-                        )
+                        let ctl_unit = &self.controls[columns[k]].unit.text;
+                        let mut d = Diagnostic::error(Kind::Unit, format!("column `{name}` takes values in {ctl_unit}, found {dim}"))
                         .at(e.span, format!("in {dim}"));
                         if unit.is_none() && is_bare(e, &vars) {
                             d = d.with_help("give the value a unit, or declare `unit ...` on the schedule");

@@ -16,6 +16,7 @@ impl<'a> Checker<'a> {
 
         // Data source.
         let mut columns: Vec<usize> = Vec::new();
+        let mut source_failed = false;
         match &s.source {
             Some(ast::StageSource::Schedule { name, dwell }) => match self.schedule_names.get(&name.name).copied() {
                 Some((i, _)) => {
@@ -29,6 +30,7 @@ impl<'a> Checker<'a> {
                     st.source = StageSource::Schedule { schedule: i, dwell };
                 }
                 None => {
+                    source_failed = true;
                     let cands: Vec<&str> = self.schedule_names.keys().map(|s| s.as_str()).collect();
                     let mut d = Diagnostic::error(Kind::Stage, format!("unknown schedule `{}`", name.name))
                         .at(name.span, "not declared");
@@ -42,6 +44,7 @@ impl<'a> Checker<'a> {
                 let a = self.const_scalar(start, Dim::TIME, "the start time");
                 let b = self.const_scalar(end, Dim::TIME, "the end time");
                 let h = self.positive_time(step, "the time step");
+                source_failed = a.is_none() || b.is_none() || h.is_none();
                 if let (Some(a), Some(b), Some(h)) = (a, b, h) {
                     if b <= a {
                         let d = Diagnostic::error(Kind::Value, "the time span must end after it starts")
@@ -350,7 +353,9 @@ impl<'a> Checker<'a> {
                 }
             }
         }
-        self.data_needs(s, &mut st, &columns, &controls_set);
+        if !source_failed {
+            self.data_needs(s, &mut st, &columns, &controls_set);
+        }
         if self.sink.diags.len() > errors_before || obs_failed {
             return None;
         }
@@ -394,9 +399,12 @@ impl<'a> Checker<'a> {
             }
         }
         let estimates_only = matches!(st.source, StageSource::Estimates);
+        // A stage without data that reads a channel: say that once, not
+        // also for every control the channel's model needs.
+        let reads_data = estimates_only && inputs.iter().any(|i| matches!(i, Input::Channel(..)));
         for i in &inputs {
             match i {
-                Input::Control(c) if !columns.contains(c) && !set.contains(c) => {
+                Input::Control(c) if !columns.contains(c) && !set.contains(c) && !reads_data => {
                     let name = self.controls[*c].name.clone();
                     let mut d = Diagnostic::error(
                         Kind::Stage,

@@ -27,6 +27,9 @@ const ITEM_KEYWORDS: &[&str] =
 
 /// Parses one file. Returns the items that parsed and every syntax error.
 pub fn parse(file: FileId, text: &str) -> (File, Vec<Diagnostic>) {
+    // Track the tokens (not only the rules) that were expected at the
+    // farthest failure, so that messages can say "expected `=`".
+    pest::set_error_detail(true);
     let mut items = Vec::new();
     let mut diags = Vec::new();
     if let Some(d) = check_nesting(file, text) {
@@ -54,8 +57,8 @@ pub fn parse(file: FileId, text: &str) -> (File, Vec<Diagnostic>) {
                 pos = end;
             }
             Err(e) => {
-                diags.push(syntax_error(file, text, pos, &e));
-                let err_at = pos + error_pos(&e);
+                let (d, err_at) = syntax_error(file, text, pos, &e);
+                diags.push(d);
                 match resync(text, err_at) {
                     Some(next) => pos = next,
                     None => break,
@@ -95,6 +98,32 @@ fn check_nesting(file: FileId, text: &str) -> Option<Diagnostic> {
         }
     }
     None
+}
+
+/// Length of `text` without trailing whitespace and trailing comments.
+fn trimmed_len(text: &str) -> usize {
+    let mut t = text.trim_end();
+    loop {
+        let line_start = t.rfind('\n').map(|i| i + 1).unwrap_or(0);
+        let line = &t[line_start..];
+        // A `#` outside a string starts a comment.
+        let mut in_string = false;
+        let mut cut = None;
+        for (i, c) in line.char_indices() {
+            match c {
+                '"' => in_string = !in_string,
+                '#' if !in_string => {
+                    cut = Some(line_start + i);
+                    break;
+                }
+                _ => {}
+            }
+        }
+        match cut {
+            Some(c) if c > 0 => t = t[..c].trim_end(),
+            _ => return t.len(),
+        }
+    }
 }
 
 fn too_long(span: Span, what: &str, max: usize) -> Diagnostic {
@@ -151,17 +180,120 @@ fn error_pos(e: &pest::error::Error<Rule>) -> usize {
     }
 }
 
-fn syntax_error(file: FileId, text: &str, offset: usize, e: &pest::error::Error<Rule>) -> Diagnostic {
-    let at = offset + error_pos(e);
-    let found = describe_found(text, at);
-    let expected = match &e.variant {
-        pest::error::ErrorVariant::ParsingError { positives, .. } => describe_expected(positives),
-        pest::error::ErrorVariant::CustomError { message } => message.clone(),
+/// A syntax error as a diagnostic, and the absolute position it is at.
+fn syntax_error(file: FileId, text: &str, offset: usize, e: &pest::error::Error<Rule>) -> (Diagnostic, usize) {
+    let mut rules: Vec<Rule> = match &e.variant {
+        pest::error::ErrorVariant::ParsingError { positives, .. } => positives.clone(),
+        pest::error::ErrorVariant::CustomError { .. } => Vec::new(),
     };
-    let end = (at + text[at.min(text.len())..].chars().next().map(char::len_utf8).unwrap_or(0)).min(text.len());
-    Diagnostic::error(Kind::Syntax, format!("expected {expected}, found {found}"))
-        .at(Span::new(file, at.min(text.len()), end), format!("expected {expected}"))
+    let mut at = offset + error_pos(e);
+    let mut tokens: Vec<String> = Vec::new();
+    if let Some(att) = e.parse_attempts() {
+        let far = offset + att.max_position;
+        if far >= at {
+            if far > at {
+                rules.clear();
+            }
+            at = far;
+            for cs in att.call_stacks() {
+                if let Some(r) = cs.deepest.get_rule() {
+                    rules.push(*r);
+                } else if let Some(p) = cs.parent {
+                    rules.push(p);
+                }
+            }
+            for t in att.expected_tokens() {
+                let token = t.to_string();
+                let printable = token.chars().all(|c| c.is_ascii_graphic()) && token != "#" && token != "BUILTIN_RULE";
+                if printable && !token.contains("..") {
+                    tokens.push(format!("`{token}`"));
+                }
+            }
+        }
+    }
+    // Attempts inside the reserved-word check (`!keyword`) reach past a
+    // keyword that stands where a name was wanted; report at the keyword.
+    let word_start = text[..at.min(text.len())]
+        .char_indices()
+        .rev()
+        .take_while(|(_, c)| c.is_ascii_alphanumeric() || *c == '_')
+        .last()
+        .map(|(i, _)| i);
+    if let Some(ws) = word_start {
+        let next_is_word = text[at.min(text.len())..].starts_with(|c: char| c.is_ascii_alphanumeric() || c == '_');
+        if RESERVED.contains(&&text[ws..at.min(text.len())]) && !next_is_word && ws >= offset {
+            at = ws;
+            tokens.clear();
+            rules = match &e.variant {
+                pest::error::ErrorVariant::ParsingError { positives, .. } if offset + error_pos(e) == ws => positives.clone(),
+                _ => vec![Rule::expr],
+            };
+        }
+    }
+    rules.retain(|r| !matches!(r, Rule::item_entry | Rule::EOI | Rule::WHITESPACE | Rule::COMMENT));
+    let at = at.min(text.len());
+    let rest = &text[at..];
+    let word_len: usize = rest.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').map(char::len_utf8).sum();
+    let end = if word_len > 0 { at + word_len } else { (at + rest.chars().next().map(char::len_utf8).unwrap_or(0)).min(text.len()) };
+    let span = Span::new(file, at, end);
+    // An odd number of quotes before the error on its line: a string
+    // that never closes.
+    let line_start = text[..at].rfind('\n').map(|i| i + 1).unwrap_or(0);
+    let before = &text[line_start..at];
+    if before.matches('"').count() % 2 == 1 {
+        let open = line_start + before.rfind('"').unwrap_or(0);
+        let d = Diagnostic::error(Kind::Syntax, "unterminated string")
+            .at(Span::new(file, open, open + 1), "this string has no closing `\"` on its line");
+        return (d, open);
+    }
+    let found = describe_found(text, at);
+    let mut expected = describe_expected(&rules, &tokens);
+    if expected.is_empty() {
+        expected = "a declaration (const, param, let, fn, measure, schedule, stage, ...)".into();
+    }
+    let mut d = Diagnostic::error(Kind::Syntax, format!("expected {expected}, found {found}")).at(span, format!("expected {expected}"));
+    if let Some((open, c)) = unclosed_bracket(text, offset, at) {
+        let close = match c {
+            '(' => ")",
+            '[' => "]",
+            _ => "}",
+        };
+        if tokens.iter().any(|t| t.trim_matches('`') == close) {
+            d = d.with_label(Span::new(file, open, open + 1), format!("unclosed `{c}`"));
+        }
+    }
+    if word_len > 0 {
+        let word = &rest[..word_len];
+        let at_statement_start = before.trim().is_empty() || before.trim_end().ends_with('{');
+        let is_keyword = ITEM_KEYWORDS.contains(&word) || STAGE_KEYWORDS.contains(&word);
+        let kws: &[&str] = if rules.contains(&Rule::kw_observe) { STAGE_KEYWORDS } else { ITEM_KEYWORDS };
+        let wants_unit = rules.iter().any(|r| matches!(r, Rule::unit | Rule::unit_name | Rule::unit_term))
+            || tokens.iter().any(|t| t == "`m`");
+        if at_statement_start && !is_keyword {
+            if let Some(k) = crate::check::suggest::closest(word, kws.iter().copied()) {
+                d = d.with_help(format!("did you mean `{k}`?"));
+            }
+        } else if wants_unit && !is_keyword && word.chars().all(|c| c.is_ascii_alphabetic()) {
+            let names: Vec<&str> = crate::units::UNITS.iter().map(|u| u.0).collect();
+            if let Some(u) = crate::check::suggest::closest(word, names.iter().copied()) {
+                d = d.with_help(format!("did you mean the unit `{u}`?"));
+            }
+            d = d.with_note(format!("known units: {}", names.join(", ")));
+        }
+    }
+    (d, at)
 }
+
+/// The reserved words of `keyword` in the grammar.
+const RESERVED: &[&str] = &[
+    "model", "import", "const", "param", "control", "measure", "fn", "let", "schedule", "stage", "simulate", "observe",
+    "estimate", "fix", "gauge", "solve", "repeat", "adjust", "subject", "truth", "noise", "seed", "for", "in", "and",
+    "or", "not", "dwell",
+];
+
+const STAGE_KEYWORDS: &[&str] = &[
+    "control", "let", "param", "observe", "estimate", "fix", "gauge", "solve", "repeat", "subject", "prior", "simulate",
+];
 
 fn describe_found(text: &str, at: usize) -> String {
     let rest = &text[at.min(text.len())..];
@@ -176,9 +308,9 @@ fn describe_found(text: &str, at: usize) -> String {
     format!("`{c}`")
 }
 
-/// Readable names for what the parser wanted.
-fn describe_expected(rules: &[Rule]) -> String {
-    let mut names: Vec<&'static str> = Vec::new();
+/// Readable names for what the parser wanted: punctuation first (it is
+/// usually what is missing), then kinds of things, most specific first.
+fn describe_expected(rules: &[Rule], tokens: &[String]) -> String {
     let item_kws = [
         Rule::kw_model,
         Rule::kw_import,
@@ -195,25 +327,101 @@ fn describe_expected(rules: &[Rule]) -> String {
     let stage_kws = [Rule::kw_observe, Rule::kw_estimate, Rule::kw_fix, Rule::kw_gauge, Rule::kw_solve];
     let is_item = item_kws.iter().filter(|r| rules.contains(r)).count() >= 6;
     let is_stage = stage_kws.iter().all(|r| rules.contains(r));
+    let unit_names: Vec<&str> = crate::units::UNITS.iter().map(|u| u.0).collect();
+    let mut punct: Vec<String> = Vec::new();
+    let mut operator = false;
+    let mut unit = false;
+    for t in tokens {
+        let bare = t.trim_matches('`');
+        if unit_names.contains(&bare) || bare == "sqrt" {
+            unit = true;
+        } else if bare.chars().all(|c| c.is_ascii_alphabetic() || c == '_') {
+            // keywords: described by the rules below
+        } else if ["+", "-", "*", "/", ".*", "./", "^", ".^", "<", "<=", ">", ">=", "==", "!=", "'"].contains(&bare) {
+            operator = true;
+        } else if !punct.contains(t) {
+            punct.push(t.clone());
+        }
+    }
+    let mut kinds: Vec<String> = Vec::new();
+    let push = |k: &str, kinds: &mut Vec<String>| {
+        if !kinds.iter().any(|x| x == k) {
+            kinds.push(k.to_string());
+        }
+    };
     if is_stage {
-        names.push("a stage statement (observe, estimate, fix, gauge, solve, let, ...)");
+        push("a stage statement (observe, estimate, fix, gauge, solve, let, ...)", &mut kinds);
     } else if is_item {
-        names.push("a declaration (const, param, let, fn, measure, schedule, stage, ...)");
+        push("a declaration (const, param, let, fn, measure, schedule, stage, ...)", &mut kinds);
     }
     for r in rules {
         if (is_item && item_kws.contains(r)) || (is_stage && (stage_kws.contains(r) || is_stage_kw(*r))) {
             continue;
         }
-        let n = rule_name(*r);
-        if !names.contains(&n) {
-            names.push(n);
+        match r {
+            Rule::cmp_op | Rule::add_op | Rule::mul_op | Rule::pow_op | Rule::neg_op | Rule::kw_and | Rule::kw_or => {
+                operator = true
+            }
+            Rule::call_args | Rule::index | Rule::transpose => operator = true,
+            Rule::unit | Rule::unit_term | Rule::unit_name | Rule::unit_sqrt => unit = true,
+            _ => {
+                let n = rule_name(*r);
+                if n != "a token" {
+                    push(n, &mut kinds);
+                }
+            }
+        }
+    }
+    if unit {
+        push("a unit", &mut kinds);
+    }
+    if operator {
+        push("an operator", &mut kinds);
+    }
+    // Keywords only when nothing more specific is expected; `(` and `[`
+    // are implied by "an expression" or "an operator".
+    let specific = !punct.is_empty() || kinds.iter().any(|k| !k.starts_with('`'));
+    if specific {
+        kinds.retain(|k| !(k.starts_with('`') && k[1..].starts_with(|c: char| c.is_ascii_alphabetic())));
+    }
+    if operator || kinds.iter().any(|k| k == "an expression") {
+        punct.retain(|p| p != "`(`" && p != "`[`");
+    }
+    let mut names = punct;
+    for k in kinds {
+        if !names.contains(&k) {
+            names.push(k);
         }
     }
     match names.len() {
-        0 => "something else".into(),
-        1 => names[0].into(),
+        0 => String::new(),
+        1 => names[0].clone(),
         n => format!("{} or {}", names[..n - 1].join(", "), names[n - 1]),
     }
+}
+
+/// The innermost bracket opened in `text[from..to]` and not closed.
+fn unclosed_bracket(text: &str, from: usize, to: usize) -> Option<(usize, char)> {
+    let mut stack: Vec<(usize, char)> = Vec::new();
+    let (mut in_comment, mut in_string) = (false, false);
+    for (i, c) in text.get(from..to)?.char_indices() {
+        match c {
+            '\n' => {
+                in_comment = false;
+                in_string = false;
+            }
+            _ if in_comment => {}
+            '"' => in_string = !in_string,
+            _ if in_string => {}
+            '#' => in_comment = true,
+            '(' | '[' | '{' => stack.push((from + i, c)),
+            ')' | ']' | '}' => {
+                stack.pop();
+            }
+            _ => {}
+        }
+    }
+    stack.pop()
 }
 
 fn is_stage_kw(r: Rule) -> bool {
@@ -275,6 +483,7 @@ fn rule_name(r: Rule) -> &'static str {
         sched_dwell | row_dwell | kw_dwell => "`dwell`",
         fn_expr => "`=`",
         fn_block => "`{`",
+        item_entry => "a declaration",
         truth_stmt | kw_truth => "`truth`",
         seed_stmt | kw_seed => "`seed`",
         samples_stmt => "`samples`",
@@ -320,9 +529,12 @@ fn next<'i>(it: &mut Pairs<'i, Rule>, what: &str) -> Res<Pair<'i, Rule>> {
 }
 
 impl Builder {
+    /// The pair's span without the whitespace and comments a rule that ends
+    /// in an optional part swallows.
     fn span(&self, p: &Pair<Rule>) -> Span {
         let s = p.as_span();
-        Span::new(self.file, self.offset + s.start(), self.offset + s.end())
+        let len = trimmed_len(p.as_str());
+        Span::new(self.file, self.offset + s.start(), self.offset + s.start() + len)
     }
 
     fn ident(&self, p: Pair<Rule>) -> Ident {
@@ -999,5 +1211,20 @@ impl Builder {
             }
         }
         Ok(UnitExpr { terms, span })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn reserved_words_match_the_grammar() {
+        let grammar = include_str!("../../grammar/cal.pest");
+        let start = grammar.find("keyword    = @{").expect("keyword rule");
+        let body = &grammar[start..start + grammar[start..].find('}').expect("end")];
+        let mut words: Vec<&str> = body.split('"').skip(1).step_by(2).collect();
+        let mut ours = super::RESERVED.to_vec();
+        words.sort();
+        ours.sort();
+        assert_eq!(words, ours);
     }
 }
