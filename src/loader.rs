@@ -42,7 +42,8 @@ pub fn load(path: &Path) -> Loaded {
     let mut poisoned = Vec::new();
     let mut stack = Vec::new();
     let display = path.display().to_string();
-    let names = Names { root_dir: root_dir.clone(), shown_dir: path.parent().map(Path::to_path_buf).unwrap_or_default() };
+    let names =
+        Names { root_dir: root_dir.clone(), shown_dir: path.parent().map(Path::to_path_buf).unwrap_or_default() };
     visit(path, display, None, &names, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
     finish(sources, files, diags, poisoned)
 }
@@ -120,7 +121,11 @@ fn visit(
     // Refuse paths that leave the root folder before asking the file system
     // anything about them.
     if from.is_some() {
-        let abs = if path.is_absolute() { path.to_path_buf() } else { std::env::current_dir().unwrap_or_default().join(path) };
+        let abs = if path.is_absolute() {
+            path.to_path_buf()
+        } else {
+            std::env::current_dir().unwrap_or_default().join(path)
+        };
         if !lexical(&abs).starts_with(root_dir) {
             let d = escape_error(&display, from, names);
             diags.push(d);
@@ -139,8 +144,7 @@ fn visit(
         }
     };
     if let Some(pos) = stack.iter().position(|p| *p == canon) {
-        let chain: Vec<String> =
-            stack[pos..].iter().chain(std::iter::once(&canon)).map(|p| names.show(p)).collect();
+        let chain: Vec<String> = stack[pos..].iter().chain(std::iter::once(&canon)).map(|p| names.show(p)).collect();
         let mut d =
             Diagnostic::error(Kind::Import, "cyclic import").with_note(format!("import chain: {}", chain.join(" -> ")));
         if let Some(s) = from {
@@ -174,7 +178,8 @@ fn visit(
 }
 
 fn escape_error(display: &str, from: Option<Span>, names: &Names) -> Diagnostic {
-    let shown = if names.shown_dir.as_os_str().is_empty() { ".".to_string() } else { names.shown_dir.display().to_string() };
+    let shown =
+        if names.shown_dir.as_os_str().is_empty() { ".".to_string() } else { names.shown_dir.display().to_string() };
     let mut d = Diagnostic::error(Kind::Import, format!("`{display}` is outside the model's folder"))
         .with_note(format!("imports must stay inside the folder of the root model ({shown})"));
     if let Some(s) = from {
@@ -219,12 +224,12 @@ fn declared_words(text: &str) -> Vec<String> {
     let mut out = Vec::new();
     for line in text.lines() {
         let mut words = line.split(|c: char| !(c.is_ascii_alphanumeric() || c == '_')).filter(|w| !w.is_empty());
-        if let (Some(kw), Some(name)) = (words.next(), words.next()) {
-            if DECL.contains(&kw) {
-                out.push(name.to_string());
-                if kw == "control" {
-                    out.extend(words.take_while(|w| *w != "rad").map(str::to_string));
-                }
+        if let (Some(kw), Some(name)) = (words.next(), words.next())
+            && DECL.contains(&kw)
+        {
+            out.push(name.to_string());
+            if kw == "control" {
+                out.extend(words.take_while(|w| *w != "rad").map(str::to_string));
             }
         }
     }

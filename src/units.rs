@@ -25,7 +25,7 @@ impl Dim {
         self == Dim::NONE
     }
 
-    pub fn mul(self, o: Dim) -> Dim {
+    pub fn times(self, o: Dim) -> Dim {
         let mut r = self.0;
         for (a, b) in r.iter_mut().zip(o.0) {
             *a += b;
@@ -33,7 +33,7 @@ impl Dim {
         Dim(r)
     }
 
-    pub fn div(self, o: Dim) -> Dim {
+    pub fn per(self, o: Dim) -> Dim {
         let mut r = self.0;
         for (a, b) in r.iter_mut().zip(o.0) {
             *a -= b;
@@ -42,7 +42,7 @@ impl Dim {
     }
 
     pub fn inv(self) -> Dim {
-        Dim::NONE.div(self)
+        Dim::NONE.per(self)
     }
 
     /// `self^p`, if every resulting exponent is a multiple of 1/2.
@@ -159,10 +159,10 @@ pub fn resolve(u: &UnitExpr) -> Result<Unit, (crate::source::Span, String)> {
         let s = s.powf(t.power);
         if t.divide {
             scale /= s;
-            dim = dim.div(d);
+            dim = dim.per(d);
         } else {
             scale *= s;
-            dim = dim.mul(d);
+            dim = dim.times(d);
         }
     }
     Ok(Unit { text: u.text(), scale, dim })
@@ -175,7 +175,7 @@ mod tests {
     #[test]
     fn display_of_dims() {
         assert_eq!(ACC.to_string(), "m/s^2");
-        assert_eq!(ACC.inv().mul(Dim::NONE).to_string(), "s^2/m");
+        assert_eq!(ACC.inv().times(Dim::NONE).to_string(), "s^2/m");
         assert_eq!(FREQ.to_string(), "1/s");
         assert_eq!(FREQ.pow(0.5).unwrap().to_string(), "1/s^0.5");
         assert_eq!(format!("{:#}", Dim::NONE), "1");

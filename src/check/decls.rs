@@ -573,10 +573,7 @@ impl<'a> Checker<'a> {
                 return None;
             }
             None => match self.names.get(&pr.name.name).copied() {
-                Some((Entry::Param(_), _)) => match self.global_group(&pr.name.name) {
-                    Some(g) => g,
-                    None => return None, // the declaration itself failed
-                },
+                Some((Entry::Param(_), _)) => self.global_group(&pr.name.name)?,
                 Some((Entry::Poisoned, _)) => return None,
                 Some((e, _)) => {
                     let d =

@@ -28,10 +28,12 @@ impl<'a> Checker<'a> {
         let (ir, ty) = r?;
         // Fold constant sub-expressions to literals: the IR stays small and
         // tapes start from values, not recipes.
-        if ty.constant && !matches!(ir, Expr::Lit(_)) && ty.shape != Shape::Bool {
-            if let Ok(v) = eval_const(&ir, self.env()) {
-                return Some((Expr::Lit(v), ty));
-            }
+        if ty.constant
+            && !matches!(ir, Expr::Lit(_))
+            && ty.shape != Shape::Bool
+            && let Ok(v) = eval_const(&ir, self.env())
+        {
+            return Some((Expr::Lit(v), ty));
         }
         Some((ir, ty))
     }
@@ -205,8 +207,9 @@ impl<'a> Checker<'a> {
     }
 
     fn not_allowed(&mut self, name: &ast::Ident, scope: &Scope, what: &str) {
-        let d = Diagnostic::error(Kind::Value, format!("{} cannot depend on {what} such as `{}`", scope.what, name.name))
-            .at(name.span, format!("`{}` is not a constant", name.name));
+        let d =
+            Diagnostic::error(Kind::Value, format!("{} cannot depend on {what} such as `{}`", scope.what, name.name))
+                .at(name.span, format!("`{}` is not a constant", name.name));
         self.err(d);
     }
 
@@ -317,7 +320,7 @@ impl<'a> Checker<'a> {
             None => Some((ir, ty)),
             Some(u) => {
                 let u = self.resolve_unit(u)?;
-                ty.dim = ty.dim.mul(u.dim);
+                ty.dim = ty.dim.times(u.dim);
                 Some((Expr::Binary(IBin::Mul, Box::new(Expr::Lit(Val::Scalar(u.scale))), Box::new(ir)), ty))
             }
         }
@@ -383,7 +386,7 @@ impl<'a> Checker<'a> {
                 r.map(|(e, t)| (e, Ty { zero: lt.zero && rt.zero, ..t }))
             }
             BinOp::Mul => {
-                let dim = lt.dim.mul(rt.dim);
+                let dim = lt.dim.times(rt.dim);
                 match (lt.shape, rt.shape) {
                     (Shape::Scalar, s) | (s, Shape::Scalar) => mk(IBin::Mul, s, dim),
                     (Shape::Matrix(r, c), Shape::Vector(n)) if c == n => mk(IBin::Mul, Shape::Vector(r), dim),
@@ -413,7 +416,7 @@ impl<'a> Checker<'a> {
                         Some("use `./` to divide element by element"),
                     );
                 }
-                mk(IBin::Div, lt.shape, lt.dim.div(rt.dim))
+                mk(IBin::Div, lt.shape, lt.dim.per(rt.dim))
             }
             BinOp::ElemMul | BinOp::ElemDiv => {
                 let shape = match (lt.shape, rt.shape) {
@@ -429,9 +432,9 @@ impl<'a> Checker<'a> {
                     }
                 };
                 if op == BinOp::ElemMul {
-                    mk(IBin::ElemMul, shape, lt.dim.mul(rt.dim))
+                    mk(IBin::ElemMul, shape, lt.dim.times(rt.dim))
                 } else {
-                    mk(IBin::ElemDiv, shape, lt.dim.div(rt.dim))
+                    mk(IBin::ElemDiv, shape, lt.dim.per(rt.dim))
                 }
             }
             BinOp::Pow | BinOp::ElemPow => {
@@ -714,7 +717,7 @@ impl<'a> Checker<'a> {
                 if t0.shape != t1.shape {
                     return argerr(self, 1, &format!("{} like the first argument", t0.shape));
                 }
-                (if b == Builtin::Dot { Shape::Scalar } else { Shape::Vector(3) }, t0.dim.mul(t1.dim))
+                (if b == Builtin::Dot { Shape::Scalar } else { Shape::Vector(3) }, t0.dim.times(t1.dim))
             }
             Builtin::Inv | Builtin::Det => match t0.shape {
                 Shape::Matrix(n, m) if n == m && n <= 3 => {
@@ -723,7 +726,7 @@ impl<'a> Checker<'a> {
                     } else {
                         let mut d = Dim::NONE;
                         for _ in 0..n {
-                            d = d.mul(t0.dim);
+                            d = d.times(t0.dim);
                         }
                         (Shape::Scalar, d)
                     }
@@ -790,7 +793,7 @@ impl<'a> Checker<'a> {
         let sig = |s: usize| Expr::Input(Input::Sigma(s));
         let out = match ir {
             Expr::Input(Input::Param(s)) => sig(s),
-            Expr::Params { first, len, scalar: true } if len == 1 => sig(first),
+            Expr::Params { first, len: 1, scalar: true } => sig(first),
             Expr::Params { first, len, .. } => Expr::Vector((first..first + len).map(sig).collect()),
             _ => {
                 let d =
@@ -804,10 +807,10 @@ impl<'a> Checker<'a> {
 
     fn index(&mut self, e: &ast::Expr, base: &ast::Expr, indices: &[ast::Expr], scope: &Scope) -> Typed {
         // Labelled groups and channels: `b[x]`, `theta0[2]`, `N[z]`.
-        if let ExprKind::Name { qualifier, name } = &base.kind {
-            if let Some(r) = self.labelled(e, qualifier.as_ref(), name, indices, scope) {
-                return r;
-            }
+        if let ExprKind::Name { qualifier, name } = &base.kind
+            && let Some(r) = self.labelled(e, qualifier.as_ref(), name, indices, scope)
+        {
+            return r;
         }
         let (bir, bty) = self.expr(base, scope)?;
         let mut idx = Vec::new();

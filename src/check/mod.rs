@@ -141,6 +141,9 @@ impl<'s> Scope<'s> {
     }
 }
 
+/// A function instantiation: function, argument types, constant context.
+type FnKey = (usize, Vec<Option<Ty>>, bool);
+
 struct LetSrc<'a> {
     decl: &'a ast::LetDecl,
 }
@@ -165,7 +168,7 @@ struct Checker<'a> {
 
     fn_decls: Vec<&'a ast::FnDecl>,
     fns: Vec<FnDef>,
-    fn_memo: HashMap<(usize, Vec<Option<Ty>>, bool), Option<Ty>>,
+    fn_memo: HashMap<FnKey, Option<Ty>>,
     fn_stack: Vec<usize>,
 
     param_decls: Vec<&'a ast::ParamDecl>,
@@ -216,12 +219,12 @@ impl<'a> Checker<'a> {
     fn err(&mut self, d: Diagnostic) {
         // After a syntax error, a complaint about a name the broken text
         // declared is a consequence, not news.
-        if d.kind == Kind::Name || d.kind == Kind::Stage || d.kind == Kind::Schedule {
-            if let Some(p) = &d.primary {
-                let word = self.sources.snippet(p.span);
-                if d.message.starts_with("unknown") && self.poisoned.contains(word) {
-                    return;
-                }
+        if (d.kind == Kind::Name || d.kind == Kind::Stage || d.kind == Kind::Schedule)
+            && let Some(p) = &d.primary
+        {
+            let word = self.sources.snippet(p.span);
+            if d.message.starts_with("unknown") && self.poisoned.contains(word) {
+                return;
             }
         }
         self.sink.push(d);

@@ -32,9 +32,12 @@ impl<'a> Checker<'a> {
                 }
                 None => {
                     let cands: Vec<String> = self.controls.iter().map(|c| c.name.clone()).collect();
-                    let mut d = Diagnostic::error(Kind::Schedule, format!("unknown control `{}`", c.name)).at(c.span, "not declared");
+                    let mut d = Diagnostic::error(Kind::Schedule, format!("unknown control `{}`", c.name))
+                        .at(c.span, "not declared");
                     d = match suggest::closest(&c.name, cands.iter().map(|s| s.as_str())) {
-                        Some(x) => d.with_help(format!("did you mean `{x}`? (or declare it with `control {} : rad`)", c.name)),
+                        Some(x) => {
+                            d.with_help(format!("did you mean `{x}`? (or declare it with `control {} : rad`)", c.name))
+                        }
                         None => d.with_help(format!("declare it with `control {} : rad`", c.name)),
                     };
                     self.err(d);
@@ -247,16 +250,19 @@ impl<'a> Checker<'a> {
                         return;
                     };
                     let mut dim = ty.dim;
-                    if is_bare(e, &vars) {
-                        if let Some((scale, udim)) = unit {
-                            v *= scale;
-                            dim = udim;
-                        }
+                    if is_bare(e, &vars)
+                        && let Some((scale, udim)) = unit
+                    {
+                        v *= scale;
+                        dim = udim;
                     }
                     if dim != ctl_dim {
                         let name = &self.controls[columns[k]].name;
                         let ctl_unit = &self.controls[columns[k]].unit.text;
-                        let mut d = Diagnostic::error(Kind::Unit, format!("column `{name}` takes values in {ctl_unit}, found {dim}"))
+                        let mut d = Diagnostic::error(
+                            Kind::Unit,
+                            format!("column `{name}` takes values in {ctl_unit}, found {dim}"),
+                        )
                         .at(e.span, format!("in {dim}"));
                         if unit.is_none() && is_bare(e, &vars) {
                             d = d.with_help("give the value a unit, or declare `unit ...` on the schedule");
@@ -283,8 +289,11 @@ impl<'a> Checker<'a> {
     }
 }
 
+/// An expanded row: label, label span, cells (`None` keeps the value above), dwell.
+type ExpandedRow = (String, Span, Vec<Option<f64>>, Option<f64>);
+
 struct Expansion {
-    rows: Vec<(String, Span, Vec<Option<f64>>, Option<f64>)>,
+    rows: Vec<ExpandedRow>,
     vars: Vec<(String, i64)>,
     failed: bool,
 }

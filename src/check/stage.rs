@@ -245,17 +245,15 @@ impl<'a> Checker<'a> {
                     }
                     let scope = self.stage_scope(&sc, true, "an iterate-until condition");
                     let cond = self.expr(until, &scope);
-                    if let Some((_, ty)) = &cond {
-                        if ty.shape != Shape::Bool {
-                            let d = Diagnostic::error(
-                                Kind::Shape,
-                                format!("`until` needs a condition, found {}", ty.shape),
-                            )
-                            .at(until.span, "not a condition")
-                            .with_help("compare, e.g. `abs(x) < 0.1 arcsec`");
-                            self.err(d);
-                            continue;
-                        }
+                    if let Some((_, ty)) = &cond
+                        && ty.shape != Shape::Bool
+                    {
+                        let d =
+                            Diagnostic::error(Kind::Shape, format!("`until` needs a condition, found {}", ty.shape))
+                                .at(until.span, "not a condition")
+                                .with_help("compare, e.g. `abs(x) < 0.1 arcsec`");
+                        self.err(d);
+                        continue;
                     }
                     let mut adj = Vec::new();
                     for (c, amount) in adjust {
@@ -434,6 +432,7 @@ impl<'a> Checker<'a> {
         st.channels = channels;
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn observation(
         &mut self,
         sc: &StageScope,
@@ -446,27 +445,25 @@ impl<'a> Checker<'a> {
     ) -> Option<Observation> {
         let scope = self.stage_scope(sc, false, "an observation");
         // `observe N`: the channel's model minus its data.
-        if rhs.is_none() {
-            if let ast::ExprKind::Name { qualifier: None, name: n } = &lhs.kind {
-                if let Some((Entry::Channel(c), _)) = self.names.get(&n.name).copied() {
-                    if !sc.names.contains_key(&n.name) {
-                        let ty = self.channel_type(c)?;
-                        let ch = &self.channels[c];
-                        let data = Expr::Channel { id: c, len: ch.len(), scalar: ch.labels.is_empty() };
-                        let residual = Expr::Binary(IBin::Sub, Box::new(ch.model.clone()), Box::new(data));
-                        let sig = self.obs_sigma(sc, sigma, &ty)?;
-                        return Some(Observation {
-                            name: name.unwrap_or_else(|| n.name.clone()),
-                            residual,
-                            len: ty.shape.len(),
-                            dim: ty.dim,
-                            sigma: sig,
-                            channel: Some(c),
-                            span,
-                        });
-                    }
-                }
-            }
+        if rhs.is_none()
+            && let ast::ExprKind::Name { qualifier: None, name: n } = &lhs.kind
+            && let Some((Entry::Channel(c), _)) = self.names.get(&n.name).copied()
+            && !sc.names.contains_key(&n.name)
+        {
+            let ty = self.channel_type(c)?;
+            let ch = &self.channels[c];
+            let data = Expr::Channel { id: c, len: ch.len(), scalar: ch.labels.is_empty() };
+            let residual = Expr::Binary(IBin::Sub, Box::new(ch.model.clone()), Box::new(data));
+            let sig = self.obs_sigma(sc, sigma, &ty)?;
+            return Some(Observation {
+                name: name.unwrap_or_else(|| n.name.clone()),
+                residual,
+                len: ty.shape.n_elems(),
+                dim: ty.dim,
+                sigma: sig,
+                channel: Some(c),
+                span,
+            });
         }
         let l = self.expr(lhs, &scope);
         let r = rhs.map(|r| self.expr(r, &scope));
@@ -520,7 +517,7 @@ impl<'a> Checker<'a> {
         Some(Observation {
             name: name.unwrap_or_else(|| format!("obs{k}")),
             residual,
-            len: ty.shape.len(),
+            len: ty.shape.n_elems(),
             dim: ty.dim,
             sigma: sig,
             channel: None,

@@ -24,7 +24,8 @@ impl fmt::Display for Shape {
 }
 
 impl Shape {
-    pub fn len(self) -> usize {
+    /// Number of scalar elements.
+    pub fn n_elems(self) -> usize {
         match self {
             Shape::Scalar | Shape::Bool => 1,
             Shape::Vector(n) => n,

@@ -15,6 +15,7 @@ pub mod exit {
     /// The data (or a data-like request such as an unknown stage) is bad.
     pub const DATA: i32 = 2;
     /// A stage did not converge.
+    #[allow(dead_code)] // returned by `calc run` (solvers land next)
     pub const NOT_CONVERGED: i32 = 3;
     /// The command line itself is wrong.
     pub const USAGE: i32 = 64;

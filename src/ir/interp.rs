@@ -246,7 +246,7 @@ impl<'a, E: Emit> Interp<'a, E> {
                             _ => self.emit.op1(Op1::Powi(n), x),
                         })
                     }
-                    Some(c) if c == 0.5 => a.map(|x| self.emit.op1(Op1::Sqrt, x)),
+                    Some(0.5) => a.map(|x| self.emit.op1(Op1::Sqrt, x)),
                     Some(c) => a.map(|x| self.emit.op1(Op1::Powf(c), x)),
                     None => a.map(|x| self.emit.op2(Op2::Pow, x, e)),
                 })

@@ -200,7 +200,7 @@ pub struct Setting {
 pub enum StageItem {
     Control(Vec<(Ident, Expr)>, Span),
     Let(LetDecl),
-    Param(ParamDecl),
+    Param(Box<ParamDecl>),
     Observe { name: Option<Ident>, lhs: Expr, rhs: Option<Expr>, sigma: Option<Expr>, span: Span },
     Estimate(Vec<ParamRef>, Span),
     Fix(Vec<(ParamRef, Option<Expr>)>, Span),

@@ -225,7 +225,9 @@ fn syntax_error(file: FileId, text: &str, offset: usize, e: &pest::error::Error<
             at = ws;
             tokens.clear();
             rules = match &e.variant {
-                pest::error::ErrorVariant::ParsingError { positives, .. } if offset + error_pos(e) == ws => positives.clone(),
+                pest::error::ErrorVariant::ParsingError { positives, .. } if offset + error_pos(e) == ws => {
+                    positives.clone()
+                }
                 _ => vec![Rule::expr],
             };
         }
@@ -234,7 +236,11 @@ fn syntax_error(file: FileId, text: &str, offset: usize, e: &pest::error::Error<
     let at = at.min(text.len());
     let rest = &text[at..];
     let word_len: usize = rest.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').map(char::len_utf8).sum();
-    let end = if word_len > 0 { at + word_len } else { (at + rest.chars().next().map(char::len_utf8).unwrap_or(0)).min(text.len()) };
+    let end = if word_len > 0 {
+        at + word_len
+    } else {
+        (at + rest.chars().next().map(char::len_utf8).unwrap_or(0)).min(text.len())
+    };
     let span = Span::new(file, at, end);
     // An odd number of quotes before the error on its line: a string
     // that never closes.
@@ -251,7 +257,8 @@ fn syntax_error(file: FileId, text: &str, offset: usize, e: &pest::error::Error<
     if expected.is_empty() {
         expected = "a declaration (const, param, let, fn, measure, schedule, stage, ...)".into();
     }
-    let mut d = Diagnostic::error(Kind::Syntax, format!("expected {expected}, found {found}")).at(span, format!("expected {expected}"));
+    let mut d = Diagnostic::error(Kind::Syntax, format!("expected {expected}, found {found}"))
+        .at(span, format!("expected {expected}"));
     if let Some((open, c)) = unclosed_bracket(text, offset, at) {
         let close = match c {
             '(' => ")",
@@ -865,7 +872,7 @@ impl Builder {
                     s.items.push(StageItem::Control(defs, qspan));
                 }
                 Rule::let_decl => s.items.push(StageItem::Let(self.let_decl(qspan, q.into_inner())?)),
-                Rule::param_decl => s.items.push(StageItem::Param(self.param_decl(qspan, q.into_inner())?)),
+                Rule::param_decl => s.items.push(StageItem::Param(Box::new(self.param_decl(qspan, q.into_inner())?))),
                 Rule::observe_stmt => {
                     let mut o = q.into_inner();
                     next(&mut o, "keyword")?;

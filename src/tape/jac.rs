@@ -79,10 +79,10 @@ impl Plan {
         // Seed node and column of every free input the tape reads.
         let mut seed_nodes: Vec<(u32, usize)> = Vec::new();
         for (col, f) in free.iter().enumerate() {
-            if let Some(pos) = tape.input_index(*f) {
-                if let Some((node, _)) = inputs.iter().find(|(_, i)| *i as usize == pos) {
-                    seed_nodes.push((*node, col));
-                }
+            if let Some(pos) = tape.input_index(*f)
+                && let Some((node, _)) = inputs.iter().find(|(_, i)| *i as usize == pos)
+            {
+                seed_nodes.push((*node, col));
             }
         }
         let p = seed_nodes.len();

@@ -220,11 +220,15 @@ impl Emit for Builder<'_> {
         }
         let is = |c: Option<f64>, v: f64| c == Some(v);
         // Division by a power of two is an exact multiplication.
-        if let (Op2::Div, Some(c)) = (op, cb) {
-            if c != 0.0 && c.is_finite() && c.abs().log2().fract() == 0.0 && c != 1.0 && c != -1.0 {
-                let r = self.num(1.0 / c);
-                return self.op2(Op2::Mul, a, r);
-            }
+        if let (Op2::Div, Some(c)) = (op, cb)
+            && c != 0.0
+            && c.is_finite()
+            && c.abs().log2().fract() == 0.0
+            && c != 1.0
+            && c != -1.0
+        {
+            let r = self.num(1.0 / c);
+            return self.op2(Op2::Mul, a, r);
         }
         match op {
             Op2::Add if is(ca, 0.0) => return b,
