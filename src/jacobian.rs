@@ -1,6 +1,6 @@
 //! A stage's residuals and their derived Jacobian, row by row.
 
-use crate::data::{ChannelLayout, Rows, stage_env, stage_expr};
+use crate::data::{ChannelLayout, Row, RowSource, Table, stage_env, stage_expr};
 use crate::diagnostic::Diagnostic;
 use crate::ir::{Expr, Input, Slot};
 use crate::model::{Model, Stage};
@@ -49,22 +49,15 @@ impl StageResiduals {
         Ok(StageResiduals { tape, plan, free: free.to_vec(), components, layout: ChannelLayout::new(model) })
     }
 
-    /// Fills the tape's inputs for row `r`.
-    pub fn inputs(
-        &self,
-        rows: &Rows,
-        r: usize,
-        point: &[f64],
-        estimates: &dyn Fn(usize, Slot) -> f64,
-        buf: &mut Vec<f64>,
-    ) {
+    /// Fills the tape's inputs for one row.
+    pub fn inputs(&self, row: &Row, point: &[f64], estimates: &dyn Fn(usize, Slot) -> f64, buf: &mut Vec<f64>) {
         buf.clear();
         for i in &self.tape.inputs {
             buf.push(match *i {
                 Input::Param(s) => point[s],
-                Input::Control(c) => rows.controls[r][c],
-                Input::Channel(c, k) => rows.data[r][self.layout.offsets[c] + k],
-                Input::Time => rows.time[r],
+                Input::Control(c) => row.controls[c],
+                Input::Channel(c, k) => row.data[self.layout.offsets[c] + k],
+                Input::Time => row.time,
                 Input::Estimate(st, s) => estimates(st, s),
                 Input::Sigma(_) => f64::NAN,
             });
@@ -124,7 +117,7 @@ pub fn stage_jacobian(
     stage_idx: usize,
     point: &[f64],
     free: Option<&[Slot]>,
-    rows: &Rows,
+    rows: &Table,
 ) -> Result<JacobianTable, Diagnostic> {
     let stage = &model.stages[stage_idx];
     let point = stage_point(stage, point);
@@ -149,10 +142,10 @@ pub fn stage_jacobian(
         stage.observations.iter().flat_map(|o| std::iter::repeat_n(format!("{:#}", o.dim), o.len)).collect();
     let estimates = |_: usize, s: Slot| point[s];
     for r in 0..rows.len() {
-        sr.inputs(rows, r, &point, &estimates, &mut inputs);
+        sr.inputs(&rows.rows[r], &point, &estimates, &mut inputs);
         sr.plan.eval(&mut ws, &inputs, &mut out, &mut jac);
         for (k, c) in sr.components.iter().enumerate() {
-            table.rows.push(format!("{} {c}", rows.labels[r]));
+            table.rows.push(format!("{} {c}", rows.label(r)));
             table.row_units.push(units.get(k).cloned().unwrap_or_default());
         }
         table.residuals.extend_from_slice(&out);

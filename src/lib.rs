@@ -8,8 +8,11 @@
 //! 4. [`tape`]: expressions compiled to flat tapes, evaluated over `f64`
 //!    and num-dual scalars, with exact Jacobians;
 //! 5. [`data`]: the rows a stage sees (schedule positions or time samples),
-//!    simulated or read;
-//! 6. [`jacobian`]: a stage's residuals and their derived Jacobian.
+//!    simulated ([`noise`]) or read;
+//! 6. [`problem`]: a stage's whitened residuals and Jacobian
+//!    ([`jacobian`] prints them);
+//! 7. [`solve`]: backends (lsq, kalman, qp) returning reports with a status;
+//! 8. [`pipeline`]: the stages in order, with iterate-until clauses.
 //!
 //! ```
 //! let loaded = calc::loader::load_str(
@@ -24,17 +27,23 @@
 
 pub mod check;
 pub mod data;
+pub mod datafile;
 pub mod diagnostic;
 pub mod ir;
 pub mod jacobian;
 pub mod loader;
 pub mod model;
+pub mod noise;
+pub mod pipeline;
+pub mod problem;
+pub mod report;
 pub mod settings;
+pub mod solve;
 pub mod source;
 pub mod syntax;
 pub mod tape;
 pub mod units;
 
 pub use diagnostic::Diagnostic;
-pub use loader::{Loaded, load, load_str};
+pub use loader::{Loaded, load, load_str, load_with};
 pub use model::Model;

@@ -29,6 +29,12 @@ impl Loaded {
 
 /// Loads, parses and checks the model in `path`.
 pub fn load(path: &Path) -> Loaded {
+    load_with(path, &[])
+}
+
+/// [`load`] with constants overridden: `(name, value text)` pairs, the
+/// value written as in a model (`45 deg`).
+pub fn load_with(path: &Path, overrides: &[(String, String)]) -> Loaded {
     let mut sources = Sources::new();
     let mut diags = Vec::new();
     let root_dir = match path.canonicalize() {
@@ -45,7 +51,16 @@ pub fn load(path: &Path) -> Loaded {
     let names =
         Names { root_dir: root_dir.clone(), shown_dir: path.parent().map(Path::to_path_buf).unwrap_or_default() };
     visit(path, display, None, &names, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
-    finish(sources, files, diags, poisoned)
+    let mut parsed = Vec::new();
+    for (name, text) in overrides {
+        let id = sources.add(PathBuf::from(format!("--set {name}")), format!("--set {name}"), text.clone());
+        let span = crate::source::Span::new(id, 0, text.len());
+        match syntax::parse_expr(id, text) {
+            Ok(e) => parsed.push((ast::Ident { name: name.clone(), span }, e)),
+            Err(d) => diags.push(d),
+        }
+    }
+    finish(sources, files, diags, poisoned, &parsed)
 }
 
 /// Parses and checks a model given as text (imports resolve against `dir`).
@@ -59,11 +74,17 @@ pub fn load_str(name: &str, text: &str, dir: &Path) -> Loaded {
     let mut stack = vec![root_dir.join(name)];
     let names = Names { root_dir: root_dir.clone(), shown_dir: dir.to_path_buf() };
     parse_and_follow(id, &names, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
-    finish(sources, files, diags, poisoned)
+    finish(sources, files, diags, poisoned, &[])
 }
 
-fn finish(sources: Sources, files: Vec<ast::File>, mut diags: Vec<Diagnostic>, poisoned: Vec<String>) -> Loaded {
-    match check::check_with(&sources, &files, &poisoned) {
+fn finish(
+    sources: Sources,
+    files: Vec<ast::File>,
+    mut diags: Vec<Diagnostic>,
+    poisoned: Vec<String>,
+    overrides: &[(ast::Ident, ast::Expr)],
+) -> Loaded {
+    match check::check_full(&sources, &files, &poisoned, overrides) {
         Ok(model) if diags.is_empty() => Loaded { sources, result: Ok(model) },
         Ok(_) => Loaded { sources, result: Err(diags) },
         Err(more) => {

@@ -230,8 +230,10 @@ pub struct Stage {
     pub source: StageSource,
     /// Stages whose estimates this one starts from, in order.
     pub from: Vec<usize>,
-    /// Stages whose covariance becomes this stage's prior.
+    /// Stages whose estimates and covariance become this stage's prior,
+    /// and the slots the prior is for (empty: every slot they share).
     pub prior_from: Vec<usize>,
+    pub prior_slots: Vec<Slot>,
     /// Controls the stage defines (for time series, functions of time).
     pub controls: Vec<(usize, Expr)>,
     pub observations: Vec<Observation>,

@@ -1,7 +1,7 @@
 //! Solver kinds and their settings: names, documented defaults and valid
 //! ranges. Checking validates a stage's `solve` block against these tables;
-//! the solvers read the resolved values. docs/solvers.md is generated from
-//! the same tables (`calc settings`).
+//! the solvers read the resolved values; docs/language.md lists them (a test
+//! checks the two agree).
 
 use serde::Serialize;
 

@@ -119,8 +119,8 @@ fn check_model(name: &str, m: &Model, noise: &[f64], tfrac: f64) -> Result<(), T
         let plan = Plan::new(&sr.tape, &cols);
         let mut inputs = Vec::new();
         let (mut ad, mut fd) = (Vec::new(), Vec::new());
-        for r in 0..rows.len() {
-            sr.inputs(&rows, r, &p, &|_, s| p[s], &mut inputs);
+        for r in 0..rows.rows.len() {
+            sr.inputs(&rows.rows[r], &p, &|_, s| p[s], &mut inputs);
             let (a, f) = row_jacobians(&format!("{name} stage {si} row {r}"), &sr.tape, &plan, &inputs, &positions)?;
             ad.extend(a);
             fd.extend(f);
@@ -136,14 +136,14 @@ fn check_model(name: &str, m: &Model, noise: &[f64], tfrac: f64) -> Result<(), T
         let cols: Vec<Input> = positions.iter().map(|k| tape.inputs[*k]).collect();
         let plan = Plan::new(&tape, &cols);
         let (mut ad, mut fd) = (Vec::new(), Vec::new());
-        for r in 0..rows.len() {
+        for r in 0..rows.rows.len() {
             let inputs: Vec<f64> = tape
                 .inputs
                 .iter()
                 .map(|i| match *i {
                     Input::Param(s) => p[s],
-                    Input::Control(c) => rows.controls[r][c],
-                    Input::Time => rows.time[r],
+                    Input::Control(c) => rows.rows[r].controls[c],
+                    Input::Time => rows.rows[r].time,
                     _ => f64::NAN,
                 })
                 .collect();

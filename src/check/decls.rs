@@ -74,7 +74,37 @@ impl<'a> Checker<'a> {
         }
         self.consts[i] = Lazy::Active;
         let decl = self.const_decls[i];
-        let r = self.const_expr(&decl.value, &Scope::constant("a constant")).map(|(v, d, _)| (v, d));
+        let over = self.overrides.iter().find(|(n, _)| n.name == decl.name.name).map(|(_, e)| e.clone());
+        let r = match over {
+            Some(e) => {
+                // The override must keep the constant's unit and shape.
+                let declared = self.const_expr(&decl.value, &Scope::constant("a constant"));
+                let new = self.const_expr(&e, &Scope::constant("a `--set` value"));
+                match (declared, new) {
+                    (Some((dv, dd, dt)), Some((nv, nd, nt))) => {
+                        if dv.shape() != nv.shape() || (!nt.fits(dd) && !dt.zero) {
+                            let d = Diagnostic::error(
+                                Kind::Unit,
+                                format!(
+                                    "`--set {}` must be {} in {}, like its declaration",
+                                    decl.name.name,
+                                    dt.describe(),
+                                    dd
+                                ),
+                            )
+                            .at(e.span, format!("{}", nt.describe()))
+                            .with_label(decl.value.span, "declared here");
+                            self.err(d);
+                            None
+                        } else {
+                            Some((nv, if nt.zero { dd } else { nd }))
+                        }
+                    }
+                    _ => None,
+                }
+            }
+            None => self.const_expr(&decl.value, &Scope::constant("a constant")).map(|(v, d, _)| (v, d)),
+        };
         if let Lazy::Active = self.consts[i] {
             self.consts[i] = Lazy::Done(r.clone());
         }
@@ -131,6 +161,18 @@ impl<'a> Checker<'a> {
             },
             None => return None,
         };
+        // A bare-zero initial value without `show` takes its unit from the
+        // prior or the bounds.
+        if init_ty.zero && decl.show.is_none() {
+            let hint = decl.prior.as_ref().or(decl.bounds.as_ref().map(|b| &b.1));
+            if let Some(e) = hint {
+                if let Some((_, d, t)) = self.const_expr(e, &Scope::constant("a prior standard deviation")) {
+                    if !t.zero {
+                        dim = d;
+                    }
+                }
+            }
+        }
         let show = match &decl.show {
             Some(u) => {
                 let unit = self.resolve_unit(u)?;

@@ -485,7 +485,7 @@ impl<'a> Checker<'a> {
                     return shape_err(
                         self,
                         "comparisons need scalars".into(),
-                        Some("compare elements, e.g. `abs(v[1]) < 1`"),
+                        Some("compare one element at a time, e.g. `abs(theta0[2]) < 1 arcsec`"),
                     );
                 }
                 if !lt.fits(rt.dim) && !rt.fits(lt.dim) {
@@ -890,7 +890,15 @@ impl<'a> Checker<'a> {
             Group(usize),
             Channel(usize),
         }
+        // `stage.p[label]` for a parameter local to that stage.
+        let qualified_local = qualifier.and_then(|q| {
+            let (idx, _) = self.stage_names.get(&q.name).copied()?;
+            self.groups.iter().position(|g| g.name == name.name && g.stage == Some(idx))
+        });
         let base = match scope.stage.and_then(|s| s.names.get(&name.name)) {
+            _ if qualified_local.is_some() && self.global_group(&name.name).is_none() => {
+                Base::Group(qualified_local.unwrap_or_default())
+            }
             Some(Local::Param(g)) if qualifier.is_none() => Base::Group(*g),
             Some(_) if qualifier.is_none() => return None,
             _ => match self.names.get(&name.name).copied() {

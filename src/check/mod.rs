@@ -31,8 +31,20 @@ pub fn check(sources: &Sources, files: &[ast::File]) -> Result<Model, Vec<Diagno
 /// Like [`check`], with names whose declarations failed to parse: references
 /// to them are not reported again.
 pub fn check_with(sources: &Sources, files: &[ast::File], poisoned: &[String]) -> Result<Model, Vec<Diagnostic>> {
+    check_full(sources, files, poisoned, &[])
+}
+
+/// [`check_with`], with constants overridden (`--set NAME=VALUE`): each
+/// override replaces the constant's defining expression.
+pub fn check_full(
+    sources: &Sources,
+    files: &[ast::File],
+    poisoned: &[String],
+    overrides: &[(ast::Ident, ast::Expr)],
+) -> Result<Model, Vec<Diagnostic>> {
     let mut c = Checker::new(sources);
     c.poisoned = poisoned.iter().cloned().collect();
+    c.overrides = overrides.to_vec();
     c.run(files);
     if c.sink.has_errors() {
         Err(finish(c.sink.diags))
@@ -152,6 +164,7 @@ struct Checker<'a> {
     sources: &'a Sources,
     sink: Sink,
     poisoned: std::collections::HashSet<String>,
+    overrides: Vec<(ast::Ident, ast::Expr)>,
     /// Current expression nesting, to refuse input that would exhaust the stack.
     depth: usize,
     model_name: Option<(String, Span)>,
@@ -190,6 +203,7 @@ impl<'a> Checker<'a> {
             sink: Sink::default(),
             depth: 0,
             poisoned: Default::default(),
+            overrides: Vec::new(),
             model_name: None,
             names: HashMap::new(),
             schedule_names: HashMap::new(),
@@ -233,6 +247,19 @@ impl<'a> Checker<'a> {
     fn run(&mut self, files: &'a [ast::File]) {
         let items: Vec<&'a ast::Item> = files.iter().flat_map(|f| f.items.iter()).collect();
         self.collect(&items);
+        for (name, _) in self.overrides.clone() {
+            if !matches!(self.names.get(&name.name), Some((Entry::Const(_), _))) {
+                let consts: Vec<String> = self.const_decls.iter().map(|c| c.name.name.clone()).collect();
+                let mut d = Diagnostic::error(
+                    Kind::Name,
+                    format!("`--set {}`: the model has no constant `{}`", name.name, name.name),
+                );
+                if let Some(s) = suggest::closest(&name.name, consts.iter().map(|s| s.as_str())) {
+                    d = d.with_help(format!("did you mean `{s}`?"));
+                }
+                self.err(d);
+            }
+        }
         // Constants first (everything else may use them), then parameters
         // (slots in declaration order), then the rest.
         for i in 0..self.consts.len() {
@@ -462,6 +489,7 @@ fn placeholder_stage(name: &ast::Ident) -> Stage {
         source: StageSource::Estimates,
         from: Vec::new(),
         prior_from: Vec::new(),
+        prior_slots: Vec::new(),
         controls: Vec::new(),
         observations: Vec::new(),
         estimate: Vec::new(),

@@ -250,13 +250,14 @@ impl<'a> Checker<'a> {
                         return;
                     };
                     let mut dim = ty.dim;
-                    if is_bare(e, &vars)
-                        && let Some((scale, udim)) = unit
-                    {
+                    if is_bare(e, &vars) {
+                        // Bare numbers are in the schedule's unit, or else
+                        // in the unit the control is declared in.
+                        let (scale, udim) = unit.unwrap_or((self.controls[columns[k]].unit.scale, ctl_dim));
                         v *= scale;
                         dim = udim;
                     }
-                    if dim != ctl_dim {
+                    if dim != ctl_dim && !ty.zero {
                         let name = &self.controls[columns[k]].name;
                         let ctl_unit = &self.controls[columns[k]].unit.text;
                         let mut d = Diagnostic::error(
@@ -264,8 +265,8 @@ impl<'a> Checker<'a> {
                             format!("column `{name}` takes values in {ctl_unit}, found {dim}"),
                         )
                         .at(e.span, format!("in {dim}"));
-                        if unit.is_none() && is_bare(e, &vars) {
-                            d = d.with_help("give the value a unit, or declare `unit ...` on the schedule");
+                        if is_bare(e, &vars) {
+                            d = d.with_help("the schedule's `unit` must be in the control's unit");
                         }
                         self.err(d);
                         ex.failed = true;

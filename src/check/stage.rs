@@ -245,6 +245,19 @@ impl<'a> Checker<'a> {
                     }
                     let scope = self.stage_scope(&sc, true, "an iterate-until condition");
                     let cond = self.expr(until, &scope);
+                    if let Some((ir, _)) = &cond {
+                        let mut data = false;
+                        ir.visit_inputs(self.env(), &mut |i| {
+                            data |= matches!(i, Input::Channel(..) | Input::Control(_) | Input::Time)
+                        });
+                        if data {
+                            let d = Diagnostic::error(Kind::Stage, "an `until` condition may only read estimates")
+                                .at(until.span, "reads data, a control or the time")
+                                .with_note("it is evaluated once per pass, after the solve");
+                            self.err(d);
+                            continue;
+                        }
+                    }
                     if let Some((_, ty)) = &cond
                         && ty.shape != Shape::Bool
                     {
@@ -255,9 +268,15 @@ impl<'a> Checker<'a> {
                         self.err(d);
                         continue;
                     }
-                    let mut adj = Vec::new();
+                    let mut adj: Vec<(usize, Expr)> = Vec::new();
                     for (c, amount) in adjust {
                         let Some(ci) = self.control_named(c) else { continue };
+                        if adj.iter().any(|(k, _)| *k == ci) {
+                            let d = Diagnostic::error(Kind::Stage, format!("`{}` is adjusted twice", c.name))
+                                .at(c.span, "again");
+                            self.err(d);
+                            continue;
+                        }
                         if !columns.contains(&ci) {
                             let d = Diagnostic::error(
                                 Kind::Stage,
@@ -292,10 +311,15 @@ impl<'a> Checker<'a> {
                         st.constraints.push(c);
                     }
                 }
-                ast::StageItem::PriorFrom(names, _) => {
-                    for f in names {
+                ast::StageItem::PriorFrom { stages, params, .. } => {
+                    for f in stages {
                         if let Some(i) = self.earlier_stage(&sc, f) {
                             st.prior_from.push(i);
+                        }
+                    }
+                    for r in params {
+                        if let Some(sl) = self.param_ref_slots(r, Some(&sc)) {
+                            st.prior_slots.extend(sl);
                         }
                     }
                 }
@@ -325,6 +349,15 @@ impl<'a> Checker<'a> {
             }
         }
         st.estimate = estimated.iter().map(|e| e.0).collect();
+        if let (Some(c), false) = (st.constraints.first(), st.solver.kind == SolverKind::Qp) {
+            let d = Diagnostic::error(Kind::Stage, "`subject to` constraints need `solve qp`")
+                .at(c.span, "a constraint")
+                .with_note(format!(
+                    "this stage solves with `{}`, which does not enforce constraints",
+                    st.solver.kind.name()
+                ));
+            self.err(d);
+        }
         if self.sink.diags.len() == errors_before {
             if st.observations.is_empty() && !obs_failed {
                 let d = Diagnostic::error(Kind::Stage, format!("stage `{}` observes nothing", s.name.name))
@@ -351,6 +384,34 @@ impl<'a> Checker<'a> {
                 }
             }
         }
+        // Controls defined in terms of other stage controls: inline the
+        // earlier definitions (a later one would be used before it is set).
+        let mut expanded: Vec<(usize, Expr)> = Vec::new();
+        for (c, e) in &st.controls {
+            let mut later = None;
+            e.visit_inputs(self.env(), &mut |i| {
+                if let Input::Control(k) = i {
+                    if !expanded.iter().any(|(x, _)| *x == k) && st.controls.iter().any(|(x, _)| *x == k) {
+                        later = Some(k);
+                    }
+                }
+            });
+            if let Some(k) = later {
+                let d = Diagnostic::error(
+                    Kind::Stage,
+                    format!("control `{}` is used before this stage sets it", self.controls[k].name),
+                )
+                .at(s.name.span, format!("in the definition of `{}`", self.controls[*c].name))
+                .with_help("set controls in the order they depend on each other");
+                self.err(d);
+            }
+            let e2 = e.substitute(&|i| match i {
+                Input::Control(k) => expanded.iter().find(|(x, _)| *x == k).map(|(_, d)| d.clone()),
+                _ => None,
+            });
+            expanded.push((*c, e2));
+        }
+        st.controls = expanded;
         if !source_failed {
             self.data_needs(s, &mut st, &columns, &controls_set);
         }
@@ -510,6 +571,17 @@ impl<'a> Checker<'a> {
             let d = Diagnostic::error(Kind::Stage, "this observation does not depend on anything")
                 .at(lhs.span, "constant")
                 .with_note("an observation must involve parameters and usually data");
+            self.err(d);
+            return None;
+        }
+        let mut reads_param = false;
+        residual.visit_inputs(self.env(), &mut |i| reads_param |= matches!(i, Input::Param(_) | Input::Estimate(..)));
+        if !reads_param {
+            let d = Diagnostic::error(Kind::Stage, "this observation does not involve any parameter")
+                .at(lhs.span, "no parameter")
+                .with_help(
+                    "`observe N` compares a channel's model with its data; `observe A ~ B` compares two expressions",
+                );
             self.err(d);
             return None;
         }

@@ -17,13 +17,13 @@ pub fn run(files: &[PathBuf], format: DiagFormat) -> i32 {
                 if diags.is_empty() {
                     if let Ok(m) = &loaded.result {
                         let params: usize = m.slots.len();
-                        println!(
-                            "{}: ok ({} parameters, {} schedules, {} stages)",
+                        super::out(&format!(
+                            "{}: ok ({} parameters, {} schedules, {} stages)\n",
                             f.display(),
                             params,
                             m.schedules.len(),
                             m.stages.len()
-                        );
+                        ));
                     }
                 } else {
                     eprint!("{}", calc::diagnostic::render_all(diags, &loaded.sources));
@@ -38,7 +38,7 @@ pub fn run(files: &[PathBuf], format: DiagFormat) -> i32 {
         }
     }
     if format == DiagFormat::Json {
-        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "files": json })).unwrap_or_default());
+        super::out(&(serde_json::to_string_pretty(&serde_json::json!({ "files": json })).unwrap_or_default() + "\n"));
     }
     code
 }

@@ -1,6 +1,6 @@
 //! `calc jacobian FILE --stage NAME`
 
-use super::{Format, Point, exit, fmt};
+use super::{Format, Point, exit};
 use calc::data::noise_free_rows;
 use calc::jacobian::stage_jacobian;
 use std::path::Path;
@@ -54,8 +54,8 @@ pub fn run(file: &Path, stage: &str, at: Point, format: Format, times: &[String]
         }
     };
     match format {
-        Format::Json => println!("{}", serde_json::to_string_pretty(&table).unwrap_or_default()),
-        Format::Table => print!("{}", render(&table, at)),
+        Format::Json => super::out(&(serde_json::to_string_pretty(&table).unwrap_or_default() + "\n")),
+        Format::Table => super::out(&render(&table, at)),
     }
     exit::OK
 }
@@ -67,7 +67,7 @@ pub fn render(t: &calc::jacobian::JacobianTable, at: Point) -> String {
     let rows: Vec<Vec<String>> = (0..t.n_rows())
         .map(|r| {
             let mut row = vec![t.rows[r].clone(), t.row_units[r].clone()];
-            row.extend((0..t.n_cols()).map(|c| fmt::g(t.get(r, c), 6)));
+            row.extend((0..t.n_cols()).map(|c| calc::report::g(t.get(r, c), 6)));
             row
         })
         .collect();
@@ -80,7 +80,7 @@ pub fn render(t: &calc::jacobian::JacobianTable, at: Point) -> String {
         t.stage,
         t.n_rows(),
         t.n_cols(),
-        fmt::table(&header, &rows)
+        calc::report::table(&header, &rows)
     )
 }
 

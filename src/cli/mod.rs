@@ -1,8 +1,8 @@
 //! Command-line parsing (clap) and dispatch.
 
 mod check;
-mod fmt;
 mod jacobian;
+mod run;
 
 use clap::{Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
@@ -15,7 +15,6 @@ pub mod exit {
     /// The data (or a data-like request such as an unknown stage) is bad.
     pub const DATA: i32 = 2;
     /// A stage did not converge.
-    #[allow(dead_code)] // returned by `calc run` (solvers land next)
     pub const NOT_CONVERGED: i32 = 3;
     /// The command line itself is wrong.
     pub const USAGE: i32 = 64;
@@ -48,6 +47,34 @@ pub enum Point {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the model's stages in order and report the estimates.
+    Run {
+        file: PathBuf,
+        #[arg(long, value_enum, default_value = "table")]
+        format: Format,
+        /// Noise seed (overrides the model's `seed`).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override a constant: `--set lat=45deg`.
+        #[arg(long = "set", value_name = "NAME=VALUE")]
+        set: Vec<String>,
+        /// Use a data file for a stage instead of simulating it.
+        #[arg(long = "data", value_name = "STAGE=FILE.csv")]
+        data: Vec<String>,
+        /// Run the stages up to and including this one.
+        #[arg(long)]
+        stage: Option<String>,
+    },
+    /// Write the data a stage would see as CSV (the format `--data` reads).
+    Simulate {
+        file: PathBuf,
+        #[arg(long)]
+        stage: String,
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long = "set", value_name = "NAME=VALUE")]
+        set: Vec<String>,
+    },
     /// Parse and check models; report every error.
     Check {
         #[arg(required = true)]
@@ -84,6 +111,10 @@ pub fn main() -> i32 {
         }
     };
     match cli.command {
+        Command::Run { file, format, seed, set, data, stage } => {
+            run::run(run::RunArgs { file, format, seed, set, data, stage })
+        }
+        Command::Simulate { file, stage, seed, set } => run::simulate(&file, &stage, seed, &set),
         Command::Check { files, format } => check::run(&files, format),
         Command::Jacobian { file, stage, at, format, times } => jacobian::run(&file, &stage, at, format, &times),
     }
@@ -100,6 +131,13 @@ pub fn load_or_report(file: &std::path::Path) -> Result<(calc::source::Sources, 
             Err(exit::MODEL)
         }
     }
+}
+
+/// Writes to stdout; a closed pipe (`calc ... | head`) is not an error.
+pub fn out(text: &str) {
+    use std::io::Write;
+    let mut o = std::io::stdout().lock();
+    let _ = o.write_all(text.as_bytes()).and_then(|_| o.flush());
 }
 
 pub fn summary(diags: &[calc::Diagnostic]) -> String {

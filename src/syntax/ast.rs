@@ -201,14 +201,41 @@ pub enum StageItem {
     Control(Vec<(Ident, Expr)>, Span),
     Let(LetDecl),
     Param(Box<ParamDecl>),
-    Observe { name: Option<Ident>, lhs: Expr, rhs: Option<Expr>, sigma: Option<Expr>, span: Span },
+    Observe {
+        name: Option<Ident>,
+        lhs: Expr,
+        rhs: Option<Expr>,
+        sigma: Option<Expr>,
+        span: Span,
+    },
     Estimate(Vec<ParamRef>, Span),
     Fix(Vec<(ParamRef, Option<Expr>)>, Span),
-    Gauge { kind: Ident, params: Vec<ParamRef>, span: Span },
-    Solve { solver: Ident, settings: Vec<Setting>, span: Span },
-    Repeat { max: u64, max_span: Span, until: Expr, adjust: Vec<(Ident, Expr)>, span: Span },
+    Gauge {
+        kind: Ident,
+        params: Vec<ParamRef>,
+        span: Span,
+    },
+    Solve {
+        solver: Ident,
+        settings: Vec<Setting>,
+        span: Span,
+    },
+    Repeat {
+        max: u64,
+        max_span: Span,
+        until: Expr,
+        adjust: Vec<(Ident, Expr)>,
+        span: Span,
+    },
     Constraint(Expr, Span),
-    PriorFrom(Vec<Ident>, Span),
+    /// `prior from S, T [for p, q]`: earlier stages' estimates and
+    /// covariance as a prior, for the listed parameters (all shared ones if
+    /// none are listed).
+    PriorFrom {
+        stages: Vec<Ident>,
+        params: Vec<ParamRef>,
+        span: Span,
+    },
     Simulate(SimulateDecl),
 }
 

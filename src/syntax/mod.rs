@@ -7,4 +7,4 @@
 pub mod ast;
 mod parser;
 
-pub use parser::{MAX_NESTING, parse};
+pub use parser::{MAX_NESTING, parse, parse_expr, parse_unit};

@@ -25,6 +25,40 @@ pub const MAX_AFFIX: usize = 8;
 const ITEM_KEYWORDS: &[&str] =
     &["model", "import", "const", "param", "control", "measure", "fn", "let", "schedule", "stage", "simulate"];
 
+/// Parses a lone expression (a `--set` value).
+pub fn parse_expr(file: FileId, text: &str) -> Result<Expr, Diagnostic> {
+    if let Some(d) = check_nesting(file, text) {
+        return Err(d);
+    }
+    pest::set_error_detail(true);
+    match CalParser::parse(Rule::expr_entry, text) {
+        Ok(mut pairs) => {
+            let b = Builder { file, offset: 0, depth: std::cell::Cell::new(0) };
+            let entry = pairs.next().ok_or_else(|| Diagnostic::bug("empty parse"))?;
+            let e = entry.into_inner().next().ok_or_else(|| Diagnostic::bug("empty expression"))?;
+            b.expr(e)
+        }
+        Err(e) => Err(syntax_error(file, text, 0, &e).0),
+    }
+}
+
+/// Parses a unit written on its own (`m/s^2`), as in a data file header.
+pub fn parse_unit(file: FileId, text: &str) -> Result<UnitExpr, Diagnostic> {
+    match CalParser::parse(Rule::unit_entry, text) {
+        Ok(mut pairs) => {
+            let b = Builder { file, offset: 0, depth: std::cell::Cell::new(0) };
+            let entry = pairs.next().ok_or_else(|| Diagnostic::bug("empty parse"))?;
+            let u = entry.into_inner().next().ok_or_else(|| Diagnostic::bug("empty unit"))?;
+            b.unit(u)
+        }
+        Err(_) => {
+            let names: Vec<&str> = crate::units::UNITS.iter().map(|u| u.0).collect();
+            Err(Diagnostic::error(Kind::Unit, format!("`{text}` is not a unit"))
+                .with_note(format!("units are built from {}", names.join(", "))))
+        }
+    }
+}
+
 /// Parses one file. Returns the items that parsed and every syntax error.
 pub fn parse(file: FileId, text: &str) -> (File, Vec<Diagnostic>) {
     // Track the tokens (not only the rules) that were expected at the
@@ -480,6 +514,7 @@ fn rule_name(r: Rule) -> &'static str {
         int_range | int_list => "a range `a..b` or a list `[a, b]`",
         show_opt => "`show`",
         prior_opt | prior_stmt => "`prior`",
+        prior_for => "`for`",
         bounds_opt | kw_in => "`in`",
         fixed_opt => "`fixed`",
         noise_clause | kw_noise | noise_stmt => "`noise`",
@@ -695,8 +730,17 @@ impl Builder {
             fixed: None,
             span,
         };
+        let mut seen: Vec<Rule> = Vec::new();
         for q in it {
-            match q.as_rule() {
+            let rule = q.as_rule();
+            if matches!(rule, Rule::show_opt | Rule::prior_opt | Rule::bounds_opt | Rule::fixed_opt) {
+                if seen.contains(&rule) {
+                    return Err(Diagnostic::error(Kind::Syntax, format!("{} is given twice", rule_name(rule)))
+                        .at(self.span(&q), "again"));
+                }
+                seen.push(rule);
+            }
+            match rule {
                 Rule::labels => d.labels = Some(self.labels(q)?),
                 Rule::expr => d.init = self.expr(q)?,
                 Rule::show_opt => d.show = Some(self.unit(next(&mut q.into_inner(), "unit")?)?),
@@ -720,8 +764,17 @@ impl Builder {
         next(&mut it, "keyword")?;
         let name = self.ident(next(&mut it, "name")?);
         let mut s = ScheduleDecl { name, columns: Vec::new(), unit: None, dwell: None, items: Vec::new(), span };
+        let mut seen: Vec<Rule> = Vec::new();
         for q in it {
-            match q.as_rule() {
+            let rule = q.as_rule();
+            if matches!(rule, Rule::sched_unit | Rule::sched_dwell) {
+                if seen.contains(&rule) {
+                    return Err(Diagnostic::error(Kind::Syntax, format!("{} is given twice", rule_name(rule)))
+                        .at(self.span(&q), "again"));
+                }
+                seen.push(rule);
+            }
+            match rule {
                 Rule::ident => s.columns.push(self.ident(q)),
                 Rule::sched_unit => s.unit = Some(self.expr(next(&mut q.into_inner(), "unit")?)?),
                 Rule::sched_dwell => {
@@ -958,7 +1011,20 @@ impl Builder {
                     s.items.push(StageItem::Constraint(self.expr(next(&mut g, "constraint")?)?, qspan));
                 }
                 Rule::prior_stmt => {
-                    s.items.push(StageItem::PriorFrom(q.into_inner().map(|i| self.ident(i)).collect(), qspan));
+                    let mut stages = Vec::new();
+                    let mut params = Vec::new();
+                    for r in q.into_inner() {
+                        match r.as_rule() {
+                            Rule::ident => stages.push(self.ident(r)),
+                            Rule::prior_for => {
+                                for pr in r.into_inner().filter(|x| x.as_rule() == Rule::param_ref) {
+                                    params.push(self.param_ref(pr)?);
+                                }
+                            }
+                            _ => {}
+                        }
+                    }
+                    s.items.push(StageItem::PriorFrom { stages, params, span: qspan });
                 }
                 Rule::simulate_decl => s.items.push(StageItem::Simulate(self.simulate(qspan, q.into_inner())?)),
                 _ => {}

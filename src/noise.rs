@@ -1,0 +1,71 @@
+//! Counter-based white noise.
+//!
+//! Every simulated sample's noise is a pure function of
+//! `(seed, stage, trial, pass, row, component)`: a SplitMix64-style mix of
+//! those counters gives two independent uniforms, and the Box-Muller
+//! transform a standard normal. No generator state is carried from one
+//! sample to the next, so results do not depend on evaluation order or on
+//! the number of threads, and any sample can be regenerated on its own
+//! (time series are simulated on the fly, never stored).
+
+/// Identifies one stream of samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Stream {
+    pub seed: u64,
+    pub stage: u64,
+    pub trial: u64,
+    pub pass: u64,
+}
+
+impl Stream {
+    /// A standard normal variate for `(row, component)` of this stream.
+    pub fn normal(&self, row: u64, component: u64) -> f64 {
+        let key =
+            mix(mix(mix(mix(mix(self.seed ^ 0x9E37_79B9_7F4A_7C15) ^ self.stage) ^ self.trial) ^ self.pass) ^ row);
+        let a = mix(key ^ (2 * component + 1).wrapping_mul(0xD1B5_4A32_D192_ED03));
+        let b = mix(a ^ 0x8CB9_2BA7_2F3D_8DD7);
+        // Uniforms in (0, 1]: the top 53 bits, shifted off zero.
+        let u1 = ((a >> 11) as f64 + 1.0) * (1.0 / 9_007_199_254_740_992.0);
+        let u2 = (b >> 11) as f64 * (1.0 / 9_007_199_254_740_992.0);
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+}
+
+/// SplitMix64's finaliser: a bijective mix of 64 bits.
+fn mix(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// First principles: mean 0, variance 1, no lag-1 correlation, and
+    /// different streams are uncorrelated.
+    #[test]
+    fn normal_moments() {
+        let s = Stream { seed: 7, stage: 1, trial: 0, pass: 0 };
+        let t = Stream { seed: 7, stage: 2, trial: 0, pass: 0 };
+        let n = 200_000;
+        let (mut m, mut v, mut c, mut x) = (0.0, 0.0, 0.0, 0.0);
+        let mut prev = s.normal(0, 0);
+        for k in 0..n {
+            let a = s.normal(k, 0);
+            m += a;
+            v += a * a;
+            c += a * prev;
+            x += a * t.normal(k, 0);
+            prev = a;
+        }
+        let n = n as f64;
+        // 5 standard errors: 5 / sqrt(n) = 0.011.
+        assert!((m / n).abs() < 0.011);
+        assert!((v / n - 1.0).abs() < 0.016);
+        assert!((c / n).abs() < 0.011);
+        assert!((x / n).abs() < 0.011);
+        assert_eq!(s.normal(42, 1), s.normal(42, 1));
+        assert_ne!(s.normal(42, 1), s.normal(42, 2));
+    }
+}

@@ -1,0 +1,403 @@
+//! Problem assembly: one stage, its data and the current parameter values,
+//! turned into whitened residuals and their Jacobian with respect to the
+//! free parameters.
+//!
+//! Whitening is by square-root information: each observation's residual is
+//! multiplied by `L^-1`, where `L L' = D S D'` is the covariance the data
+//! noise `S` induces through the observation (`D` is the residual's
+//! derivative with respect to the measured values, derived like every other
+//! derivative), or the declared `sigma`. Priors enter as pseudo-observation
+//! rows. Bounds and linear constraints are collected for the QP backend.
+
+use crate::data::{ChannelLayout, Row, RowSource, stage_env, stage_expr};
+use crate::diagnostic::{Diagnostic, Kind};
+use crate::ir::{Expr, Input, Slot};
+use crate::model::{ConstraintKind, Model, Stage};
+use crate::tape::Tape;
+use crate::tape::jac::{Plan, Workspace};
+
+/// One observation group of a stage.
+#[derive(Debug, Clone)]
+pub struct Group {
+    pub name: String,
+    /// Offset of its components in a row's residual vector.
+    pub start: usize,
+    pub len: usize,
+    /// SI unit of its raw residual.
+    pub unit: String,
+    /// Output offset and length of its declared sigma, if any.
+    sigma: Option<(usize, usize)>,
+}
+
+/// A prior as square-root-information rows: `A (x - x0)`, one row per
+/// entry, over the free parameters.
+#[derive(Debug, Clone)]
+pub struct Prior {
+    pub x0: Vec<f64>,
+    /// Row-major, rows by free parameters.
+    pub sqrt_info: Vec<f64>,
+    pub rows: usize,
+}
+
+/// A linear constraint on the free parameters: `a . x + c (== | <=) 0`.
+#[derive(Debug, Clone)]
+pub struct LinearConstraint {
+    pub a: Vec<f64>,
+    pub c: f64,
+    pub kind: ConstraintKind,
+}
+
+/// Per-group sums of one evaluation.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct GroupSums {
+    /// Sum of squared whitened residuals.
+    pub chi2: f64,
+    /// Sum of squared raw residuals (SI).
+    pub raw2: f64,
+    pub count: usize,
+}
+
+/// A whitened row block handed to a solver.
+pub struct WhiteRows<'a> {
+    /// Whitened residuals (model minus measurement, in sigmas).
+    pub r: &'a [f64],
+    /// Row-major, `r.len()` by free parameters.
+    pub j: &'a [f64],
+}
+
+/// The compiled problem of one stage.
+pub struct Problem {
+    pub free: Vec<Slot>,
+    /// Values of every slot (the free ones are overwritten by `x`).
+    pub point: Vec<f64>,
+    pub groups: Vec<Group>,
+    pub priors: Vec<Prior>,
+    pub bounds: Vec<Option<(f64, f64)>>,
+    pub constraints: Vec<LinearConstraint>,
+    /// Estimates of earlier stages, by (stage, slot).
+    pub estimates: Vec<(usize, Slot, f64)>,
+    tape: Tape,
+    plan: Plan,
+    /// Flattened data index of each data column of the plan.
+    data_cols: Vec<usize>,
+    n_resid: usize,
+    layout: ChannelLayout,
+    ws: Workspace,
+    inputs: Vec<f64>,
+    out: Vec<f64>,
+    jac: Vec<f64>,
+    row: Row,
+    wr: Vec<f64>,
+    wj: Vec<f64>,
+}
+
+impl Problem {
+    /// Compiles `stage` with `free` as the unknowns; other parameters are
+    /// held at their values in `point`.
+    pub fn new(model: &Model, stage_idx: usize, free: &[Slot], point: &[f64]) -> Result<Problem, Diagnostic> {
+        let stage = &model.stages[stage_idx];
+        let env = stage_env(model, stage);
+        let mut exprs: Vec<Expr> = stage.observations.iter().map(|o| stage_expr(stage, &o.residual)).collect();
+        let n_obs = exprs.len();
+        for o in &stage.observations {
+            if let Some(s) = &o.sigma {
+                exprs.push(stage_expr(stage, s));
+            }
+        }
+        let refs: Vec<&Expr> = exprs.iter().collect();
+        let fixed = point.to_vec();
+        let free_v = free.to_vec();
+        let known = move |i: Input| match i {
+            Input::Param(s) if !free_v.contains(&s) => fixed.get(s).copied(),
+            _ => None,
+        };
+        let tape = Tape::compile(env.env(), &refs, &known)?;
+        let layout = ChannelLayout::new(model);
+        let data_inputs: Vec<Input> = tape.inputs.iter().copied().filter(|i| matches!(i, Input::Channel(..))).collect();
+        let data_cols = data_inputs
+            .iter()
+            .map(|i| match i {
+                Input::Channel(c, k) => layout.offsets[*c] + k,
+                _ => 0,
+            })
+            .collect();
+        let mut cols: Vec<Input> = free.iter().map(|s| Input::Param(*s)).collect();
+        cols.extend(&data_inputs);
+        let plan = Plan::new(&tape, &cols);
+        let mut groups = Vec::new();
+        let mut start = 0;
+        let mut sig_expr = n_obs;
+        for (k, o) in stage.observations.iter().enumerate() {
+            let len = tape.output_lens[k];
+            let sigma = o.sigma.as_ref().map(|_| {
+                let at: usize = tape.output_lens[..sig_expr].iter().sum();
+                let l = tape.output_lens[sig_expr];
+                sig_expr += 1;
+                (at, l)
+            });
+            groups.push(Group { name: o.name.clone(), start, len, unit: format!("{:#}", o.dim), sigma });
+            start += len;
+        }
+        let n_resid = start;
+        let bounds = free.iter().map(|s| model.slots[*s].bounds).collect();
+        let n_out = tape.n_outputs();
+        let ncols = cols.len();
+        let mut p = Problem {
+            free: free.to_vec(),
+            point: point.to_vec(),
+            groups,
+            priors: Vec::new(),
+            bounds,
+            constraints: Vec::new(),
+            estimates: Vec::new(),
+            tape,
+            plan,
+            data_cols,
+            n_resid,
+            layout,
+            ws: Workspace::default(),
+            inputs: Vec::new(),
+            out: vec![0.0; n_out],
+            jac: vec![0.0; n_out * ncols],
+            row: Row::default(),
+            wr: Vec::new(),
+            wj: Vec::new(),
+        };
+        p.constraints = linear_constraints(model, stage, free, point)?;
+        Ok(p)
+    }
+
+    pub fn n_free(&self) -> usize {
+        self.free.len()
+    }
+
+    /// Residual components per row.
+    pub fn row_len(&self) -> usize {
+        self.n_resid
+    }
+
+    /// Adds declared per-parameter priors (`prior SIGMA` at the initial
+    /// value) for the free parameters that have one.
+    pub fn add_declared_priors(&mut self, model: &Model) {
+        let n = self.free.len();
+        for (k, s) in self.free.iter().enumerate() {
+            if let Some(sig) = model.slots[*s].prior_sigma {
+                let mut row = vec![0.0; n];
+                row[k] = 1.0 / sig;
+                let mut x0 = vec![f64::NAN; n];
+                x0[k] = model.slots[*s].init;
+                self.priors.push(Prior { x0, sqrt_info: row, rows: 1 });
+            }
+        }
+    }
+
+    /// Evaluates every row at the free values `x`: whitened residuals and
+    /// Jacobian go to `sink`, per-group sums are returned (priors last).
+    pub fn evaluate(
+        &mut self,
+        rows: &mut dyn RowSource,
+        x: &[f64],
+        sink: &mut dyn FnMut(WhiteRows),
+    ) -> Result<Vec<GroupSums>, Diagnostic> {
+        let n = self.free.len();
+        let mut sums = vec![GroupSums::default(); self.groups.len() + 1];
+        let mut point = self.point.clone();
+        for (k, s) in self.free.iter().enumerate() {
+            point[*s] = x[k];
+        }
+        let ncols = n + self.data_cols.len();
+        for r in 0..rows.len() {
+            rows.fill(r, &mut self.row);
+            self.inputs.clear();
+            for i in &self.tape.inputs {
+                self.inputs.push(match *i {
+                    Input::Param(s) => point[s],
+                    Input::Control(c) => self.row.controls.get(c).copied().unwrap_or(f64::NAN),
+                    Input::Channel(c, k) => self.row.data.get(self.layout.offsets[c] + k).copied().unwrap_or(f64::NAN),
+                    Input::Time => self.row.time,
+                    Input::Estimate(st, s) => {
+                        self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s])
+                    }
+                    Input::Sigma(_) => f64::NAN,
+                });
+            }
+            self.plan.eval(&mut self.ws, &self.inputs, &mut self.out, &mut self.jac);
+            for (gi, g) in self.groups.iter().enumerate() {
+                let l = g.len;
+                // Covariance of the residual block induced by the data noise,
+                // or the declared sigma.
+                let mut cov = vec![0.0; l * l];
+                match g.sigma {
+                    Some((so, sl)) => {
+                        for a in 0..l {
+                            let s = self.out[so + if sl == 1 { 0 } else { a }];
+                            cov[a * l + a] = s * s;
+                        }
+                    }
+                    None => {
+                        for a in 0..l {
+                            for b in 0..=a {
+                                let mut c = 0.0;
+                                for (d, idx) in self.data_cols.iter().enumerate() {
+                                    let sd = self.row.sigma.get(*idx).copied().unwrap_or(f64::NAN);
+                                    let da = self.jac[(g.start + a) * ncols + n + d];
+                                    let db = self.jac[(g.start + b) * ncols + n + d];
+                                    if da != 0.0 && db != 0.0 {
+                                        c += da * db * sd * sd;
+                                    }
+                                }
+                                cov[a * l + b] = c;
+                                cov[b * l + a] = c;
+                            }
+                        }
+                    }
+                }
+                let Some(chol) = cholesky(&cov, l) else {
+                    return Err(no_noise(&g.name, &rows.label(r)));
+                };
+                self.wr.clear();
+                self.wr.extend_from_slice(&self.out[g.start..g.start + l]);
+                self.wj.clear();
+                for a in 0..l {
+                    self.wj.extend_from_slice(&self.jac[(g.start + a) * ncols..(g.start + a) * ncols + n]);
+                }
+                let s = &mut sums[gi];
+                for v in &self.wr {
+                    s.raw2 += v * v;
+                }
+                s.count += l;
+                forward_solve(&chol, l, &mut self.wr, 1);
+                forward_solve(&chol, l, &mut self.wj, n);
+                for v in &self.wr {
+                    s.chi2 += v * v;
+                }
+                if self.wr.iter().chain(&self.wj).any(|v| !v.is_finite()) {
+                    return Err(Diagnostic::error(
+                        Kind::Solver,
+                        format!("observation `{}` is not finite at row `{}`", g.name, rows.label(r)),
+                    )
+                    .with_note("the residual or its derivative is NaN or infinite at the current estimates"));
+                }
+                sink(WhiteRows { r: &self.wr, j: &self.wj });
+            }
+        }
+        // Priors.
+        let prior_sums = sums.last_mut().expect("one slot for priors");
+        for p in &self.priors {
+            let mut r = vec![0.0; p.rows];
+            for (i, ri) in r.iter_mut().enumerate() {
+                for k in 0..n {
+                    let a = p.sqrt_info[i * n + k];
+                    if a != 0.0 {
+                        *ri += a * (x[k] - p.x0[k]);
+                    }
+                }
+            }
+            for v in &r {
+                prior_sums.chi2 += v * v;
+            }
+            prior_sums.count += p.rows;
+            sink(WhiteRows { r: &r, j: &p.sqrt_info });
+        }
+        Ok(sums)
+    }
+}
+
+fn no_noise(group: &str, row: &str) -> Diagnostic {
+    Diagnostic::error(Kind::Data, format!("observation `{group}` has no noise to weight it by (row `{row}`)"))
+        .with_help("declare `noise SIGMA at RATE` on the measured channel, or `sigma EXPR` on the observation")
+}
+
+/// Lower Cholesky factor of a small symmetric positive-definite matrix.
+pub fn cholesky(a: &[f64], n: usize) -> Option<Vec<f64>> {
+    let mut l = vec![0.0; n * n];
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = a[i * n + j];
+            for k in 0..j {
+                s -= l[i * n + k] * l[j * n + k];
+            }
+            if i == j {
+                if !(s > 0.0) || !s.is_finite() {
+                    return None;
+                }
+                l[i * n + i] = s.sqrt();
+            } else {
+                l[i * n + j] = s / l[j * n + j];
+            }
+        }
+    }
+    Some(l)
+}
+
+/// Solves `L Y = B` in place for `B` with `cols` columns (row-major).
+fn forward_solve(l: &[f64], n: usize, b: &mut [f64], cols: usize) {
+    for i in 0..n {
+        for c in 0..cols {
+            let mut s = b[i * cols + c];
+            for k in 0..i {
+                s -= l[i * n + k] * b[k * cols + c];
+            }
+            b[i * cols + c] = s / l[i * n + i];
+        }
+    }
+}
+
+/// The stage's `subject to` constraints as linear functions of the free
+/// parameters. A constraint that is not linear in them is an error.
+fn linear_constraints(
+    model: &Model,
+    stage: &Stage,
+    free: &[Slot],
+    point: &[f64],
+) -> Result<Vec<LinearConstraint>, Diagnostic> {
+    if stage.constraints.is_empty() {
+        return Ok(Vec::new());
+    }
+    let env = stage_env(model, stage);
+    let mut out = Vec::new();
+    for c in &stage.constraints {
+        let e = stage_expr(stage, &c.expr);
+        let fixed = point.to_vec();
+        let free_v = free.to_vec();
+        let known = move |i: Input| match i {
+            Input::Param(s) if !free_v.contains(&s) => fixed.get(s).copied(),
+            _ => None,
+        };
+        let tape = Tape::compile(env.env(), &[&e], &known)?;
+        if tape.inputs.iter().any(|i| !matches!(i, Input::Param(_))) {
+            return Err(Diagnostic::error(Kind::Stage, "a constraint may only involve parameters")
+                .at(c.span, "reads data, controls or time"));
+        }
+        let cols: Vec<Input> = free.iter().map(|s| Input::Param(*s)).collect();
+        let plan = Plan::new(&tape, &cols);
+        let mut ws = Workspace::default();
+        let eval = |x: &[f64], ws: &mut Workspace| {
+            let inputs: Vec<f64> = tape
+                .inputs
+                .iter()
+                .map(|i| match i {
+                    Input::Param(s) => free.iter().position(|f| f == s).map(|k| x[k]).unwrap_or(point[*s]),
+                    _ => f64::NAN,
+                })
+                .collect();
+            let mut v = [0.0];
+            let mut g = vec![0.0; free.len()];
+            plan.eval(ws, &inputs, &mut v, &mut g);
+            (v[0], g)
+        };
+        let x0: Vec<f64> = free.iter().map(|s| point[*s]).collect();
+        let (v0, g0) = eval(&x0, &mut ws);
+        // Linear means: the gradient is the same elsewhere.
+        let x1: Vec<f64> = x0.iter().enumerate().map(|(k, v)| v + (1.0 + v.abs()) * 0.37 * (k as f64 + 1.0)).collect();
+        let (_, g1) = eval(&x1, &mut ws);
+        let scale = g0.iter().map(|v| v.abs()).fold(0.0, f64::max).max(1e-300);
+        if g0.iter().zip(&g1).any(|(a, b)| (a - b).abs() > 1e-9 * scale) {
+            return Err(Diagnostic::error(Kind::Stage, "a constraint must be linear in the estimated parameters")
+                .at(c.span, "not linear"));
+        }
+        let c0 = v0 - g0.iter().zip(&x0).map(|(a, x)| a * x).sum::<f64>();
+        out.push(LinearConstraint { a: g0, c: c0, kind: c.kind });
+    }
+    Ok(out)
+}

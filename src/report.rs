@@ -1,0 +1,378 @@
+//! Reports: a run's results as plain data with a stable JSON schema
+//! (docs/cli.md), and their text rendering. Nothing here prints.
+
+use crate::model::Model;
+use crate::pipeline::{RunResult, StageResult};
+use serde::Serialize;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    pub model: String,
+    pub stages: Vec<StageReport>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StageReport {
+    pub name: String,
+    pub solver: String,
+    pub status: String,
+    pub iterations: usize,
+    pub passes: usize,
+    pub rank: usize,
+    /// Number of estimated parameters.
+    pub unknowns: usize,
+    /// RMS of the whitened residuals (1 when the noise model is right).
+    pub residual_rms: f64,
+    pub rows: usize,
+    pub params: Vec<ParamReport>,
+    pub unobservable: Vec<Unobservable>,
+    pub groups: Vec<GroupReport>,
+    pub adjustments: Vec<Adjustment>,
+    pub gauge: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub message: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ParamReport {
+    pub name: String,
+    /// In the display unit.
+    pub value: f64,
+    pub sigma: Option<f64>,
+    pub unit: String,
+    pub value_si: f64,
+    pub sigma_si: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth_si: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Term {
+    pub name: String,
+    pub weight: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Unobservable {
+    /// A direction in parameter space (display units, largest weight 1)
+    /// along which the data do not change.
+    pub combination: Vec<Term>,
+    pub text: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct GroupReport {
+    pub name: String,
+    pub count: usize,
+    pub chi2: f64,
+    /// RMS of the raw residual, SI.
+    pub rms: f64,
+    pub unit: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Adjustment {
+    pub pass: usize,
+    pub control: String,
+    /// SI.
+    pub amount: f64,
+}
+
+impl RunReport {
+    pub fn new(model: &Model, run: &RunResult) -> RunReport {
+        RunReport { model: model.name.clone(), stages: run.stages.iter().map(|s| stage_report(model, s)).collect() }
+    }
+
+    /// Text tables, one per stage.
+    pub fn render(&self) -> String {
+        let mut out = String::new();
+        if !self.model.is_empty() {
+            out.push_str(&format!("model: {}\n", self.model));
+        }
+        for s in &self.stages {
+            out.push('\n');
+            out.push_str(&render_stage(s));
+        }
+        out
+    }
+}
+
+fn stage_report(model: &Model, r: &StageResult) -> StageReport {
+    let st = &model.stages[r.stage];
+    let rep = r.report();
+    let meaningful = r.covariance.is_some();
+    let params = r
+        .free
+        .iter()
+        .map(|s| {
+            let g = &model.groups[model.slots[*s].group];
+            let sigma_si = if meaningful { r.sigma(*s) } else { None };
+            ParamReport {
+                name: model.slots[*s].name.clone(),
+                value: r.values[*s] / g.show.scale,
+                sigma: sigma_si.map(|v| v / g.show.scale),
+                unit: g.show.text.clone(),
+                value_si: r.values[*s],
+                sigma_si,
+                truth_si: r.truth.as_ref().and_then(|t| t[*s]),
+            }
+        })
+        .collect();
+    let scales: Vec<f64> = r.free.iter().map(|s| model.groups[model.slots[*s].group].show.scale).collect();
+    let names: Vec<String> = r.free.iter().map(|s| model.slots[*s].name.clone()).collect();
+    let unobservable = readable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();
+    let data_groups = &rep.groups[..rep.groups.len().saturating_sub(1)];
+    let (chi2, count) = data_groups.iter().fold((0.0, 0), |(c, n), g| (c + g.chi2, n + g.count));
+    let groups = st
+        .observations
+        .iter()
+        .zip(data_groups)
+        .map(|(o, g)| GroupReport {
+            name: o.name.clone(),
+            count: g.count,
+            chi2: g.chi2,
+            rms: if g.count > 0 { (g.raw2 / g.count as f64).sqrt() } else { 0.0 },
+            unit: format!("{:#}", o.dim),
+        })
+        .collect();
+    let adjustments = r
+        .passes
+        .iter()
+        .enumerate()
+        .flat_map(|(p, pass)| {
+            pass.adjust.iter().map(move |(c, a)| Adjustment {
+                pass: p + 1,
+                control: model.controls[*c].name.clone(),
+                amount: *a,
+            })
+        })
+        .collect();
+    StageReport {
+        name: st.name.clone(),
+        solver: st.solver.kind.name().to_string(),
+        status: r.status.name().to_string(),
+        iterations: r.passes.iter().map(|p| p.report.iterations).sum(),
+        passes: r.passes.len(),
+        rank: rep.rank,
+        unknowns: r.free.len(),
+        residual_rms: if count > 0 { (chi2 / count as f64).sqrt() } else { 0.0 },
+        rows: r.n_rows,
+        params,
+        unobservable,
+        groups,
+        adjustments,
+        gauge: rep.gauge_used,
+        message: rep.message.clone(),
+    }
+}
+
+/// Null-space directions (SI) in display units, brought to reduced row
+/// echelon form so that each direction involves as few parameters as
+/// possible: `beta[xz] + beta[yz]` rather than a rotated mixture.
+pub fn readable_basis(null: &[Vec<f64>], scales: &[f64]) -> Vec<Vec<f64>> {
+    let mut m: Vec<Vec<f64>> = null.iter().map(|v| v.iter().zip(scales).map(|(x, s)| x / s).collect()).collect();
+    let (k, n) = (m.len(), scales.len());
+    let mut row = 0;
+    for col in 0..n {
+        if row == k {
+            break;
+        }
+        // Pivot: the largest entry of this column among the remaining rows.
+        let colmax = m.iter().map(|r| r[col].abs()).fold(0.0, f64::max);
+        let overall = m.iter().flat_map(|r| r.iter()).map(|x| x.abs()).fold(0.0, f64::max);
+        if colmax <= 1e-2 * overall {
+            continue;
+        }
+        let p = (row..k).max_by(|a, b| m[*a][col].abs().total_cmp(&m[*b][col].abs())).unwrap_or(row);
+        if m[p][col].abs() <= 1e-2 * overall {
+            continue;
+        }
+        m.swap(row, p);
+        let piv = m[row][col];
+        for x in m[row].iter_mut() {
+            *x /= piv;
+        }
+        for r in 0..k {
+            if r != row {
+                let f = m[r][col];
+                if f != 0.0 {
+                    for c in 0..n {
+                        m[r][c] -= f * m[row][c];
+                    }
+                }
+            }
+        }
+        row += 1;
+    }
+    m
+}
+
+/// A direction, cleaned: weights scaled so the largest is 1, entries below
+/// 1 % of it dropped. `scales` converts SI to display units (empty: the
+/// direction is already in display units).
+pub fn combination(v: &[f64], scales: &[f64], names: &[String]) -> Unobservable {
+    let w: Vec<f64> = if scales.is_empty() { v.to_vec() } else { v.iter().zip(scales).map(|(x, s)| x / s).collect() };
+    let big = w.iter().map(|x| x.abs()).fold(0.0, f64::max);
+    let lead = w.iter().find(|x| x.abs() >= 1e-2 * big).copied().unwrap_or(1.0);
+    // Sign: first kept entry positive.
+    let norm = if lead < 0.0 { -big } else { big };
+    let terms: Vec<Term> = w
+        .iter()
+        .zip(names)
+        .filter(|(x, _)| x.abs() >= 1e-2 * big)
+        .map(|(x, n)| Term { name: n.clone(), weight: round_weight(x / norm) })
+        .collect();
+    let mut text = String::new();
+    for (i, t) in terms.iter().enumerate() {
+        let (sign, mag) = if t.weight < 0.0 { ("-", -t.weight) } else { ("+", t.weight) };
+        if i == 0 {
+            if sign == "-" {
+                text.push('-');
+            }
+        } else {
+            text.push_str(&format!(" {sign} "));
+        }
+        if (mag - 1.0).abs() < 5e-4 {
+            text.push_str(&t.name);
+        } else {
+            text.push_str(&format!("{} {}", crate::report::short_num(mag), t.name));
+        }
+    }
+    Unobservable { combination: terms, text }
+}
+
+fn round_weight(x: f64) -> f64 {
+    (x * 1e4).round() / 1e4
+}
+
+/// A number in 4 significant digits without trailing zeros.
+pub fn short_num(x: f64) -> String {
+    g(x, 4)
+}
+
+/// `x` with `sig` significant digits, plain or scientific, whichever is
+/// shorter; zero and non-finite values spelled out.
+pub fn g(x: f64, sig: usize) -> String {
+    if x == 0.0 {
+        return "0".into();
+    }
+    if !x.is_finite() {
+        return format!("{x}");
+    }
+    let e = x.abs().log10().floor() as i32;
+    if (-4..(sig as i32)).contains(&e) {
+        let decimals = (sig as i32 - 1 - e).max(0) as usize;
+        trim(&format!("{x:.decimals$}"))
+    } else {
+        let s = format!("{x:.prec$e}", prec = sig.saturating_sub(1));
+        match s.split_once('e') {
+            Some((m, ex)) => format!("{}e{ex}", trim(m)),
+            None => s,
+        }
+    }
+}
+
+fn trim(s: &str) -> String {
+    if s.contains('.') { s.trim_end_matches('0').trim_end_matches('.').to_string() } else { s.to_string() }
+}
+
+/// Right-aligned columns (the first left-aligned) under a header.
+pub fn table(header: &[String], rows: &[Vec<String>]) -> String {
+    let n = header.len();
+    let mut w = vec![0; n];
+    for r in std::iter::once(header).chain(rows.iter().map(|r| r.as_slice())) {
+        for (k, c) in r.iter().enumerate().take(n) {
+            w[k] = w[k].max(c.chars().count());
+        }
+    }
+    let mut out = String::new();
+    let line = |r: &[String], out: &mut String| {
+        let mut s = String::new();
+        for (k, c) in r.iter().enumerate().take(n) {
+            if k == 0 {
+                s.push_str(&format!("{c:<width$}", width = w[0]));
+            } else {
+                s.push_str(&format!("  {c:>width$}", width = w[k]));
+            }
+        }
+        out.push_str(s.trim_end());
+        out.push('\n');
+    };
+    line(header, &mut out);
+    for r in rows {
+        line(r, &mut out);
+    }
+    out
+}
+
+fn render_stage(s: &StageReport) -> String {
+    let mut out = format!("stage {} ({})\n", s.name, s.solver);
+    let with_truth = s.params.iter().any(|p| p.truth_si.is_some());
+    let mut header = vec!["parameter".to_string(), "estimate".into(), "1-sigma".into(), "unit".into()];
+    if with_truth {
+        header.extend(["truth".to_string(), "error/sigma".into()]);
+    }
+    let rows: Vec<Vec<String>> = s
+        .params
+        .iter()
+        .map(|p| {
+            let scale = if p.value != 0.0 { p.value_si / p.value } else { 1.0 };
+            let mut r = vec![
+                p.name.clone(),
+                g(p.value, 7),
+                p.sigma.map(|v| g(v, 3)).unwrap_or_else(|| "-".into()),
+                p.unit.clone(),
+            ];
+            if with_truth {
+                match p.truth_si {
+                    Some(t) => {
+                        let t_disp = if p.value != 0.0 { t / scale } else { t };
+                        r.push(g(t_disp, 7));
+                        r.push(match p.sigma_si {
+                            Some(sg) if sg > 0.0 => format!("{:.2}", (p.value_si - t) / sg),
+                            _ => "-".into(),
+                        });
+                    }
+                    None => r.extend(["-".to_string(), "-".into()]),
+                }
+            }
+            r
+        })
+        .collect();
+    out.push_str(&table(&header, &rows));
+    out.push_str(&format!(
+        "status {}, {} iteration{}{}, rank {} of {}, residual RMS {} (whitened), {} rows\n",
+        s.status,
+        s.iterations,
+        if s.iterations == 1 { "" } else { "s" },
+        if s.passes > 1 { format!(" in {} passes", s.passes) } else { String::new() },
+        s.rank,
+        s.unknowns,
+        g(s.residual_rms, 4),
+        s.rows
+    ));
+    for grp in &s.groups {
+        out.push_str(&format!(
+            "  observation {}: RMS {} {} over {} values, chi2 {}\n",
+            grp.name,
+            g(grp.rms, 4),
+            grp.unit,
+            grp.count,
+            g(grp.chi2, 4)
+        ));
+    }
+    for a in &s.adjustments {
+        out.push_str(&format!("  after pass {}: adjusted {} by {} (SI)\n", a.pass, a.control, g(a.amount, 6)));
+    }
+    if !s.unobservable.is_empty() {
+        let what = if s.gauge { "not observable (held by the gauge)" } else { "not observable" };
+        out.push_str(&format!("  {what}:\n"));
+        for u in &s.unobservable {
+            out.push_str(&format!("    {}\n", u.text));
+        }
+    }
+    if let Some(m) = &s.message {
+        out.push_str(&format!("  note: {m}\n"));
+    }
+    out
+}

@@ -1,0 +1,159 @@
+//! The dense linear algebra of the solvers, in one place (faer, run
+//! sequentially: at these sizes threads only cost time).
+//!
+//! Matrices cross this boundary as row-major `Vec<f64>`.
+
+use faer::Mat;
+
+/// Streams whitened rows `[j | r]` into the triangular factor of the
+/// augmented least-squares matrix, a block of rows at a time, so that
+/// memory does not grow with the number of rows.
+#[derive(Debug, Clone)]
+pub struct Accumulator {
+    n: usize,
+    /// (n+1)x(n+1) upper-triangular factor, row-major.
+    r: Vec<f64>,
+    buf: Vec<f64>,
+    buf_rows: usize,
+    /// Sum of squared residuals.
+    pub cost: f64,
+    /// Rows pushed.
+    pub rows: usize,
+}
+
+const BLOCK: usize = 512;
+
+/// The factor of a finished accumulation: `min |J x + r|^2` is
+/// `min |R x + z|^2 + rho^2`.
+#[derive(Debug, Clone)]
+pub struct Factor {
+    pub n: usize,
+    /// n x n, row-major, upper triangular.
+    pub r: Vec<f64>,
+    pub z: Vec<f64>,
+    pub cost: f64,
+    pub rows: usize,
+}
+
+impl Accumulator {
+    pub fn new(n: usize) -> Accumulator {
+        faer::set_global_parallelism(faer::Par::Seq);
+        Accumulator { n, r: vec![0.0; (n + 1) * (n + 1)], buf: Vec::new(), buf_rows: 0, cost: 0.0, rows: 0 }
+    }
+
+    /// Adds one row: Jacobian entries `j` and residual `r`.
+    pub fn push(&mut self, j: &[f64], r: f64) {
+        self.buf.extend_from_slice(j);
+        self.buf.push(r);
+        self.buf_rows += 1;
+        self.cost += r * r;
+        self.rows += 1;
+        if self.buf_rows == BLOCK {
+            self.flush();
+        }
+    }
+
+    fn flush(&mut self) {
+        if self.buf_rows == 0 {
+            return;
+        }
+        let w = self.n + 1;
+        let m = w + self.buf_rows;
+        let a = Mat::<f64>::from_fn(m, w, |i, k| if i < w { self.r[i * w + k] } else { self.buf[(i - w) * w + k] });
+        let qr = a.qr();
+        let r = qr.thin_R();
+        for i in 0..w {
+            for k in 0..w {
+                self.r[i * w + k] = if k >= i { r[(i, k)] } else { 0.0 };
+            }
+        }
+        self.buf.clear();
+        self.buf_rows = 0;
+    }
+
+    pub fn finish(mut self) -> Factor {
+        self.flush();
+        let (n, w) = (self.n, self.n + 1);
+        let mut r = vec![0.0; n * n];
+        let mut z = vec![0.0; n];
+        for i in 0..n {
+            for k in 0..n {
+                r[i * n + k] = self.r[i * w + k];
+            }
+            z[i] = self.r[i * w + n];
+        }
+        Factor { n, r, z, cost: self.cost, rows: self.rows }
+    }
+}
+
+/// Thin SVD `A = U S V'` of a row-major m x n matrix: (U m x k, S, V n x k),
+/// singular values in decreasing order. `None` if the SVD fails.
+pub fn svd(a: &[f64], m: usize, n: usize) -> Option<(Vec<f64>, Vec<f64>, Vec<f64>)> {
+    faer::set_global_parallelism(faer::Par::Seq);
+    if m == 0 || n == 0 {
+        return Some((Vec::new(), Vec::new(), Vec::new()));
+    }
+    let mat = Mat::<f64>::from_fn(m, n, |i, j| a[i * n + j]);
+    let svd = mat.thin_svd().ok()?;
+    let k = m.min(n);
+    let s: Vec<f64> = (0..k).map(|i| svd.S().column_vector()[i]).collect();
+    let (u, v) = (svd.U(), svd.V());
+    let mut uu = vec![0.0; m * k];
+    let mut vv = vec![0.0; n * k];
+    for i in 0..m {
+        for j in 0..k {
+            uu[i * k + j] = u[(i, j)];
+        }
+    }
+    for i in 0..n {
+        for j in 0..k {
+            vv[i * k + j] = v[(i, j)];
+        }
+    }
+    if s.iter().any(|x| !x.is_finite()) {
+        return None;
+    }
+    Some((uu, s, vv))
+}
+
+/// `A' A` of a row-major m x n matrix.
+pub fn gram(a: &[f64], m: usize, n: usize) -> Vec<f64> {
+    let mut g = vec![0.0; n * n];
+    for r in 0..m {
+        let row = &a[r * n..(r + 1) * n];
+        for i in 0..n {
+            if row[i] == 0.0 {
+                continue;
+            }
+            for j in i..n {
+                g[i * n + j] += row[i] * row[j];
+            }
+        }
+    }
+    for i in 0..n {
+        for j in 0..i {
+            g[i * n + j] = g[j * n + i];
+        }
+    }
+    g
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn streamed_factor_solves_least_squares() {
+        // Fit y = 2 + 3 t exactly: min |J x + r| with r = -y.
+        let mut acc = Accumulator::new(2);
+        for k in 0..2000 {
+            let t = k as f64 / 100.0;
+            acc.push(&[1.0, t], -(2.0 + 3.0 * t));
+        }
+        let f = acc.finish();
+        // Back-substitute R x = -z.
+        let x1 = -f.z[1] / f.r[3];
+        let x0 = (-f.z[0] - f.r[1] * x1) / f.r[0];
+        assert!((x0 - 2.0).abs() < 1e-10 && (x1 - 3.0).abs() < 1e-10, "{x0} {x1}");
+    }
+}

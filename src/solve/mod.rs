@@ -1,0 +1,285 @@
+//! Solvers: one interface, three backends.
+//!
+//! Every backend takes a [`Problem`] (whitened residuals of a stage), its
+//! rows and a starting point, and returns a [`SolveReport`] whose
+//! [`Status`] says how it ended. Backends never print. Rank deficiency is
+//! found on the column-scaled whitened Jacobian; the report names the
+//! unobservable directions and carries no covariance unless the stage's
+//! gauge resolves them.
+//!
+//! - [`lsq`]: Gauss-Newton with Levenberg-Marquardt damping.
+//! - [`kalman`]: sequential (iterated extended) Kalman filter.
+//! - [`qp`]: Gauss-Newton whose steps are QPs (clarabel), for bounds and
+//!   linear constraints.
+
+pub mod kalman;
+pub mod linalg;
+pub mod lsq;
+pub mod qp;
+
+use crate::data::RowSource;
+use crate::diagnostic::Diagnostic;
+use crate::problem::{GroupSums, Problem};
+use crate::settings::{SolverKind, SolverSpec};
+use linalg::{Accumulator, Factor, svd};
+use serde::Serialize;
+
+/// How a solve ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Status {
+    Converged,
+    MaxIterations,
+    /// The data cannot determine some combination of the unknowns and the
+    /// stage declares no gauge that covers it.
+    RankDeficient,
+    /// Bounds or constraints admit no solution.
+    Infeasible,
+    NumericalError,
+}
+
+impl Status {
+    pub fn ok(self) -> bool {
+        self == Status::Converged
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Status::Converged => "converged",
+            Status::MaxIterations => "max_iterations",
+            Status::RankDeficient => "rank_deficient",
+            Status::Infeasible => "infeasible",
+            Status::NumericalError => "numerical_error",
+        }
+    }
+}
+
+/// One accepted iteration.
+#[derive(Debug, Clone, Serialize)]
+pub struct Iteration {
+    pub cost: f64,
+    /// Largest step, in standard deviations of its parameter.
+    pub step_sigmas: f64,
+    pub lambda: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SolveReport {
+    pub status: Status,
+    /// Final values of the free parameters.
+    pub x: Vec<f64>,
+    /// Row-major covariance of `x`; `None` when it would mean nothing.
+    pub covariance: Option<Vec<f64>>,
+    pub iterations: usize,
+    pub trace: Vec<Iteration>,
+    /// Rank of the whitened Jacobian (column-scaled).
+    pub rank: usize,
+    /// Its singular values, decreasing.
+    pub singular_values: Vec<f64>,
+    /// Unobservable directions in free-parameter coordinates (SI).
+    pub null_space: Vec<Vec<f64>>,
+    /// The stage's gauge fixed the unobservable directions.
+    pub gauge_used: bool,
+    /// Per observation group (priors last): final sums.
+    pub groups: Vec<GroupSums>,
+    pub message: Option<String>,
+}
+
+/// What a backend needs besides the problem.
+pub struct SolveInput<'a> {
+    pub problem: &'a mut Problem,
+    pub rows: &'a mut dyn RowSource,
+    pub x0: Vec<f64>,
+    pub spec: &'a SolverSpec,
+    /// Free indices a declared `gauge min_norm` covers.
+    pub gauge: Vec<usize>,
+    /// Display-unit scale of each free parameter (SI per display unit):
+    /// the metric of the minimum-norm gauge.
+    pub scales: Vec<f64>,
+}
+
+/// Runs the stage's backend.
+pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
+    match input.spec.kind {
+        SolverKind::Lsq => lsq::solve(input),
+        SolverKind::Kalman => kalman::solve(input),
+        SolverKind::Qp => qp::solve(input),
+    }
+}
+
+/// Evaluates and accumulates the whitened problem at `x`.
+pub(crate) fn accumulate(
+    p: &mut Problem,
+    rows: &mut dyn RowSource,
+    x: &[f64],
+) -> Result<(Factor, Vec<GroupSums>), Diagnostic> {
+    let n = p.n_free();
+    let mut acc = Accumulator::new(n);
+    let sums = p.evaluate(rows, x, &mut |w| {
+        for (i, r) in w.r.iter().enumerate() {
+            acc.push(&w.j[i * n..(i + 1) * n], *r);
+        }
+    })?;
+    Ok((acc.finish(), sums))
+}
+
+/// Rank analysis of an upper-triangular factor (or any square root of the
+/// information), with columns scaled to unit norm so that the result does
+/// not depend on units.
+#[derive(Debug, Clone)]
+pub(crate) struct Analysis {
+    pub n: usize,
+    /// Column norms (the scaling).
+    pub d: Vec<f64>,
+    pub u: Vec<f64>,
+    pub s: Vec<f64>,
+    /// Right singular vectors in scaled coordinates, n x n row-major.
+    pub v: Vec<f64>,
+    pub rank: usize,
+}
+
+impl Analysis {
+    pub fn new(r: &[f64], m: usize, n: usize, rank_tol: f64) -> Option<Analysis> {
+        let mut d = vec![0.0; n];
+        for i in 0..m {
+            for k in 0..n {
+                d[k] += r[i * n + k] * r[i * n + k];
+            }
+        }
+        let d: Vec<f64> = d.iter().map(|x| if *x > 0.0 { x.sqrt() } else { 1.0 }).collect();
+        let scaled: Vec<f64> = (0..m * n).map(|i| r[i] / d[i % n]).collect();
+        // Pad to square so that V is complete (n x n).
+        let rows = m.max(n);
+        let mut sq = vec![0.0; rows * n];
+        sq[..m * n].copy_from_slice(&scaled);
+        let (u, s, v) = svd(&sq, rows, n)?;
+        let smax = s.first().copied().unwrap_or(0.0);
+        let rank = s.iter().filter(|x| **x > rank_tol * smax && **x > 0.0).count();
+        Some(Analysis { n, d, u, s, v, rank })
+    }
+
+    /// Unobservable directions in SI coordinates, each of unit scaled norm.
+    pub fn null_space(&self) -> Vec<Vec<f64>> {
+        (self.rank..self.n).map(|j| (0..self.n).map(|k| self.v[k * self.n + j] / self.d[k]).collect()).collect()
+    }
+
+    /// Whether every unobservable direction lies within `gauge`: at most 1 %
+    /// of its (column-scaled) length outside. Small-angle models make null
+    /// spaces only approximately aligned with the parameters a user names.
+    pub fn gauge_covers(&self, gauge: &[usize]) -> bool {
+        if self.rank == self.n {
+            return true;
+        }
+        (self.rank..self.n).all(|j| {
+            let outside: f64 =
+                (0..self.n).filter(|k| !gauge.contains(k)).map(|k| self.v[k * self.n + j].powi(2)).sum::<f64>();
+            outside.sqrt() < 1e-2
+        })
+    }
+
+    /// Covariance `(J'J)^+` over the observable part, SI, row-major.
+    pub fn covariance(&self) -> Vec<f64> {
+        let n = self.n;
+        let mut c = vec![0.0; n * n];
+        for j in 0..self.rank {
+            let w = 1.0 / (self.s[j] * self.s[j]);
+            for a in 0..n {
+                let va = self.v[a * n + j] / self.d[a];
+                if va == 0.0 {
+                    continue;
+                }
+                for b in 0..n {
+                    c[a * n + b] += w * va * self.v[b * n + j] / self.d[b];
+                }
+            }
+        }
+        c
+    }
+
+    /// The damped step `-(J'J + lambda D'D)^+ J' r` for the factor whose
+    /// scaled SVD this is, given `z = Q' r` (length m of the factor).
+    pub fn step(&self, z: &[f64], m: usize, lambda: f64) -> Vec<f64> {
+        let n = self.n;
+        let k = self.s.len();
+        let mut y = vec![0.0; n];
+        for j in 0..self.rank {
+            let mut uz = 0.0;
+            for i in 0..m {
+                uz += self.u[i * k + j] * z[i];
+            }
+            let f = self.s[j] / (self.s[j] * self.s[j] + lambda);
+            for a in 0..n {
+                y[a] -= self.v[a * n + j] * f * uz;
+            }
+        }
+        (0..n).map(|a| y[a] / self.d[a]).collect()
+    }
+
+    /// Largest |step_k| / sigma_k.
+    pub fn step_sigmas(&self, step: &[f64]) -> f64 {
+        let c = self.covariance();
+        let n = self.n;
+        (0..n).filter(|k| c[k * n + k] > 0.0).map(|k| step[k].abs() / c[k * n + k].sqrt()).fold(0.0, f64::max)
+    }
+}
+
+/// Removes from `step` its component along the unobservable directions,
+/// measured in the display units of the gauge parameters: among equally
+/// good steps, the one that changes the gauge parameters least.
+pub(crate) fn min_norm_in_gauge(step: &mut [f64], null: &[Vec<f64>], gauge: &[usize], scales: &[f64]) {
+    let k = null.len();
+    if k == 0 {
+        return;
+    }
+    let w = |i: usize| if gauge.contains(&i) { 1.0 / (scales[i] * scales[i]) } else { 0.0 };
+    let n = step.len();
+    // Solve (N' W N) c = N' W step, then step -= N c.
+    let mut g = vec![0.0; k * k];
+    let mut rhs = vec![0.0; k];
+    for a in 0..k {
+        for b in 0..k {
+            g[a * k + b] = (0..n).map(|i| null[a][i] * w(i) * null[b][i]).sum();
+        }
+        rhs[a] = (0..n).map(|i| null[a][i] * w(i) * step[i]).sum();
+    }
+    let Some((u, s, v)) = svd(&g, k, k) else { return };
+    let smax = s.first().copied().unwrap_or(0.0);
+    let mut c = vec![0.0; k];
+    for j in 0..k {
+        if s[j] <= 1e-12 * smax {
+            continue;
+        }
+        let uz: f64 = (0..k).map(|i| u[i * k + j] * rhs[i]).sum();
+        for a in 0..k {
+            c[a] += v[a * k + j] * uz / s[j];
+        }
+    }
+    for (a, ca) in c.iter().enumerate() {
+        for i in 0..n {
+            step[i] -= ca * null[a][i];
+        }
+    }
+}
+
+/// A report for a solve that cannot start or continue.
+pub(crate) fn stopped(
+    status: Status,
+    x: Vec<f64>,
+    a: Option<&Analysis>,
+    groups: Vec<GroupSums>,
+    message: String,
+) -> SolveReport {
+    SolveReport {
+        status,
+        x,
+        covariance: None,
+        iterations: 0,
+        trace: Vec::new(),
+        rank: a.map(|a| a.rank).unwrap_or(0),
+        singular_values: a.map(|a| a.s.clone()).unwrap_or_default(),
+        null_space: a.map(|a| a.null_space()).unwrap_or_default(),
+        gauge_used: false,
+        groups,
+        message: Some(message),
+    }
+}
