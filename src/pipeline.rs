@@ -262,9 +262,20 @@ fn run_stage(
         }
         passes.push(pass_rec);
     }
+    // A slot has a truth when it is declared or when the simulated
+    // instrument uses it (then it is the initial value); parameters only
+    // observations read (fitted coefficients) have none.
+    let mut used = vec![false; model.slots.len()];
+    for ch in &model.channels {
+        ch.model.visit_inputs(model.env(), &mut |i| {
+            if let Input::Param(s) = i {
+                used[s] = true;
+            }
+        });
+    }
     let truth = simulated.then(|| {
         (0..model.slots.len())
-            .map(|s| model.simulate.declared[s].then(|| model.simulate.truth[s] + truth_shift[s]))
+            .map(|s| (model.simulate.declared[s] || used[s]).then(|| model.simulate.truth[s] + truth_shift[s]))
             .collect()
     });
     Ok(StageResult {

@@ -44,6 +44,9 @@ pub struct ParamReport {
     pub sigma_si: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub truth_si: Option<f64>,
+    /// The truth in the display unit.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -115,6 +118,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
                 value_si: r.values[*s],
                 sigma_si,
                 truth_si: r.truth.as_ref().and_then(|t| t[*s]),
+                truth: r.truth.as_ref().and_then(|t| t[*s]).map(|t| t / g.show.scale),
             }
         })
         .collect();
@@ -316,7 +320,6 @@ fn render_stage(s: &StageReport) -> String {
         .params
         .iter()
         .map(|p| {
-            let scale = if p.value != 0.0 { p.value_si / p.value } else { 1.0 };
             let mut r = vec![
                 p.name.clone(),
                 g(p.value, 7),
@@ -324,16 +327,15 @@ fn render_stage(s: &StageReport) -> String {
                 p.unit.clone(),
             ];
             if with_truth {
-                match p.truth_si {
-                    Some(t) => {
-                        let t_disp = if p.value != 0.0 { t / scale } else { t };
+                match (p.truth_si, p.truth) {
+                    (Some(t), Some(t_disp)) => {
                         r.push(g(t_disp, 7));
                         r.push(match p.sigma_si {
                             Some(sg) if sg > 0.0 => format!("{:.2}", (p.value_si - t) / sg),
                             _ => "-".into(),
                         });
                     }
-                    None => r.extend(["-".to_string(), "-".into()]),
+                    _ => r.extend(["-".to_string(), "-".into()]),
                 }
             }
             r

@@ -113,9 +113,13 @@ pub fn run(args: RunArgs) -> i32 {
     if result.ok() {
         exit::OK
     } else {
-        let failed: Vec<&str> =
-            result.stages.iter().filter(|s| !s.status.ok()).map(|s| model.stages[s.stage].name.as_str()).collect();
-        eprintln!("error: stage {} did not converge", failed.join(", "));
+        for s in result.stages.iter().filter(|s| !s.status.ok()) {
+            eprintln!(
+                "error: stage `{}` did not converge: {}",
+                model.stages[s.stage].name,
+                s.status.name().replace('_', " ")
+            );
+        }
         exit::NOT_CONVERGED
     }
 }

@@ -370,8 +370,12 @@ pub enum UnitBase {
 }
 
 impl UnitExpr {
-    /// The unit as the user wrote it, normalised spacing.
+    /// The unit as the user wrote it, normalised spacing (`1` when
+    /// dimensionless).
     pub fn text(&self) -> String {
+        if self.terms.is_empty() {
+            return "1".into();
+        }
         let mut s = String::new();
         for (i, t) in self.terms.iter().enumerate() {
             if i > 0 {

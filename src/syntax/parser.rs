@@ -489,7 +489,7 @@ fn rule_name(r: Rule) -> &'static str {
         ident | path | cell_ident => "a name",
         label | label_range => "a label",
         string | string_inner => "a string",
-        unit | unit_term | unit_name | unit_sqrt => "a unit",
+        unit | unit_term | unit_name | unit_sqrt | unit_one => "a unit",
         unit_exp => "an exponent",
         labels => "`[`",
         vector_lit => "`[`",
@@ -622,7 +622,7 @@ impl Builder {
                 for q in it {
                     match q.as_rule() {
                         Rule::ident => names.push(self.ident(q)),
-                        Rule::unit => unit = Some(self.unit(q)?),
+                        Rule::unit | Rule::unit_one => unit = Some(self.unit(q)?),
                         _ => {}
                     }
                 }
@@ -639,7 +639,7 @@ impl Builder {
                 for q in it {
                     match q.as_rule() {
                         Rule::labels => labels = Some(self.labels(q)?),
-                        Rule::unit => unit = Some(self.unit(q)?),
+                        Rule::unit | Rule::unit_one => unit = Some(self.unit(q)?),
                         Rule::expr => value = Some(self.expr(q)?),
                         Rule::noise_clause => {
                             let mut n = q.into_inner();

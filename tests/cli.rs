@@ -1,0 +1,184 @@
+//! The command line: exit codes, output formats, data files and bad data.
+
+mod common;
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn calc(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_calc")).args(args).current_dir(common::root()).output().expect("calc runs")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A scratch file that is removed when dropped.
+struct Scratch(PathBuf);
+
+impl Scratch {
+    fn new(name: &str, text: &str) -> Scratch {
+        let dir = std::env::temp_dir().join(format!("calc-cli-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        Scratch(p)
+    }
+    fn path(&self) -> &str {
+        self.0.to_str().unwrap()
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+const REF: &str = "models/space_stable_18pos.cal";
+
+#[test]
+fn check_reports_and_exits() {
+    let o = calc(&["check", REF, "models/space_stable_24pos.cal"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let bad = Scratch::new("bad.cal", "param b = 0 m/s^2\nparam dK = 0\nlet x = dK + b\n");
+    let o = calc(&["check", bad.path()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("cannot add"), "{}", stderr(&o));
+    let o = calc(&["check", "--format", "json", bad.path()]);
+    assert_eq!(o.status.code(), Some(1));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let d = &v["files"][0]["diagnostics"][0];
+    assert_eq!(d["kind"], "unit");
+    assert_eq!(d["primary"]["line"], 3);
+    assert_eq!(d["primary"]["column"], 9);
+}
+
+#[test]
+fn run_json_follows_the_schema() {
+    let o = calc(&["run", REF, "--stage", "fine", "--format", "json"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert!(v["model"].as_str().unwrap().contains("Wu et al."));
+    let stages = v["stages"].as_array().unwrap();
+    assert_eq!(stages.len(), 2);
+    for s in stages {
+        for key in ["name", "solver", "status", "iterations", "rank", "residual_rms", "params", "unobservable"] {
+            assert!(s.get(key).is_some(), "stage lacks `{key}`");
+        }
+        assert_eq!(s["status"], "converged");
+        for p in s["params"].as_array().unwrap() {
+            for key in ["name", "value", "sigma", "unit", "value_si", "sigma_si", "truth_si"] {
+                assert!(p.get(key).is_some(), "param lacks `{key}`: {p}");
+            }
+        }
+    }
+    assert_eq!(stages[0]["params"][3]["name"], "b[x]");
+    assert_eq!(stages[0]["params"][3]["unit"], "ug");
+}
+
+#[test]
+fn run_table_prints_every_stage() {
+    let o = calc(&["run", REF]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = stdout(&o);
+    for s in ["stage coarse (lsq)", "stage fine (lsq)", "stage harmonics (kalman)", "error/sigma", "arcsec"] {
+        assert!(out.contains(s), "missing `{s}` in\n{out}");
+    }
+}
+
+#[test]
+fn simulate_then_run_data_matches_the_built_in_run() {
+    let o = calc(&["simulate", REF, "--stage", "coarse"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let csv = stdout(&o);
+    assert!(csv.starts_with("pass,label,t1 (rad),t2 (rad),t3 (rad),N[x] (m/s^2)"), "{}", &csv[..80]);
+    let f = Scratch::new("coarse.csv", &csv);
+    let a = calc(&["run", REF, "--stage", "coarse", "--format", "json"]);
+    let b = calc(&["run", REF, "--stage", "coarse", "--format", "json", "--data", &format!("coarse={}", f.path())]);
+    assert_eq!(b.status.code(), Some(0), "{}", stderr(&b));
+    let va: serde_json::Value = serde_json::from_str(&stdout(&a)).unwrap();
+    let vb: serde_json::Value = serde_json::from_str(&stdout(&b)).unwrap();
+    for (pa, pb) in
+        va["stages"][0]["params"].as_array().unwrap().iter().zip(vb["stages"][0]["params"].as_array().unwrap())
+    {
+        assert_eq!(pa["value_si"], pb["value_si"]);
+        assert_eq!(pa["sigma_si"], pb["sigma_si"]);
+        // Data from a file have no truth.
+        assert!(pb.get("truth_si").is_none());
+    }
+}
+
+fn bad_data(csv: &str, expect: &str) {
+    let f = Scratch::new(&format!("bad{}.csv", csv.len()), csv);
+    let o = calc(&["run", REF, "--stage", "coarse", "--data", &format!("coarse={}", f.path())]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains(expect), "expected `{expect}` in\n{}", stderr(&o));
+}
+
+const HEADER: &str = "label,N[x] (m/s^2),N[y] (m/s^2),N[z] (m/s^2)\n";
+
+#[test]
+fn bad_data_is_refused_with_exit_code_2() {
+    let good_rows: String = (1..=18).map(|k| format!("{k},0.1,0.2,-9.8\n")).collect();
+    bad_data(&format!("{HEADER}1,NaN,0,0\n{good_rows}"), "`NaN` is not a measurement");
+    bad_data(&format!("{HEADER}1,inf,0,0\n{good_rows}"), "`inf` is not a measurement");
+    bad_data(&format!("label,N[x] (m/s^2),N[y] (m/s^2)\n1,0,0\n"), "missing column `N[z]`");
+    bad_data(&format!("{HEADER}1,0.1,0.2,-9.8\n2,0.1,0.2,-9.8\n"), "too few rows");
+    bad_data(
+        &format!("label,N[x] (deg),N[y] (m/s^2),N[z] (m/s^2)\n{good_rows}"),
+        "declared in deg but must be in m/s^2",
+    );
+    bad_data(&format!("{HEADER}99,0.1,0.2,-9.8\n{good_rows}"), "has no position `99`");
+    bad_data(&format!("{HEADER}1,abc,0,0\n{good_rows}"), "`abc` is not a number");
+    // The location of the bad cell is shown.
+    let f = Scratch::new("loc.csv", &format!("{HEADER}1,NaN,0,0\n"));
+    let o = calc(&["run", REF, "--stage", "coarse", "--data", &format!("coarse={}", f.path())]);
+    assert!(stderr(&o).contains("loc.csv:2:3"), "{}", stderr(&o));
+}
+
+#[test]
+fn unknown_stage_is_a_data_error() {
+    let o = calc(&["run", REF, "--stage", "corase"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("did you mean `coarse`?"), "{}", stderr(&o));
+    let o = calc(&["run", REF, "--data", "nosuch=x.csv"]);
+    assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
+fn a_stage_that_cannot_converge_exits_3_and_names_the_combination() {
+    let o = calc(&["run", "tests/models/rank_deficient.cal"]);
+    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("rank_deficient"), "{out}");
+    assert!(out.contains("a - c"), "{out}");
+}
+
+#[test]
+fn set_overrides_a_constant() {
+    let a = calc(&["run", REF, "--stage", "coarse", "--format", "json", "--set", "coarse_dwell=80 s"]);
+    assert_eq!(a.status.code(), Some(0), "{}", stderr(&a));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&a)).unwrap();
+    // Four times the dwell halves the bias sigma (first principles: 1/sqrt(n)).
+    let b = calc(&["run", REF, "--stage", "coarse", "--format", "json"]);
+    let w: serde_json::Value = serde_json::from_str(&stdout(&b)).unwrap();
+    let s80 = v["stages"][0]["params"][3]["sigma_si"].as_f64().unwrap();
+    let s20 = w["stages"][0]["params"][3]["sigma_si"].as_f64().unwrap();
+    assert!((s20 / s80 - 2.0).abs() < 1e-6, "{s20} {s80}");
+    let bad = calc(&["run", REF, "--set", "coarse_dwel=80 s"]);
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(stderr(&bad).contains("did you mean `coarse_dwell`?"), "{}", stderr(&bad));
+    let bad = calc(&["run", REF, "--set", "coarse_dwell=80 m"]);
+    assert_eq!(bad.status.code(), Some(1));
+}
+
+#[test]
+fn usage_errors_exit_64() {
+    assert_eq!(calc(&["run"]).status.code(), Some(64));
+    assert_eq!(calc(&["frobnicate"]).status.code(), Some(64));
+    assert_eq!(calc(&["--help"]).status.code(), Some(0));
+}

@@ -1,0 +1,215 @@
+//! The backends on small problems whose answers are known in closed form,
+//! each written as a `.cal` model with its data, so the whole stack (check,
+//! tapes, whitening, solver, pipeline) is exercised.
+
+mod common;
+use calc::Model;
+use calc::data::Table;
+use calc::pipeline::{Options, RunResult, run};
+use calc::solve::Status;
+use calc::source::Sources;
+
+fn model(text: &str) -> Model {
+    let l = calc::load_str("t.cal", text, &common::path("tests"));
+    match l.result {
+        Ok(m) => m,
+        Err(d) => panic!("{}", calc::diagnostic::render_all(&d, &l.sources)),
+    }
+}
+
+fn data(m: &Model, stage: &str, csv: &str) -> Vec<Table> {
+    let mut sources = Sources::new();
+    let id = sources.add("d.csv", "d.csv", csv);
+    let si = m.stage(stage).unwrap();
+    match calc::datafile::parse_csv(m, si, &mut sources, id, csv) {
+        Ok(t) => t,
+        Err(d) => panic!("{}", calc::diagnostic::render_all(&d, &sources)),
+    }
+}
+
+fn run_with(m: &Model, stage: &str, csv: &str) -> RunResult {
+    let mut opts = Options::default();
+    opts.data.insert(m.stage(stage).unwrap(), data(m, stage, csv));
+    run(m, &opts).expect("runs")
+}
+
+const LINE: &str = "
+control u : 1
+param a = 0
+param b = 0
+measure y : ppm = a + b * u noise 1 ppm at 1 Hz
+schedule pts (u) { 1: 0  2: 1  3: 2  4: 3  5: 4 }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate a, b
+  solve SOLVER
+}
+";
+
+/// The data of the line fit and its least-squares answer from the normal
+/// equations (first principles).
+const LINE_DATA: &str = "label,u,y\n1,0,1.1\n2,1,2.9\n3,2,5.2\n4,3,6.8\n5,4,9.1\n";
+
+fn line_answer() -> (f64, f64, f64, f64) {
+    let u = [0.0, 1.0, 2.0, 3.0, 4.0];
+    let y = [1.1, 2.9, 5.2, 6.8, 9.1];
+    let n = 5.0;
+    let (su, sy, suu, suy): (f64, f64, f64, f64) =
+        (u.iter().sum(), y.iter().sum(), u.iter().map(|x| x * x).sum(), u.iter().zip(&y).map(|(a, b)| a * b).sum());
+    let det = n * suu - su * su;
+    let b = (n * suy - su * sy) / det;
+    let a = (sy - b * su) / n;
+    // Covariance (sigma = 1 ppm): inverse of [[n, su], [su, suu]] times 1e-12.
+    (a, b, (suu / det).sqrt() * 1e-6, (n / det).sqrt() * 1e-6)
+}
+
+#[test]
+fn lsq_fits_a_line() {
+    let m = model(&LINE.replace("SOLVER", "lsq"));
+    let r = run_with(&m, "fit", LINE_DATA);
+    let s = &r.stages[0];
+    assert_eq!(s.status, Status::Converged);
+    let (a, b, sa, sb) = line_answer();
+    let (ia, ib) = (m.slot("a").unwrap(), m.slot("b").unwrap());
+    // Values are in SI: the data were in ppm.
+    assert!((s.values[ia] - a * 1e-6).abs() < 1e-15, "{} vs {}", s.values[ia], a * 1e-6);
+    assert!((s.values[ib] - b * 1e-6).abs() < 1e-15);
+    assert!((s.sigma(ia).unwrap() / sa - 1.0).abs() < 1e-9);
+    assert!((s.sigma(ib).unwrap() / sb - 1.0).abs() < 1e-9);
+}
+
+#[test]
+fn kalman_equals_lsq_on_a_linear_static_problem() {
+    // Same prior for both: lsq takes it as pseudo-observations, the filter
+    // as its initial state and covariance.
+    let with_prior = |solver: &str| {
+        LINE.replace("SOLVER", solver)
+            .replace("param a = 0", "param a = 0 prior 3 ppm")
+            .replace("param b = 0", "param b = 0 prior 2 ppm")
+    };
+    let ml = model(&with_prior("lsq"));
+    let mk = model(&with_prior("kalman"));
+    let rl = run_with(&ml, "fit", LINE_DATA);
+    let rk = run_with(&mk, "fit", LINE_DATA);
+    let (l, k) = (&rl.stages[0], &rk.stages[0]);
+    assert_eq!(k.status, Status::Converged);
+    let cl = l.covariance.as_ref().unwrap();
+    let ck = k.covariance.as_ref().unwrap();
+    for s in 0..2 {
+        let rel = (l.values[s] - k.values[s]).abs() / l.values[s].abs();
+        assert!(rel < 1e-9, "value {s}: {} vs {} ({rel})", l.values[s], k.values[s]);
+    }
+    for i in 0..4 {
+        assert!((cl[i] - ck[i]).abs() <= 1e-9 * cl[0].abs(), "covariance {i}: {} vs {}", cl[i], ck[i]);
+    }
+}
+
+#[test]
+fn lsq_fits_a_nonlinear_curve() {
+    // y = A exp(-t / tau): data generated exactly at A = 2, tau = 3 s, so the
+    // optimum is known and the residual is zero.
+    let text = "
+control t : s
+param A = 1
+param tau = 1 s in [0.1 s, 100 s]
+measure y : 1 = A * exp(-t / tau) noise 0.01 at 1 Hz
+schedule pts (t) { for k in 0..9 { \"{k}\": k } }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate A, tau
+  solve lsq
+}";
+    let m = model(text);
+    let mut csv = String::from("label,t (s),y\n");
+    for k in 0..10 {
+        let t = k as f64;
+        csv.push_str(&format!("{k},{t},{:?}\n", 2.0 * (-t / 3.0f64).exp()));
+    }
+    let r = run_with(&m, "fit", &csv);
+    let s = &r.stages[0];
+    assert_eq!(s.status, Status::Converged);
+    assert!((s.values[m.slot("A").unwrap()] - 2.0).abs() < 1e-9);
+    assert!((s.values[m.slot("tau").unwrap()] - 3.0).abs() < 1e-9);
+}
+
+#[test]
+fn rank_deficiency_names_the_combination() {
+    // y depends on a + c only: a - c (in their display units) is unobservable.
+    let text = "
+control u : 1
+param a = 0 show ppm
+param c = 0 show ppm
+param b = 0
+measure y : 1 = (a + c) + b * u noise 1e-6 at 1 Hz
+schedule pts (u) { 1: 0  2: 1  3: 2 }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate a, b, c
+  solve lsq
+}";
+    let m = model(text);
+    let r = run_with(&m, "fit", "label,u,y\n1,0,1e-6\n2,1,2e-6\n3,2,3.1e-6\n");
+    let s = &r.stages[0];
+    assert_eq!(s.status, Status::RankDeficient);
+    assert!(s.covariance.is_none(), "no covariance for a rank-deficient stage");
+    let rep = calc::report::RunReport::new(&m, &r);
+    let st = &rep.stages[0];
+    assert_eq!(st.rank, 2);
+    assert_eq!(st.unobservable.len(), 1);
+    assert_eq!(st.unobservable[0].text, "a - c");
+    assert!(st.params.iter().all(|p| p.sigma.is_none()));
+}
+
+#[test]
+fn qp_respects_a_bound_that_the_optimum_violates() {
+    // Unconstrained, the line fit gives b = 1.99 ppm per unit (first
+    // principles, normal equations above); with b <= 1.5 ppm the optimum is
+    // b = 1.5 and a = mean(y - 1.5 u) = 2.0.
+    let text = LINE.replace("param b = 0", "param b = 0 show ppm in [-10 ppm, 1.5 ppm]").replace("SOLVER", "qp");
+    let m = model(&text);
+    let r = run_with(&m, "fit", LINE_DATA);
+    let s = &r.stages[0];
+    assert_eq!(s.status, Status::Converged);
+    let (_, b_free, _, _) = line_answer();
+    assert!(b_free > 1.5);
+    let a = s.values[m.slot("a").unwrap()];
+    let b = s.values[m.slot("b").unwrap()];
+    assert!((b - 1.5e-6).abs() < 1e-13, "b = {b}");
+    let u = [0.0, 1.0, 2.0, 3.0, 4.0];
+    let y = [1.1, 2.9, 5.2, 6.8, 9.1];
+    let a_known = y.iter().zip(&u).map(|(y, u)| y - 1.5 * u).sum::<f64>() / 5.0;
+    assert!((a - a_known * 1e-6).abs() < 1e-13, "a = {a} vs {}", a_known * 1e-6);
+    // With b held by its bound, a's covariance is that of a mean of 5.
+    assert!((s.sigma(m.slot("a").unwrap()).unwrap() - 1e-6 / 5f64.sqrt()).abs() < 1e-12);
+}
+
+#[test]
+fn qp_respects_a_linear_constraint() {
+    // a + b == 3 ppm: minimise sum (y - a - b u)^2 on that line. With
+    // b = 3 - a the residual is y - 3u - a(1 - u): a = sum((y-3u)(1-u)) / sum((1-u)^2).
+    let text = LINE.replace("SOLVER", "qp").replace("  estimate a, b", "  estimate a, b\n  subject to a + b == 3 ppm");
+    let m = model(&text);
+    let r = run_with(&m, "fit", LINE_DATA);
+    let s = &r.stages[0];
+    assert_eq!(s.status, Status::Converged);
+    let u = [0.0, 1.0, 2.0, 3.0, 4.0];
+    let y = [1.1, 2.9, 5.2, 6.8, 9.1];
+    let num: f64 = y.iter().zip(&u).map(|(y, u)| (y - 3.0 * u) * (1.0 - u)).sum();
+    let den: f64 = u.iter().map(|u| (1.0 - u) * (1.0 - u)).sum();
+    let a_known = num / den;
+    let a = s.values[m.slot("a").unwrap()];
+    let b = s.values[m.slot("b").unwrap()];
+    assert!((a - a_known * 1e-6).abs() < 1e-12, "a = {a} vs {}", a_known * 1e-6);
+    assert!((a + b - 3e-6).abs() < 1e-13);
+}
+
+#[test]
+fn qp_reports_infeasible_constraints() {
+    let text = LINE
+        .replace("SOLVER", "qp")
+        .replace("param b = 0", "param b = 0 in [-1 ppm, 1 ppm]")
+        .replace("  estimate a, b", "  estimate a, b\n  subject to b >= 2 ppm");
+    let m = model(&text);
+    let r = run_with(&m, "fit", LINE_DATA);
+    assert_eq!(r.stages[0].status, Status::Infeasible);
+}
