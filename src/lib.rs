@@ -25,6 +25,7 @@
 //! assert_eq!(model.slots[0].name, "b");
 //! ```
 
+pub mod analysis;
 pub mod check;
 pub mod data;
 pub mod datafile;

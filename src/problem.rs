@@ -167,6 +167,14 @@ impl Problem {
         Ok(p)
     }
 
+    /// The parameter slots the compiled residuals read (free or not).
+    pub fn reads_params(&self) -> Vec<Slot> {
+        let mut v: Vec<Slot> =
+            self.tape.inputs.iter().filter_map(|i| if let Input::Param(s) = i { Some(*s) } else { None }).collect();
+        v.sort();
+        v
+    }
+
     pub fn n_free(&self) -> usize {
         self.free.len()
     }

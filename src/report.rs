@@ -378,3 +378,145 @@ fn render_stage(s: &StageReport) -> String {
     }
     out
 }
+
+/// `calc analyze` output for one stage, with names and display units.
+#[derive(Debug, Clone, Serialize)]
+pub struct AnalysisReport {
+    pub stage: String,
+    pub rows: usize,
+    pub observations: usize,
+    pub rank: usize,
+    pub unknowns: usize,
+    /// Of the column-scaled whitened Jacobian.
+    pub condition: f64,
+    pub singular_values: Vec<f64>,
+    pub total_time_s: f64,
+    pub params: Vec<BoundReport>,
+    pub unobservable: Vec<Unobservable>,
+    pub correlated: Vec<Correlation>,
+    /// Held parameters that could be freed.
+    pub estimable_if_freed: Vec<String>,
+    /// Held parameters that trade against the unknowns.
+    pub held_unobservable: Vec<Unobservable>,
+    /// Parameters the data depend on that the stage cannot see.
+    pub blind: Vec<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BoundReport {
+    pub name: String,
+    /// Cramer-Rao bound in the display unit (`None`: not determined).
+    pub crlb: Option<f64>,
+    pub crlb_si: Option<f64>,
+    pub unit: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Correlation {
+    pub a: String,
+    pub b: String,
+    pub rho: f64,
+}
+
+impl AnalysisReport {
+    pub fn new(model: &Model, a: &crate::analysis::StageAnalysis) -> AnalysisReport {
+        let name = |s: usize| model.slots[s].name.clone();
+        let show = |s: usize| &model.groups[model.slots[s].group].show;
+        let names: Vec<String> = a.free.iter().map(|s| name(*s)).collect();
+        let scales: Vec<f64> = a.free.iter().map(|s| show(*s).scale).collect();
+        let held_unobservable = a
+            .held
+            .iter()
+            .filter_map(|h| {
+                let v = h.trades_with.as_ref()?;
+                let mut n2 = names.clone();
+                n2.push(name(h.slot));
+                let mut s2 = scales.clone();
+                s2.push(show(h.slot).scale);
+                Some(combination(v, &s2, &n2))
+            })
+            .collect();
+        AnalysisReport {
+            stage: a.stage.clone(),
+            rows: a.rows,
+            observations: a.observations,
+            rank: a.rank,
+            unknowns: a.free.len(),
+            condition: a.condition,
+            singular_values: a.singular_values.clone(),
+            total_time_s: a.total_time,
+            params: a
+                .free
+                .iter()
+                .zip(&a.crlb)
+                .map(|(s, c)| BoundReport {
+                    name: name(*s),
+                    crlb: c.map(|v| v / show(*s).scale),
+                    crlb_si: *c,
+                    unit: show(*s).text.clone(),
+                })
+                .collect(),
+            unobservable: readable_basis(&a.unobservable, &scales)
+                .iter()
+                .map(|v| combination(v, &[], &names))
+                .collect(),
+            correlated: a
+                .correlated
+                .iter()
+                .map(|(i, j, r)| Correlation { a: names[*i].clone(), b: names[*j].clone(), rho: *r })
+                .collect(),
+            estimable_if_freed: a.held.iter().filter(|h| h.estimable).map(|h| name(h.slot)).collect(),
+            held_unobservable,
+            blind: a.blind.iter().map(|s| name(*s)).collect(),
+        }
+    }
+
+    pub fn render(&self) -> String {
+        let mut out = format!(
+            "stage {}: rank {} of {}, condition {} (column-scaled), {} observations in {} rows, {} s of data\n",
+            self.stage,
+            self.rank,
+            self.unknowns,
+            g(self.condition, 4),
+            self.observations,
+            self.rows,
+            g(self.total_time_s, 6)
+        );
+        let header = vec!["parameter".to_string(), "CRLB".into(), "unit".into()];
+        let rows: Vec<Vec<String>> = self
+            .params
+            .iter()
+            .map(|p| {
+                vec![p.name.clone(), p.crlb.map(|v| g(v, 3)).unwrap_or_else(|| "unobservable".into()), p.unit.clone()]
+            })
+            .collect();
+        out.push_str(&table(&header, &rows));
+        let sv: Vec<String> = self.singular_values.iter().map(|s| g(*s, 3)).collect();
+        out.push_str(&format!("  singular values: {}\n", sv.join(" ")));
+        if !self.unobservable.is_empty() {
+            out.push_str("  cannot determine:\n");
+            for u in &self.unobservable {
+                out.push_str(&format!("    {}\n", u.text));
+            }
+        }
+        for c in &self.correlated {
+            out.push_str(&format!("  {} and {} correlate at {:.3}\n", c.a, c.b, c.rho));
+        }
+        if !self.held_unobservable.is_empty() {
+            out.push_str("  held fixed, and could not be estimated here (it trades along):\n");
+            for u in &self.held_unobservable {
+                out.push_str(&format!("    {}\n", u.text));
+            }
+        }
+        if !self.estimable_if_freed.is_empty() {
+            out.push_str(&format!("  held fixed, but estimable: {}\n", self.estimable_if_freed.join(", ")));
+        }
+        if !self.blind.is_empty() {
+            out.push_str(&format!(
+                "  blind to (the data depend on them, the observations do not): {}\n",
+                self.blind.join(", ")
+            ));
+        }
+        out
+    }
+}

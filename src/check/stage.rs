@@ -24,8 +24,10 @@ impl<'a> Checker<'a> {
                         Some(d) => self.positive_time(d, "a dwell time"),
                         None => None,
                     };
-                    if let Some(Some(sched)) = self.schedules.get(i) {
-                        columns = sched.columns.clone();
+                    match self.schedules.get(i) {
+                        Some(Some(sched)) => columns = sched.columns.clone(),
+                        // The schedule has errors of its own: say nothing more.
+                        _ => source_failed = true,
                     }
                     st.source = StageSource::Schedule { schedule: i, dwell };
                 }
@@ -271,6 +273,9 @@ impl<'a> Checker<'a> {
                     let mut adj: Vec<(usize, Expr)> = Vec::new();
                     for (c, amount) in adjust {
                         let Some(ci) = self.control_named(c) else { continue };
+                        if source_failed {
+                            continue;
+                        }
                         if adj.iter().any(|(k, _)| *k == ci) {
                             let d = Diagnostic::error(Kind::Stage, format!("`{}` is adjusted twice", c.name))
                                 .at(c.span, "again");

@@ -1,5 +1,6 @@
 //! Command-line parsing (clap) and dispatch.
 
+mod analyze;
 mod check;
 mod jacobian;
 mod run;
@@ -65,6 +66,25 @@ enum Command {
         #[arg(long)]
         stage: Option<String>,
     },
+    /// What each stage can and cannot determine, and how well (Cramer-Rao).
+    Analyze {
+        file: PathBuf,
+        #[arg(long)]
+        stage: Option<String>,
+        #[arg(long, value_enum, default_value = "truth")]
+        at: Point,
+        #[arg(long, value_enum, default_value = "table")]
+        format: Format,
+    },
+    /// Cramer-Rao bounds of the same stages under several models (schedules).
+    Compare {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        #[arg(long, value_enum, default_value = "truth")]
+        at: Point,
+        #[arg(long, value_enum, default_value = "table")]
+        format: Format,
+    },
     /// Write the data a stage would see as CSV (the format `--data` reads).
     Simulate {
         file: PathBuf,
@@ -115,6 +135,8 @@ pub fn main() -> i32 {
             run::run(run::RunArgs { file, format, seed, set, data, stage })
         }
         Command::Simulate { file, stage, seed, set } => run::simulate(&file, &stage, seed, &set),
+        Command::Analyze { file, stage, at, format } => analyze::analyze(&file, stage.as_deref(), at, format),
+        Command::Compare { files, at, format } => analyze::compare(&files, at, format),
         Command::Check { files, format } => check::run(&files, format),
         Command::Jacobian { file, stage, at, format, times } => jacobian::run(&file, &stage, at, format, &times),
     }

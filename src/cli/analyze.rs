@@ -1,0 +1,144 @@
+//! `calc analyze FILE` and `calc compare FILE...`
+
+use super::{Format, Point, exit};
+use calc::analysis::{At, analyze_stage};
+use calc::report::{AnalysisReport, g, table};
+use std::path::PathBuf;
+
+fn at(p: Point) -> At {
+    match p {
+        Point::Initial => At::Initial,
+        Point::Truth => At::Truth,
+    }
+}
+
+pub fn analyze(file: &std::path::Path, stage: Option<&str>, point: Point, format: Format) -> i32 {
+    let (sources, model) = match super::load_or_report(file) {
+        Ok(x) => x,
+        Err(c) => return c,
+    };
+    let stages: Vec<usize> = match stage {
+        Some(s) => match model.stage(s) {
+            Some(i) => vec![i],
+            None => {
+                eprintln!("error: no stage `{s}` in {}", file.display());
+                return exit::DATA;
+            }
+        },
+        None => (0..model.stages.len())
+            .filter(|i| !matches!(model.stages[*i].source, calc::model::StageSource::Estimates))
+            .collect(),
+    };
+    let mut reports = Vec::new();
+    for si in stages {
+        match analyze_stage(&model, si, at(point)) {
+            Ok(a) => reports.push(AnalysisReport::new(&model, &a)),
+            Err(d) => {
+                eprint!("{}", d.render(&sources));
+                return exit::MODEL;
+            }
+        }
+    }
+    match format {
+        Format::Json => super::out(
+            &(serde_json::to_string_pretty(&serde_json::json!({ "model": model.name, "stages": reports }))
+                .unwrap_or_default()
+                + "\n"),
+        ),
+        Format::Table => super::out(&reports.iter().map(|r| r.render()).collect::<Vec<_>>().join("\n")),
+    }
+    exit::OK
+}
+
+/// One table per stage name the files share: the bound of every parameter
+/// under each file's schedule.
+pub fn compare(files: &[PathBuf], point: Point, format: Format) -> i32 {
+    let mut all = Vec::new();
+    for f in files {
+        let (sources, model) = match super::load_or_report(f) {
+            Ok(x) => x,
+            Err(c) => return c,
+        };
+        let mut reps = Vec::new();
+        for si in 0..model.stages.len() {
+            if matches!(model.stages[si].source, calc::model::StageSource::Estimates) {
+                continue;
+            }
+            match analyze_stage(&model, si, at(point)) {
+                Ok(a) => reps.push(AnalysisReport::new(&model, &a)),
+                Err(d) => {
+                    eprint!("{}", d.render(&sources));
+                    return exit::MODEL;
+                }
+            }
+        }
+        all.push((f.display().to_string(), reps));
+    }
+    let mut stage_names: Vec<String> = Vec::new();
+    for (_, reps) in &all {
+        for r in reps {
+            if !stage_names.contains(&r.stage) && all.iter().all(|(_, rs)| rs.iter().any(|x| x.stage == r.stage)) {
+                stage_names.push(r.stage.clone());
+            }
+        }
+    }
+    if format == Format::Json {
+        let v: Vec<_> = all.iter().map(|(f, r)| serde_json::json!({ "file": f, "stages": r })).collect();
+        super::out(&(serde_json::to_string_pretty(&v).unwrap_or_default() + "\n"));
+        return exit::OK;
+    }
+    let mut out = String::new();
+    for st in &stage_names {
+        let per: Vec<&AnalysisReport> =
+            all.iter().map(|(_, rs)| rs.iter().find(|r| &r.stage == st).expect("shared")).collect();
+        let mut params: Vec<(String, String)> = Vec::new();
+        for r in &per {
+            for p in &r.params {
+                if !params.iter().any(|(n, _)| *n == p.name) {
+                    params.push((p.name.clone(), p.unit.clone()));
+                }
+            }
+        }
+        let short: Vec<String> = all
+            .iter()
+            .map(|(f, _)| {
+                std::path::Path::new(f).file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default()
+            })
+            .collect();
+        let mut header = vec![format!("stage {st}"), "unit".to_string()];
+        header.extend(short.iter().cloned());
+        let mut rows: Vec<Vec<String>> = params
+            .iter()
+            .map(|(n, u)| {
+                let mut row = vec![n.clone(), u.clone()];
+                for r in &per {
+                    row.push(match r.params.iter().find(|p| &p.name == n) {
+                        Some(p) => p.crlb.map(|v| g(v, 3)).unwrap_or_else(|| "unobs.".into()),
+                        None => "-".into(),
+                    });
+                }
+                row
+            })
+            .collect();
+        let mut tail = |label: &str, f: &dyn Fn(&AnalysisReport) -> String| {
+            let mut row = vec![label.to_string(), String::new()];
+            row.extend(per.iter().map(|r| f(r)));
+            rows.push(row);
+        };
+        tail("rank", &|r| format!("{}/{}", r.rank, r.unknowns));
+        tail("positions", &|r| r.rows.to_string());
+        tail("total time (s)", &|r| g(r.total_time_s, 6));
+        tail("worst determined", &|r| {
+            r.params
+                .iter()
+                .filter(|p| p.crlb.is_some())
+                .max_by(|a, b| a.crlb.unwrap_or(0.0).total_cmp(&b.crlb.unwrap_or(0.0)))
+                .map(|p| p.name.clone())
+                .unwrap_or_default()
+        });
+        out.push_str(&table(&header, &rows));
+        out.push('\n');
+    }
+    super::out(&out);
+    exit::OK
+}
