@@ -130,10 +130,14 @@ pub struct SimSpec {
     pub noisy: bool,
 }
 
-/// Compiles the models of the channels a stage reads, with the physical
-/// control offsets applied and the parameters at `truth`.
-fn channel_tape(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<Tape, Diagnostic> {
-    let offsets = spec.offsets.clone();
+/// Compiles the models of the channels a stage reads, with the parameters
+/// at `truth` and the physical control offsets of controls the stage
+/// defines applied (schedule columns are offset numerically, per row).
+pub fn channel_tape(model: &Model, stage: &Stage, truth: &[f64], offsets: &[f64]) -> Result<Tape, Diagnostic> {
+    let columns = schedule_columns(model, stage);
+    let offsets: Vec<f64> =
+        offsets.iter().enumerate().map(|(c, o)| if columns.contains(&c) { 0.0 } else { *o }).collect();
+    let spec_offsets = offsets.clone();
     let shift = move |i: Input| match i {
         Input::Control(c) if offsets.get(c).is_some_and(|o| *o != 0.0) => Some(Expr::Binary(
             crate::ir::BinOp::Add,
@@ -147,7 +151,7 @@ fn channel_tape(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<Tape, Di
     let defs: Vec<(usize, Expr)> = stage.controls.iter().map(|(c, e)| (*c, e.substitute(&shift))).collect();
     let sub = |i: Input| match i {
         Input::Control(c) => match defs.iter().find(|(k, _)| *k == c) {
-            Some((_, e)) => Some(add_offset(e.clone(), spec.offsets.get(c).copied().unwrap_or(0.0))),
+            Some((_, e)) => Some(add_offset(e.clone(), spec_offsets.get(c).copied().unwrap_or(0.0))),
             None => shift(i),
         },
         _ => None,
@@ -155,12 +159,25 @@ fn channel_tape(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<Tape, Di
     let env = OwnedEnv::substituted(model.env(), &sub);
     let exprs: Vec<Expr> = stage.channels.iter().map(|c| model.channels[*c].model.substitute(&sub)).collect();
     let refs: Vec<&Expr> = exprs.iter().collect();
-    let truth = spec.truth.clone();
+    let truth = truth.to_vec();
     let known = move |i: Input| match i {
         Input::Param(s) => truth.get(s).copied(),
         _ => None,
     };
     Tape::compile(env.env(), &refs, &known)
+}
+
+/// The offsets of `offsets` that a channel tape of this stage bakes in.
+pub fn tape_offsets(model: &Model, stage: &Stage, offsets: &[f64]) -> Vec<f64> {
+    let columns = schedule_columns(model, stage);
+    offsets.iter().enumerate().map(|(c, o)| if columns.contains(&c) { 0.0 } else { *o }).collect()
+}
+
+fn schedule_columns(model: &Model, stage: &Stage) -> Vec<usize> {
+    match &stage.source {
+        StageSource::Schedule { schedule, .. } => model.schedules[*schedule].columns.clone(),
+        _ => Vec::new(),
+    }
 }
 
 fn add_offset(e: Expr, o: f64) -> Expr {
@@ -218,11 +235,17 @@ fn samples_mode(model: &Model, stage: &Stage) -> Samples {
 /// Simulates the rows of a schedule stage (one per position, or one per
 /// sample with `samples kept`).
 pub fn simulate_schedule(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<Table, Diagnostic> {
+    let tape = channel_tape(model, stage, &spec.truth, &spec.offsets)?;
+    simulate_schedule_with(model, stage, &tape, spec)
+}
+
+/// [`simulate_schedule`] with the channel tape compiled already (see
+/// [`channel_tape`]).
+pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &SimSpec) -> Result<Table, Diagnostic> {
     let StageSource::Schedule { schedule, dwell } = &stage.source else {
         return Err(Diagnostic::bug("simulate_schedule on a stage without a schedule"));
     };
     let sched = &model.schedules[*schedule];
-    let tape = channel_tape(model, stage, spec)?;
     let layout = ChannelLayout::new(model);
     let noise = channel_noise(model, stage);
     let mode = samples_mode(model, stage);
@@ -237,11 +260,13 @@ pub fn simulate_schedule(model: &Model, stage: &Stage, spec: &SimSpec) -> Result
         for (k, c) in sched.columns.iter().enumerate() {
             ctl[*c] = r.values[k];
         }
+        // The data are taken where the controls physically are: nominal
+        // plus the offsets `repeat ... adjust` applied.
         let inputs: Vec<f64> = tape
             .inputs
             .iter()
             .map(|i| match i {
-                Input::Control(c) => ctl[*c],
+                Input::Control(c) => ctl[*c] + spec.offsets.get(*c).copied().unwrap_or(0.0),
                 _ => f64::NAN,
             })
             .collect();
@@ -311,10 +336,15 @@ pub struct SimulatedSeries {
 
 impl SimulatedSeries {
     pub fn new(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<SimulatedSeries, Diagnostic> {
+        let tape = channel_tape(model, stage, &spec.truth, &spec.offsets)?;
+        SimulatedSeries::with_tape(model, stage, tape, spec)
+    }
+
+    /// With the channel tape compiled already (see [`channel_tape`]).
+    pub fn with_tape(model: &Model, stage: &Stage, tape: Tape, spec: &SimSpec) -> Result<SimulatedSeries, Diagnostic> {
         let StageSource::Time { start, step, .. } = stage.source else {
             return Err(Diagnostic::bug("SimulatedSeries on a stage without a time span"));
         };
-        let tape = channel_tape(model, stage, spec)?;
         let layout = ChannelLayout::new(model);
         let sig = row_sigmas(model, stage, step);
         let channels = stage.channels.iter().map(|c| (*c, model.channels[*c].len())).collect();

@@ -34,6 +34,7 @@ pub mod ir;
 pub mod jacobian;
 pub mod loader;
 pub mod model;
+pub mod montecarlo;
 pub mod noise;
 pub mod pipeline;
 pub mod problem;

@@ -7,7 +7,7 @@
 //! controls and solves again on new data until the condition holds. The
 //! first stage that does not converge stops the run.
 
-use crate::data::{RowSource, SimSpec, SimulatedSeries, Table, simulate_schedule};
+use crate::data::{RowSource, SimSpec, SimulatedSeries, Table, channel_tape, simulate_schedule_with, tape_offsets};
 use crate::diagnostic::{Diagnostic, Kind};
 use crate::ir::interp::{F64, Interp};
 use crate::ir::{Expr, Input, Slot};
@@ -16,6 +16,7 @@ use crate::model::{Model, StageSource};
 use crate::noise::Stream;
 use crate::problem::{Prior, Problem};
 use crate::solve::{self, SolveInput, SolveReport, Status};
+use crate::tape::Tape;
 use std::collections::HashMap;
 
 /// How to run.
@@ -31,6 +32,9 @@ pub struct Options {
     pub last: Option<usize>,
     /// Keep the rows each stage saw (for `calc simulate`).
     pub keep_rows: bool,
+    /// Simulate without noise (the ideal experiment: its estimates are what
+    /// the estimators aim at, its covariances the Cramer-Rao bounds).
+    pub noise_free: bool,
 }
 
 /// One pass of a stage (more than one with `repeat`).
@@ -90,22 +94,221 @@ impl RunResult {
 
 /// Runs the stages of `model` in order.
 pub fn run(model: &Model, opts: &Options) -> Result<RunResult, Diagnostic> {
-    if model.stages.is_empty() {
-        return Err(Diagnostic::error(Kind::Stage, "the model declares no stage to run"));
+    Runner::new(model).run(opts)
+}
+
+/// Runs a model repeatedly (Monte Carlo trials), compiling each stage's
+/// problem and simulation once.
+pub struct Runner<'m> {
+    model: &'m Model,
+    problems: HashMap<usize, Problem>,
+    /// Channel tapes by stage and the control offsets they bake in.
+    tapes: Vec<(usize, Vec<u64>, Tape)>,
+}
+
+impl<'m> Runner<'m> {
+    pub fn new(model: &'m Model) -> Runner<'m> {
+        Runner { model, problems: HashMap::new(), tapes: Vec::new() }
     }
-    let mut results: Vec<StageResult> = Vec::new();
-    let mut offsets = vec![0.0; model.controls.len()];
-    let mut truth_shift = vec![0.0; model.slots.len()];
-    let last = opts.last.unwrap_or(model.stages.len() - 1);
-    for si in 0..=last.min(model.stages.len() - 1) {
-        let r = run_stage(model, si, opts, &results, &mut offsets, &mut truth_shift)?;
-        let ok = r.status.ok();
-        results.push(r);
-        if !ok {
-            break;
+
+    pub fn run(&mut self, opts: &Options) -> Result<RunResult, Diagnostic> {
+        let model = self.model;
+        if model.stages.is_empty() {
+            return Err(Diagnostic::error(Kind::Stage, "the model declares no stage to run"));
         }
+        let mut results: Vec<StageResult> = Vec::new();
+        let mut offsets = vec![0.0; model.controls.len()];
+        let mut truth_shift = vec![0.0; model.slots.len()];
+        let last = opts.last.unwrap_or(model.stages.len() - 1);
+        for si in 0..=last.min(model.stages.len() - 1) {
+            let r = self.run_stage(si, opts, &results, &mut offsets, &mut truth_shift)?;
+            let ok = r.status.ok();
+            results.push(r);
+            if !ok {
+                break;
+            }
+        }
+        Ok(RunResult { stages: results })
     }
-    Ok(RunResult { stages: results })
+
+    fn tape(&mut self, si: usize, offsets: &[f64]) -> Result<Tape, Diagnostic> {
+        let model = self.model;
+        let stage = &model.stages[si];
+        let key: Vec<u64> = tape_offsets(model, stage, offsets).iter().map(|o| o.to_bits()).collect();
+        if let Some((_, _, t)) = self.tapes.iter().find(|(s, k, _)| *s == si && *k == key) {
+            return Ok(t.clone());
+        }
+        let t = channel_tape(model, stage, &model.simulate.truth, offsets)?;
+        self.tapes.push((si, key, t.clone()));
+        Ok(t)
+    }
+
+    fn run_stage(
+        &mut self,
+        si: usize,
+        opts: &Options,
+        results: &[StageResult],
+        offsets: &mut [f64],
+        truth_shift: &mut [f64],
+    ) -> Result<StageResult, Diagnostic> {
+        let model = self.model;
+        let stage = &model.stages[si];
+        let mut values = start_values(model, si, results);
+        let free = stage.estimate.clone();
+        let seed = opts.seed.unwrap_or(model.simulate.seed);
+        let estimates: Vec<(usize, Slot, f64)> =
+            results.iter().flat_map(|r| (0..model.slots.len()).map(move |s| (r.stage, s, r.values[s]))).collect();
+        let gauge: Vec<usize> =
+            stage.gauges.iter().flat_map(|g| g.slots.iter().filter_map(|s| free.iter().position(|f| f == s))).collect();
+        let scales: Vec<f64> = free.iter().map(|s| model.groups[model.slots[*s].group].show.scale).collect();
+        let data_files = opts.data.get(&si);
+        let simulated = data_files.is_none() && !matches!(stage.source, StageSource::Estimates);
+        let max_passes = stage.repeat.as_ref().map(|r| r.max as usize).unwrap_or(1);
+        let mut passes: Vec<Pass> = Vec::new();
+        let mut status = Status::Converged;
+        let mut covariance = None;
+        let mut n_rows = 0;
+        for pass in 0..max_passes {
+            let truth: Vec<f64> = model.simulate.truth.iter().zip(truth_shift.iter()).map(|(t, d)| t + d).collect();
+            let spec = SimSpec {
+                truth: model.simulate.truth.clone(),
+                stream: Stream { seed, stage: si as u64, trial: opts.trial, pass: pass as u64 },
+                offsets: offsets.to_vec(),
+                noisy: !opts.noise_free,
+            };
+            let _ = truth;
+            let mut rows: Box<dyn RowSource> = match (data_files, &stage.source) {
+                (Some(files), _) => match files.get(pass) {
+                    Some(t) => Box::new(t.clone()),
+                    None => {
+                        // No data for another pass: the last pass stands.
+                        let msg = format!("the data hold {} pass(es); `repeat` needed another", files.len());
+                        if let Some(last) = passes.last_mut() {
+                            last.report.message = Some(msg);
+                        }
+                        status = Status::MaxIterations;
+                        break;
+                    }
+                },
+                (None, StageSource::Schedule { .. }) => {
+                    let tape = self.tape(si, offsets)?;
+                    Box::new(simulate_schedule_with(model, stage, &tape, &spec)?)
+                }
+                (None, StageSource::Time { .. }) => {
+                    let tape = self.tape(si, offsets)?;
+                    Box::new(SimulatedSeries::with_tape(model, stage, tape, &spec)?)
+                }
+                (None, StageSource::Estimates) => Box::new(crate::data::noise_free_rows(model, stage, &values, None)?),
+            };
+            n_rows = rows.len();
+            if !self.problems.contains_key(&si) {
+                self.problems.insert(si, Problem::new(model, si, &free, &values)?);
+            }
+            let problem = self.problems.get_mut(&si).expect("just inserted");
+            problem.set_point(&values);
+            problem.priors.clear();
+            problem.estimates = estimates.clone();
+            problem.add_declared_priors(model);
+            add_stage_priors(model, stage, results, problem);
+            let x0: Vec<f64> = free.iter().map(|s| values[*s]).collect();
+            let report = solve::solve(SolveInput {
+                problem,
+                rows: rows.as_mut(),
+                x0,
+                spec: &stage.solver,
+                gauge: gauge.clone(),
+                scales: scales.clone(),
+            })?;
+            for (k, s) in free.iter().enumerate() {
+                values[*s] = report.x[k];
+            }
+            status = report.status;
+            covariance = report.covariance.clone();
+            let kept = if opts.keep_rows { Some(collect_rows(rows.as_mut())) } else { None };
+            let mut pass_rec = Pass { report, adjust: Vec::new(), rows: kept };
+            if !status.ok() {
+                passes.push(pass_rec);
+                break;
+            }
+            let Some(rep) = &stage.repeat else {
+                passes.push(pass_rec);
+                break;
+            };
+            let sig = |s: Slot| -> f64 {
+                let n = free.len();
+                match (free.iter().position(|f| *f == s), &covariance) {
+                    (Some(k), Some(c)) => c[k * n + k].sqrt(),
+                    _ => 0.0,
+                }
+            };
+            let eval = |e: &Expr| -> Result<f64, Diagnostic> {
+                let env = model.env();
+                let mut emit = F64 {
+                    inputs: |i: Input| match i {
+                        Input::Param(s) => Some(values[s]),
+                        Input::Sigma(s) => Some(sig(s)),
+                        Input::Estimate(st, s) => results.iter().find(|r| r.stage == st).map(|r| r.values[s]),
+                        _ => None,
+                    },
+                };
+                let mut it = Interp::new(&mut emit, env);
+                match it.eval(e) {
+                    Ok(v) => v.as_scalar().ok_or_else(|| Diagnostic::bug("a non-scalar repeat expression")),
+                    Err(err) => Err(Diagnostic::bug(format!("repeat condition: {err:?}"))),
+                }
+            };
+            let done = eval(&rep.until)? != 0.0;
+            if done || pass + 1 == max_passes {
+                if !done {
+                    status = Status::MaxIterations;
+                    pass_rec.report.message = Some(format!("`until` still false after {max_passes} passes"));
+                }
+                passes.push(pass_rec);
+                break;
+            }
+            let amounts: Vec<f64> = rep.adjust.iter().map(|(_, e)| eval(e)).collect::<Result<_, _>>()?;
+            for ((c, e), amount) in rep.adjust.iter().zip(amounts) {
+                offsets[*c] += amount;
+                pass_rec.adjust.push((*c, amount));
+                // Turning a control by minus a parameter cancels that much of
+                // it: the next pass estimates what is left.
+                if let Some((s, sign)) = cancelled_param(e) {
+                    let _ = sign;
+                    truth_shift[s] += amount;
+                    values[s] += amount;
+                }
+            }
+            passes.push(pass_rec);
+        }
+        // A slot has a truth when it is declared or when the simulated
+        // instrument uses it (then it is the initial value); parameters only
+        // observations read (fitted coefficients) have none.
+        let mut used = vec![false; model.slots.len()];
+        for ch in &model.channels {
+            ch.model.visit_inputs(model.env(), &mut |i| {
+                if let Input::Param(s) = i {
+                    used[s] = true;
+                }
+            });
+        }
+        let truth = simulated.then(|| {
+            (0..model.slots.len())
+                .map(|s| (model.simulate.declared[s] || used[s]).then(|| model.simulate.truth[s] + truth_shift[s]))
+                .collect()
+        });
+        Ok(StageResult {
+            stage: si,
+            status,
+            free,
+            values,
+            covariance,
+            passes,
+            truth,
+            offsets: offsets.to_vec(),
+            simulated,
+            n_rows,
+        })
+    }
 }
 
 fn start_values(model: &Model, si: usize, results: &[StageResult]) -> Vec<f64> {
@@ -135,161 +338,6 @@ fn cancelled_param(e: &Expr) -> Option<(Slot, f64)> {
         },
         _ => None,
     }
-}
-
-fn run_stage(
-    model: &Model,
-    si: usize,
-    opts: &Options,
-    results: &[StageResult],
-    offsets: &mut [f64],
-    truth_shift: &mut [f64],
-) -> Result<StageResult, Diagnostic> {
-    let stage = &model.stages[si];
-    let mut values = start_values(model, si, results);
-    let free = stage.estimate.clone();
-    let seed = opts.seed.unwrap_or(model.simulate.seed);
-    let estimates: Vec<(usize, Slot, f64)> =
-        results.iter().flat_map(|r| (0..model.slots.len()).map(move |s| (r.stage, s, r.values[s]))).collect();
-    let gauge: Vec<usize> =
-        stage.gauges.iter().flat_map(|g| g.slots.iter().filter_map(|s| free.iter().position(|f| f == s))).collect();
-    let scales: Vec<f64> = free.iter().map(|s| model.groups[model.slots[*s].group].show.scale).collect();
-    let data_files = opts.data.get(&si);
-    let simulated = data_files.is_none() && !matches!(stage.source, StageSource::Estimates);
-    let max_passes = stage.repeat.as_ref().map(|r| r.max as usize).unwrap_or(1);
-    let mut passes: Vec<Pass> = Vec::new();
-    let mut status = Status::Converged;
-    let mut covariance = None;
-    let mut n_rows = 0;
-    for pass in 0..max_passes {
-        let truth: Vec<f64> = model.simulate.truth.iter().zip(truth_shift.iter()).map(|(t, d)| t + d).collect();
-        let spec = SimSpec {
-            truth: model.simulate.truth.clone(),
-            stream: Stream { seed, stage: si as u64, trial: opts.trial, pass: pass as u64 },
-            offsets: offsets.to_vec(),
-            noisy: true,
-        };
-        let _ = truth;
-        let mut rows: Box<dyn RowSource> = match (data_files, &stage.source) {
-            (Some(files), _) => match files.get(pass) {
-                Some(t) => Box::new(t.clone()),
-                None => {
-                    // No data for another pass: the last pass stands.
-                    let msg = format!("the data hold {} pass(es); `repeat` needed another", files.len());
-                    if let Some(last) = passes.last_mut() {
-                        last.report.message = Some(msg);
-                    }
-                    status = Status::MaxIterations;
-                    break;
-                }
-            },
-            (None, StageSource::Schedule { .. }) => Box::new(simulate_schedule(model, stage, &spec)?),
-            (None, StageSource::Time { .. }) => Box::new(SimulatedSeries::new(model, stage, &spec)?),
-            (None, StageSource::Estimates) => Box::new(crate::data::noise_free_rows(model, stage, &values, None)?),
-        };
-        n_rows = rows.len();
-        let mut problem = Problem::new(model, si, &free, &values)?;
-        problem.estimates = estimates.clone();
-        problem.add_declared_priors(model);
-        add_stage_priors(model, stage, results, &mut problem);
-        let x0: Vec<f64> = free.iter().map(|s| values[*s]).collect();
-        let report = solve::solve(SolveInput {
-            problem: &mut problem,
-            rows: rows.as_mut(),
-            x0,
-            spec: &stage.solver,
-            gauge: gauge.clone(),
-            scales: scales.clone(),
-        })?;
-        for (k, s) in free.iter().enumerate() {
-            values[*s] = report.x[k];
-        }
-        status = report.status;
-        covariance = report.covariance.clone();
-        let kept = if opts.keep_rows { Some(collect_rows(rows.as_mut())) } else { None };
-        let mut pass_rec = Pass { report, adjust: Vec::new(), rows: kept };
-        if !status.ok() {
-            passes.push(pass_rec);
-            break;
-        }
-        let Some(rep) = &stage.repeat else {
-            passes.push(pass_rec);
-            break;
-        };
-        let sig = |s: Slot| -> f64 {
-            let n = free.len();
-            match (free.iter().position(|f| *f == s), &covariance) {
-                (Some(k), Some(c)) => c[k * n + k].sqrt(),
-                _ => 0.0,
-            }
-        };
-        let eval = |e: &Expr| -> Result<f64, Diagnostic> {
-            let env = model.env();
-            let mut emit = F64 {
-                inputs: |i: Input| match i {
-                    Input::Param(s) => Some(values[s]),
-                    Input::Sigma(s) => Some(sig(s)),
-                    Input::Estimate(st, s) => results.iter().find(|r| r.stage == st).map(|r| r.values[s]),
-                    _ => None,
-                },
-            };
-            let mut it = Interp::new(&mut emit, env);
-            match it.eval(e) {
-                Ok(v) => v.as_scalar().ok_or_else(|| Diagnostic::bug("a non-scalar repeat expression")),
-                Err(err) => Err(Diagnostic::bug(format!("repeat condition: {err:?}"))),
-            }
-        };
-        let done = eval(&rep.until)? != 0.0;
-        if done || pass + 1 == max_passes {
-            if !done {
-                status = Status::MaxIterations;
-                pass_rec.report.message = Some(format!("`until` still false after {max_passes} passes"));
-            }
-            passes.push(pass_rec);
-            break;
-        }
-        let amounts: Vec<f64> = rep.adjust.iter().map(|(_, e)| eval(e)).collect::<Result<_, _>>()?;
-        for ((c, e), amount) in rep.adjust.iter().zip(amounts) {
-            offsets[*c] += amount;
-            pass_rec.adjust.push((*c, amount));
-            // Turning a control by minus a parameter cancels that much of
-            // it: the next pass estimates what is left.
-            if let Some((s, sign)) = cancelled_param(e) {
-                let _ = sign;
-                truth_shift[s] += amount;
-                values[s] += amount;
-            }
-        }
-        passes.push(pass_rec);
-    }
-    // A slot has a truth when it is declared or when the simulated
-    // instrument uses it (then it is the initial value); parameters only
-    // observations read (fitted coefficients) have none.
-    let mut used = vec![false; model.slots.len()];
-    for ch in &model.channels {
-        ch.model.visit_inputs(model.env(), &mut |i| {
-            if let Input::Param(s) = i {
-                used[s] = true;
-            }
-        });
-    }
-    let truth = simulated.then(|| {
-        (0..model.slots.len())
-            .map(|s| (model.simulate.declared[s] || used[s]).then(|| model.simulate.truth[s] + truth_shift[s]))
-            .collect()
-    });
-    Ok(StageResult {
-        stage: si,
-        status,
-        free,
-        values,
-        covariance,
-        passes,
-        truth,
-        offsets: offsets.to_vec(),
-        simulated,
-        n_rows,
-    })
 }
 
 fn collect_rows(rows: &mut dyn RowSource) -> Table {

@@ -105,10 +105,20 @@ impl Problem {
             }
         }
         let refs: Vec<&Expr> = exprs.iter().collect();
-        let fixed = point.to_vec();
+        // Fold what can never change: parameters declared `fixed` and the
+        // stage's fixed values. Every other parameter stays an input, so
+        // that one compiled problem serves every pass and every trial.
         let free_v = free.to_vec();
+        let constants: Vec<(Slot, f64)> = (0..model.slots.len())
+            .filter(|s| !free_v.contains(s))
+            .filter_map(|s| {
+                let declared = model.groups[model.slots[s].group].fixed.then_some(model.slots[s].init);
+                let by_stage = stage.fixes.iter().find(|(f, _)| *f == s).and_then(|(_, v)| *v);
+                by_stage.or(declared).map(|v| (s, v))
+            })
+            .collect();
         let known = move |i: Input| match i {
-            Input::Param(s) if !free_v.contains(&s) => fixed.get(s).copied(),
+            Input::Param(s) => constants.iter().find(|(k, _)| *k == s).map(|(_, v)| *v),
             _ => None,
         };
         let tape = Tape::compile(env.env(), &refs, &known)?;
@@ -207,12 +217,30 @@ impl Problem {
         x: &[f64],
         sink: &mut dyn FnMut(WhiteRows),
     ) -> Result<Vec<GroupSums>, Diagnostic> {
-        let n = self.free.len();
-        let mut sums = vec![GroupSums::default(); self.groups.len() + 1];
-        let mut point = self.point.clone();
+        let mut point = std::mem::take(&mut self.point);
         for (k, s) in self.free.iter().enumerate() {
             point[*s] = x[k];
         }
+        let r = self.evaluate_at(rows, x, &point, sink);
+        self.point = point;
+        r
+    }
+
+    /// Sets the values of the parameters the stage does not estimate.
+    pub fn set_point(&mut self, point: &[f64]) {
+        self.point.clear();
+        self.point.extend_from_slice(point);
+    }
+
+    fn evaluate_at(
+        &mut self,
+        rows: &mut dyn RowSource,
+        x: &[f64],
+        point: &[f64],
+        sink: &mut dyn FnMut(WhiteRows),
+    ) -> Result<Vec<GroupSums>, Diagnostic> {
+        let n = self.free.len();
+        let mut sums = vec![GroupSums::default(); self.groups.len() + 1];
         let ncols = n + self.data_cols.len();
         for r in 0..rows.len() {
             rows.fill(r, &mut self.row);

@@ -3,6 +3,7 @@
 mod analyze;
 mod check;
 mod jacobian;
+mod mc;
 mod run;
 
 use clap::{Parser, Subcommand, ValueEnum};
@@ -85,6 +86,22 @@ enum Command {
         #[arg(long, value_enum, default_value = "table")]
         format: Format,
     },
+    /// Monte Carlo: repeated simulate-and-estimate against the truth and the bound.
+    Mc {
+        file: PathBuf,
+        #[arg(long)]
+        trials: usize,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Worker threads (default: one per core). Results do not depend on it.
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Run the stages up to and including this one.
+        #[arg(long)]
+        stage: Option<String>,
+        #[arg(long, value_enum, default_value = "table")]
+        format: Format,
+    },
     /// Write the data a stage would see as CSV (the format `--data` reads).
     Simulate {
         file: PathBuf,
@@ -137,6 +154,9 @@ pub fn main() -> i32 {
         Command::Simulate { file, stage, seed, set } => run::simulate(&file, &stage, seed, &set),
         Command::Analyze { file, stage, at, format } => analyze::analyze(&file, stage.as_deref(), at, format),
         Command::Compare { files, at, format } => analyze::compare(&files, at, format),
+        Command::Mc { file, trials, seed, threads, stage, format } => {
+            mc::run(&file, trials, seed, threads, stage.as_deref(), format)
+        }
         Command::Check { files, format } => check::run(&files, format),
         Command::Jacobian { file, stage, at, format, times } => jacobian::run(&file, &stage, at, format, &times),
     }

@@ -1,0 +1,63 @@
+//! `calc mc FILE --trials N`
+
+use super::{Format, exit};
+use calc::montecarlo::{McOptions, monte_carlo};
+use std::io::IsTerminal;
+use std::path::Path;
+
+pub fn run(
+    file: &Path,
+    trials: usize,
+    seed: Option<u64>,
+    threads: Option<usize>,
+    stage: Option<&str>,
+    format: Format,
+) -> i32 {
+    let (sources, model) = match super::load_or_report(file) {
+        Ok(x) => x,
+        Err(c) => return c,
+    };
+    let last = match stage {
+        Some(s) => match model.stage(s) {
+            Some(i) => Some(i),
+            None => {
+                eprintln!("error: no stage `{s}` in {}", file.display());
+                return exit::DATA;
+            }
+        },
+        None => None,
+    };
+    // A progress bar only for a person watching.
+    let bar = (format == Format::Table && std::io::stderr().is_terminal()).then(|| {
+        let b = indicatif::ProgressBar::new(trials as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} trials, {per_sec}, eta {eta}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    });
+    let tick = || {
+        if let Some(b) = &bar {
+            b.inc(1);
+        }
+    };
+    let opts = McOptions { trials, seed, threads, last, progress: Some(&tick) };
+    let report = match monte_carlo(&model, &opts) {
+        Ok(r) => r,
+        Err(d) => {
+            if let Some(b) = &bar {
+                b.finish_and_clear();
+            }
+            eprint!("{}", d.render(&sources));
+            return exit::NOT_CONVERGED;
+        }
+    };
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    match format {
+        Format::Json => super::out(&(serde_json::to_string_pretty(&report).unwrap_or_default() + "\n")),
+        Format::Table => super::out(&report.render()),
+    }
+    exit::OK
+}

@@ -1,0 +1,101 @@
+//! `calc analyze` finds the reference model's structural facts by itself
+//! (model-notes sections 5 and 8), and its Cramer-Rao bounds agree with a
+//! case derived by hand; Monte Carlo results do not depend on threads.
+
+mod common;
+use calc::analysis::{At, analyze_stage};
+use calc::montecarlo::{McOptions, monte_carlo};
+use calc::report::AnalysisReport;
+
+fn analysis(m: &calc::Model, stage: &str) -> AnalysisReport {
+    let a = analyze_stage(m, m.stage(stage).unwrap(), At::Truth).expect("analyses");
+    AnalysisReport::new(m, &a)
+}
+
+#[test]
+fn coarse_stage_theta10_trades_against_a_common_beta_change() {
+    let m = common::reference();
+    let a = analysis(&m, "coarse");
+    assert_eq!((a.rank, a.unknowns), (14, 14));
+    // theta0[1] is held as the gauge; freeing it would lose a direction:
+    // (beta_xz, beta_yz, theta10) = (1, 1, -1) (reference-numbers coarse15).
+    assert_eq!(a.held_unobservable.len(), 1, "{:?}", a.held_unobservable);
+    assert_eq!(a.held_unobservable[0].text, "beta[xz] + beta[yz] - theta0[1]");
+    // K2 could be estimated in this stage (rank 17 of 18 in model-notes section 5).
+    assert_eq!(a.estimable_if_freed, vec!["K2[x]", "K2[y]", "K2[z]"]);
+}
+
+#[test]
+fn fine_stage_is_blind_to_offsets_and_rigid_rotations() {
+    let m = common::reference();
+    let a = analysis(&m, "fine");
+    assert_eq!((a.rank, a.unknowns), (12, 15));
+    let texts: Vec<&str> = a.unobservable.iter().map(|u| u.text.as_str()).collect();
+    assert_eq!(texts, vec!["beta[xz] + beta[yz]", "beta[xy] + beta[zy]", "beta[yx] + beta[zx]"]);
+    assert_eq!(a.blind, vec!["theta0[1]", "theta0[2]", "theta0[3]"]);
+    // The scale factors, biases and K2 stay determined.
+    for p in &a.params {
+        assert_eq!(p.crlb.is_some(), !p.name.starts_with("beta"), "{}", p.name);
+    }
+}
+
+#[test]
+fn crlb_of_a_line_fit_matches_the_closed_form() {
+    // y = a + b u at u = 0..4 with sigma = 2 ppm per 1 Hz sample and 4 s per
+    // point: sigma_row = 1 ppm. CRLB = sqrt(diag((H'H)^-1)) sigma_row with
+    // H = [1 u]: var(a) = sum u^2 / det, var(b) = n / det, det = n sum u^2 - (sum u)^2.
+    let text = "
+control u : 1
+param a = 0 show ppm
+param b = 0 show ppm
+measure y : 1 = a + b * u noise 2 ppm at 1 Hz
+schedule pts (u) dwell 4 s { for k in 0..4 { \"{k}\": k } }
+stage fit on pts {
+  observe y
+  estimate a, b
+}";
+    let l = calc::load_str("line.cal", text, &common::path("tests"));
+    let m = l.result.unwrap_or_else(|d| panic!("{}", calc::diagnostic::render_all(&d, &l.sources)));
+    let a = analysis(&m, "fit");
+    let (n, su, suu): (f64, f64, f64) = (5.0, 10.0, 30.0);
+    let det = n * suu - su * su;
+    let want = [(suu / det).sqrt(), (n / det).sqrt()];
+    for (p, w) in a.params.iter().zip(want) {
+        let got = p.crlb.expect("determined");
+        assert!((got - w).abs() < 1e-12, "{}: {got} vs {w}", p.name);
+    }
+    assert!(a.correlated.is_empty());
+}
+
+#[test]
+fn monte_carlo_is_the_same_for_every_thread_count() {
+    let m = common::reference();
+    let run = |threads| {
+        let opts =
+            McOptions { trials: 24, seed: Some(5), threads: Some(threads), last: m.stage("coarse"), progress: None };
+        serde_json::to_string(&monte_carlo(&m, &opts).expect("runs")).unwrap()
+    };
+    let one = run(1);
+    assert_eq!(one, run(2));
+    assert_eq!(one, run(3));
+}
+
+#[test]
+fn device_level_estimators_reach_the_bound() {
+    // 200 trials: the efficiency about the noise-free target is 1 within
+    // the sampling error of a variance estimate (sd ~ sqrt(2/200) = 0.1),
+    // so 0.7 is a 3-sigma lower limit. Against the truth, the fine stage's
+    // scale factors, biases and K2 (a model with every error term) too.
+    let m = common::reference();
+    let opts = McOptions { trials: 200, seed: Some(11), threads: None, last: m.stage("fine"), progress: None };
+    let r = monte_carlo(&m, &opts).expect("runs");
+    assert_eq!(r.failed, 0);
+    for p in &r.params {
+        let e = p.efficiency_about_target.expect("bounded");
+        assert!(e > 0.7 && e < 1.4, "{} {}: efficiency about target {e}", p.stage, p.name);
+        if p.stage == "fine" && !p.name.starts_with("beta") {
+            let e = p.efficiency.expect("truth");
+            assert!(e > 0.7, "{}: efficiency {e}", p.name);
+        }
+    }
+}
