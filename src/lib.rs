@@ -29,6 +29,7 @@ pub mod analysis;
 pub mod check;
 pub mod data;
 pub mod datafile;
+pub mod design;
 pub mod diagnostic;
 pub mod ir;
 pub mod jacobian;

@@ -99,3 +99,46 @@ fn device_level_estimators_reach_the_bound() {
         }
     }
 }
+
+#[test]
+fn design_beats_or_matches_the_paper_schedule() {
+    // The paper's 18 positions are among the candidates (gimbal steps of
+    // 45 degrees); a D-optimal choice of 18 cannot do worse.
+    let m = common::model("models/space_stable_design.cal");
+    let si = m.stage("coarse").unwrap();
+    let cand = m.schedules.iter().position(|s| s.name == "candidates").unwrap();
+    let paper = [
+        (0, 0, 0),
+        (0, 1, 0),
+        (0, 2, 0),
+        (1, 2, 0),
+        (2, 2, 0),
+        (2, 1, 0),
+        (2, 4, 0),
+        (2, 4, -1),
+        (2, 4, -2),
+        (3, 4, -2),
+        (4, 4, -2),
+        (4, 4, -1),
+        (4, 5, 0),
+        (3, 6, 0),
+        (2, 7, 0),
+        (2, 0, -1),
+        (1, 0, -2),
+        (0, 0, -3),
+    ];
+    let set: Vec<usize> = paper
+        .iter()
+        .map(|(a, b, c)| {
+            m.schedules[cand].rows.iter().position(|r| r.label == format!("{a}.{b}.{c}")).expect("a candidate")
+        })
+        .collect();
+    let d = calc::design::design(&m, si, cand, 18).unwrap();
+    let paper_score = calc::design::score(&m, si, cand, &set).unwrap();
+    assert!(d.log_det >= paper_score - 1e-9, "{} < {}", d.log_det, paper_score);
+    assert!(d.crlb.iter().all(|c| c.is_some()));
+    // The text is a schedule calc accepts.
+    let text = format!("control t1, t2, t3 : rad\n{}", d.text);
+    let l = calc::load_str("designed.cal", &text, &common::path("tests"));
+    assert!(l.result.is_ok(), "{}", calc::diagnostic::render_all(l.diagnostics(), &l.sources));
+}

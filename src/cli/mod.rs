@@ -2,6 +2,7 @@
 
 mod analyze;
 mod check;
+mod design;
 mod jacobian;
 mod mc;
 mod run;
@@ -86,6 +87,19 @@ enum Command {
         #[arg(long, value_enum, default_value = "table")]
         format: Format,
     },
+    /// Choose K positions from a candidate schedule (D-optimal) for a stage.
+    Design {
+        file: PathBuf,
+        #[arg(long)]
+        stage: String,
+        /// A schedule of the model holding the candidate positions.
+        #[arg(long)]
+        candidates: String,
+        #[arg(long)]
+        choose: usize,
+        #[arg(long, value_enum, default_value = "table")]
+        format: Format,
+    },
     /// Monte Carlo: repeated simulate-and-estimate against the truth and the bound.
     Mc {
         file: PathBuf,
@@ -154,6 +168,9 @@ pub fn main() -> i32 {
         Command::Simulate { file, stage, seed, set } => run::simulate(&file, &stage, seed, &set),
         Command::Analyze { file, stage, at, format } => analyze::analyze(&file, stage.as_deref(), at, format),
         Command::Compare { files, at, format } => analyze::compare(&files, at, format),
+        Command::Design { file, stage, candidates, choose, format } => {
+            design::run(&file, &stage, &candidates, choose, format)
+        }
         Command::Mc { file, trials, seed, threads, stage, format } => {
             mc::run(&file, trials, seed, threads, stage.as_deref(), format)
         }
