@@ -108,8 +108,10 @@ pub struct Noise {
 pub struct Channel {
     pub name: String,
     pub labels: Vec<String>,
-    /// The unit of data files (and of display).
+    /// The unit of data files.
     pub unit: Unit,
+    /// The unit errors of this channel are shown in.
+    pub show: Unit,
     /// Forward model in terms of parameters and controls.
     pub model: Expr,
     pub noise: Option<Noise>,

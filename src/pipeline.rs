@@ -28,6 +28,9 @@ pub struct Options {
     pub trial: u64,
     /// Data files by stage index (rows per pass).
     pub data: HashMap<usize, Vec<Table>>,
+    /// Start at this stage (the earlier ones are skipped: it starts from
+    /// the initial values).
+    pub first: Option<usize>,
     /// Stop after this stage.
     pub last: Option<usize>,
     /// Keep the rows each stage saw (for `calc simulate`).
@@ -120,7 +123,7 @@ impl<'m> Runner<'m> {
         let mut offsets = vec![0.0; model.controls.len()];
         let mut truth_shift = vec![0.0; model.slots.len()];
         let last = opts.last.unwrap_or(model.stages.len() - 1);
-        for si in 0..=last.min(model.stages.len() - 1) {
+        for si in opts.first.unwrap_or(0)..=last.min(model.stages.len() - 1) {
             let r = self.run_stage(si, opts, &results, &mut offsets, &mut truth_shift)?;
             let ok = r.status.ok();
             results.push(r);
@@ -162,7 +165,11 @@ impl<'m> Runner<'m> {
             stage.gauges.iter().flat_map(|g| g.slots.iter().filter_map(|s| free.iter().position(|f| f == s))).collect();
         let scales: Vec<f64> = free.iter().map(|s| model.groups[model.slots[*s].group].show.scale).collect();
         let data_files = opts.data.get(&si);
-        let simulated = data_files.is_none() && !matches!(stage.source, StageSource::Estimates);
+        // A stage without data of its own is "simulated" when what it reads was.
+        let simulated = match stage.source {
+            StageSource::Estimates => results.iter().any(|r| r.simulated),
+            _ => data_files.is_none(),
+        };
         let max_passes = stage.repeat.as_ref().map(|r| r.max as usize).unwrap_or(1);
         let mut passes: Vec<Pass> = Vec::new();
         let mut status = Status::Converged;
@@ -208,6 +215,10 @@ impl<'m> Runner<'m> {
             problem.set_point(&values);
             problem.priors.clear();
             problem.estimates = estimates.clone();
+            problem.estimate_cov = results
+                .iter()
+                .filter_map(|r| r.covariance.as_ref().map(|c| (r.stage, r.free.clone(), c.clone())))
+                .collect();
             problem.add_declared_priors(model);
             add_stage_priors(model, stage, results, problem);
             let x0: Vec<f64> = free.iter().map(|s| values[*s]).collect();
@@ -311,9 +322,15 @@ impl<'m> Runner<'m> {
     }
 }
 
+/// Where a stage starts: the values the previous stage left (the initial
+/// values for the first), or, with `from`, those of the named stages (the
+/// first in full, the others for what they estimated).
 fn start_values(model: &Model, si: usize, results: &[StageResult]) -> Vec<f64> {
     let stage = &model.stages[si];
-    let mut v = model.initial_values();
+    let mut v = match (stage.from.is_empty(), results.last()) {
+        (true, Some(prev)) => prev.values.clone(),
+        _ => model.initial_values(),
+    };
     for (k, f) in stage.from.iter().enumerate() {
         if let Some(r) = results.iter().find(|r| r.stage == *f) {
             if k == 0 {

@@ -76,6 +76,12 @@ pub struct Problem {
     pub constraints: Vec<LinearConstraint>,
     /// Estimates of earlier stages, by (stage, slot).
     pub estimates: Vec<(usize, Slot, f64)>,
+    /// Covariances of earlier stages' estimates: (stage, its estimated
+    /// slots, row-major covariance). Observations that read estimates are
+    /// weighted by them.
+    pub estimate_cov: Vec<(usize, Vec<Slot>, Vec<f64>)>,
+    /// Estimate inputs of the plan's columns after the data columns.
+    est_cols: Vec<(usize, Slot)>,
     tape: Tape,
     plan: Plan,
     /// Flattened data index of each data column of the plan.
@@ -133,6 +139,12 @@ impl Problem {
             .collect();
         let mut cols: Vec<Input> = free.iter().map(|s| Input::Param(*s)).collect();
         cols.extend(&data_inputs);
+        let est_inputs: Vec<Input> = tape.inputs.iter().copied().filter(|i| matches!(i, Input::Estimate(..))).collect();
+        let est_cols: Vec<(usize, Slot)> = est_inputs
+            .iter()
+            .filter_map(|i| if let Input::Estimate(st, s) = i { Some((*st, *s)) } else { None })
+            .collect();
+        cols.extend(&est_inputs);
         let plan = Plan::new(&tape, &cols);
         let mut groups = Vec::new();
         let mut start = 0;
@@ -160,6 +172,8 @@ impl Problem {
             bounds,
             constraints: Vec::new(),
             estimates: Vec::new(),
+            estimate_cov: Vec::new(),
+            est_cols,
             tape,
             plan,
             data_cols,
@@ -241,7 +255,25 @@ impl Problem {
     ) -> Result<Vec<GroupSums>, Diagnostic> {
         let n = self.free.len();
         let mut sums = vec![GroupSums::default(); self.groups.len() + 1];
-        let ncols = n + self.data_cols.len();
+        let nd = self.data_cols.len();
+        let ncols = n + nd + self.est_cols.len();
+        // Covariance among the estimate inputs (stages are independent).
+        let ne = self.est_cols.len();
+        let mut est_cov = vec![0.0; ne * ne];
+        for a in 0..ne {
+            for b in 0..ne {
+                let ((sa, xa), (sb, xb)) = (self.est_cols[a], self.est_cols[b]);
+                if sa != sb {
+                    continue;
+                }
+                if let Some((_, free, c)) = self.estimate_cov.iter().find(|e| e.0 == sa) {
+                    if let (Some(i), Some(j)) = (free.iter().position(|s| *s == xa), free.iter().position(|s| *s == xb))
+                    {
+                        est_cov[a * ne + b] = c[i * free.len() + j];
+                    }
+                }
+            }
+        }
         for r in 0..rows.len() {
             rows.fill(r, &mut self.row);
             self.inputs.clear();
@@ -258,64 +290,87 @@ impl Problem {
                 });
             }
             self.plan.eval(&mut self.ws, &self.inputs, &mut self.out, &mut self.jac);
-            for (gi, g) in self.groups.iter().enumerate() {
+            // Groups with a declared sigma are weighted on their own; the
+            // others together, by the covariance the data noise and the
+            // estimates' covariances induce through the observations (so
+            // observations sharing inputs are weighted as correlated).
+            for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_some()) {
+                let (so, sl) = g.sigma.unwrap_or((0, 1));
                 let l = g.len;
-                // Covariance of the residual block induced by the data noise,
-                // or the declared sigma.
                 let mut cov = vec![0.0; l * l];
-                match g.sigma {
-                    Some((so, sl)) => {
-                        for a in 0..l {
-                            let s = self.out[so + if sl == 1 { 0 } else { a }];
-                            cov[a * l + a] = s * s;
-                        }
-                    }
-                    None => {
-                        for a in 0..l {
-                            for b in 0..=a {
-                                let mut c = 0.0;
-                                for (d, idx) in self.data_cols.iter().enumerate() {
-                                    let sd = self.row.sigma.get(*idx).copied().unwrap_or(f64::NAN);
-                                    let da = self.jac[(g.start + a) * ncols + n + d];
-                                    let db = self.jac[(g.start + b) * ncols + n + d];
-                                    if da != 0.0 && db != 0.0 {
-                                        c += da * db * sd * sd;
-                                    }
-                                }
-                                cov[a * l + b] = c;
-                                cov[b * l + a] = c;
-                            }
-                        }
-                    }
+                for a in 0..l {
+                    let s = self.out[so + if sl == 1 { 0 } else { a }];
+                    cov[a * l + a] = s * s;
                 }
+                let comps: Vec<usize> = (g.start..g.start + l).collect();
                 let Some(chol) = cholesky(&cov, l) else {
                     return Err(no_noise(&g.name, &rows.label(r)));
                 };
-                self.wr.clear();
-                self.wr.extend_from_slice(&self.out[g.start..g.start + l]);
-                self.wj.clear();
-                for a in 0..l {
-                    self.wj.extend_from_slice(&self.jac[(g.start + a) * ncols..(g.start + a) * ncols + n]);
-                }
-                let s = &mut sums[gi];
-                for v in &self.wr {
-                    s.raw2 += v * v;
-                }
-                s.count += l;
-                forward_solve(&chol, l, &mut self.wr, 1);
-                forward_solve(&chol, l, &mut self.wj, n);
-                for v in &self.wr {
-                    s.chi2 += v * v;
-                }
-                if self.wr.iter().chain(&self.wj).any(|v| !v.is_finite()) {
-                    return Err(Diagnostic::error(
-                        Kind::Solver,
-                        format!("observation `{}` is not finite at row `{}`", g.name, rows.label(r)),
-                    )
-                    .with_note("the residual or its derivative is NaN or infinite at the current estimates"));
-                }
+                Self::whiten(&comps, &chol, &self.out, &self.jac, ncols, n, &mut self.wr, &mut self.wj, &mut sums[gi]);
+                self.check_finite(&g.name, &rows.label(r))?;
                 sink(WhiteRows { r: &self.wr, j: &self.wj });
             }
+            let joint: Vec<usize> =
+                self.groups.iter().filter(|g| g.sigma.is_none()).flat_map(|g| g.start..g.start + g.len).collect();
+            if joint.is_empty() {
+                continue;
+            }
+            let l = joint.len();
+            let mut cov = vec![0.0; l * l];
+            for (a, ra) in joint.iter().enumerate() {
+                for (b, rb) in joint.iter().enumerate().take(a + 1) {
+                    let mut c = 0.0;
+                    for (d, idx) in self.data_cols.iter().enumerate() {
+                        let da = self.jac[ra * ncols + n + d];
+                        let db = self.jac[rb * ncols + n + d];
+                        if da != 0.0 && db != 0.0 {
+                            let sd = self.row.sigma.get(*idx).copied().unwrap_or(f64::NAN);
+                            c += da * db * sd * sd;
+                        }
+                    }
+                    for e in 0..ne {
+                        let de = self.jac[ra * ncols + n + nd + e];
+                        if de == 0.0 {
+                            continue;
+                        }
+                        for f in 0..ne {
+                            let df = self.jac[rb * ncols + n + nd + f];
+                            if df != 0.0 {
+                                c += de * est_cov[e * ne + f] * df;
+                            }
+                        }
+                    }
+                    cov[a * l + b] = c;
+                    cov[b * l + a] = c;
+                }
+            }
+            let Some(chol) = cholesky(&cov, l) else {
+                let name = self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
+                return Err(no_noise(&name, &rows.label(r)));
+            };
+            Self::whiten(
+                &joint,
+                &chol,
+                &self.out,
+                &self.jac,
+                ncols,
+                n,
+                &mut self.wr,
+                &mut self.wj,
+                &mut GroupSums::default(),
+            );
+            // Per-group sums: each whitened component to the group it comes from.
+            for (k, comp) in joint.iter().enumerate() {
+                if let Some(gi) = self.groups.iter().position(|g| (g.start..g.start + g.len).contains(comp)) {
+                    let raw = self.out[*comp];
+                    sums[gi].raw2 += raw * raw;
+                    sums[gi].chi2 += self.wr[k] * self.wr[k];
+                    sums[gi].count += 1;
+                }
+            }
+            let first = self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
+            self.check_finite(&first, &rows.label(r))?;
+            sink(WhiteRows { r: &self.wr, j: &self.wj });
         }
         // Priors.
         let prior_sums = sums.last_mut().expect("one slot for priors");
@@ -342,6 +397,46 @@ impl Problem {
 fn no_noise(group: &str, row: &str) -> Diagnostic {
     Diagnostic::error(Kind::Data, format!("observation `{group}` has no noise to weight it by (row `{row}`)"))
         .with_help("declare `noise SIGMA at RATE` on the measured channel, or `sigma EXPR` on the observation")
+}
+
+impl Problem {
+    /// Whitens residual components `comps` (and their Jacobian rows) by the
+    /// Cholesky factor of their covariance.
+    #[allow(clippy::too_many_arguments)]
+    fn whiten(
+        comps: &[usize],
+        chol: &[f64],
+        out: &[f64],
+        jac: &[f64],
+        ncols: usize,
+        n: usize,
+        wr: &mut Vec<f64>,
+        wj: &mut Vec<f64>,
+        sums: &mut GroupSums,
+    ) {
+        let l = comps.len();
+        wr.clear();
+        wj.clear();
+        for c in comps {
+            wr.push(out[*c]);
+            sums.raw2 += out[*c] * out[*c];
+            wj.extend_from_slice(&jac[c * ncols..c * ncols + n]);
+        }
+        sums.count += l;
+        forward_solve(chol, l, wr, 1);
+        forward_solve(chol, l, wj, n);
+        for v in wr.iter() {
+            sums.chi2 += v * v;
+        }
+    }
+
+    fn check_finite(&self, group: &str, row: &str) -> Result<(), Diagnostic> {
+        if self.wr.iter().chain(&self.wj).any(|v| !v.is_finite()) {
+            return Err(Diagnostic::error(Kind::Solver, format!("observation `{group}` is not finite at row `{row}`"))
+                .with_note("the residual or its derivative is NaN or infinite at the current estimates"));
+        }
+        Ok(())
+    }
 }
 
 /// Lower Cholesky factor of a small symmetric positive-definite matrix.

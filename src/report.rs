@@ -9,6 +9,34 @@ use serde::Serialize;
 pub struct RunReport {
     pub model: String,
     pub stages: Vec<StageReport>,
+    /// With simulated data: every model parameter's error after each stage
+    /// that estimates model parameters.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub summary: Option<Summary>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    /// The stages of the columns.
+    pub stages: Vec<String>,
+    pub params: Vec<SummaryRow>,
+    /// The unit equivalent errors are in.
+    pub equivalent_unit: String,
+    /// Largest equivalent error after each stage.
+    pub worst: Vec<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SummaryRow {
+    pub name: String,
+    pub unit: String,
+    pub truth: f64,
+    /// Error (estimate - truth, display unit) after each summary stage
+    /// (`None` before the parameter is first estimated).
+    pub errors: Vec<Option<f64>>,
+    /// The same errors as the largest change they cause in the measured
+    /// channel over the first schedule stage's positions.
+    pub equivalent: Vec<Option<f64>>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -26,6 +54,9 @@ pub struct StageReport {
     pub rows: usize,
     pub params: Vec<ParamReport>,
     pub unobservable: Vec<Unobservable>,
+    /// When some combination is unobservable: the combinations the data do
+    /// determine (a basis, in display units).
+    pub identifiable: Vec<Unobservable>,
     pub groups: Vec<GroupReport>,
     pub adjustments: Vec<Adjustment>,
     pub gauge: bool,
@@ -83,7 +114,11 @@ pub struct Adjustment {
 
 impl RunReport {
     pub fn new(model: &Model, run: &RunResult) -> RunReport {
-        RunReport { model: model.name.clone(), stages: run.stages.iter().map(|s| stage_report(model, s)).collect() }
+        RunReport {
+            model: model.name.clone(),
+            stages: run.stages.iter().map(|s| stage_report(model, s)).collect(),
+            summary: summary(model, run),
+        }
     }
 
     /// Text tables, one per stage.
@@ -96,8 +131,127 @@ impl RunReport {
             out.push('\n');
             out.push_str(&render_stage(s));
         }
+        if let Some(sm) = &self.summary {
+            out.push('\n');
+            out.push_str(&render_summary(sm));
+        }
         out
     }
+}
+
+/// How much each parameter moves the measured channels: the largest
+/// |d channel / d parameter| over the rows of the first schedule stage, at
+/// the truth (channel units per SI).
+fn sensitivities(model: &Model) -> Option<(Vec<f64>, crate::units::Unit)> {
+    use crate::ir::Input;
+    let si = model
+        .stages
+        .iter()
+        .position(|s| matches!(s.source, crate::model::StageSource::Schedule { .. }) && !s.channels.is_empty())?;
+    let stage = &model.stages[si];
+    let truth = model.truth_values();
+    let rows = crate::data::noise_free_rows(model, stage, &truth, None).ok()?;
+    let tape = crate::data::channel_tape(model, stage, &[], &vec![0.0; model.controls.len()]).ok()?;
+    let cols: Vec<Input> = (0..model.slots.len()).map(Input::Param).collect();
+    let plan = crate::tape::jac::Plan::new(&tape, &cols);
+    let mut ws = crate::tape::jac::Workspace::default();
+    let mut out = vec![0.0; tape.n_outputs()];
+    let mut jac = vec![0.0; tape.n_outputs() * cols.len()];
+    let mut sens = vec![0.0f64; cols.len()];
+    for row in &rows.rows {
+        let inputs: Vec<f64> = tape
+            .inputs
+            .iter()
+            .map(|i| match i {
+                Input::Param(s) => truth[*s],
+                Input::Control(c) => row.controls[*c],
+                Input::Time => row.time,
+                _ => f64::NAN,
+            })
+            .collect();
+        plan.eval(&mut ws, &inputs, &mut out, &mut jac);
+        for (k, s) in sens.iter_mut().enumerate() {
+            for o in 0..tape.n_outputs() {
+                *s = s.max(jac[o * cols.len() + k].abs());
+            }
+        }
+    }
+    Some((sens, model.channels[stage.channels[0]].show.clone()))
+}
+
+fn summary(model: &Model, run: &RunResult) -> Option<Summary> {
+    // Stages that estimate model-level parameters, with simulated truth.
+    let cols: Vec<&StageResult> = run
+        .stages
+        .iter()
+        .filter(|r| r.truth.is_some())
+        .filter(|r| r.free.iter().any(|s| model.groups[model.slots[*s].group].stage.is_none()))
+        .collect();
+    let truth = cols.iter().find_map(|r| r.truth.clone())?;
+    let (sens, unit) = sensitivities(model)?;
+    let mut params = Vec::new();
+    let mut worst = vec![0.0f64; cols.len()];
+    for s in 0..model.slots.len() {
+        let g = &model.groups[model.slots[s].group];
+        if g.stage.is_some() || !cols.iter().any(|r| r.free.contains(&s)) {
+            continue;
+        }
+        let Some(_) = truth[s] else { continue };
+        let mut seen = false;
+        let mut errors = Vec::new();
+        let mut equivalent = Vec::new();
+        for (k, r) in cols.iter().enumerate() {
+            seen |= r.free.contains(&s);
+            let t = r.truth.as_ref().and_then(|t| t[s]);
+            match (seen, t) {
+                (true, Some(t)) => {
+                    let e = r.values[s] - t;
+                    let eq = (e * sens[s]).abs() / unit.scale;
+                    worst[k] = worst[k].max(eq);
+                    errors.push(Some(e / g.show.scale));
+                    equivalent.push(Some(eq));
+                }
+                _ => {
+                    errors.push(None);
+                    equivalent.push(None);
+                }
+            }
+        }
+        params.push(SummaryRow {
+            name: model.slots[s].name.clone(),
+            unit: g.show.text.clone(),
+            truth: truth[s].unwrap_or(0.0) / g.show.scale,
+            errors,
+            equivalent,
+        });
+    }
+    Some(Summary {
+        stages: cols.iter().map(|r| model.stages[r.stage].name.clone()).collect(),
+        params,
+        equivalent_unit: unit.text.clone(),
+        worst,
+    })
+}
+
+fn render_summary(s: &Summary) -> String {
+    let mut header = vec!["summary".to_string(), "unit".into(), "truth".into()];
+    header.extend(s.stages.iter().map(|n| format!("error after {n}")));
+    header.push(format!("equivalent ({})", s.equivalent_unit));
+    let rows: Vec<Vec<String>> = s
+        .params
+        .iter()
+        .map(|p| {
+            let mut r = vec![p.name.clone(), p.unit.clone(), g(p.truth, 6)];
+            r.extend(p.errors.iter().map(|e| e.map(|v| g(v, 3)).unwrap_or_else(|| "-".into())));
+            r.push(p.equivalent.last().copied().flatten().map(|v| g(v, 3)).unwrap_or_else(|| "-".into()));
+            r
+        })
+        .collect();
+    let mut out = table(&header, &rows);
+    let worst: Vec<String> =
+        s.stages.iter().zip(&s.worst).map(|(n, w)| format!("{n} {} {}", g(*w, 3), s.equivalent_unit)).collect();
+    out.push_str(&format!("largest equivalent error after each stage: {}\n", worst.join(", ")));
+    out
 }
 
 fn stage_report(model: &Model, r: &StageResult) -> StageReport {
@@ -125,6 +279,8 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
     let scales: Vec<f64> = r.free.iter().map(|s| model.groups[model.slots[*s].group].show.scale).collect();
     let names: Vec<String> = r.free.iter().map(|s| model.slots[*s].name.clone()).collect();
     let unobservable = readable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();
+    let identifiable =
+        identifiable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();
     let data_groups = &rep.groups[..rep.groups.len().saturating_sub(1)];
     let (chi2, count) = data_groups.iter().fold((0.0, 0), |(c, n), g| (c + g.chi2, n + g.count));
     let groups = st
@@ -163,6 +319,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         rows: r.n_rows,
         params,
         unobservable,
+        identifiable,
         groups,
         adjustments,
         gauge: rep.gauge_used,
@@ -209,6 +366,32 @@ pub fn readable_basis(null: &[Vec<f64>], scales: &[f64]) -> Vec<Vec<f64>> {
         row += 1;
     }
     m
+}
+
+/// The linear combinations (weights over the parameters in display units)
+/// that no unobservable direction changes: what the data determine, in
+/// reduced row echelon form. Empty when nothing is unobservable.
+pub fn identifiable_basis(null: &[Vec<f64>], scales: &[f64]) -> Vec<Vec<f64>> {
+    let n = scales.len();
+    if null.is_empty() || n == 0 {
+        return Vec::new();
+    }
+    // Functional c on display values p_k = x_k / scale_k is unchanged along
+    // v when sum_k c_k v_k / scale_k = 0.
+    let rows: Vec<Vec<f64>> = null.iter().map(|v| v.iter().zip(scales).map(|(x, s)| x / s).collect()).collect();
+    let k = rows.len();
+    let m = k.max(n);
+    let mut a = vec![0.0; m * n];
+    for (i, r) in rows.iter().enumerate() {
+        a[i * n..(i + 1) * n].copy_from_slice(r);
+    }
+    let Some((_, s, v)) = crate::solve::linalg::svd(&a, m, n) else { return Vec::new() };
+    let smax = s.first().copied().unwrap_or(0.0);
+    let r = s.iter().filter(|x| **x > 1e-9 * smax).count();
+    // Basis of the annihilator: right singular vectors beyond the rank,
+    // passed as "SI" with unit scales so the echelon form is in display units.
+    let basis: Vec<Vec<f64>> = (r..n).map(|j| (0..n).map(|i| v[i * n + j]).collect()).collect();
+    readable_basis(&basis, &vec![1.0; n])
 }
 
 /// A direction, cleaned: weights scaled so the largest is 1, entries below
@@ -370,6 +553,10 @@ fn render_stage(s: &StageReport) -> String {
         let what = if s.gauge { "not observable (held by the gauge)" } else { "not observable" };
         out.push_str(&format!("  {what}:\n"));
         for u in &s.unobservable {
+            out.push_str(&format!("    {}\n", u.text));
+        }
+        out.push_str("  what the data determine:\n");
+        for u in &s.identifiable {
             out.push_str(&format!("    {}\n", u.text));
         }
     }

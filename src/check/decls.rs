@@ -360,6 +360,7 @@ impl<'a> Checker<'a> {
                 name: decl.name.name.clone(),
                 labels: Vec::new(),
                 unit: Unit::si(Dim::NONE),
+                show: Unit::si(Dim::NONE),
                 model: Expr::Lit(Val::Scalar(0.0)),
                 noise: None,
                 span: decl.name.span,
@@ -398,10 +399,27 @@ impl<'a> Checker<'a> {
             Some((sigma, rate)) => Some(self.noise(sigma, rate, unit.dim)?),
             None => None,
         };
+        let show = match &decl.show {
+            Some(u) => {
+                let s = self.resolve_unit(u)?;
+                if s.dim != unit.dim {
+                    let d = Diagnostic::error(
+                        Kind::Unit,
+                        format!("`show {}` does not fit `{}`, which is in {}", s.text, decl.name.name, unit.text),
+                    )
+                    .at(u.span, format!("this unit is {}", s.dim));
+                    self.err(d);
+                    return None;
+                }
+                s
+            }
+            None => unit.clone(),
+        };
         self.channels.push(Channel {
             name: decl.name.name.clone(),
             labels,
             unit,
+            show,
             model: ir,
             noise,
             span: decl.name.span,

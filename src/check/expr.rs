@@ -244,7 +244,9 @@ impl<'a> Checker<'a> {
             self.err(d);
             return None;
         }
-        let Some(g) = self.global_group(&name.name) else {
+        // A model-level parameter, or one the named stage declares.
+        let local = self.groups.iter().position(|g| g.name == name.name && g.stage == Some(idx));
+        let Some(g) = self.global_group(&name.name).or(local) else {
             if self.names.get(&name.name).is_some_and(|(e, _)| *e == Entry::Poisoned) {
                 return None;
             }
@@ -395,6 +397,11 @@ impl<'a> Checker<'a> {
                         self,
                         "cannot multiply two vectors with `*`".into(),
                         Some("use `dot(a, b)` for the scalar product or `a .* b` element by element"),
+                    ),
+                    (Shape::Vector(_), Shape::Matrix(..)) => shape_err(
+                        self,
+                        format!("cannot multiply {} by {}", lt.shape, rt.shape),
+                        Some("vectors are columns: write `transpose(M) * v` for v' M"),
                     ),
                     (Shape::Matrix(..), _) | (_, Shape::Matrix(..)) => shape_err(
                         self,
@@ -784,8 +791,11 @@ impl<'a> Checker<'a> {
     /// `sigma(p)`: the standard deviation of the current estimate of `p`.
     fn sigma(&mut self, e: &ast::Expr, arg: &ast::Expr, scope: &Scope) -> Typed {
         if !scope.sigma {
-            let d = Diagnostic::error(Kind::Value, "`sigma(...)` can only be used in a `repeat ... until` condition")
-                .at(e.span, "no estimate here");
+            let d = Diagnostic::error(
+                Kind::Value,
+                "`sigma(...)` can only be used in a `repeat` clause (`until` or `adjust`)",
+            )
+            .at(e.span, "no estimate here");
             self.err(d);
             return None;
         }

@@ -95,6 +95,8 @@ pub struct MeasureDecl {
     pub name: Ident,
     pub labels: Option<Labels>,
     pub unit: UnitExpr,
+    /// Unit to show errors of this channel in (default: `unit`).
+    pub show: Option<UnitExpr>,
     pub value: Expr,
     /// `noise SIGMA at RATE`: white noise, standard deviation of one sample
     /// taken at RATE.

@@ -636,8 +636,10 @@ impl Builder {
                 let mut unit = None;
                 let mut value = None;
                 let mut noise = None;
+                let mut show = None;
                 for q in it {
                     match q.as_rule() {
+                        Rule::show_opt => show = Some(self.unit(next(&mut q.into_inner(), "unit")?)?),
                         Rule::labels => labels = Some(self.labels(q)?),
                         Rule::unit | Rule::unit_one => unit = Some(self.unit(q)?),
                         Rule::expr => value = Some(self.expr(q)?),
@@ -655,6 +657,7 @@ impl Builder {
                     name,
                     labels,
                     unit: unit.ok_or_else(|| Diagnostic::bug("measure without unit"))?,
+                    show,
                     value: value.ok_or_else(|| Diagnostic::bug("measure without value"))?,
                     noise,
                     span,
