@@ -338,14 +338,17 @@ pub fn readable_basis(null: &[Vec<f64>], scales: &[f64]) -> Vec<Vec<f64>> {
         if row == k {
             break;
         }
-        // Pivot: the largest entry of this column among the remaining rows.
-        let colmax = m.iter().map(|r| r[col].abs()).fold(0.0, f64::max);
-        let overall = m.iter().flat_map(|r| r.iter()).map(|x| x.abs()).fold(0.0, f64::max);
-        if colmax <= 1e-2 * overall {
-            continue;
+        // Each remaining row measured against its own largest entry, so
+        // that directions of different sizes are treated alike.
+        for r in m.iter_mut().skip(row) {
+            let big = r.iter().map(|x| x.abs()).fold(0.0, f64::max);
+            if big > 0.0 {
+                r.iter_mut().for_each(|x| *x /= big);
+            }
         }
+        // Pivot: the largest entry of this column among the remaining rows.
         let p = (row..k).max_by(|a, b| m[*a][col].abs().total_cmp(&m[*b][col].abs())).unwrap_or(row);
-        if m[p][col].abs() <= 1e-2 * overall {
+        if m[p][col].abs() <= 1e-2 {
             continue;
         }
         m.swap(row, p);
@@ -705,5 +708,21 @@ impl AnalysisReport {
             ));
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn echelon_form_of_two_mixed_directions() {
+        // Two null directions mixed: (gx + a dxy) and (gy - a dyx), a = 0.32.
+        let a = 0.3211;
+        let v1 = [1.0, 0.0, a, 0.0];
+        let v2 = [0.0, 1.0, 0.0, -a];
+        let mix = |p: f64, q: f64| -> Vec<f64> { (0..4).map(|i| p * v1[i] + q * v2[i]).collect() };
+        let b = super::readable_basis(&[mix(0.8, 0.6), mix(-0.6, 0.8)], &[1.0; 4]);
+        let names: Vec<String> = ["gx", "gy", "dxy", "dyx"].iter().map(|s| s.to_string()).collect();
+        let t: Vec<String> = b.iter().map(|v| super::combination(v, &[], &names).text).collect();
+        assert_eq!(t, vec!["gx + 0.3211 dxy", "gy - 0.3211 dyx"]);
     }
 }
