@@ -250,6 +250,8 @@ pub struct Stage {
     /// Noise overrides for simulation in this stage: (channel, noise).
     pub noise: Vec<(usize, Noise)>,
     pub samples: Option<Samples>,
+    /// Simulate with this stage's noise stream instead of its own.
+    pub stream: Option<usize>,
     /// Channels the stage's observations read as data.
     pub channels: Vec<usize>,
     pub span: Span,

@@ -179,7 +179,7 @@ impl<'m> Runner<'m> {
             let truth: Vec<f64> = model.simulate.truth.iter().zip(truth_shift.iter()).map(|(t, d)| t + d).collect();
             let spec = SimSpec {
                 truth: model.simulate.truth.clone(),
-                stream: Stream { seed, stage: si as u64, trial: opts.trial, pass: pass as u64 },
+                stream: Stream { seed, stage: stage.stream.unwrap_or(si) as u64, trial: opts.trial, pass: pass as u64 },
                 offsets: offsets.to_vec(),
                 noisy: !opts.noise_free,
             };
@@ -215,8 +215,13 @@ impl<'m> Runner<'m> {
             problem.set_point(&values);
             problem.priors.clear();
             problem.estimates = estimates.clone();
+            // Earlier estimates an observation reads are uncertain
+            // measurements, weighted by their covariance; except those of
+            // stages the prior comes from, whose uncertainty the prior
+            // already carries (they are the values compensated with).
             problem.estimate_cov = results
                 .iter()
+                .filter(|r| !stage.prior_from.contains(&r.stage))
                 .filter_map(|r| r.covariance.as_ref().map(|c| (r.stage, r.free.clone(), c.clone())))
                 .collect();
             problem.add_declared_priors(model);

@@ -531,7 +531,7 @@ impl<'a> Checker<'a> {
             self.err(d);
         }
         for s in sims.iter().take(1) {
-            let (noise, samples) = self.sim_items(s, &mut sim, true);
+            let (noise, samples, _) = self.sim_items(s, &mut sim, true);
             sim.noise = noise;
             if let Some(m) = samples {
                 sim.samples = m;
@@ -547,9 +547,10 @@ impl<'a> Checker<'a> {
         s: &ast::SimulateDecl,
         sim: &mut Simulate,
         model_level: bool,
-    ) -> (Vec<(usize, Noise)>, Option<Samples>) {
+    ) -> (Vec<(usize, Noise)>, Option<Samples>, Option<usize>) {
         let mut noise = Vec::new();
         let mut samples = None;
+        let mut stream = None;
         for item in &s.items {
             match item {
                 ast::SimItem::Truth(pr, value) => {
@@ -607,6 +608,22 @@ impl<'a> Checker<'a> {
                         self.err(d);
                     }
                 }
+                ast::SimItem::Stream(s) => {
+                    if model_level {
+                        let d = Diagnostic::error(Kind::Stage, "`stream` belongs in a stage's `simulate` block")
+                            .at(s.span, "at model level");
+                        self.err(d);
+                    } else {
+                        match self.stage_names.get(&s.name).copied() {
+                            Some((i, _)) => stream = Some(i),
+                            None => {
+                                let d = Diagnostic::error(Kind::Stage, format!("unknown stage `{}`", s.name))
+                                    .at(s.span, "not declared");
+                                self.err(d);
+                            }
+                        }
+                    }
+                }
                 ast::SimItem::Samples(mode) => match mode.name.as_str() {
                     "averaged" => samples = Some(Samples::Averaged),
                     "kept" => samples = Some(Samples::Kept),
@@ -618,7 +635,7 @@ impl<'a> Checker<'a> {
                 },
             }
         }
-        (noise, samples)
+        (noise, samples, stream)
     }
 
     /// The slots a parameter reference names (`b`, `b[x]`, `theta0[2, 3]`).

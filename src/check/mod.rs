@@ -500,6 +500,7 @@ fn placeholder_stage(name: &ast::Ident) -> Stage {
         constraints: Vec::new(),
         noise: Vec::new(),
         samples: None,
+        stream: None,
         channels: Vec::new(),
         span: name.span,
     }

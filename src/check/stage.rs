@@ -336,9 +336,10 @@ impl<'a> Checker<'a> {
                         seed: 0,
                         samples: Samples::Averaged,
                     };
-                    let (noise, samples) = self.sim_items(sim, &mut dummy, false);
+                    let (noise, samples, stream) = self.sim_items(sim, &mut dummy, false);
                     st.noise = noise;
                     st.samples = samples;
+                    st.stream = stream;
                 }
             }
         }

@@ -36,6 +36,12 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
         let mut step = a.step(&f.z, n, lambda);
         let null = a.null_space();
         min_norm_in_gauge(&mut step, &null, &gauge, &scales);
+        // Converged when the Gauss-Newton step from here is negligible: no
+        // need to evaluate the point it leads to.
+        if lambda == 0.0 && a.step_sigmas(&step) < tol_step {
+            status = Status::Converged;
+            break;
+        }
         let xn: Vec<f64> = x.iter().zip(&step).map(|(a, b)| a + b).collect();
         let (fnew, snew) = accumulate(problem, rows, &xn)?;
         if fnew.cost.is_finite() && fnew.cost <= f.cost {
@@ -66,7 +72,7 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
                 lambda = 0.0;
             }
             rejected = 0;
-            if sig < tol_step || rel < tol_cost {
+            if rel < tol_cost && sig < 1.0 {
                 status = Status::Converged;
                 break;
             }

@@ -250,9 +250,16 @@ pub struct SimulateDecl {
 #[derive(Debug, Clone, PartialEq)]
 pub enum SimItem {
     Truth(ParamRef, Expr),
-    Noise { channel: Ident, sigma: Expr, rate: Expr, span: Span },
+    Noise {
+        channel: Ident,
+        sigma: Expr,
+        rate: Expr,
+        span: Span,
+    },
     Seed(u64, Span),
     Samples(Ident),
+    /// `stream S`: simulate with stage S's noise stream (the same data).
+    Stream(Ident),
 }
 
 // ------------------------------------------------------------ expressions

@@ -529,6 +529,7 @@ fn rule_name(r: Rule) -> &'static str {
         truth_stmt | kw_truth => "`truth`",
         seed_stmt | kw_seed => "`seed`",
         samples_stmt => "`samples`",
+        stream_stmt => "`stream`",
         kw_model | model_decl => "`model`",
         kw_import | import_decl => "`import`",
         kw_const | const_decl => "`const`",
@@ -1074,6 +1075,7 @@ impl Builder {
                     items.push(SimItem::Seed(v, qspan));
                 }
                 Rule::samples_stmt => items.push(SimItem::Samples(self.ident(next(&mut g, "mode")?))),
+                Rule::stream_stmt => items.push(SimItem::Stream(self.ident(next(&mut g, "stage")?))),
                 _ => {}
             }
         }
