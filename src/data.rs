@@ -401,12 +401,22 @@ impl SimulatedSeries {
         row.data.resize(self.layout.width, f64::NAN);
         row.sigma.clone_from(&self.noise);
         let mut o = 0;
+        // Components come in pairs from one Box-Muller transform.
+        let mut pair: Option<(usize, [f64; 2])> = None;
         for (c, n) in &self.channels {
             for j in 0..*n {
                 let idx = self.layout.offsets[*c] + j;
                 let mut v = self.out[o + j];
                 if self.noisy && self.noise[idx].is_finite() {
-                    v += self.noise[idx] * self.stream.normal(k as u64, idx as u64);
+                    let z = match pair {
+                        Some((p, z)) if p == idx / 2 => z,
+                        _ => {
+                            let z = self.stream.pair(k as u64, (idx / 2) as u64);
+                            pair = Some((idx / 2, z));
+                            z
+                        }
+                    };
+                    v += self.noise[idx] * z[idx % 2];
                 }
                 row.data[idx] = v;
             }

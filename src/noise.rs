@@ -3,7 +3,7 @@
 //! Every simulated sample's noise is a pure function of
 //! `(seed, stage, trial, pass, row, component)`: a SplitMix64-style mix of
 //! those counters gives two independent uniforms, and the Box-Muller
-//! transform a standard normal. No generator state is carried from one
+//! transform two independent standard normals (components `2k`, `2k+1`). No generator state is carried from one
 //! sample to the next, so results do not depend on evaluation order or on
 //! the number of threads, and any sample can be regenerated on its own
 //! (time series are simulated on the fly, never stored).
@@ -20,14 +20,24 @@ pub struct Stream {
 impl Stream {
     /// A standard normal variate for `(row, component)` of this stream.
     pub fn normal(&self, row: u64, component: u64) -> f64 {
+        self.pair(row, component / 2)[(component % 2) as usize]
+    }
+
+    /// The two independent standard normals of components `2k` and
+    /// `2k + 1` of `row`: one Box-Muller transform yields both (cosine and
+    /// sine branch), so callers that walk components in order pay one
+    /// logarithm and one `sin_cos` per two samples.
+    pub fn pair(&self, row: u64, k: u64) -> [f64; 2] {
         let key =
             mix(mix(mix(mix(mix(self.seed ^ 0x9E37_79B9_7F4A_7C15) ^ self.stage) ^ self.trial) ^ self.pass) ^ row);
-        let a = mix(key ^ (2 * component + 1).wrapping_mul(0xD1B5_4A32_D192_ED03));
+        let a = mix(key ^ (2 * k + 1).wrapping_mul(0xD1B5_4A32_D192_ED03));
         let b = mix(a ^ 0x8CB9_2BA7_2F3D_8DD7);
         // Uniforms in (0, 1]: the top 53 bits, shifted off zero.
         let u1 = ((a >> 11) as f64 + 1.0) * (1.0 / 9_007_199_254_740_992.0);
         let u2 = (b >> 11) as f64 * (1.0 / 9_007_199_254_740_992.0);
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        let r = (-2.0 * u1.ln()).sqrt();
+        let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+        [r * c, r * s]
     }
 }
 
@@ -67,5 +77,24 @@ mod tests {
         assert!((x / n).abs() < 0.011);
         assert_eq!(s.normal(42, 1), s.normal(42, 1));
         assert_ne!(s.normal(42, 1), s.normal(42, 2));
+    }
+
+    /// The sine and cosine branches of one transform are independent
+    /// (first principles: Box-Muller), and `normal` reads the same values.
+    #[test]
+    fn pair_components_independent() {
+        let s = Stream { seed: 3, stage: 0, trial: 1, pass: 0 };
+        let n = 200_000;
+        let (mut c, mut v1) = (0.0, 0.0);
+        for k in 0..n {
+            let [a, b] = s.pair(k, 5);
+            assert_eq!(a, s.normal(k, 10));
+            assert_eq!(b, s.normal(k, 11));
+            c += a * b;
+            v1 += b * b;
+        }
+        let n = n as f64;
+        assert!((c / n).abs() < 0.011);
+        assert!((v1 / n - 1.0).abs() < 0.016);
     }
 }

@@ -307,7 +307,9 @@ impl Problem {
                     return Err(no_noise(&g.name, &rows.label(r)));
                 };
                 Self::whiten(&comps, &chol, &self.out, &self.jac, ncols, n, &mut self.wr, &mut self.wj, &mut sums[gi]);
-                self.check_finite(&g.name, &rows.label(r))?;
+                if !self.finite() {
+                    return Err(not_finite(&g.name, &rows.label(r)));
+                }
                 sink(WhiteRows { r: &self.wr, j: &self.wj });
             }
             let joint: Vec<usize> =
@@ -368,8 +370,10 @@ impl Problem {
                     sums[gi].count += 1;
                 }
             }
-            let first = self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
-            self.check_finite(&first, &rows.label(r))?;
+            if !self.finite() {
+                let first = self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
+                return Err(not_finite(&first, &rows.label(r)));
+            }
             sink(WhiteRows { r: &self.wr, j: &self.wj });
         }
         // Priors.
@@ -430,13 +434,14 @@ impl Problem {
         }
     }
 
-    fn check_finite(&self, group: &str, row: &str) -> Result<(), Diagnostic> {
-        if self.wr.iter().chain(&self.wj).any(|v| !v.is_finite()) {
-            return Err(Diagnostic::error(Kind::Solver, format!("observation `{group}` is not finite at row `{row}`"))
-                .with_note("the residual or its derivative is NaN or infinite at the current estimates"));
-        }
-        Ok(())
+    fn finite(&self) -> bool {
+        self.wr.iter().chain(&self.wj).all(|v| v.is_finite())
     }
+}
+
+fn not_finite(group: &str, row: &str) -> Diagnostic {
+    Diagnostic::error(Kind::Solver, format!("observation `{group}` is not finite at row `{row}`"))
+        .with_note("the residual or its derivative is NaN or infinite at the current estimates")
 }
 
 /// Lower Cholesky factor of a small symmetric positive-definite matrix.
