@@ -200,10 +200,10 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
     let mut data_params: Vec<Slot> = Vec::new();
     for c in &stage.channels {
         model.channels[*c].model.visit_inputs(model.env(), &mut |i| {
-            if let Input::Param(s) = i {
-                if !data_params.contains(&s) {
-                    data_params.push(s);
-                }
+            if let Input::Param(s) = i
+                && !data_params.contains(&s)
+            {
+                data_params.push(s);
             }
         });
     }

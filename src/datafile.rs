@@ -359,10 +359,8 @@ pub fn parse_csv(
                     continue;
                 }
             }
-        } else if is_time {
-            if let StageSource::Time { step, .. } = stage.source {
-                dwell = Some(step);
-            }
+        } else if is_time && let StageSource::Time { step, .. } = stage.source {
+            dwell = Some(step);
         }
         for (c, ch) in model.channels.iter().enumerate() {
             let noise = stage
@@ -374,10 +372,10 @@ pub fn parse_csv(
                 .or(ch.noise.as_ref());
             for k in 0..ch.len() {
                 let idx = layout.offsets[c] + k;
-                if row.sigma[idx].is_nan() {
-                    if let Some(n) = noise {
-                        row.sigma[idx] = n.sigma / (n.rate * dwell.unwrap_or(0.0)).max(1.0).sqrt();
-                    }
+                if row.sigma[idx].is_nan()
+                    && let Some(n) = noise
+                {
+                    row.sigma[idx] = n.sigma / (n.rate * dwell.unwrap_or(0.0)).max(1.0).sqrt();
                 }
             }
         }

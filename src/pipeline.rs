@@ -208,8 +208,8 @@ impl<'m> Runner<'m> {
                 (None, StageSource::Estimates) => Box::new(crate::data::noise_free_rows(model, stage, &values, None)?),
             };
             n_rows = rows.len();
-            if !self.problems.contains_key(&si) {
-                self.problems.insert(si, Problem::new(model, si, &free, &values)?);
+            if let std::collections::hash_map::Entry::Vacant(e) = self.problems.entry(si) {
+                e.insert(Problem::new(model, si, &free, &values)?);
             }
             let problem = self.problems.get_mut(&si).expect("just inserted");
             problem.set_point(&values);

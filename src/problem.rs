@@ -266,11 +266,10 @@ impl Problem {
                 if sa != sb {
                     continue;
                 }
-                if let Some((_, free, c)) = self.estimate_cov.iter().find(|e| e.0 == sa) {
-                    if let (Some(i), Some(j)) = (free.iter().position(|s| *s == xa), free.iter().position(|s| *s == xb))
-                    {
-                        est_cov[a * ne + b] = c[i * free.len() + j];
-                    }
+                if let Some((_, free, c)) = self.estimate_cov.iter().find(|e| e.0 == sa)
+                    && let (Some(i), Some(j)) = (free.iter().position(|s| *s == xa), free.iter().position(|s| *s == xb))
+                {
+                    est_cov[a * ne + b] = c[i * free.len() + j];
                 }
             }
         }
@@ -381,10 +380,9 @@ impl Problem {
         for p in &self.priors {
             let mut r = vec![0.0; p.rows];
             for (i, ri) in r.iter_mut().enumerate() {
-                for k in 0..n {
-                    let a = p.sqrt_info[i * n + k];
-                    if a != 0.0 {
-                        *ri += a * (x[k] - p.x0[k]);
+                for ((a, xk), x0k) in p.sqrt_info[i * n..(i + 1) * n].iter().zip(x).zip(&p.x0) {
+                    if *a != 0.0 {
+                        *ri += a * (xk - x0k);
                     }
                 }
             }
@@ -454,7 +452,7 @@ pub fn cholesky(a: &[f64], n: usize) -> Option<Vec<f64>> {
                 s -= l[i * n + k] * l[j * n + k];
             }
             if i == j {
-                if !(s > 0.0) || !s.is_finite() {
+                if s.is_nan() || s <= 0.0 || !s.is_finite() {
                     return None;
                 }
                 l[i * n + i] = s.sqrt();

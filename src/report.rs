@@ -356,12 +356,13 @@ pub fn readable_basis(null: &[Vec<f64>], scales: &[f64]) -> Vec<Vec<f64>> {
         for x in m[row].iter_mut() {
             *x /= piv;
         }
-        for r in 0..k {
+        let pivot_row = m[row].clone();
+        for (r, mr) in m.iter_mut().enumerate().take(k) {
             if r != row {
-                let f = m[r][col];
+                let f = mr[col];
                 if f != 0.0 {
-                    for c in 0..n {
-                        m[r][c] -= f * m[row][c];
+                    for (x, p) in mr.iter_mut().zip(&pivot_row).take(n) {
+                        *x -= f * p;
                     }
                 }
             }

@@ -126,7 +126,7 @@ fn bad_data_is_refused_with_exit_code_2() {
     let good_rows: String = (1..=18).map(|k| format!("{k},0.1,0.2,-9.8\n")).collect();
     bad_data(&format!("{HEADER}1,NaN,0,0\n{good_rows}"), "`NaN` is not a measurement");
     bad_data(&format!("{HEADER}1,inf,0,0\n{good_rows}"), "`inf` is not a measurement");
-    bad_data(&format!("label,N[x] (m/s^2),N[y] (m/s^2)\n1,0,0\n"), "missing column `N[z]`");
+    bad_data("label,N[x] (m/s^2),N[y] (m/s^2)\n1,0,0\n", "missing column `N[z]`");
     bad_data(&format!("{HEADER}1,0.1,0.2,-9.8\n2,0.1,0.2,-9.8\n"), "too few rows");
     bad_data(
         &format!("label,N[x] (deg),N[y] (m/s^2),N[z] (m/s^2)\n{good_rows}"),

@@ -92,7 +92,7 @@ impl<'a> Checker<'a> {
                                     dd
                                 ),
                             )
-                            .at(e.span, format!("{}", nt.describe()))
+                            .at(e.span, nt.describe().to_string())
                             .with_label(decl.value.span, "declared here");
                             self.err(d);
                             None
@@ -165,12 +165,11 @@ impl<'a> Checker<'a> {
         // prior or the bounds.
         if init_ty.zero && decl.show.is_none() {
             let hint = decl.prior.as_ref().or(decl.bounds.as_ref().map(|b| &b.1));
-            if let Some(e) = hint {
-                if let Some((_, d, t)) = self.const_expr(e, &Scope::constant("a prior standard deviation")) {
-                    if !t.zero {
-                        dim = d;
-                    }
-                }
+            if let Some(e) = hint
+                && let Some((_, d, t)) = self.const_expr(e, &Scope::constant("a prior standard deviation"))
+                && !t.zero
+            {
+                dim = d;
             }
         }
         let show = match &decl.show {

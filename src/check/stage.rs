@@ -396,10 +396,11 @@ impl<'a> Checker<'a> {
         for (c, e) in &st.controls {
             let mut later = None;
             e.visit_inputs(self.env(), &mut |i| {
-                if let Input::Control(k) = i {
-                    if !expanded.iter().any(|(x, _)| *x == k) && st.controls.iter().any(|(x, _)| *x == k) {
-                        later = Some(k);
-                    }
+                if let Input::Control(k) = i
+                    && !expanded.iter().any(|(x, _)| *x == k)
+                    && st.controls.iter().any(|(x, _)| *x == k)
+                {
+                    later = Some(k);
                 }
             });
             if let Some(k) = later {

@@ -204,12 +204,12 @@ impl Analysis {
         let mut y = vec![0.0; n];
         for j in 0..self.rank {
             let mut uz = 0.0;
-            for i in 0..m {
-                uz += self.u[i * k + j] * z[i];
+            for (i, zi) in z.iter().enumerate().take(m) {
+                uz += self.u[i * k + j] * zi;
             }
             let f = self.s[j] / (self.s[j] * self.s[j] + lambda);
-            for a in 0..n {
-                y[a] -= self.v[a * n + j] * f * uz;
+            for (a, ya) in y.iter_mut().enumerate() {
+                *ya -= self.v[a * n + j] * f * uz;
             }
         }
         (0..n).map(|a| y[a] / self.d[a]).collect()
