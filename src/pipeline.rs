@@ -176,14 +176,12 @@ impl<'m> Runner<'m> {
         let mut covariance = None;
         let mut n_rows = 0;
         for pass in 0..max_passes {
-            let truth: Vec<f64> = model.simulate.truth.iter().zip(truth_shift.iter()).map(|(t, d)| t + d).collect();
             let spec = SimSpec {
                 truth: model.simulate.truth.clone(),
                 stream: Stream { seed, stage: stage.stream.unwrap_or(si) as u64, trial: opts.trial, pass: pass as u64 },
                 offsets: offsets.to_vec(),
                 noisy: !opts.noise_free,
             };
-            let _ = truth;
             let mut rows: Box<dyn RowSource> = match (data_files, &stage.source) {
                 (Some(files), _) => match files.get(pass) {
                     Some(t) => Box::new(t.clone()),
@@ -288,8 +286,7 @@ impl<'m> Runner<'m> {
                 pass_rec.adjust.push((*c, amount));
                 // Turning a control by minus a parameter cancels that much of
                 // it: the next pass estimates what is left.
-                if let Some((s, sign)) = cancelled_param(e) {
-                    let _ = sign;
+                if let Some(s) = cancelled_param(e) {
                     truth_shift[s] += amount;
                     values[s] += amount;
                 }
@@ -350,14 +347,14 @@ fn start_values(model: &Model, si: usize, results: &[StageResult]) -> Vec<f64> {
     stage_point(stage, &v)
 }
 
-/// A parameter that an `adjust` amount cancels: `-p` or `p`.
-fn cancelled_param(e: &Expr) -> Option<(Slot, f64)> {
-    match e {
-        Expr::Input(Input::Param(s)) => Some((*s, 1.0)),
-        Expr::Neg(inner) => match inner.as_ref() {
-            Expr::Input(Input::Param(s)) => Some((*s, -1.0)),
-            _ => None,
-        },
+/// The parameter an `adjust c by -p` amount cancels. Turning the control by
+/// minus the estimate leaves `p - p_hat` of the offset in the instrument.
+pub(crate) fn cancelled_param(e: &Expr) -> Option<Slot> {
+    let Expr::Neg(inner) = e else { return None };
+    // A scalar parameter reads as a one-element group; an element as an input.
+    match inner.as_ref() {
+        Expr::Input(Input::Param(s)) => Some(*s),
+        Expr::Params { first, len: 1, scalar: true } => Some(*first),
         _ => None,
     }
 }

@@ -60,6 +60,10 @@ pub struct StageReport {
     pub groups: Vec<GroupReport>,
     pub adjustments: Vec<Adjustment>,
     pub gauge: bool,
+    /// Estimates outside their declared bounds (possible with `lsq` and
+    /// `kalman`, which do not enforce bounds).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub outside_bounds: Vec<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub message: Option<String>,
 }
@@ -110,6 +114,9 @@ pub struct Adjustment {
     pub control: String,
     /// SI.
     pub amount: f64,
+    /// Display unit and its scale (SI per unit).
+    pub unit: String,
+    pub scale: f64,
 }
 
 impl RunReport {
@@ -278,6 +285,13 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         .collect();
     let scales: Vec<f64> = r.free.iter().map(|s| model.groups[model.slots[*s].group].show.scale).collect();
     let names: Vec<String> = r.free.iter().map(|s| model.slots[*s].name.clone()).collect();
+    // Only `qp` enforces bounds; say when another backend ended outside.
+    let outside_bounds = r
+        .free
+        .iter()
+        .filter(|s| model.slots[**s].bounds.is_some_and(|(lo, hi)| !(lo..=hi).contains(&r.values[**s])))
+        .map(|s| model.slots[*s].name.clone())
+        .collect();
     let unobservable = readable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();
     let identifiable =
         identifiable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();
@@ -300,10 +314,19 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         .iter()
         .enumerate()
         .flat_map(|(p, pass)| {
-            pass.adjust.iter().map(move |(c, a)| Adjustment {
-                pass: p + 1,
-                control: model.controls[*c].name.clone(),
-                amount: *a,
+            pass.adjust.iter().map(move |(c, a)| {
+                // Shown in the unit of the parameter it cancels, if any.
+                let cancelled = st.repeat.as_ref().and_then(|rep| {
+                    rep.adjust.iter().find(|(k, _)| k == c).and_then(|(_, e)| crate::pipeline::cancelled_param(e))
+                });
+                let (unit, scale) = match cancelled {
+                    Some(s) => {
+                        let show = &model.groups[model.slots[s].group].show;
+                        (show.text.clone(), show.scale)
+                    }
+                    None => (model.controls[*c].unit.text.clone(), model.controls[*c].unit.scale),
+                };
+                Adjustment { pass: p + 1, control: model.controls[*c].name.clone(), amount: *a, unit, scale }
             })
         })
         .collect();
@@ -323,6 +346,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         groups,
         adjustments,
         gauge: rep.gauge_used,
+        outside_bounds,
         message: rep.message.clone(),
     }
 }
@@ -551,7 +575,13 @@ fn render_stage(s: &StageReport) -> String {
         ));
     }
     for a in &s.adjustments {
-        out.push_str(&format!("  after pass {}: adjusted {} by {} (SI)\n", a.pass, a.control, g(a.amount, 6)));
+        out.push_str(&format!(
+            "  after pass {}: adjusted {} by {} {}\n",
+            a.pass,
+            a.control,
+            g(a.amount / a.scale, 6),
+            a.unit
+        ));
     }
     if !s.unobservable.is_empty() {
         let what = if s.gauge { "not observable (held by the gauge)" } else { "not observable" };
@@ -563,6 +593,12 @@ fn render_stage(s: &StageReport) -> String {
         for u in &s.identifiable {
             out.push_str(&format!("    {}\n", u.text));
         }
+    }
+    if !s.outside_bounds.is_empty() {
+        out.push_str(&format!(
+            "  note: outside the declared bounds: {} (only `solve qp` enforces bounds)\n",
+            s.outside_bounds.join(", ")
+        ));
     }
     if let Some(m) = &s.message {
         out.push_str(&format!("  note: {m}\n"));

@@ -183,6 +183,18 @@ fn qp_respects_a_bound_that_the_optimum_violates() {
     assert!((s.sigma(m.slot("a").unwrap()).unwrap() - 1e-6 / 5f64.sqrt()).abs() < 1e-12);
 }
 
+/// `lsq` does not enforce bounds; the report names the estimate that ends
+/// outside them (b = 1.99 ppm per unit against a bound of 1.5, as above).
+#[test]
+fn lsq_reports_an_estimate_outside_its_bounds() {
+    let text = LINE.replace("param b = 0", "param b = 0 show ppm in [-10 ppm, 1.5 ppm]").replace("SOLVER", "lsq");
+    let m = model(&text);
+    let r = run_with(&m, "fit", LINE_DATA);
+    let rep = calc::report::RunReport::new(&m, &r);
+    assert_eq!(rep.stages[0].outside_bounds, vec!["b".to_string()]);
+    assert!(rep.render().contains("outside the declared bounds: b"));
+}
+
 #[test]
 fn qp_respects_a_linear_constraint() {
     // a + b == 3 ppm: minimise sum (y - a - b u)^2 on that line. With
@@ -212,4 +224,67 @@ fn qp_reports_infeasible_constraints() {
     let m = model(&text);
     let r = run_with(&m, "fit", LINE_DATA);
     assert_eq!(r.stages[0].status, Status::Infeasible);
+}
+
+/// `adjust a by -p` turns the control by minus the estimate, so the next
+/// pass sees `p - p_hat` of the offset: the truth the report compares with
+/// moves by the same amount, for a scalar parameter as for an element.
+#[test]
+fn adjust_by_minus_a_parameter_moves_its_truth() {
+    let text = "
+control a : rad
+param p = 0 arcsec show arcsec
+param q[1] = 0 arcsec show arcsec
+param s = 0 show ppm
+measure y : 1 = sin(a + p + q[1]) + s noise 1 ppm at 1 Hz
+schedule pts (a) unit 1 deg dwell 10 s { 1: 0  2: 90  3: 180  4: 270 }
+stage fit on pts {
+  observe y
+  estimate p, q[1], s
+  gauge min_norm p, q
+  repeat at most 3 until abs(p) < 1 arcsec {
+    adjust a by -p
+  }
+}
+simulate {
+  truth p = 70 arcsec
+  truth q[1] = 30 arcsec
+  seed 3
+}";
+    let m = model(text);
+    let r = run(&m, &Options::default()).expect("runs");
+    let st = &r.stages[0];
+    assert!(st.passes.len() >= 2, "one adjustment at least");
+    let arcsec = std::f64::consts::PI / 180.0 / 3600.0;
+    let p = m.slots.iter().position(|s| s.name == "p").unwrap();
+    // The gauge splits the 100 arcsec sum evenly (minimum norm), so pass 1
+    // estimates p = 50 arcsec and the turn leaves 70 - 50 = 20 arcsec of it.
+    let moved: f64 = st.passes.iter().flat_map(|ps| ps.adjust.iter().map(|(_, a)| a)).sum();
+    let truth = st.truth.as_ref().unwrap()[p].unwrap();
+    assert!((truth - (70.0 * arcsec + moved)).abs() < 1e-15, "truth {truth} moved {moved}");
+    assert!((moved + 50.0 * arcsec).abs() < 0.1 * arcsec, "moved {} arcsec", moved / arcsec);
+}
+
+/// The filter's diffuse start (`init_sigma`) is not information: with a
+/// prior on `b` only, `a - c` is still unobservable and the stage says so.
+#[test]
+fn kalman_reports_rank_deficiency_despite_an_unrelated_prior() {
+    let text = "
+control u : 1
+param a = 0 show ppm
+param c = 0 show ppm
+param b = 0 show ppm prior 1 ppm
+measure y : 1 = (a + c) + b * u noise 1e-6 at 1 Hz
+schedule pts (u) { 1: 0  2: 1  3: 2 }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate a, b, c
+  solve kalman
+}";
+    let m = model(text);
+    let r = run_with(&m, "fit", "label,u,y\n1,0,1e-6\n2,1,2e-6\n3,2,3.1e-6\n");
+    let s = &r.stages[0];
+    assert_eq!(s.status, Status::RankDeficient);
+    let rep = calc::report::RunReport::new(&m, &r);
+    assert_eq!(rep.stages[0].unobservable[0].text, "a - c");
 }

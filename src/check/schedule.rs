@@ -216,6 +216,19 @@ impl<'a> Checker<'a> {
             )
             .at(r.span, format!("{} value{}", r.cells.len(), if r.cells.len() == 1 { "" } else { "s" }))
             .with_label(s.name.span, format!("columns: {}", names.join(", ")));
+            // `0 deg` in a cell reads as two cells: a number and a name.
+            let unit_cell = r.cells.iter().any(|c| {
+                matches!(c, ast::Cell::Value(ast::Expr { kind: ast::ExprKind::Name { qualifier: None, name }, .. })
+                    if crate::units::lookup(&name.name).is_some())
+            });
+            let d = if unit_cell {
+                d.with_help(
+                    "schedule values are plain numbers: give their unit once after the columns \
+                     (`unit 1 deg`), or they are in each control's declared unit",
+                )
+            } else {
+                d
+            };
             self.err(d);
             ex.failed = true;
             return;

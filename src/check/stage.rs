@@ -247,18 +247,10 @@ impl<'a> Checker<'a> {
                     }
                     let scope = self.stage_scope(&sc, true, "an iterate-until condition");
                     let cond = self.expr(until, &scope);
-                    if let Some((ir, _)) = &cond {
-                        let mut data = false;
-                        ir.visit_inputs(self.env(), &mut |i| {
-                            data |= matches!(i, Input::Channel(..) | Input::Control(_) | Input::Time)
-                        });
-                        if data {
-                            let d = Diagnostic::error(Kind::Stage, "an `until` condition may only read estimates")
-                                .at(until.span, "reads data, a control or the time")
-                                .with_note("it is evaluated once per pass, after the solve");
-                            self.err(d);
-                            continue;
-                        }
+                    if let Some((ir, _)) = &cond
+                        && !self.reads_only_estimates(ir, until.span, "an `until` condition")
+                    {
+                        continue;
                     }
                     if let Some((_, ty)) = &cond
                         && ty.shape != Shape::Bool
@@ -293,6 +285,9 @@ impl<'a> Checker<'a> {
                         }
                         let scope = self.stage_scope(&sc, true, "an adjustment");
                         let Some((ir, ty)) = self.expr(amount, &scope) else { continue };
+                        if !self.reads_only_estimates(&ir, amount.span, "an adjustment") {
+                            continue;
+                        }
                         if ty.shape != Shape::Scalar {
                             let d = Diagnostic::error(
                                 Kind::Shape,
@@ -711,6 +706,20 @@ impl<'a> Checker<'a> {
             spec.values[i] = v;
         }
         Some(spec)
+    }
+
+    /// `until` and `adjust` are evaluated once per pass, after the solve:
+    /// they may read estimates and sigmas, not data, controls or the time.
+    fn reads_only_estimates(&mut self, ir: &Expr, span: Span, what: &str) -> bool {
+        let mut data = false;
+        ir.visit_inputs(self.env(), &mut |i| data |= matches!(i, Input::Channel(..) | Input::Control(_) | Input::Time));
+        if data {
+            let d = Diagnostic::error(Kind::Stage, format!("{what} may only read estimates"))
+                .at(span, "reads data, a control or the time")
+                .with_note("it is evaluated once per pass, after the solve");
+            self.err(d);
+        }
+        !data
     }
 
     fn stage_scope<'s>(&self, sc: &'s StageScope, sigma: bool, what: &'static str) -> Scope<'s> {

@@ -117,13 +117,24 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
     if x.iter().any(|v| !v.is_finite()) {
         return Ok(stopped(Status::NumericalError, x, None, sums, "the estimate is not finite".into()));
     }
-    // What the data (not the prior) determine.
+    // What the data and the declared priors determine: the diffuse
+    // `init_sigma` start is not information, so a direction only it holds
+    // is unobservable.
     let df = data_factor.unwrap_or_else(|| Accumulator::new(n).finish());
-    let Some(a) = Analysis::new(&df.r, n, n, rank_tol) else {
+    let mut info = Accumulator::new(n);
+    for i in 0..n {
+        info.push(&df.r[i * n..(i + 1) * n], 0.0);
+    }
+    for p in &problem.priors {
+        for i in 0..p.rows {
+            info.push(&p.sqrt_info[i * n..(i + 1) * n], 0.0);
+        }
+    }
+    let info = info.finish();
+    let Some(a) = Analysis::new(&info.r, n, n, rank_tol) else {
         return Ok(stopped(Status::NumericalError, x, None, sums, "the SVD of the information failed".into()));
     };
-    let has_real_prior = !problem.priors.is_empty();
-    if !a.gauge_covers(&gauge) && !has_real_prior {
+    if !a.gauge_covers(&gauge) {
         return Ok(stopped(Status::RankDeficient, x, Some(&a), sums, "the data do not determine every unknown".into()));
     }
     let covariance = factor.and_then(|f| Analysis::new(&f.r, n, n, 1e-15).map(|a| a.covariance()));

@@ -215,11 +215,26 @@ impl Analysis {
         (0..n).map(|a| y[a] / self.d[a]).collect()
     }
 
+    /// The diagonal of `covariance()`, without forming the matrix.
+    pub fn variances(&self) -> Vec<f64> {
+        let n = self.n;
+        (0..n)
+            .map(|a| {
+                let row = &self.v[a * n..a * n + self.rank];
+                let q: f64 = row.iter().zip(&self.s).map(|(v, s)| (v / s) * (v / s)).sum();
+                q / (self.d[a] * self.d[a])
+            })
+            .collect()
+    }
+
     /// Largest |step_k| / sigma_k.
     pub fn step_sigmas(&self, step: &[f64]) -> f64 {
-        let c = self.covariance();
-        let n = self.n;
-        (0..n).filter(|k| c[k * n + k] > 0.0).map(|k| step[k].abs() / c[k * n + k].sqrt()).fold(0.0, f64::max)
+        self.variances()
+            .iter()
+            .zip(step)
+            .filter(|(v, _)| **v > 0.0)
+            .map(|(v, s)| s.abs() / v.sqrt())
+            .fold(0.0, f64::max)
     }
 }
 
