@@ -95,6 +95,17 @@ pub struct Problem {
     row: Row,
     wr: Vec<f64>,
     wj: Vec<f64>,
+    /// Per-row scratch for the whitening (no allocation per row).
+    scratch: Scratch,
+}
+
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    cov: Vec<f64>,
+    chol: Vec<f64>,
+    comps: Vec<usize>,
+    /// Residual components weighted jointly (groups without a sigma).
+    joint: Vec<usize>,
 }
 
 impl Problem {
@@ -186,6 +197,7 @@ impl Problem {
             row: Row::default(),
             wr: Vec::new(),
             wj: Vec::new(),
+            scratch: Scratch::default(),
         };
         p.constraints = linear_constraints(model, stage, free, point)?;
         Ok(p)
@@ -293,31 +305,49 @@ impl Problem {
             // others together, by the covariance the data noise and the
             // estimates' covariances induce through the observations (so
             // observations sharing inputs are weighted as correlated).
+            let sc = &mut self.scratch;
             for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_some()) {
                 let (so, sl) = g.sigma.unwrap_or((0, 1));
                 let l = g.len;
-                let mut cov = vec![0.0; l * l];
+                sc.cov.clear();
+                sc.cov.resize(l * l, 0.0);
                 for a in 0..l {
                     let s = self.out[so + if sl == 1 { 0 } else { a }];
-                    cov[a * l + a] = s * s;
+                    sc.cov[a * l + a] = s * s;
                 }
-                let comps: Vec<usize> = (g.start..g.start + l).collect();
-                let Some(chol) = cholesky(&cov, l) else {
+                sc.comps.clear();
+                sc.comps.extend(g.start..g.start + l);
+                if !cholesky(&sc.cov, l, &mut sc.chol) {
                     return Err(no_noise(&g.name, &rows.label(r)));
-                };
-                Self::whiten(&comps, &chol, &self.out, &self.jac, ncols, n, &mut self.wr, &mut self.wj, &mut sums[gi]);
-                if !self.finite() {
+                }
+                Self::whiten(
+                    &sc.comps,
+                    &sc.chol,
+                    &self.out,
+                    &self.jac,
+                    ncols,
+                    n,
+                    &mut self.wr,
+                    &mut self.wj,
+                    &mut sums[gi],
+                );
+                if !finite(&self.wr, &self.wj) {
                     return Err(not_finite(&g.name, &rows.label(r)));
                 }
                 sink(WhiteRows { r: &self.wr, j: &self.wj });
             }
-            let joint: Vec<usize> =
-                self.groups.iter().filter(|g| g.sigma.is_none()).flat_map(|g| g.start..g.start + g.len).collect();
+            if sc.joint.is_empty() {
+                sc.joint
+                    .extend(self.groups.iter().filter(|g| g.sigma.is_none()).flat_map(|g| g.start..g.start + g.len));
+            }
+            let joint = &sc.joint;
             if joint.is_empty() {
                 continue;
             }
             let l = joint.len();
-            let mut cov = vec![0.0; l * l];
+            let cov = &mut sc.cov;
+            cov.clear();
+            cov.resize(l * l, 0.0);
             for (a, ra) in joint.iter().enumerate() {
                 for (b, rb) in joint.iter().enumerate().take(a + 1) {
                     let mut c = 0.0;
@@ -345,13 +375,13 @@ impl Problem {
                     cov[b * l + a] = c;
                 }
             }
-            let Some(chol) = cholesky(&cov, l) else {
+            if !cholesky(cov, l, &mut sc.chol) {
                 let name = self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
                 return Err(no_noise(&name, &rows.label(r)));
-            };
+            }
             Self::whiten(
-                &joint,
-                &chol,
+                joint,
+                &sc.chol,
                 &self.out,
                 &self.jac,
                 ncols,
@@ -369,7 +399,7 @@ impl Problem {
                     sums[gi].count += 1;
                 }
             }
-            if !self.finite() {
+            if !finite(&self.wr, &self.wj) {
                 let first = self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
                 return Err(not_finite(&first, &rows.label(r)));
             }
@@ -431,10 +461,6 @@ impl Problem {
             sums.chi2 += v * v;
         }
     }
-
-    fn finite(&self) -> bool {
-        self.wr.iter().chain(&self.wj).all(|v| v.is_finite())
-    }
 }
 
 fn not_finite(group: &str, row: &str) -> Diagnostic {
@@ -442,9 +468,11 @@ fn not_finite(group: &str, row: &str) -> Diagnostic {
         .with_note("the residual or its derivative is NaN or infinite at the current estimates")
 }
 
-/// Lower Cholesky factor of a small symmetric positive-definite matrix.
-pub fn cholesky(a: &[f64], n: usize) -> Option<Vec<f64>> {
-    let mut l = vec![0.0; n * n];
+/// Lower Cholesky factor of a small symmetric matrix into `l`; false when
+/// it is not positive definite.
+pub fn cholesky(a: &[f64], n: usize, l: &mut Vec<f64>) -> bool {
+    l.clear();
+    l.resize(n * n, 0.0);
     for i in 0..n {
         for j in 0..=i {
             let mut s = a[i * n + j];
@@ -453,7 +481,7 @@ pub fn cholesky(a: &[f64], n: usize) -> Option<Vec<f64>> {
             }
             if i == j {
                 if s.is_nan() || s <= 0.0 || !s.is_finite() {
-                    return None;
+                    return false;
                 }
                 l[i * n + i] = s.sqrt();
             } else {
@@ -461,7 +489,11 @@ pub fn cholesky(a: &[f64], n: usize) -> Option<Vec<f64>> {
             }
         }
     }
-    Some(l)
+    true
+}
+
+fn finite(wr: &[f64], wj: &[f64]) -> bool {
+    wr.iter().chain(wj).all(|v| v.is_finite())
 }
 
 /// Solves `L Y = B` in place for `B` with `cols` columns (row-major).

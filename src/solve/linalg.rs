@@ -58,6 +58,18 @@ impl Accumulator {
             return;
         }
         let w = self.n + 1;
+        // A few rows (a schedule's positions, the tail of a long series):
+        // Givens rotations into R beat building a blocked QR.
+        if self.buf_rows < 2 * w {
+            let buf = std::mem::take(&mut self.buf);
+            for row in buf.chunks_exact(w) {
+                self.rotate_in(row);
+            }
+            self.buf = buf;
+            self.buf.clear();
+            self.buf_rows = 0;
+            return;
+        }
         let m = w + self.buf_rows;
         let a = Mat::<f64>::from_fn(m, w, |i, k| if i < w { self.r[i * w + k] } else { self.buf[(i - w) * w + k] });
         let qr = a.qr();
@@ -69,6 +81,39 @@ impl Accumulator {
         }
         self.buf.clear();
         self.buf_rows = 0;
+    }
+
+    /// Annihilates one row `[j | r]` against the triangular factor with
+    /// Givens rotations (Golub and Van Loan, *Matrix Computations*, 5.1.8).
+    fn rotate_in(&mut self, row: &[f64]) {
+        let w = self.n + 1;
+        let mut a = [0.0; 64];
+        let mut heap;
+        let a: &mut [f64] = if w <= a.len() {
+            &mut a[..w]
+        } else {
+            heap = vec![0.0; w];
+            &mut heap
+        };
+        a.copy_from_slice(row);
+        for i in 0..w {
+            let ai = a[i];
+            if ai == 0.0 {
+                continue;
+            }
+            let rii = self.r[i * w + i];
+            // Whitened entries are far from overflow; `hypot` costs 3x more.
+            let h = (rii * rii + ai * ai).sqrt();
+            let (c, s) = (rii / h, ai / h);
+            let ri = &mut self.r[i * w + i..(i + 1) * w];
+            ri[0] = h;
+            a[i] = 0.0;
+            for (rk, ak) in ri[1..].iter_mut().zip(a[i + 1..].iter_mut()) {
+                let (x, y) = (*rk, *ak);
+                *rk = c * x + s * y;
+                *ak = c * y - s * x;
+            }
+        }
     }
 
     pub fn finish(mut self) -> Factor {
@@ -155,5 +200,26 @@ mod tests {
         let x1 = -f.z[1] / f.r[3];
         let x0 = (-f.z[0] - f.r[1] * x1) / f.r[0];
         assert!((x0 - 2.0).abs() < 1e-10 && (x1 - 3.0).abs() < 1e-10, "{x0} {x1}");
+    }
+
+    /// Few rows take the Givens path: the normal equations of a 3-point
+    /// line fit (first principles) give intercept 1/6 and slope 1.5 for
+    /// y = (0, 2, 3) at t = (0, 1, 2); R'R must equal J'J.
+    #[test]
+    fn givens_path_matches_the_normal_equations() {
+        let mut acc = Accumulator::new(2);
+        for (t, y) in [(0.0, 0.0), (1.0, 2.0), (2.0, 3.0)] {
+            acc.push(&[1.0, t], -y);
+        }
+        let f = acc.finish();
+        let x1 = -f.z[1] / f.r[3];
+        let x0 = (-f.z[0] - f.r[1] * x1) / f.r[0];
+        assert!((x0 - 1.0 / 6.0).abs() < 1e-14 && (x1 - 1.5).abs() < 1e-14, "{x0} {x1}");
+        let rtr = gram(&f.r, 2, 2);
+        for (got, want) in rtr.iter().zip([3.0, 3.0, 3.0, 5.0]) {
+            assert!((got - want).abs() < 1e-14);
+        }
+        // The cost is that of the point the rows were taken at: 0 + 4 + 9.
+        assert!((f.cost - 13.0).abs() < 1e-12);
     }
 }

@@ -1,13 +1,27 @@
 //! Gauss-Newton with Levenberg-Marquardt damping.
 //!
 //! Each iteration streams the whitened rows into a triangular factor
-//! (`linalg::Accumulator`), takes the SVD of its column-scaled form and
-//! steps along `-(J'J + lambda I)^+ J' r` in scaled coordinates. Directions
+//! (`linalg::Accumulator`). Where the last rank analysis found every unknown
+//! determined and the factor is well conditioned, the Gauss-Newton step is a
+//! back-substitution ([`Triangular`]); otherwise, and always at the start
+//! and at the solution, the SVD of the column-scaled factor decides: the
+//! step is `-(J'J + lambda I)^+ J' r` in scaled coordinates, and directions
 //! below `rank_tol` are either resolved by the stage's gauge (minimum-norm
 //! step in the gauge parameters) or stop the solve as rank deficient.
 //! Reference: Nocedal and Wright, *Numerical Optimization*, 2nd ed., 10.3.
 
 use super::*;
+
+/// The linearisation at the current point: a rank analysis, or (full rank,
+/// undamped) just the triangular inverse.
+enum Lin {
+    Svd(Analysis),
+    Tri(Triangular),
+}
+
+/// A column closer than this (relative) to the span of the others sends
+/// the solver back to the SVD.
+const TRI_GUARD: f64 = 1e-6;
 
 pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
     let SolveInput { problem, rows, x0, spec, gauge, scales } = input;
@@ -18,7 +32,7 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
     let n = problem.n_free();
     let mut x = x0;
     let (mut f, mut sums) = accumulate(problem, rows, &x)?;
-    let Some(mut a) = Analysis::new(&f.r, n, n, rank_tol) else {
+    let Some(a) = Analysis::new(&f.r, n, n, rank_tol) else {
         return Ok(stopped(Status::NumericalError, x, None, sums, "the SVD of the Jacobian failed".into()));
     };
     if f.rows < n {
@@ -27,18 +41,29 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
     if !a.gauge_covers(&gauge) {
         return Ok(stopped(Status::RankDeficient, x, Some(&a), sums, "the data do not determine every unknown".into()));
     }
+    let mut lin = Lin::Svd(a);
     let mut lambda = spec.get("lambda");
     let mut trace = Vec::new();
     let mut status = Status::MaxIterations;
     let mut iterations = 0;
     let mut rejected = 0;
     while iterations < max_iter {
-        let mut step = a.step(&f.z, n, lambda);
-        let null = a.null_space();
-        min_norm_in_gauge(&mut step, &null, &gauge, &scales);
+        let (step, sig) = match &lin {
+            Lin::Tri(t) => {
+                let step = t.step(&f.z);
+                let sig = sigmas_of(&step, &t.variances());
+                (step, sig)
+            }
+            Lin::Svd(a) => {
+                let mut step = a.step(&f.z, n, lambda);
+                min_norm_in_gauge(&mut step, &a.null_space(), &gauge, &scales);
+                let sig = a.step_sigmas(&step);
+                (step, sig)
+            }
+        };
         // Converged when the Gauss-Newton step from here is negligible: no
         // need to evaluate the point it leads to.
-        if lambda == 0.0 && a.step_sigmas(&step) < tol_step {
+        if lambda == 0.0 && sig < tol_step {
             status = Status::Converged;
             break;
         }
@@ -47,30 +72,30 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
         if fnew.cost.is_finite() && fnew.cost <= f.cost {
             iterations += 1;
             let rel = (f.cost - fnew.cost) / f.cost.max(f64::MIN_POSITIVE);
-            let sig = a.step_sigmas(&step);
             trace.push(Iteration { cost: fnew.cost, step_sigmas: sig, lambda });
+            let full_rank = match &lin {
+                Lin::Tri(_) => true,
+                Lin::Svd(a) => a.rank == n,
+            };
+            let s0 = match &lin {
+                Lin::Svd(a) => a.s.first().copied().unwrap_or(0.0),
+                Lin::Tri(_) => 0.0,
+            };
             x = xn;
             f = fnew;
             sums = snew;
-            a = match Analysis::new(&f.r, n, n, rank_tol) {
-                Some(a) => a,
-                None => {
-                    return Ok(stopped(Status::NumericalError, x, None, sums, "the SVD of the Jacobian failed".into()));
-                }
-            };
-            if !a.gauge_covers(&gauge) {
-                return Ok(stopped(
-                    Status::RankDeficient,
-                    x,
-                    Some(&a),
-                    sums,
-                    "the data stopped determining every unknown".into(),
-                ));
-            }
             lambda /= 3.0;
-            if lambda < 1e-12 * a.s[0] * a.s[0] {
+            if lambda < 1e-12 * s0 * s0 {
                 lambda = 0.0;
             }
+            let tri = if full_rank && lambda == 0.0 { Triangular::new(&f.r, n, TRI_GUARD) } else { None };
+            lin = match tri {
+                Some(t) => Lin::Tri(t),
+                None => match analyse(&f, n, rank_tol, &gauge, &x, &sums) {
+                    Ok(a) => Lin::Svd(a),
+                    Err(report) => return Ok(report),
+                },
+            };
             rejected = 0;
             if rel < tol_cost && sig < 1.0 {
                 status = Status::Converged;
@@ -78,16 +103,33 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
             }
         } else {
             rejected += 1;
+            // Damping needs the SVD.
+            if let Lin::Tri(_) = lin {
+                lin = match analyse(&f, n, rank_tol, &gauge, &x, &sums) {
+                    Ok(a) => Lin::Svd(a),
+                    Err(report) => return Ok(report),
+                };
+            }
+            let Lin::Svd(a) = &lin else { unreachable!("just analysed") };
             let s0 = a.s.first().copied().unwrap_or(1.0);
             lambda = if lambda == 0.0 { 1e-6 * s0 * s0 } else { lambda * 10.0 };
             // No step lowers the cost even when tiny: we are at the minimum
             // to machine precision.
-            if rejected > 12 || a.step_sigmas(&step) < tol_step {
+            if rejected > 12 || sig < tol_step {
                 status = Status::Converged;
                 break;
             }
         }
     }
+    // The report's rank, singular values and covariance come from the SVD
+    // at the solution.
+    let a = match lin {
+        Lin::Svd(a) => a,
+        Lin::Tri(_) => match analyse(&f, n, rank_tol, &gauge, &x, &sums) {
+            Ok(a) => a,
+            Err(report) => return Ok(report),
+        },
+    };
     let gauge_used = a.rank < n;
     Ok(SolveReport {
         status,
@@ -102,4 +144,30 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
         groups: sums,
         message: gauge_used.then(|| "unobservable directions resolved by the gauge (minimum norm)".to_string()),
     })
+}
+
+/// The rank analysis at an accepted point, or the report that stops the
+/// solve there.
+fn analyse(
+    f: &Factor,
+    n: usize,
+    rank_tol: f64,
+    gauge: &[usize],
+    x: &[f64],
+    sums: &[GroupSums],
+) -> Result<Analysis, SolveReport> {
+    let Some(a) = Analysis::new(&f.r, n, n, rank_tol) else {
+        return Err(stopped(
+            Status::NumericalError,
+            x.to_vec(),
+            None,
+            sums.to_vec(),
+            "the SVD of the Jacobian failed".into(),
+        ));
+    };
+    if !a.gauge_covers(gauge) {
+        let msg = "the data stopped determining every unknown".to_string();
+        return Err(stopped(Status::RankDeficient, x.to_vec(), Some(&a), sums.to_vec(), msg));
+    }
+    Ok(a)
 }

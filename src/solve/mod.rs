@@ -229,13 +229,60 @@ impl Analysis {
 
     /// Largest |step_k| / sigma_k.
     pub fn step_sigmas(&self, step: &[f64]) -> f64 {
-        self.variances()
-            .iter()
-            .zip(step)
-            .filter(|(v, _)| **v > 0.0)
-            .map(|(v, s)| s.abs() / v.sqrt())
-            .fold(0.0, f64::max)
+        sigmas_of(step, &self.variances())
     }
+}
+
+/// The undamped Gauss-Newton step from the triangular factor alone, for a
+/// point whose information is well conditioned: back-substitution instead
+/// of an SVD. The solvers use it between rank analyses; the SVD still
+/// decides rank at the start and at the solution.
+#[derive(Debug, Clone)]
+pub(crate) struct Triangular {
+    n: usize,
+    /// `R^-1`, upper triangular, row-major.
+    rinv: Vec<f64>,
+}
+
+impl Triangular {
+    /// `None` when some column is within `guard` (relative) of the span of
+    /// the columns before it: then only the SVD can say what is determined.
+    pub fn new(r: &[f64], n: usize, guard: f64) -> Option<Triangular> {
+        for i in 0..n {
+            let d = (0..=i).map(|k| r[k * n + i] * r[k * n + i]).sum::<f64>().sqrt();
+            let rii = r[i * n + i];
+            if !(rii.is_finite() && d > 0.0 && rii.abs() > guard * d) {
+                return None;
+            }
+        }
+        // Solve R X = I column by column (X upper triangular).
+        let mut rinv = vec![0.0; n * n];
+        for j in 0..n {
+            rinv[j * n + j] = 1.0 / r[j * n + j];
+            for i in (0..j).rev() {
+                let s: f64 = (i + 1..=j).map(|k| r[i * n + k] * rinv[k * n + j]).sum();
+                rinv[i * n + j] = -s / r[i * n + i];
+            }
+        }
+        Some(Triangular { n, rinv })
+    }
+
+    /// `-R^-1 z`.
+    pub fn step(&self, z: &[f64]) -> Vec<f64> {
+        let n = self.n;
+        (0..n).map(|i| -(i..n).map(|k| self.rinv[i * n + k] * z[k]).sum::<f64>()).collect()
+    }
+
+    /// The diagonal of `(R'R)^-1 = R^-1 R^-T`.
+    pub fn variances(&self) -> Vec<f64> {
+        let n = self.n;
+        (0..n).map(|i| self.rinv[i * n + i..(i + 1) * n].iter().map(|v| v * v).sum()).collect()
+    }
+}
+
+/// Largest |step_k| / sigma_k given the variances.
+pub(crate) fn sigmas_of(step: &[f64], variances: &[f64]) -> f64 {
+    variances.iter().zip(step).filter(|(v, _)| **v > 0.0).map(|(v, s)| s.abs() / v.sqrt()).fold(0.0, f64::max)
 }
 
 /// Removes from `step` its component along the unobservable directions,
@@ -296,5 +343,30 @@ pub(crate) fn stopped(
         gauge_used: false,
         groups,
         message: Some(message),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// On a full-rank factor the back-substitution path and the SVD path
+    /// are the same linear algebra: equal steps and variances.
+    #[test]
+    fn triangular_path_equals_the_svd_path() {
+        let n = 3;
+        let r = [2.0, 0.5, -1.0, 0.0, 1.5, 0.25, 0.0, 0.0, 0.75];
+        let z = [0.3, -1.2, 0.9];
+        let t = Triangular::new(&r, n, 1e-6).expect("well conditioned");
+        let a = Analysis::new(&r, n, n, 1e-12).expect("svd");
+        for (x, y) in t.step(&z).iter().zip(a.step(&z, n, 0.0)) {
+            assert!((x - y).abs() < 1e-13, "{x} vs {y}");
+        }
+        for (x, y) in t.variances().iter().zip(a.variances()) {
+            assert!((x - y).abs() < 1e-13, "{x} vs {y}");
+        }
+        // The last column in the span of the first two: refused.
+        let singular = [1.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1e-9];
+        assert!(Triangular::new(&singular, n, 1e-6).is_none());
     }
 }
