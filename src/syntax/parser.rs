@@ -214,16 +214,18 @@ fn error_pos(e: &pest::error::Error<Rule>) -> usize {
     }
 }
 
-/// A syntax error as a diagnostic, and the absolute position it is at.
-fn syntax_error(file: FileId, text: &str, offset: usize, e: &pest::error::Error<Rule>) -> (Diagnostic, usize) {
+/// Where a failed parse got farthest, relative to its input: the position,
+/// the rules expected there and the printable tokens (pest's parse
+/// attempts, or its error position and positives if it has none).
+fn farthest(e: &pest::error::Error<Rule>) -> (usize, Vec<Rule>, Vec<String>) {
     let mut rules: Vec<Rule> = match &e.variant {
         pest::error::ErrorVariant::ParsingError { positives, .. } => positives.clone(),
         pest::error::ErrorVariant::CustomError { .. } => Vec::new(),
     };
-    let mut at = offset + error_pos(e);
+    let mut at = error_pos(e);
     let mut tokens: Vec<String> = Vec::new();
     if let Some(att) = e.parse_attempts() {
-        let far = offset + att.max_position;
+        let far = att.max_position;
         if far >= at {
             if far > at {
                 rules.clear();
@@ -242,6 +244,49 @@ fn syntax_error(file: FileId, text: &str, offset: usize, e: &pest::error::Error<
                 if printable && !token.contains("..") {
                     tokens.push(format!("`{token}`"));
                 }
+            }
+        }
+    }
+    (at, rules, tokens)
+}
+
+fn is_word_char(c: char) -> bool {
+    c.is_ascii_alphanumeric() || c == '_'
+}
+
+/// The start of the word that `at` is strictly inside of (a word character
+/// on either side), if any.
+fn inside_word(text: &str, at: usize) -> Option<usize> {
+    let (before, after) = (text.get(..at)?, text.get(at..)?);
+    if !after.starts_with(is_word_char) || !before.ends_with(is_word_char) {
+        return None;
+    }
+    let len: usize = before.chars().rev().take_while(|c| is_word_char(*c)).map(char::len_utf8).sum();
+    Some(at - len)
+}
+
+/// A syntax error as a diagnostic, and the absolute position it is at.
+fn syntax_error(file: FileId, text: &str, offset: usize, e: &pest::error::Error<Rule>) -> (Diagnostic, usize) {
+    let (far, mut rules, mut tokens) = farthest(e);
+    let mut at = offset + far;
+    // A lookahead that fails after a prefix of a word (the unit `m` tried on
+    // `measure`, as in `2` then a newline and `measure`: `m ~ !ident_char`)
+    // leaves the farthest attempt inside the word, where nothing is
+    // expected. Report at the word's start what the parser expects there:
+    // what it expects at the end of the text cut off before the word.
+    if let Some(ws) = inside_word(text, at).filter(|ws| *ws >= offset) {
+        rules = match &e.variant {
+            pest::error::ErrorVariant::ParsingError { positives, .. } if offset + error_pos(e) == ws => {
+                positives.clone()
+            }
+            _ => Vec::new(),
+        };
+        at = ws;
+        tokens.clear();
+        if let Err(cut) = CalParser::parse(Rule::item_entry, &text[offset..ws]) {
+            let (far, r, t) = farthest(&cut);
+            if offset + far == ws {
+                (rules, tokens) = (r, t);
             }
         }
     }
