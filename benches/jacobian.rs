@@ -2,20 +2,23 @@
 //! the space-stable INS model's coarse residual, 18 positions at the truth.
 //!
 //! Groups:
-//! * `coarse_18pos/derived`: `Plan::eval` per row into one 54x14 buffer,
-//!   inputs precomputed outside the timed loop;
+//! * `coarse_18pos/derived`: one `Plan::eval_batch` call for the 18 rows
+//!   into one 54x14 buffer, inputs precomputed outside the timed loop;
+//! * `coarse_18pos/derived_per_row`: the same through `Plan::eval`, one call
+//!   per row (what callers that have not moved to the batched API pay);
 //! * `coarse_18pos/hand_written`: the same residual and Jacobian written out
 //!   analytically in `f64` (the speed limit);
 //! * `stage_jacobian/coarse`: `calc::jacobian::stage_jacobian`, which also
 //!   compiles the tape, plans, allocates and labels (for reference);
-//! * `fine_18pos/derived`: the fine stage's derived Jacobian (18 x 15).
+//! * `fine_18pos/derived`: the fine stage's derived Jacobian (18 x 15), one
+//!   `Plan::eval_batch` call.
 //!
 //! Setup asserts that the hand-written residuals and Jacobian equal the
 //! derived ones to 1e-12 relative (per entry, relative to the column's
 //! largest magnitude).
 
 use calc::Model;
-use calc::data::{ChannelLayout, Rows, noise_free_rows};
+use calc::data::{ChannelLayout, Table, noise_free_rows};
 use calc::jacobian::{StageResiduals, stage_jacobian, stage_point};
 use calc::tape::jac::Workspace;
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -55,13 +58,13 @@ fn load_model() -> Model {
     }
 }
 
-/// A stage compiled for benchmarking: residuals, rows and the per-row tape
-/// inputs.
+/// A stage compiled for benchmarking: residuals, rows and the tape inputs of
+/// every row (rows x tape inputs, row-major).
 struct Compiled {
     sr: StageResiduals,
-    rows: Rows,
+    rows: Table,
     point: Vec<f64>,
-    inputs: Vec<Vec<f64>>,
+    inputs: Vec<f64>,
 }
 
 fn compile(model: &Model, name: &str, truth: &[f64]) -> Compiled {
@@ -71,23 +74,24 @@ fn compile(model: &Model, name: &str, truth: &[f64]) -> Compiled {
     let point = stage_point(stage, truth);
     let sr = StageResiduals::new(model, stage, &stage.estimate, &point).expect("the stage compiles");
     let estimates = |_: usize, s: usize| point[s];
-    let inputs = (0..rows.len())
-        .map(|r| {
-            let mut buf = Vec::new();
-            sr.inputs(&rows, r, &point, &estimates, &mut buf);
-            buf
-        })
-        .collect();
+    let mut inputs = Vec::new();
+    let mut buf = Vec::new();
+    for row in &rows.rows {
+        sr.inputs(row, &point, &estimates, &mut buf);
+        inputs.extend_from_slice(&buf);
+    }
     let names: Vec<&str> = sr.free.iter().map(|s| model.slots[*s].name.as_str()).collect();
     eprintln!(
-        "stage {name}: {} rows x {} outputs, free = [{}], tape: {} nodes, {} ops, {} inputs; pass widths {:?}",
-        rows.len(),
+        "stage {name}: {} rows x {} outputs, free = [{}], tape: {} nodes, {} ops, {} inputs; pass widths {:?}, \
+         batches (value, tangent) {:?}",
+        rows.rows.len(),
         sr.plan.n_outputs(),
         names.join(", "),
         sr.tape.nodes.len(),
         sr.tape.n_ops(),
         sr.tape.inputs.len(),
-        sr.plan.pass_widths()
+        sr.plan.pass_widths(),
+        sr.plan.n_batches()
     );
     Compiled { sr, rows, point, inputs }
 }
@@ -95,9 +99,15 @@ fn compile(model: &Model, name: &str, truth: &[f64]) -> Compiled {
 /// Evaluates the derived residuals and Jacobian of every row into `res`
 /// (rows x outputs) and `jac` (rows*outputs x free, row-major).
 fn derived(c: &Compiled, ws: &mut Workspace, res: &mut [f64], jac: &mut [f64]) {
-    let no = c.sr.plan.n_outputs();
+    c.sr.plan.eval_batch(ws, &c.inputs, c.rows.rows.len(), res, jac);
+}
+
+/// [`derived`] through the one-row API.
+fn derived_per_row(c: &Compiled, ws: &mut Workspace, res: &mut [f64], jac: &mut [f64]) {
+    let (ni, no) = (c.sr.plan.n_inputs(), c.sr.plan.n_outputs());
     let nj = no * c.sr.plan.n_free();
-    for (r, inp) in c.inputs.iter().enumerate() {
+    for r in 0..c.rows.rows.len() {
+        let inp = &c.inputs[r * ni..(r + 1) * ni];
         c.sr.plan.eval(ws, inp, &mut res[r * no..(r + 1) * no], &mut jac[r * nj..(r + 1) * nj]);
     }
 }
@@ -233,12 +243,18 @@ fn benches(c: &mut Criterion) {
     let coarse = compile(&model, "coarse", &truth);
     let names: Vec<&str> = coarse.sr.free.iter().map(|s| model.slots[*s].name.as_str()).collect();
     assert_eq!(names, COARSE_FREE, "the coarse stage's column order");
-    assert_eq!(coarse.rows.len(), N_POS);
+    assert_eq!(coarse.rows.rows.len(), N_POS);
     assert_eq!(coarse.sr.plan.n_outputs(), N_RES);
     let mut ws = Workspace::default();
     let mut res_d = vec![0.0; N_POS * N_RES];
     let mut jac_d = vec![0.0; N_POS * N_RES * N_FREE];
     derived(&coarse, &mut ws, &mut res_d, &mut jac_d);
+    let (mut res_r, mut jac_r) = (res_d.clone(), jac_d.clone());
+    derived_per_row(&coarse, &mut ws, &mut res_r, &mut jac_r);
+    assert!(
+        res_r.iter().chain(&jac_r).zip(res_d.iter().chain(&jac_d)).all(|(a, b)| a.to_bits() == b.to_bits()),
+        "Plan::eval and Plan::eval_batch agree bit for bit"
+    );
 
     // --- coarse: hand-written --------------------------------------------
     let ctl = |name: &str| model.controls.iter().position(|c| c.name == name).expect("control");
@@ -246,8 +262,8 @@ fn benches(c: &mut Criterion) {
     let n_ch = model.channels.iter().position(|c| c.name == "N").expect("channel N");
     let n_off = ChannelLayout::new(&model).offsets[n_ch];
     let pos: [Position; N_POS] = std::array::from_fn(|r| {
-        let ct = &coarse.rows.controls[r];
-        let d = &coarse.rows.data[r];
+        let row = &coarse.rows.rows[r];
+        let (ct, d) = (&row.controls, &row.data);
         Position { t: [ct[c1], ct[c2], ct[c3]], n: [d[n_off], d[n_off + 1], d[n_off + 2]] }
     });
     let slot = |name: &str| model.slot(name).expect("slot");
@@ -279,6 +295,12 @@ fn benches(c: &mut Criterion) {
             black_box((&res_d, &jac_d));
         })
     });
+    g.bench_function("derived_per_row", |bch| {
+        bch.iter(|| {
+            derived_per_row(black_box(&coarse), &mut ws, &mut res_r, &mut jac_r);
+            black_box((&res_r, &jac_r));
+        })
+    });
     g.bench_function("hand_written", |bch| {
         bch.iter(|| {
             hand_written(black_box(&prm), black_box(&pos), &mut res_h, &mut jac_h);
@@ -299,10 +321,10 @@ fn benches(c: &mut Criterion) {
 
     // --- fine: derived only ------------------------------------------------
     let fine = compile(&model, "fine", &truth);
-    assert_eq!(fine.rows.len(), N_POS);
+    assert_eq!(fine.rows.rows.len(), N_POS);
     let (no, nf) = (fine.sr.plan.n_outputs(), fine.sr.plan.n_free());
-    let mut res_f = vec![0.0; fine.rows.len() * no];
-    let mut jac_f = vec![0.0; fine.rows.len() * no * nf];
+    let mut res_f = vec![0.0; fine.rows.rows.len() * no];
+    let mut jac_f = vec![0.0; fine.rows.rows.len() * no * nf];
     let mut g = c.benchmark_group("fine_18pos");
     g.bench_function("derived", |bch| {
         bch.iter(|| {

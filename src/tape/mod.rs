@@ -8,6 +8,7 @@
 
 pub mod eval;
 pub mod jac;
+mod lanes;
 
 use crate::diagnostic::Diagnostic;
 use crate::ir::interp::{Emit, EvalError, Interp, apply1, apply2};
