@@ -8,7 +8,9 @@
 //! the schedule's values are used when absent), one column per component of
 //! each channel the stage reads, and optionally `sigma N[x]` with the
 //! standard deviation of each value (otherwise derived from the declared
-//! noise and the dwell time). Lines starting with `#` are comments.
+//! noise and the dwell time; `calc simulate` leaves it out for a channel
+//! without noise). Units are written as declared, `1` for dimensionless.
+//! Lines starting with `#` are comments.
 
 use crate::data::{ChannelLayout, Row, Table};
 use crate::diagnostic::{Diagnostic, Kind};
@@ -38,7 +40,19 @@ pub fn write_csv(model: &Model, stage: &Stage, passes: &[Table]) -> String {
         let ch = &model.channels[*c];
         header.push(format!("{} ({})", ch.component_name(*k), ch.unit.text));
     }
-    for (c, k) in &cols.data {
+    // A component has a `sigma` column only if every row gives it a
+    // standard deviation: a channel without noise has none to write (`NaN`
+    // would not read back), and reading the file derives none either.
+    let sigmas: Vec<(usize, usize)> = cols
+        .data
+        .iter()
+        .copied()
+        .filter(|(c, k)| {
+            let idx = layout.offsets[*c] + k;
+            passes.iter().flat_map(|t| &t.rows).all(|r| r.sigma[idx].is_finite())
+        })
+        .collect();
+    for (c, k) in &sigmas {
         let ch = &model.channels[*c];
         header.push(format!("sigma {} ({})", ch.component_name(*k), ch.unit.text));
     }
@@ -60,7 +74,7 @@ pub fn write_csv(model: &Model, stage: &Stage, passes: &[Table]) -> String {
             for (c, k) in &cols.data {
                 f.push(num(row.data[layout.offsets[*c] + k] / model.channels[*c].unit.scale));
             }
-            for (c, k) in &cols.data {
+            for (c, k) in &sigmas {
                 f.push(num(row.sigma[layout.offsets[*c] + k] / model.channels[*c].unit.scale));
             }
             out.push_str(&f.join(","));

@@ -112,6 +112,49 @@ fn simulate_then_run_data_matches_the_built_in_run() {
     }
 }
 
+/// A dimensionless control and a channel without noise (weighted by the
+/// observation's `sigma`): what `calc simulate` writes reads back.
+const NOISELESS: &str = "control k : 1
+param r = 0
+measure T : 1 = r + k
+schedule ks (k) dwell 1 s {
+  a: 1
+  b: 2
+  c: 3
+}
+stage S on ks {
+  observe T sigma 0.1
+  estimate r
+  solve lsq
+}
+simulate { truth r = 0.5 }
+";
+
+#[test]
+fn simulate_then_run_round_trips_dimensionless_and_noiseless_channels() {
+    let model = Scratch::new("noiseless.cal", NOISELESS);
+    let o = calc(&["simulate", model.path(), "--stage", "S"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let csv = stdout(&o);
+    // Dimensionless columns are written `(1)`, as declared; `T` has no
+    // noise, so no standard deviation and no `sigma T` column.
+    assert!(csv.starts_with("label,k (1),T (1)\n"), "{csv}");
+    assert!(!csv.contains("NaN"), "{csv}");
+    let data = Scratch::new("noiseless.csv", &csv);
+    let o = calc(&["run", model.path(), "--format", "json", "--data", &format!("S={}", data.path())]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let p = &v["stages"][0]["params"][0];
+    // Noise-free data at the truth: T - k = r = 0.5 in every row, and three
+    // values of sigma 0.1 give 0.1 / sqrt(3).
+    assert!((p["value_si"].as_f64().unwrap() - 0.5).abs() < 1e-12, "{p}");
+    assert!((p["sigma_si"].as_f64().unwrap() - 0.1 / 3f64.sqrt()).abs() < 1e-12, "{p}");
+    // A `(1)` header is read as dimensionless, also when written by hand.
+    let hand = Scratch::new("noiseless_hand.csv", "label, k (1), T (1)\na, 1, 1.5\nb, 2, 2.5\n");
+    let o = calc(&["run", model.path(), "--format", "json", "--data", &format!("S={}", hand.path())]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+}
+
 fn bad_data(csv: &str, expect: &str) {
     let f = Scratch::new(&format!("bad{}.csv", csv.len()), csv);
     let o = calc(&["run", REF, "--stage", "coarse", "--data", &format!("coarse={}", f.path())]);

@@ -42,7 +42,8 @@ pub fn parse_expr(file: FileId, text: &str) -> Result<Expr, Diagnostic> {
     }
 }
 
-/// Parses a unit written on its own (`m/s^2`), as in a data file header.
+/// Parses a unit written on its own (`m/s^2`, or `1` for dimensionless, as
+/// in a declaration), as in a data file header.
 pub fn parse_unit(file: FileId, text: &str) -> Result<UnitExpr, Diagnostic> {
     match CalParser::parse(Rule::unit_entry, text) {
         Ok(mut pairs) => {
