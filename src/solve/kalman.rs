@@ -146,7 +146,6 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
         iterations: trace.len(),
         trace,
         rank: a.rank,
-        singular_values: a.s.clone(),
         null_space: a.null_space(),
         gauge_used,
         groups: sums,

@@ -1,27 +1,23 @@
 //! Gauss-Newton with Levenberg-Marquardt damping.
 //!
 //! Each iteration streams the whitened rows into a triangular factor
-//! (`linalg::Accumulator`). Where the last rank analysis found every unknown
-//! determined and the factor is well conditioned, the Gauss-Newton step is a
-//! back-substitution ([`Triangular`]); otherwise, and always at the start
-//! and at the solution, the SVD of the column-scaled factor decides: the
-//! step is `-(J'J + lambda I)^+ J' r` in scaled coordinates, and directions
-//! below `rank_tol` are either resolved by the stage's gauge (minimum-norm
-//! step in the gauge parameters) or stop the solve as rank deficient.
+//! (`linalg::Accumulator`). Where the factor provably has full rank
+//! ([`Triangular`]), the Gauss-Newton step, the variances and the final
+//! covariance come from back-substitution. Otherwise, and whenever the step
+//! is damped, the SVD of the column-scaled factor decides: the step is
+//! `-(J'J + lambda I)^+ J' r` in scaled coordinates, and directions below
+//! `rank_tol` are either resolved by the stage's gauge (minimum-norm step in
+//! the gauge parameters) or stop the solve as rank deficient.
 //! Reference: Nocedal and Wright, *Numerical Optimization*, 2nd ed., 10.3.
 
 use super::*;
 
-/// The linearisation at the current point: a rank analysis, or (full rank,
-/// undamped) just the triangular inverse.
+/// The linearisation at the current point: a rank analysis, or (proven full
+/// rank) just the triangular inverse.
 enum Lin {
     Svd(Analysis),
     Tri(Triangular),
 }
-
-/// A column closer than this (relative) to the span of the others sends
-/// the solver back to the SVD.
-const TRI_GUARD: f64 = 1e-6;
 
 pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
     let SolveInput { problem, rows, x0, spec, gauge, scales } = input;
@@ -32,16 +28,23 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
     let n = problem.n_free();
     let mut x = x0;
     let (mut f, mut sums) = accumulate(problem, rows, &x)?;
-    let Some(a) = Analysis::new(&f.r, n, n, rank_tol) else {
-        return Ok(stopped(Status::NumericalError, x, None, sums, "the SVD of the Jacobian failed".into()));
+    let mut lin = match Triangular::new(&f.r, n, rank_tol) {
+        Some(t) if f.rows >= n => Lin::Tri(t),
+        _ => {
+            let Some(a) = Analysis::new(&f.r, n, n, rank_tol) else {
+                return Ok(stopped(Status::NumericalError, x, None, sums, "the SVD of the Jacobian failed".into()));
+            };
+            if f.rows < n {
+                let msg = format!("{} residuals for {n} unknowns", f.rows);
+                return Ok(stopped(Status::RankDeficient, x, Some(&a), sums, msg));
+            }
+            if !a.gauge_covers(&gauge) {
+                let msg = "the data do not determine every unknown".into();
+                return Ok(stopped(Status::RankDeficient, x, Some(&a), sums, msg));
+            }
+            Lin::Svd(a)
+        }
     };
-    if f.rows < n {
-        return Ok(stopped(Status::RankDeficient, x, Some(&a), sums, format!("{} residuals for {n} unknowns", f.rows)));
-    }
-    if !a.gauge_covers(&gauge) {
-        return Ok(stopped(Status::RankDeficient, x, Some(&a), sums, "the data do not determine every unknown".into()));
-    }
-    let mut lin = Lin::Svd(a);
     let mut lambda = spec.get("lambda");
     let mut trace = Vec::new();
     let mut status = Status::MaxIterations;
@@ -73,10 +76,6 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
             iterations += 1;
             let rel = (f.cost - fnew.cost) / f.cost.max(f64::MIN_POSITIVE);
             trace.push(Iteration { cost: fnew.cost, step_sigmas: sig, lambda });
-            let full_rank = match &lin {
-                Lin::Tri(_) => true,
-                Lin::Svd(a) => a.rank == n,
-            };
             let s0 = match &lin {
                 Lin::Svd(a) => a.s.first().copied().unwrap_or(0.0),
                 Lin::Tri(_) => 0.0,
@@ -88,7 +87,7 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
             if lambda < 1e-12 * s0 * s0 {
                 lambda = 0.0;
             }
-            let tri = if full_rank && lambda == 0.0 { Triangular::new(&f.r, n, TRI_GUARD) } else { None };
+            let tri = if lambda == 0.0 { Triangular::new(&f.r, n, rank_tol) } else { None };
             lin = match tri {
                 Some(t) => Lin::Tri(t),
                 None => match analyse(&f, n, rank_tol, &gauge, &x, &sums) {
@@ -121,25 +120,19 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
             }
         }
     }
-    // The report's rank, singular values and covariance come from the SVD
-    // at the solution.
-    let a = match lin {
-        Lin::Svd(a) => a,
-        Lin::Tri(_) => match analyse(&f, n, rank_tol, &gauge, &x, &sums) {
-            Ok(a) => a,
-            Err(report) => return Ok(report),
-        },
+    let (covariance, rank, null_space) = match lin {
+        Lin::Tri(t) => (t.covariance(), n, Vec::new()),
+        Lin::Svd(a) => (a.covariance(), a.rank, a.null_space()),
     };
-    let gauge_used = a.rank < n;
+    let gauge_used = rank < n;
     Ok(SolveReport {
         status,
         x,
-        covariance: Some(a.covariance()),
+        covariance: Some(covariance),
         iterations,
         trace,
-        rank: a.rank,
-        singular_values: a.s.clone(),
-        null_space: a.null_space(),
+        rank,
+        null_space,
         gauge_used,
         groups: sums,
         message: gauge_used.then(|| "unobservable directions resolved by the gauge (minimum norm)".to_string()),

@@ -74,8 +74,6 @@ pub struct SolveReport {
     pub trace: Vec<Iteration>,
     /// Rank of the whitened Jacobian (column-scaled).
     pub rank: usize,
-    /// Its singular values, decreasing.
-    pub singular_values: Vec<f64>,
     /// Unobservable directions in free-parameter coordinates (SI).
     pub null_space: Vec<Vec<f64>>,
     /// The stage's gauge fixed the unobservable directions.
@@ -233,10 +231,14 @@ impl Analysis {
     }
 }
 
-/// The undamped Gauss-Newton step from the triangular factor alone, for a
-/// point whose information is well conditioned: back-substitution instead
-/// of an SVD. The solvers use it between rank analyses; the SVD still
-/// decides rank at the start and at the solution.
+/// The undamped Gauss-Newton step, variances and covariance from the
+/// triangular factor alone, for a factor proven to have full rank:
+/// back-substitution instead of an SVD.
+///
+/// The proof: with columns scaled to unit norm (`R~ = R D^-1`, as
+/// [`Analysis`] scales them), `s_max(R~) <= |R~|_F = sqrt(n)` and
+/// `s_min(R~) >= 1 / |R~^-1|_F`, so `|R~^-1|_F < 1 / (rank_tol sqrt(n))`
+/// implies `s_min > rank_tol s_max`: the SVD would find rank `n` too.
 #[derive(Debug, Clone)]
 pub(crate) struct Triangular {
     n: usize,
@@ -245,15 +247,11 @@ pub(crate) struct Triangular {
 }
 
 impl Triangular {
-    /// `None` when some column is within `guard` (relative) of the span of
-    /// the columns before it: then only the SVD can say what is determined.
-    pub fn new(r: &[f64], n: usize, guard: f64) -> Option<Triangular> {
-        for i in 0..n {
-            let d = (0..=i).map(|k| r[k * n + i] * r[k * n + i]).sum::<f64>().sqrt();
-            let rii = r[i * n + i];
-            if !(rii.is_finite() && d > 0.0 && rii.abs() > guard * d) {
-                return None;
-            }
+    /// `None` unless the factor certifiably has full rank at `rank_tol`;
+    /// then only the SVD can say what the data determine.
+    pub fn new(r: &[f64], n: usize, rank_tol: f64) -> Option<Triangular> {
+        if (0..n).any(|i| !(r[i * n + i].is_finite() && r[i * n + i] != 0.0)) {
+            return None;
         }
         // Solve R X = I column by column (X upper triangular).
         let mut rinv = vec![0.0; n * n];
@@ -264,7 +262,15 @@ impl Triangular {
                 rinv[i * n + j] = -s / r[i * n + i];
             }
         }
-        Some(Triangular { n, rinv })
+        let t = Triangular { n, rinv };
+        // |R~^-1|_F^2 = sum_i d_i^2 var_i, d_i the column norms of R.
+        let frob2: f64 = t
+            .variances()
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v * (0..=i).map(|k| r[k * n + i] * r[k * n + i]).sum::<f64>())
+            .sum();
+        (frob2.is_finite() && frob2 * rank_tol * rank_tol * (n as f64) < 1.0).then_some(t)
     }
 
     /// `-R^-1 z`.
@@ -277,6 +283,20 @@ impl Triangular {
     pub fn variances(&self) -> Vec<f64> {
         let n = self.n;
         (0..n).map(|i| self.rinv[i * n + i..(i + 1) * n].iter().map(|v| v * v).sum()).collect()
+    }
+
+    /// `(R'R)^-1`, row-major.
+    pub fn covariance(&self) -> Vec<f64> {
+        let n = self.n;
+        let mut c = vec![0.0; n * n];
+        for a in 0..n {
+            for b in a..n {
+                let v: f64 = (b..n).map(|k| self.rinv[a * n + k] * self.rinv[b * n + k]).sum();
+                c[a * n + b] = v;
+                c[b * n + a] = v;
+            }
+        }
+        c
     }
 }
 
@@ -338,7 +358,6 @@ pub(crate) fn stopped(
         iterations: 0,
         trace: Vec::new(),
         rank: a.map(|a| a.rank).unwrap_or(0),
-        singular_values: a.map(|a| a.s.clone()).unwrap_or_default(),
         null_space: a.map(|a| a.null_space()).unwrap_or_default(),
         gauge_used: false,
         groups,
@@ -357,16 +376,18 @@ mod tests {
         let n = 3;
         let r = [2.0, 0.5, -1.0, 0.0, 1.5, 0.25, 0.0, 0.0, 0.75];
         let z = [0.3, -1.2, 0.9];
-        let t = Triangular::new(&r, n, 1e-6).expect("well conditioned");
+        let t = Triangular::new(&r, n, 1e-9).expect("well conditioned");
         let a = Analysis::new(&r, n, n, 1e-12).expect("svd");
         for (x, y) in t.step(&z).iter().zip(a.step(&z, n, 0.0)) {
             assert!((x - y).abs() < 1e-13, "{x} vs {y}");
         }
-        for (x, y) in t.variances().iter().zip(a.variances()) {
+        for (x, y) in t.covariance().iter().zip(a.covariance()) {
             assert!((x - y).abs() < 1e-13, "{x} vs {y}");
         }
-        // The last column in the span of the first two: refused.
-        let singular = [1.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1e-9];
-        assert!(Triangular::new(&singular, n, 1e-6).is_none());
+        // The last column within 1e-10 of the span of the first two: the
+        // SVD finds rank 2 at rank_tol 1e-9, and the certificate fails.
+        let singular = [1.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1e-10];
+        assert_eq!(Analysis::new(&singular, n, n, 1e-9).unwrap().rank, 2);
+        assert!(Triangular::new(&singular, n, 1e-9).is_none());
     }
 }

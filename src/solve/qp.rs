@@ -112,7 +112,6 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
         iterations,
         trace,
         rank: full.rank,
-        singular_values: full.s.clone(),
         null_space: full.null_space(),
         gauge_used,
         groups: sums,

@@ -1,0 +1,35 @@
+//! Monte Carlo throughput: device-level trials (the reference model's
+//! coarse and fine stages, simulate and estimate) per second, with one and
+//! with two worker threads.
+//!
+//! `cargo bench --bench mc`; criterion reports the time per batch of
+//! `TRIALS` trials (plus the one noise-free run that sets the bound) and
+//! the throughput in trials/s.
+
+use calc::montecarlo::{McOptions, monte_carlo};
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use std::path::Path;
+
+const TRIALS: usize = 200;
+
+fn bench(c: &mut Criterion) {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/space_stable_18pos.cal");
+    let loaded = calc::load(&path);
+    let model = loaded.result.expect("the reference model checks");
+    let last = model.stage("fine");
+    let mut g = c.benchmark_group("mc_device_level");
+    g.throughput(Throughput::Elements(TRIALS as u64));
+    g.sample_size(10);
+    for threads in [1, 2] {
+        g.bench_function(format!("{threads}_thread{}", if threads == 1 { "" } else { "s" }), |b| {
+            b.iter(|| {
+                let opts = McOptions { trials: TRIALS, seed: Some(1), threads: Some(threads), last, progress: None };
+                monte_carlo(&model, &opts).expect("runs")
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
