@@ -155,6 +155,42 @@ fn simulate_then_run_round_trips_dimensionless_and_noiseless_channels() {
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
 }
 
+#[test]
+fn every_command_gives_data_that_cannot_be_weighted_exit_code_2() {
+    // No noise on `T` and no `sigma` on the observation.
+    let model = Scratch::new("unweighted.cal", &NOISELESS.replace("observe T sigma 0.1", "observe T"));
+    let m = model.path();
+    let cases: [&[&str]; 5] = [
+        &["run", m],
+        &["simulate", m, "--stage", "S"],
+        &["analyze", m],
+        &["compare", m, m],
+        &["mc", m, "--trials", "2"],
+    ];
+    for args in cases {
+        let o = calc(args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains("has no noise to weight it by"), "{args:?}: {}", stderr(&o));
+    }
+}
+
+#[test]
+fn mc_exit_codes_follow_the_error_class() {
+    let model = Scratch::new("mc_codes.cal", NOISELESS);
+    // `--trials 0` is a bad command line, whatever the model.
+    let o = calc(&["mc", model.path(), "--trials", "0"]);
+    assert_eq!(o.status.code(), Some(64), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--trials must be at least 1"), "{}", stderr(&o));
+    // A model error (a missing file) is 1, an unknown stage 2.
+    assert_eq!(calc(&["mc", "no/such/model.cal", "--trials", "2"]).status.code(), Some(1));
+    assert_eq!(calc(&["mc", model.path(), "--trials", "2", "--stage", "T"]).status.code(), Some(2));
+    // A noise-free run that does not converge is a stage that did not converge.
+    let o = calc(&["mc", "tests/models/rank_deficient.cal", "--trials", "2"]);
+    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    assert!(stderr(&o).contains("does not converge"), "{}", stderr(&o));
+    assert_eq!(calc(&["mc", model.path(), "--trials", "2"]).status.code(), Some(0));
+}
+
 fn bad_data(csv: &str, expect: &str) {
     let f = Scratch::new(&format!("bad{}.csv", csv.len()), csv);
     let o = calc(&["run", REF, "--stage", "coarse", "--data", &format!("coarse={}", f.path())]);

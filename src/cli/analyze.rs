@@ -35,7 +35,7 @@ pub fn analyze(file: &std::path::Path, stage: Option<&str>, point: Point, format
             Ok(a) => reports.push(AnalysisReport::new(&model, &a)),
             Err(d) => {
                 eprint!("{}", d.render(&sources));
-                return exit::MODEL;
+                return super::error_code(&d);
             }
         }
     }
@@ -68,7 +68,7 @@ pub fn compare(files: &[PathBuf], point: Point, format: Format) -> i32 {
                 Ok(a) => reps.push(AnalysisReport::new(&model, &a)),
                 Err(d) => {
                     eprint!("{}", d.render(&sources));
-                    return exit::MODEL;
+                    return super::error_code(&d);
                 }
             }
         }

@@ -6,7 +6,7 @@ use calc::jacobian::stage_jacobian;
 use std::path::Path;
 
 pub fn run(file: &Path, stage: &str, at: Point, format: Format, times: &[String]) -> i32 {
-    let (_sources, model) = match super::load_or_report(file) {
+    let (sources, model) = match super::load_or_report(file) {
         Ok(x) => x,
         Err(code) => return code,
     };
@@ -42,15 +42,15 @@ pub fn run(file: &Path, stage: &str, at: Point, format: Format, times: &[String]
     let rows = match noise_free_rows(&model, st, &truth, sel) {
         Ok(r) => r,
         Err(d) => {
-            eprint!("{}", d.render(&_sources));
-            return exit::MODEL;
+            eprint!("{}", d.render(&sources));
+            return super::error_code(&d);
         }
     };
     let table = match stage_jacobian(&model, si, &point, None, &rows) {
         Ok(t) => t,
         Err(d) => {
-            eprint!("{}", d.render(&_sources));
-            return exit::MODEL;
+            eprint!("{}", d.render(&sources));
+            return super::error_code(&d);
         }
     };
     match format {

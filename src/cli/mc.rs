@@ -5,6 +5,19 @@ use calc::montecarlo::{McOptions, monte_carlo};
 use std::io::IsTerminal;
 use std::path::Path;
 
+/// The exit code of a Monte Carlo error: a noise-free run that does not
+/// converge is a stage that did not converge (3); the errors of the runs
+/// themselves map as for `calc run`.
+fn code(d: &calc::Diagnostic) -> i32 {
+    // `monte_carlo` reports the noise-free run's failure with this message
+    // (src/montecarlo.rs); tests/cli.rs checks the code.
+    if d.kind == calc::diagnostic::Kind::Solver && d.message.starts_with("the noise-free run does not converge") {
+        exit::NOT_CONVERGED
+    } else {
+        super::error_code(d)
+    }
+}
+
 pub fn run(
     file: &Path,
     trials: usize,
@@ -13,6 +26,11 @@ pub fn run(
     stage: Option<&str>,
     format: Format,
 ) -> i32 {
+    // A value no model could accept is a usage error, found before loading.
+    if trials == 0 {
+        eprintln!("error: --trials must be at least 1");
+        return exit::USAGE;
+    }
     let (sources, model) = match super::load_or_report(file) {
         Ok(x) => x,
         Err(c) => return c,
@@ -49,7 +67,7 @@ pub fn run(
                 b.finish_and_clear();
             }
             eprint!("{}", d.render(&sources));
-            return exit::NOT_CONVERGED;
+            return code(&d);
         }
     };
     if let Some(b) = &bar {

@@ -199,6 +199,13 @@ pub fn out(text: &str) {
     let _ = o.write_all(text.as_bytes()).and_then(|_| o.flush());
 }
 
+/// The exit code of an error found while running or analysing stages: bad
+/// or unweightable data ("has no noise to weight it by") 2, anything else
+/// 1 (docs/cli.md). Every command maps such errors the same way.
+pub fn error_code(d: &calc::Diagnostic) -> i32 {
+    if d.kind == calc::diagnostic::Kind::Data { exit::DATA } else { exit::MODEL }
+}
+
 pub fn summary(diags: &[calc::Diagnostic]) -> String {
     let n = diags.iter().filter(|d| d.is_error()).count();
     format!("{n} error{} found", if n == 1 { "" } else { "s" })

@@ -101,7 +101,7 @@ pub fn run(args: RunArgs) -> i32 {
         Ok(r) => r,
         Err(d) => {
             eprint!("{}", d.render(&sources));
-            return if d.kind == calc::diagnostic::Kind::Data { exit::DATA } else { exit::MODEL };
+            return super::error_code(&d);
         }
     };
     let report = RunReport::new(&model, &result);
@@ -125,7 +125,7 @@ pub fn run(args: RunArgs) -> i32 {
 }
 
 pub fn simulate(file: &Path, stage: &str, seed: Option<u64>, set: &[String]) -> i32 {
-    let (_sources, model) = match load(file, set) {
+    let (sources, model) = match load(file, set) {
         Ok(x) => x,
         Err(c) => return c,
     };
@@ -143,8 +143,8 @@ pub fn simulate(file: &Path, stage: &str, seed: Option<u64>, set: &[String]) -> 
     let result = match pipeline::run(&model, &opts) {
         Ok(r) => r,
         Err(d) => {
-            eprint!("{}", d.render(&_sources));
-            return exit::MODEL;
+            eprint!("{}", d.render(&sources));
+            return super::error_code(&d);
         }
     };
     let Some(sr) = result.stages.iter().find(|s| s.stage == si) else {
