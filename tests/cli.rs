@@ -253,6 +253,12 @@ fn set_overrides_a_constant() {
     assert!(stderr(&bad).contains("did you mean `coarse_dwell`?"), "{}", stderr(&bad));
     let bad = calc(&["run", REF, "--set", "coarse_dwell=80 m"]);
     assert_eq!(bad.status.code(), Some(1));
+    // The declared unit, said once.
+    assert!(
+        stderr(&bad).contains("`--set coarse_dwell` must be a scalar in s, like its declaration"),
+        "{}",
+        stderr(&bad)
+    );
 }
 
 #[test]

@@ -83,14 +83,11 @@ impl<'a> Checker<'a> {
                 match (declared, new) {
                     (Some((dv, dd, dt)), Some((nv, nd, nt))) => {
                         if dv.shape() != nv.shape() || (!nt.fits(dd) && !dt.zero) {
+                            // A bare `0` fits any unit: only its shape binds.
+                            let want = if dt.zero { dt.shape.to_string() } else { dt.describe() };
                             let d = Diagnostic::error(
                                 Kind::Unit,
-                                format!(
-                                    "`--set {}` must be {} in {}, like its declaration",
-                                    decl.name.name,
-                                    dt.describe(),
-                                    dd
-                                ),
+                                format!("`--set {}` must be {want}, like its declaration", decl.name.name),
                             )
                             .at(e.span, nt.describe().to_string())
                             .with_label(decl.value.span, "declared here");
