@@ -92,7 +92,8 @@ pub struct Problem {
     inputs: Vec<f64>,
     out: Vec<f64>,
     jac: Vec<f64>,
-    row: Row,
+    /// The rows of the batch being evaluated.
+    batch: Vec<Row>,
     wr: Vec<f64>,
     wj: Vec<f64>,
     /// Per-row scratch for the whitening (no allocation per row).
@@ -194,7 +195,7 @@ impl Problem {
             inputs: Vec::new(),
             out: vec![0.0; n_out],
             jac: vec![0.0; n_out * ncols],
-            row: Row::default(),
+            batch: Vec::new(),
             wr: Vec::new(),
             wj: Vec::new(),
             scratch: Scratch::default(),
@@ -285,125 +286,138 @@ impl Problem {
                 }
             }
         }
-        for r in 0..rows.len() {
-            rows.fill(r, &mut self.row);
-            self.inputs.clear();
-            for i in &self.tape.inputs {
-                self.inputs.push(match *i {
-                    Input::Param(s) => point[s],
-                    Input::Control(c) => self.row.controls.get(c).copied().unwrap_or(f64::NAN),
-                    Input::Channel(c, k) => self.row.data.get(self.layout.offsets[c] + k).copied().unwrap_or(f64::NAN),
-                    Input::Time => self.row.time,
-                    Input::Estimate(st, s) => {
-                        self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s])
-                    }
-                    Input::Sigma(_) => f64::NAN,
-                });
+        let n_out = self.tape.n_outputs();
+        let total = rows.len();
+        let mut start = 0;
+        while start < total {
+            // Rows are evaluated BATCH at a time (the tape evaluator runs
+            // them together in vector lanes), then whitened one by one.
+            let m = BATCH.min(total - start);
+            if self.batch.len() < m {
+                self.batch.resize_with(m, Row::default);
             }
-            self.plan.eval(&mut self.ws, &self.inputs, &mut self.out, &mut self.jac);
-            // Groups with a declared sigma are weighted on their own; the
-            // others together, by the covariance the data noise and the
-            // estimates' covariances induce through the observations (so
-            // observations sharing inputs are weighted as correlated).
-            let sc = &mut self.scratch;
-            for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_some()) {
-                let (so, sl) = g.sigma.unwrap_or((0, 1));
-                let l = g.len;
-                sc.cov.clear();
-                sc.cov.resize(l * l, 0.0);
-                for a in 0..l {
-                    let s = self.out[so + if sl == 1 { 0 } else { a }];
-                    sc.cov[a * l + a] = s * s;
+            self.inputs.clear();
+            for (k, row) in self.batch[..m].iter_mut().enumerate() {
+                rows.fill(start + k, row);
+                for i in &self.tape.inputs {
+                    self.inputs.push(match *i {
+                        Input::Param(s) => point[s],
+                        Input::Control(c) => row.controls.get(c).copied().unwrap_or(f64::NAN),
+                        Input::Channel(c, k) => row.data.get(self.layout.offsets[c] + k).copied().unwrap_or(f64::NAN),
+                        Input::Time => row.time,
+                        Input::Estimate(st, s) => {
+                            self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s])
+                        }
+                        Input::Sigma(_) => f64::NAN,
+                    });
                 }
-                sc.comps.clear();
-                sc.comps.extend(g.start..g.start + l);
-                if !cholesky(&sc.cov, l, &mut sc.chol) {
-                    return Err(no_noise(&g.name, &rows.label(r)));
+            }
+            self.out.resize(m * n_out, 0.0);
+            self.jac.resize(m * n_out * ncols, 0.0);
+            self.plan.eval_batch(&mut self.ws, &self.inputs, m, &mut self.out, &mut self.jac);
+            for k in 0..m {
+                let r = start + k;
+                let out = &self.out[k * n_out..(k + 1) * n_out];
+                let jac = &self.jac[k * n_out * ncols..(k + 1) * n_out * ncols];
+                let row = &self.batch[k];
+                // Groups with a declared sigma are weighted on their own; the
+                // others together, by the covariance the data noise and the
+                // estimates' covariances induce through the observations (so
+                // observations sharing inputs are weighted as correlated).
+                let sc = &mut self.scratch;
+                for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_some()) {
+                    let (so, sl) = g.sigma.unwrap_or((0, 1));
+                    let l = g.len;
+                    sc.cov.clear();
+                    sc.cov.resize(l * l, 0.0);
+                    for a in 0..l {
+                        let s = out[so + if sl == 1 { 0 } else { a }];
+                        sc.cov[a * l + a] = s * s;
+                    }
+                    sc.comps.clear();
+                    sc.comps.extend(g.start..g.start + l);
+                    if !cholesky(&sc.cov, l, &mut sc.chol) {
+                        return Err(no_noise(&g.name, &rows.label(r)));
+                    }
+                    Self::whiten(&sc.comps, &sc.chol, out, jac, ncols, n, &mut self.wr, &mut self.wj, &mut sums[gi]);
+                    if !finite(&self.wr, &self.wj) {
+                        return Err(not_finite(&g.name, &rows.label(r)));
+                    }
+                    sink(WhiteRows { r: &self.wr, j: &self.wj });
+                }
+                if sc.joint.is_empty() {
+                    sc.joint.extend(
+                        self.groups.iter().filter(|g| g.sigma.is_none()).flat_map(|g| g.start..g.start + g.len),
+                    );
+                }
+                let joint = &sc.joint;
+                if joint.is_empty() {
+                    continue;
+                }
+                let l = joint.len();
+                let cov = &mut sc.cov;
+                cov.clear();
+                cov.resize(l * l, 0.0);
+                for (a, ra) in joint.iter().enumerate() {
+                    for (b, rb) in joint.iter().enumerate().take(a + 1) {
+                        let mut c = 0.0;
+                        for (d, idx) in self.data_cols.iter().enumerate() {
+                            let da = jac[ra * ncols + n + d];
+                            let db = jac[rb * ncols + n + d];
+                            if da != 0.0 && db != 0.0 {
+                                let sd = row.sigma.get(*idx).copied().unwrap_or(f64::NAN);
+                                c += da * db * sd * sd;
+                            }
+                        }
+                        for e in 0..ne {
+                            let de = jac[ra * ncols + n + nd + e];
+                            if de == 0.0 {
+                                continue;
+                            }
+                            for f in 0..ne {
+                                let df = jac[rb * ncols + n + nd + f];
+                                if df != 0.0 {
+                                    c += de * est_cov[e * ne + f] * df;
+                                }
+                            }
+                        }
+                        cov[a * l + b] = c;
+                        cov[b * l + a] = c;
+                    }
+                }
+                if !cholesky(cov, l, &mut sc.chol) {
+                    let name =
+                        self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
+                    return Err(no_noise(&name, &rows.label(r)));
                 }
                 Self::whiten(
-                    &sc.comps,
+                    joint,
                     &sc.chol,
-                    &self.out,
-                    &self.jac,
+                    out,
+                    jac,
                     ncols,
                     n,
                     &mut self.wr,
                     &mut self.wj,
-                    &mut sums[gi],
+                    &mut GroupSums::default(),
                 );
+                // Per-group sums: each whitened component to the group it comes from.
+                for (k, comp) in joint.iter().enumerate() {
+                    if let Some(gi) = self.groups.iter().position(|g| (g.start..g.start + g.len).contains(comp)) {
+                        let raw = out[*comp];
+                        sums[gi].raw2 += raw * raw;
+                        sums[gi].chi2 += self.wr[k] * self.wr[k];
+                        sums[gi].count += 1;
+                    }
+                }
                 if !finite(&self.wr, &self.wj) {
-                    return Err(not_finite(&g.name, &rows.label(r)));
+                    let first =
+                        self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
+                    return Err(not_finite(&first, &rows.label(r)));
                 }
                 sink(WhiteRows { r: &self.wr, j: &self.wj });
             }
-            if sc.joint.is_empty() {
-                sc.joint
-                    .extend(self.groups.iter().filter(|g| g.sigma.is_none()).flat_map(|g| g.start..g.start + g.len));
-            }
-            let joint = &sc.joint;
-            if joint.is_empty() {
-                continue;
-            }
-            let l = joint.len();
-            let cov = &mut sc.cov;
-            cov.clear();
-            cov.resize(l * l, 0.0);
-            for (a, ra) in joint.iter().enumerate() {
-                for (b, rb) in joint.iter().enumerate().take(a + 1) {
-                    let mut c = 0.0;
-                    for (d, idx) in self.data_cols.iter().enumerate() {
-                        let da = self.jac[ra * ncols + n + d];
-                        let db = self.jac[rb * ncols + n + d];
-                        if da != 0.0 && db != 0.0 {
-                            let sd = self.row.sigma.get(*idx).copied().unwrap_or(f64::NAN);
-                            c += da * db * sd * sd;
-                        }
-                    }
-                    for e in 0..ne {
-                        let de = self.jac[ra * ncols + n + nd + e];
-                        if de == 0.0 {
-                            continue;
-                        }
-                        for f in 0..ne {
-                            let df = self.jac[rb * ncols + n + nd + f];
-                            if df != 0.0 {
-                                c += de * est_cov[e * ne + f] * df;
-                            }
-                        }
-                    }
-                    cov[a * l + b] = c;
-                    cov[b * l + a] = c;
-                }
-            }
-            if !cholesky(cov, l, &mut sc.chol) {
-                let name = self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
-                return Err(no_noise(&name, &rows.label(r)));
-            }
-            Self::whiten(
-                joint,
-                &sc.chol,
-                &self.out,
-                &self.jac,
-                ncols,
-                n,
-                &mut self.wr,
-                &mut self.wj,
-                &mut GroupSums::default(),
-            );
-            // Per-group sums: each whitened component to the group it comes from.
-            for (k, comp) in joint.iter().enumerate() {
-                if let Some(gi) = self.groups.iter().position(|g| (g.start..g.start + g.len).contains(comp)) {
-                    let raw = self.out[*comp];
-                    sums[gi].raw2 += raw * raw;
-                    sums[gi].chi2 += self.wr[k] * self.wr[k];
-                    sums[gi].count += 1;
-                }
-            }
-            if !finite(&self.wr, &self.wj) {
-                let first = self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
-                return Err(not_finite(&first, &rows.label(r)));
-            }
-            sink(WhiteRows { r: &self.wr, j: &self.wj });
+            start += m;
         }
         // Priors.
         let prior_sums = sums.last_mut().expect("one slot for priors");
@@ -467,6 +481,9 @@ fn not_finite(group: &str, row: &str) -> Diagnostic {
     Diagnostic::error(Kind::Solver, format!("observation `{group}` is not finite at row `{row}`"))
         .with_note("the residual or its derivative is NaN or infinite at the current estimates")
 }
+
+/// Rows evaluated together: enough to fill the evaluator's vector lanes.
+const BATCH: usize = 32;
 
 /// Lower Cholesky factor of a small symmetric matrix into `l`; false when
 /// it is not positive definite.

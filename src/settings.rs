@@ -59,7 +59,14 @@ const fn s(name: &'static str, default: f64, min: f64, max: f64, integer: bool, 
 const LSQ: &[SettingSpec] = &[
     s("max_iter", 50.0, 1.0, 1e6, true, "maximum Gauss-Newton iterations"),
     s("tol_step", 1e-10, 0.0, 1.0, false, "stop when every step is below this many sigmas of its parameter"),
-    s("tol_cost", 1e-12, 0.0, 1.0, false, "stop when the relative decrease of the cost is below this"),
+    s(
+        "tol_cost",
+        1e-12,
+        0.0,
+        1.0,
+        false,
+        "stop when the relative decrease of the cost, achieved or predicted for the next step, is below this",
+    ),
     s("lambda", 0.0, 0.0, 1e12, false, "initial Levenberg-Marquardt damping (0: pure Gauss-Newton first)"),
     s(
         "rank_tol",
@@ -88,7 +95,14 @@ const KALMAN: &[SettingSpec] = &[
 const QP: &[SettingSpec] = &[
     s("max_iter", 50.0, 1.0, 1e6, true, "maximum outer Gauss-Newton iterations"),
     s("tol_step", 1e-10, 0.0, 1.0, false, "stop when every step is below this many sigmas of its parameter"),
-    s("tol_cost", 1e-12, 0.0, 1.0, false, "stop when the relative decrease of the cost is below this"),
+    s(
+        "tol_cost",
+        1e-12,
+        0.0,
+        1.0,
+        false,
+        "stop when the relative decrease of the cost, achieved or predicted for the next step, is below this",
+    ),
     s(
         "rank_tol",
         1e-9,

@@ -19,8 +19,15 @@ fn check_fine(m: &calc::Model, r: &RunResult) {
     assert!(coarse.status.ok());
     // The re-execution of the coarse stage converges within 3 passes.
     assert!(coarse.passes.len() <= 3, "{} passes", coarse.passes.len());
+    // The models are mildly nonlinear (small angles), so Gauss-Newton
+    // converges quadratically from the initial values: a few accepted
+    // steps per pass, and no evaluations spent chasing rounding.
+    for p in &coarse.passes {
+        assert!(p.report.iterations <= 3, "coarse pass: {} iterations", p.report.iterations);
+    }
     let fine = &r.stages[1];
     assert!(fine.status.ok());
+    assert!(fine.report().iterations <= 3, "fine: {} iterations", fine.report().iterations);
     let truth = fine.truth.as_ref().expect("simulated");
     for s in &fine.free {
         let name = &m.slots[*s].name;

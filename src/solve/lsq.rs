@@ -64,9 +64,9 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
                 (step, sig)
             }
         };
-        // Converged when the Gauss-Newton step from here is negligible: no
-        // need to evaluate the point it leads to.
-        if lambda == 0.0 && sig < tol_step {
+        // Converged when the step from here is negligible, in sigmas or in
+        // the cost it could gain: no need to evaluate the point it leads to.
+        if (lambda == 0.0 && sig < tol_step) || predicted_decrease(&f, &step) <= tol_cost * f.cost {
             status = Status::Converged;
             break;
         }

@@ -300,6 +300,20 @@ impl Triangular {
     }
 }
 
+/// The decrease of the cost the linearisation predicts for `step`:
+/// `|z|^2 - |R step + z|^2`. Below the cost's rounding level a solver has
+/// nothing left to gain, however large the step looks in sigmas.
+pub(crate) fn predicted_decrease(f: &Factor, step: &[f64]) -> f64 {
+    let n = f.n;
+    let after: f64 = (0..n)
+        .map(|i| {
+            let v = f.z[i] + (i..n).map(|k| f.r[i * n + k] * step[k]).sum::<f64>();
+            v * v
+        })
+        .sum();
+    f.z.iter().map(|v| v * v).sum::<f64>() - after
+}
+
 /// Largest |step_k| / sigma_k given the variances.
 pub(crate) fn sigmas_of(step: &[f64], variances: &[f64]) -> f64 {
     variances.iter().zip(step).filter(|(v, _)| **v > 0.0).map(|(v, s)| s.abs() / v.sqrt()).fold(0.0, f64::max)

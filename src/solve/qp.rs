@@ -71,6 +71,11 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
         if !gauge.is_empty() {
             min_norm_in_gauge(&mut step, &full.null_space(), &gauge, &scales);
         }
+        // Nothing left to gain above the cost's rounding level.
+        if predicted_decrease(&f, &step) <= tol_cost * f.cost {
+            status = Status::Converged;
+            break;
+        }
         let xn: Vec<f64> = x.iter().zip(&step).map(|(a, b)| a + b).collect();
         let (fnew, snew) = accumulate(problem, rows, &xn)?;
         if fnew.cost.is_finite() && fnew.cost <= f.cost {
