@@ -248,6 +248,17 @@ pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &
     let sched = &model.schedules[*schedule];
     let layout = ChannelLayout::new(model);
     let noise = channel_noise(model, stage);
+    // The noise of the channels this stage reads; the others are not
+    // simulated here, so their rates and noise do not matter.
+    let read: Vec<(f64, f64)> = stage
+        .channels
+        .iter()
+        .flat_map(|c| {
+            let o = layout.offsets[*c];
+            (o..o + model.channels[*c].len()).filter_map(|idx| noise[idx])
+        })
+        .collect();
+    let fastest = read.iter().map(|(_, r)| *r).fold(0.0, f64::max);
     let mode = samples_mode(model, stage);
     let nc = model.controls.len();
     let mut table = Table::default();
@@ -274,13 +285,10 @@ pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &
         let (reps, per_row) = match (mode, dwell) {
             (Samples::Averaged, Some(d)) => (1u64, d),
             (Samples::Averaged, None) => (1, 0.0),
-            (Samples::Kept, Some(d)) => {
-                let rate = noise.iter().flatten().map(|(_, r)| *r).fold(0.0, f64::max);
-                (((rate * d).round() as u64).max(1), 0.0)
-            }
+            (Samples::Kept, Some(d)) => (((fastest * d).round() as u64).max(1), 0.0),
             (Samples::Kept, None) => (1, 0.0),
         };
-        if spec.noisy && dwell.is_none() && noise.iter().any(|n| n.is_some()) {
+        if spec.noisy && dwell.is_none() && !read.is_empty() {
             return Err(Diagnostic::error(
                 Kind::Data,
                 format!("stage `{}` needs a dwell time to simulate position `{}`", stage.name, r.label),

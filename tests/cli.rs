@@ -191,6 +191,71 @@ fn mc_exit_codes_follow_the_error_class() {
     assert_eq!(calc(&["mc", model.path(), "--trials", "2"]).status.code(), Some(0));
 }
 
+#[test]
+fn samples_kept_counts_only_the_channels_the_stage_reads() {
+    // `B` samples at 1 kHz but the stage reads only `A`, at 10 Hz.
+    let model = Scratch::new(
+        "kept.cal",
+        "control k : 1
+param r = 0
+measure A : 1 = r + k noise 0.1 at 10 Hz
+measure B : 1 = k noise 0.1 at 1 kHz
+schedule ks (k) dwell 2 s {
+  a: 1
+  b: 2
+}
+stage S on ks {
+  observe A
+  estimate r
+  solve lsq
+  simulate { samples kept }
+}
+stage T on ks {
+  observe B
+  estimate r
+  solve lsq
+  simulate { samples kept }
+}
+",
+    );
+    let rows = |stage: &str| {
+        let o = calc(&["simulate", model.path(), "--stage", stage]);
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        stdout(&o).lines().skip(1).map(|l| l.split(',').next().unwrap_or("").to_string()).collect::<Vec<_>>()
+    };
+    // 10 Hz for a 2 s dwell: 20 samples per position, 2 positions.
+    let s = rows("S");
+    assert_eq!(s.len(), 40);
+    assert_eq!((s[0].as_str(), s[19].as_str(), s[20].as_str()), ("a#1", "a#20", "b#1"));
+    // 1 kHz for 2 s: 2000 per position.
+    assert_eq!(rows("T").len(), 4000);
+}
+
+#[test]
+fn a_stage_reading_only_noiseless_channels_needs_no_dwell_time() {
+    // `B` has noise, but the stage reads only the noise-free `A`.
+    let model = Scratch::new(
+        "nodwell.cal",
+        "control k : 1
+param r = 0
+measure A : 1 = r + k
+measure B : 1 = k noise 0.1 at 10 Hz
+schedule ks (k) {
+  a: 1
+  b: 2
+}
+stage S on ks {
+  observe A sigma 0.1
+  estimate r
+  solve lsq
+}
+",
+    );
+    let o = calc(&["simulate", model.path(), "--stage", "S"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(stdout(&o), "label,k (1),A (1)\na,1.0,1.0\nb,2.0,2.0\n");
+}
+
 fn bad_data(csv: &str, expect: &str) {
     let f = Scratch::new(&format!("bad{}.csv", csv.len()), csv);
     let o = calc(&["run", REF, "--stage", "coarse", "--data", &format!("coarse={}", f.path())]);
