@@ -242,10 +242,38 @@ fn bounds(f: &[f64], n: usize) -> Vec<Option<f64>> {
 fn schedule_text(model: &Model, cand: usize, chosen: &[usize], stage: &str, k: usize, score: f64) -> String {
     let sched = &model.schedules[cand];
     let cols: Vec<&str> = sched.columns.iter().map(|c| model.controls[*c].name.as_str()).collect();
+    // Angles read best in degrees; every other control is written in its
+    // declared unit. Each cell says its unit, so the text means the same
+    // pasted into any schedule.
+    let in_deg = |ci: usize| {
+        let u = &model.controls[ci].unit;
+        u.dim.is_none() && u.text == "rad"
+    };
+    let how = |ci: usize| {
+        let u = &model.controls[ci].unit;
+        if in_deg(ci) {
+            "in deg (declared in rad)".to_string()
+        } else if u.text == "1" {
+            "dimensionless, as declared".to_string()
+        } else {
+            format!("in {}, as declared", u.text)
+        }
+    };
+    // Consecutive columns written alike share one description.
+    let mut groups: Vec<(Vec<&str>, String)> = Vec::new();
+    for ci in &sched.columns {
+        let h = how(*ci);
+        match groups.last_mut() {
+            Some((names, last)) if *last == h => names.push(&model.controls[*ci].name),
+            _ => groups.push((vec![&model.controls[*ci].name], h)),
+        }
+    }
+    let values: Vec<String> = groups.iter().map(|(n, h)| format!("{} {h}", n.join(", "))).collect();
     let mut out = format!(
-        "# Chosen by `calc design`: {k} of the {} positions of `{}` for stage `{stage}`,\n# maximising log det of its Fisher information ({score:.4} on the scaled,\n# determinable subspace). Values in the controls' declared units.\nschedule designed ({}) {{\n",
+        "# Chosen by `calc design`: {k} of the {} positions of `{}` for stage `{stage}`,\n# maximising log det of its Fisher information ({score:.4} on the scaled,\n# determinable subspace).\n# Values: {}.\nschedule designed ({}) {{\n",
         sched.rows.len(),
         sched.name,
+        values.join("; "),
         cols.join(", ")
     );
     for c in chosen {
@@ -256,10 +284,11 @@ fn schedule_text(model: &Model, cand: usize, chosen: &[usize], stage: &str, k: u
             .zip(&row.values)
             .map(|(ci, v)| {
                 let u = &model.controls[*ci].unit;
-                let deg = u.dim.is_none() && u.text == "rad";
-                // Angles read best in degrees.
-                if deg {
+                if in_deg(*ci) {
                     format!("({} deg)", crate::report::g(v.to_degrees(), 12))
+                } else if u.text == "1" {
+                    // `1` is no unit to write after a number.
+                    format!("({})", crate::report::g(*v, 12))
                 } else {
                     format!("({} {})", crate::report::g(v / u.scale, 12), u.text)
                 }

@@ -256,6 +256,42 @@ stage S on ks {
     assert_eq!(stdout(&o), "label,k (1),A (1)\na,1.0,1.0\nb,2.0,2.0\n");
 }
 
+#[test]
+fn design_prints_a_schedule_that_pastes_and_says_its_units() {
+    let model_text = "control k : 1
+control a : rad
+control d : mm
+param r = 0
+param s = 0
+measure T : 1 = r * k + s * cos(a) + d / (1 m) noise 0.1 at 1 Hz
+schedule cands (k, a, d) dwell 1 s {
+  p: 1 0 0
+  q: 2 1.5707963267948966 2
+  u: 3 3.141592653589793 4
+}
+stage S on cands {
+  observe T
+  estimate r, s
+  solve lsq
+}
+";
+    let model = Scratch::new("design.cal", model_text);
+    let o = calc(&["design", model.path(), "--stage", "S", "--candidates", "cands", "--choose", "3"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(
+        out.contains("# Values: k dimensionless, as declared; a in deg (declared in rad); d in mm, as declared.\n"),
+        "{out}"
+    );
+    // Candidate `u`: k = 3, a = pi rad = 180 deg, d = 4 mm.
+    assert!(out.contains("\"u\": (3) (180 deg) (4 mm)"), "{out}");
+    // The schedule, pasted into the model, checks.
+    let schedule: String = out.split_inclusive('\n').take_while(|l| !l.trim().is_empty()).collect();
+    let pasted = Scratch::new("design_pasted.cal", &format!("{model_text}{schedule}"));
+    let o = calc(&["check", pasted.path()]);
+    assert_eq!(o.status.code(), Some(0), "{}\n{schedule}", stderr(&o));
+}
+
 fn bad_data(csv: &str, expect: &str) {
     let f = Scratch::new(&format!("bad{}.csv", csv.len()), csv);
     let o = calc(&["run", REF, "--stage", "coarse", "--data", &format!("coarse={}", f.path())]);
