@@ -199,7 +199,8 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
     // Parameters the data depend on but the residuals never read.
     let mut data_params: Vec<Slot> = Vec::new();
     for c in &stage.channels {
-        model.channels[*c].model.visit_inputs(model.env(), &mut |i| {
+        let Some(m) = &model.channels[*c].model else { continue };
+        m.visit_inputs(model.env(), &mut |i| {
             if let Input::Param(s) = i
                 && !data_params.contains(&s)
             {
@@ -216,7 +217,7 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
             model.schedules[*schedule].rows.iter().map(|r| dwell.or(r.dwell).unwrap_or(0.0)).sum()
         }
         StageSource::Time { start, end, .. } => end - start,
-        StageSource::Estimates => 0.0,
+        StageSource::Estimates | StageSource::Intervals { .. } => 0.0,
     };
     Ok(StageAnalysis {
         stage: stage.name.clone(),

@@ -157,7 +157,18 @@ pub fn channel_tape(model: &Model, stage: &Stage, truth: &[f64], offsets: &[f64]
         _ => None,
     };
     let env = OwnedEnv::substituted(model.env(), &sub);
-    let exprs: Vec<Expr> = stage.channels.iter().map(|c| model.channels[*c].model.substitute(&sub)).collect();
+    let mut exprs: Vec<Expr> = Vec::new();
+    for c in &stage.channels {
+        let ch = &model.channels[*c];
+        let Some(m) = &ch.model else {
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!("`{}` has no model, so stage `{}` cannot be simulated", ch.name, stage.name),
+            )
+            .with_help("give the stage data: `--data` with a data file, or put it `on` intervals of a recording"));
+        };
+        exprs.push(m.substitute(&sub));
+    }
     let refs: Vec<&Expr> = exprs.iter().collect();
     let truth = truth.to_vec();
     let known = move |i: Input| match i {
@@ -448,6 +459,10 @@ pub fn noise_free_rows(
         noisy: false,
     };
     match &stage.source {
+        StageSource::Intervals { .. } => Err(Diagnostic::error(
+            Kind::Data,
+            format!("stage `{}` takes its data from a recording; it has no simulated data", stage.name),
+        )),
         StageSource::Schedule { .. } => simulate_schedule(model, stage, &spec),
         StageSource::Time { start, step, .. } => {
             let mut series = SimulatedSeries::new(model, stage, &spec)?;

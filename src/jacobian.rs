@@ -35,17 +35,7 @@ impl StageResiduals {
         let tape = Tape::compile(env.env(), &refs, &known)?;
         let cols: Vec<Input> = free.iter().map(|s| Input::Param(*s)).collect();
         let plan = Plan::new(&tape, &cols);
-        let mut components = Vec::new();
-        for o in &stage.observations {
-            match o.channel {
-                Some(c) => {
-                    let ch = &model.channels[c];
-                    components.extend((0..ch.len()).map(|k| ch.component_name(k)));
-                }
-                None if o.len == 1 => components.push(o.name.clone()),
-                None => components.extend((1..=o.len).map(|k| format!("{}[{k}]", o.name))),
-            }
-        }
+        let components = component_names(model, stage);
         Ok(StageResiduals { tape, plan, free: free.to_vec(), components, layout: ChannelLayout::new(model) })
     }
 
@@ -59,10 +49,28 @@ impl StageResiduals {
                 Input::Channel(c, k) => row.data[self.layout.offsets[c] + k],
                 Input::Time => row.time,
                 Input::Estimate(st, s) => estimates(st, s),
-                Input::Sigma(_) => f64::NAN,
+                Input::Sigma(_) | Input::Aggregate(..) => f64::NAN,
             });
         }
     }
+}
+
+/// The name of each residual component of a stage's row, in order: the
+/// channel's components for `observe N` (`N[x]`), else the observation's
+/// name (`z`), indexed from 1 for a vector (`obs[2]`).
+pub fn component_names(model: &Model, stage: &Stage) -> Vec<String> {
+    let mut components = Vec::new();
+    for o in &stage.observations {
+        match o.channel {
+            Some(c) => {
+                let ch = &model.channels[c];
+                components.extend((0..ch.len()).map(|k| ch.component_name(k)));
+            }
+            None if o.len == 1 => components.push(o.name.clone()),
+            None => components.extend((1..=o.len).map(|k| format!("{}[{k}]", o.name))),
+        }
+    }
+    components
 }
 
 /// A Jacobian with labelled rows and columns (what `calc jacobian` prints).

@@ -12,7 +12,8 @@
 //! 6. [`problem`]: a stage's whitened residuals and Jacobian
 //!    ([`jacobian`] prints them);
 //! 7. [`solve`]: backends (lsq, kalman, qp) returning reports with a status;
-//! 8. [`pipeline`]: the stages in order, with iterate-until clauses.
+//! 8. [`pipeline`]: the stages in order, with iterate-until clauses
+//!    ([`residuals`] reads a stage's residuals back, [`plot`] draws them).
 //!
 //! ```
 //! let loaded = calc::loader::load_str(
@@ -38,8 +39,11 @@ pub mod model;
 pub mod montecarlo;
 pub mod noise;
 pub mod pipeline;
+pub mod plot;
 pub mod problem;
+pub mod recording;
 pub mod report;
+pub mod residuals;
 pub mod settings;
 pub mod solve;
 pub mod source;

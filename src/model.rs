@@ -24,6 +24,14 @@ pub struct Model {
     pub schedules: Vec<Schedule>,
     pub stages: Vec<Stage>,
     pub simulate: Simulate,
+    pub recordings: Vec<Recording>,
+    pub intervals: Vec<IntervalSet>,
+    /// Every aggregate (`mean(acc in x_p)`), indexed by [`Expr::Aggregate`].
+    pub aggregates: Vec<Aggregate>,
+    /// `correct` declarations: what `calc apply` writes.
+    pub corrections: Vec<Correction>,
+    /// `export` declarations, by format name.
+    pub exports: Vec<Export>,
 }
 
 impl Model {
@@ -112,8 +120,9 @@ pub struct Channel {
     pub unit: Unit,
     /// The unit errors of this channel are shown in.
     pub show: Unit,
-    /// Forward model in terms of parameters and controls.
-    pub model: Expr,
+    /// Forward model in terms of parameters and controls; `None` for a
+    /// channel known only from recorded data (it cannot be simulated).
+    pub model: Option<Expr>,
     pub noise: Option<Noise>,
     pub span: Span,
 }
@@ -151,10 +160,131 @@ pub struct ScheduleRow {
     pub dwell: Option<f64>,
 }
 
+/// A file of samples (`recording`): where it is and how to read it.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    pub name: String,
+    /// Resolved against the folder of the file that declares it.
+    pub path: std::path::PathBuf,
+    /// Lines skipped before the header or the first sample.
+    pub skip: usize,
+    /// Column names of a file without a header line.
+    pub columns: Option<Vec<String>>,
+    /// Samples per second.
+    pub rate: Option<f64>,
+    /// The column holding each sample's time and its scale to seconds.
+    pub time: Option<(String, f64)>,
+    /// The column naming each sample's interval.
+    pub label: Option<String>,
+    /// Measured channels and the columns of their components.
+    pub data: Vec<(usize, Vec<String>)>,
+    pub span: Span,
+}
+
+/// Where an interval set's intervals come from.
+#[derive(Debug, Clone)]
+pub enum IntervalSource {
+    /// One interval per run of samples with the same label.
+    Labels,
+    /// Start and end sample indices (0-based, inclusive) in a file.
+    File(std::path::PathBuf),
+    /// Still periods of a channel, found by a sliding-window variance.
+    Detect { channel: usize, settings: DetectSettings },
+}
+
+/// Settings of the still-period detector (documented in docs/recordings.md).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectSettings {
+    /// Length of the initial still period whose variance is the reference, s.
+    pub init: f64,
+    /// Samples in the variance window (odd).
+    pub window: usize,
+    /// Multiples of the reference variance tried as thresholds.
+    pub thresholds: Vec<f64>,
+    /// Fewest intervals a threshold must give to be tried.
+    pub min_intervals: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct IntervalSet {
+    pub name: String,
+    pub recording: usize,
+    pub source: IntervalSource,
+    /// The schedule whose positions the intervals are: row labels match
+    /// interval labels, and give each interval its control values.
+    pub schedule: Option<usize>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AggKind {
+    Mean,
+    Sum,
+    /// The sum times the sample interval.
+    Integral,
+}
+
+impl AggKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            AggKind::Mean => "mean",
+            AggKind::Sum => "sum",
+            AggKind::Integral => "integral",
+        }
+    }
+}
+
+/// `mean(EXPR in a, b)`: `EXPR` evaluated on every sample of the intervals
+/// labelled `a` and `b` of the stage's interval set, then reduced.
+#[derive(Debug, Clone)]
+pub struct Aggregate {
+    pub kind: AggKind,
+    pub arg: Expr,
+    pub labels: Vec<String>,
+    /// The interval set of the stage it appears in.
+    pub set: usize,
+    /// Number of scalar elements (1 for a scalar).
+    pub len: usize,
+    /// Whether `arg` reads parameters (then it is re-evaluated as they change).
+    pub reads_params: bool,
+    pub span: Span,
+}
+
+/// `correct NAME : UNIT = EXPR`: corrected output, per sample.
+#[derive(Debug, Clone)]
+pub struct Correction {
+    pub name: String,
+    pub labels: Vec<String>,
+    pub unit: Unit,
+    pub expr: Expr,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub enum ExportValue {
+    Text(String),
+    Null,
+    /// An expression of the parameters, written in a unit (SI per unit).
+    Number {
+        expr: Expr,
+        scale: f64,
+    },
+}
+
+#[derive(Debug, Clone)]
+pub struct Export {
+    pub format: String,
+    pub items: Vec<(String, ExportValue)>,
+    pub span: Span,
+}
+
 #[derive(Debug, Clone)]
 pub enum StageSource {
     /// One row of data per schedule position.
     Schedule { schedule: usize, dwell: Option<f64> },
+    /// One row per interval of a recording (the mean of its samples), or
+    /// with `take`, its first `take` samples as rows.
+    Intervals { set: usize, take: Option<usize> },
     /// A time series: samples at `start + k * step` up to `end`.
     Time { start: f64, end: f64, step: f64 },
     /// No data of its own: observations read earlier stages' estimates.
@@ -254,6 +384,8 @@ pub struct Stage {
     pub stream: Option<usize>,
     /// Channels the stage's observations read as data.
     pub channels: Vec<usize>,
+    /// `set p = EXPR` in order: a closed-form stage (no solver).
+    pub sets: Vec<(Vec<Slot>, Expr)>,
     pub span: Span,
 }
 

@@ -12,12 +12,15 @@ use crate::diagnostic::{Diagnostic, Kind};
 use crate::ir::interp::{F64, Interp};
 use crate::ir::{Expr, Input, Slot};
 use crate::jacobian::stage_point;
+use crate::model::AggKind;
 use crate::model::{Model, StageSource};
 use crate::noise::Stream;
 use crate::problem::{Prior, Problem};
+use crate::recording::{Candidate, Interval, Samples};
 use crate::solve::{self, SolveInput, SolveReport, Status};
 use crate::tape::Tape;
 use std::collections::HashMap;
+use std::sync::Arc;
 
 /// How to run.
 #[derive(Debug, Clone, Default)]
@@ -38,6 +41,21 @@ pub struct Options {
     /// Simulate without noise (the ideal experiment: its estimates are what
     /// the estimators aim at, its covariances the Cramer-Rao bounds).
     pub noise_free: bool,
+    /// Recordings already read (see [`crate::recording::load_all`]); the
+    /// others are read from their declared paths when a stage needs them.
+    pub recordings: crate::recording::Loaded,
+}
+
+/// Which intervals a stage on a detected interval set used: the threshold
+/// whose fit was best, and what every threshold gave.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IntervalChoice {
+    pub threshold: Option<f64>,
+    /// Intervals the stage used (after `take`'s length filter).
+    pub count: usize,
+    /// Every candidate: threshold, intervals used, final cost (`None` when
+    /// it gave too few intervals or did not converge).
+    pub tried: Vec<(Option<f64>, usize, Option<f64>)>,
 }
 
 /// One pass of a stage (more than one with `repeat`).
@@ -69,6 +87,8 @@ pub struct StageResult {
     /// The data were simulated.
     pub simulated: bool,
     pub n_rows: usize,
+    /// For a stage on an interval set: the intervals it used.
+    pub intervals: Option<IntervalChoice>,
 }
 
 impl StageResult {
@@ -107,11 +127,58 @@ pub struct Runner<'m> {
     problems: HashMap<usize, Problem>,
     /// Channel tapes by stage and the control offsets they bake in.
     tapes: Vec<(usize, Vec<u64>, Tape)>,
+    /// Recordings read by this runner (those `Options` did not supply).
+    samples: crate::recording::Loaded,
+    /// Interval candidates by interval set.
+    candidates: HashMap<usize, Vec<Candidate>>,
 }
 
 impl<'m> Runner<'m> {
     pub fn new(model: &'m Model) -> Runner<'m> {
-        Runner { model, problems: HashMap::new(), tapes: Vec::new() }
+        Runner {
+            model,
+            problems: HashMap::new(),
+            tapes: Vec::new(),
+            samples: HashMap::new(),
+            candidates: HashMap::new(),
+        }
+    }
+
+    /// The samples of recording `r`: from `opts`, else read once.
+    fn samples(&mut self, r: usize, opts: &Options) -> Result<Arc<Samples>, Diagnostic> {
+        if let Some(s) = opts.recordings.get(&r).or(self.samples.get(&r)) {
+            return Ok(s.clone());
+        }
+        let mut sources = crate::source::Sources::new();
+        let path = self.model.recordings[r].path.clone();
+        match crate::recording::load(self.model, r, &path, &mut sources) {
+            Ok(s) => {
+                let s = Arc::new(s);
+                self.samples.insert(r, s.clone());
+                Ok(s)
+            }
+            // Without the caller's sources, carry the rendered location in
+            // the message.
+            Err(d) => {
+                Err(Diagnostic::error(d.kind, crate::diagnostic::render_all(&[d], &sources).trim_end().to_string()))
+            }
+        }
+    }
+
+    fn interval_candidates(&mut self, set: usize, samples: &Samples) -> Result<Vec<Candidate>, Diagnostic> {
+        if let Some(c) = self.candidates.get(&set) {
+            return Ok(c.clone());
+        }
+        let mut sources = crate::source::Sources::new();
+        let c = crate::recording::candidates(self.model, set, samples, &mut sources).map_err(|d| {
+            if sources.is_empty() {
+                d
+            } else {
+                Diagnostic::error(d.kind, crate::diagnostic::render_all(&[d], &sources).trim_end().to_string())
+            }
+        })?;
+        self.candidates.insert(set, c.clone());
+        Ok(c)
     }
 
     pub fn run(&mut self, opts: &Options) -> Result<RunResult, Diagnostic> {
@@ -157,6 +224,9 @@ impl<'m> Runner<'m> {
         let model = self.model;
         let stage = &model.stages[si];
         let mut values = start_values(model, si, results);
+        if !stage.sets.is_empty() {
+            return self.closed_form(si, opts, results, values, offsets);
+        }
         let free = stage.estimate.clone();
         let seed = opts.seed.unwrap_or(model.simulate.seed);
         let estimates: Vec<(usize, Slot, f64)> =
@@ -175,6 +245,7 @@ impl<'m> Runner<'m> {
         let mut status = Status::Converged;
         let mut covariance = None;
         let mut n_rows = 0;
+        let mut intervals = None;
         for pass in 0..max_passes {
             let spec = SimSpec {
                 truth: model.simulate.truth.clone(),
@@ -182,57 +253,45 @@ impl<'m> Runner<'m> {
                 offsets: offsets.to_vec(),
                 noisy: !opts.noise_free,
             };
-            let mut rows: Box<dyn RowSource> = match (data_files, &stage.source) {
-                (Some(files), _) => match files.get(pass) {
-                    Some(t) => Box::new(t.clone()),
-                    None => {
-                        // No data for another pass: the last pass stands.
-                        let msg = format!("the data hold {} pass(es); `repeat` needed another", files.len());
-                        if let Some(last) = passes.last_mut() {
-                            last.report.message = Some(msg);
+            let ctx = SolveCtx { si, free: &free, gauge: &gauge, scales: &scales, estimates: &estimates, results };
+            let (report, mut rows, choice) = match (data_files, &stage.source) {
+                (None, StageSource::Intervals { set, take }) => {
+                    let (report, rows, choice) = self.on_intervals(&ctx, *set, *take, &values, opts)?;
+                    (report, rows, Some(choice))
+                }
+                _ => {
+                    let mut rows: Box<dyn RowSource> = match (data_files, &stage.source) {
+                        (Some(files), _) => match files.get(pass) {
+                            Some(t) => Box::new(t.clone()),
+                            None => {
+                                // No data for another pass: the last pass stands.
+                                let msg = format!("the data hold {} pass(es); `repeat` needed another", files.len());
+                                if let Some(last) = passes.last_mut() {
+                                    last.report.message = Some(msg);
+                                }
+                                status = Status::MaxIterations;
+                                break;
+                            }
+                        },
+                        (None, StageSource::Schedule { .. }) => {
+                            let tape = self.tape(si, offsets)?;
+                            Box::new(simulate_schedule_with(model, stage, &tape, &spec)?)
                         }
-                        status = Status::MaxIterations;
-                        break;
-                    }
-                },
-                (None, StageSource::Schedule { .. }) => {
-                    let tape = self.tape(si, offsets)?;
-                    Box::new(simulate_schedule_with(model, stage, &tape, &spec)?)
+                        (None, StageSource::Time { .. }) => {
+                            let tape = self.tape(si, offsets)?;
+                            Box::new(SimulatedSeries::with_tape(model, stage, tape, &spec)?)
+                        }
+                        (None, StageSource::Estimates) => {
+                            Box::new(crate::data::noise_free_rows(model, stage, &values, None)?)
+                        }
+                        (None, StageSource::Intervals { .. }) => unreachable!("handled above"),
+                    };
+                    let report = self.solve_rows(&ctx, rows.as_mut(), &values, Vec::new())?;
+                    (report, rows, None)
                 }
-                (None, StageSource::Time { .. }) => {
-                    let tape = self.tape(si, offsets)?;
-                    Box::new(SimulatedSeries::with_tape(model, stage, tape, &spec)?)
-                }
-                (None, StageSource::Estimates) => Box::new(crate::data::noise_free_rows(model, stage, &values, None)?),
             };
             n_rows = rows.len();
-            if let std::collections::hash_map::Entry::Vacant(e) = self.problems.entry(si) {
-                e.insert(Problem::new(model, si, &free, &values)?);
-            }
-            let problem = self.problems.get_mut(&si).expect("just inserted");
-            problem.set_point(&values);
-            problem.priors.clear();
-            problem.estimates = estimates.clone();
-            // Earlier estimates an observation reads are uncertain
-            // measurements, weighted by their covariance; except those of
-            // stages the prior comes from, whose uncertainty the prior
-            // already carries (they are the values compensated with).
-            problem.estimate_cov = results
-                .iter()
-                .filter(|r| !stage.prior_from.contains(&r.stage))
-                .filter_map(|r| r.covariance.as_ref().map(|c| (r.stage, r.free.clone(), c.clone())))
-                .collect();
-            problem.add_declared_priors(model);
-            add_stage_priors(model, stage, results, problem);
-            let x0: Vec<f64> = free.iter().map(|s| values[*s]).collect();
-            let report = solve::solve(SolveInput {
-                problem,
-                rows: rows.as_mut(),
-                x0,
-                spec: &stage.solver,
-                gauge: gauge.clone(),
-                scales: scales.clone(),
-            })?;
+            intervals = choice;
             for (k, s) in free.iter().enumerate() {
                 values[*s] = report.x[k];
             }
@@ -298,7 +357,8 @@ impl<'m> Runner<'m> {
         // observations read (fitted coefficients) have none.
         let mut used = vec![false; model.slots.len()];
         for ch in &model.channels {
-            ch.model.visit_inputs(model.env(), &mut |i| {
+            let Some(m) = &ch.model else { continue };
+            m.visit_inputs(model.env(), &mut |i| {
                 if let Input::Param(s) = i {
                     used[s] = true;
                 }
@@ -320,8 +380,396 @@ impl<'m> Runner<'m> {
             offsets: offsets.to_vec(),
             simulated,
             n_rows,
+            intervals,
         })
     }
+
+    /// Compiles (once) and prepares the stage's problem, then solves it on
+    /// `rows` from the current `values`.
+    fn solve_rows(
+        &mut self,
+        ctx: &SolveCtx,
+        rows: &mut dyn RowSource,
+        values: &[f64],
+        aggregates: Vec<Vec<f64>>,
+    ) -> Result<SolveReport, Diagnostic> {
+        let model = self.model;
+        let stage = &model.stages[ctx.si];
+        if let std::collections::hash_map::Entry::Vacant(e) = self.problems.entry(ctx.si) {
+            e.insert(Problem::new(model, ctx.si, ctx.free, values)?);
+        }
+        let problem = self.problems.get_mut(&ctx.si).expect("just inserted");
+        problem.set_point(values);
+        problem.priors.clear();
+        problem.estimates = ctx.estimates.to_vec();
+        problem.aggregates = aggregates;
+        // Earlier estimates an observation reads are uncertain
+        // measurements, weighted by their covariance; except those of
+        // stages the prior comes from, whose uncertainty the prior
+        // already carries (they are the values compensated with).
+        problem.estimate_cov = ctx
+            .results
+            .iter()
+            .filter(|r| !stage.prior_from.contains(&r.stage))
+            .filter_map(|r| r.covariance.as_ref().map(|c| (r.stage, r.free.clone(), c.clone())))
+            .collect();
+        problem.add_declared_priors(model);
+        add_stage_priors(model, stage, ctx.results, problem);
+        let x0: Vec<f64> = ctx.free.iter().map(|s| values[*s]).collect();
+        solve::solve(SolveInput {
+            problem,
+            rows,
+            x0,
+            spec: &stage.solver,
+            gauge: ctx.gauge.to_vec(),
+            scales: ctx.scales.to_vec(),
+        })
+    }
+
+    /// A stage on an interval set: one solve per candidate cutting of the
+    /// recording (one, unless intervals are detected), keeping the fit with
+    /// the lowest cost among those with enough intervals.
+    fn on_intervals(
+        &mut self,
+        ctx: &SolveCtx,
+        set: usize,
+        take: Option<usize>,
+        values: &[f64],
+        opts: &Options,
+    ) -> Result<(SolveReport, Box<dyn RowSource>, IntervalChoice), Diagnostic> {
+        let model = self.model;
+        let iv = &model.intervals[set];
+        let samples = self.samples(iv.recording, opts)?;
+        let candidates = self.interval_candidates(set, &samples)?;
+        let min = match &iv.source {
+            crate::model::IntervalSource::Detect { settings, .. } => settings.min_intervals,
+            _ => 1,
+        };
+        let mut best: Option<(f64, SolveReport, Table, Option<f64>, usize)> = None;
+        let mut tried = Vec::new();
+        for cand in &candidates {
+            let used: Vec<&Interval> = cand.intervals.iter().filter(|i| take.is_none_or(|n| i.len() >= n)).collect();
+            if used.len() < min {
+                tried.push((cand.threshold, used.len(), None));
+                continue;
+            }
+            let mut table = interval_rows(model, ctx.si, set, &samples, &used, take)?;
+            let aggregates = aggregate_values(model, set, &samples, &cand.intervals, values, ctx.results)?;
+            let report = self.solve_rows(ctx, &mut table, values, aggregates)?;
+            let cost: f64 = report.groups.iter().map(|g| g.chi2).sum();
+            let ok = report.status.ok();
+            tried.push((cand.threshold, used.len(), ok.then_some(cost)));
+            let better = best.as_ref().is_none_or(|b| ok && (cost < b.0 || !b.1.status.ok()));
+            if better {
+                best = Some((cost, report, table, cand.threshold, used.len()));
+            }
+        }
+        let Some((_, report, table, threshold, count)) = best else {
+            let what: Vec<String> = tried
+                .iter()
+                .map(|(t, n, _)| match t {
+                    Some(t) => format!("{} x: {n}", crate::report::g(*t, 3)),
+                    None => format!("{n}"),
+                })
+                .collect();
+            let need = if take.is_some() { " long enough for `take`" } else { "" };
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!("interval set `{}` gives fewer than {min} intervals{need}", iv.name),
+            )
+            .with_note(format!("intervals found: {}", what.join(", ")))
+            .at(iv.span, "declared here"));
+        };
+        Ok((report, Box::new(table), IntervalChoice { threshold, count, tried }))
+    }
+
+    /// A closed-form stage: its `set` lines evaluated in order, each seeing
+    /// the values the earlier ones set.
+    fn closed_form(
+        &mut self,
+        si: usize,
+        opts: &Options,
+        results: &[StageResult],
+        mut values: Vec<f64>,
+        offsets: &[f64],
+    ) -> Result<StageResult, Diagnostic> {
+        let model = self.model;
+        let stage = &model.stages[si];
+        let StageSource::Intervals { set, .. } = &stage.source else {
+            return Err(Diagnostic::bug("a closed-form stage without an interval set"));
+        };
+        let iv = &model.intervals[*set];
+        let samples = self.samples(iv.recording, opts)?;
+        let candidates = self.interval_candidates(*set, &samples)?;
+        let Some(cand) = candidates.first() else { return Err(Diagnostic::bug("no interval candidate")) };
+        let mut free = Vec::new();
+        for (slots, expr) in &stage.sets {
+            let aggs = aggregate_values(model, *set, &samples, &cand.intervals, &values, results)?;
+            let v = eval_with(model, expr, &values, results, &aggs)?;
+            let elems = v.elems().to_vec();
+            if elems.len() != slots.len() {
+                return Err(Diagnostic::bug("`set` value of the wrong length"));
+            }
+            for (s, x) in slots.iter().zip(elems) {
+                if !x.is_finite() {
+                    return Err(Diagnostic::error(
+                        Kind::Data,
+                        format!("stage `{}` sets `{}` to {x}", stage.name, model.slots[*s].name),
+                    )
+                    .with_note("the closed form divides by zero or takes a root of a negative number on these data"));
+                }
+                values[*s] = x;
+                if !free.contains(s) {
+                    free.push(*s);
+                }
+            }
+        }
+        let report = SolveReport {
+            status: Status::Converged,
+            x: free.iter().map(|s| values[*s]).collect(),
+            covariance: None,
+            iterations: 0,
+            trace: Vec::new(),
+            rank: free.len(),
+            null_space: Vec::new(),
+            gauge_used: false,
+            groups: vec![crate::problem::GroupSums::default()],
+            message: None,
+        };
+        let n_rows = cand.intervals.len();
+        Ok(StageResult {
+            stage: si,
+            status: Status::Converged,
+            free,
+            values,
+            covariance: None,
+            passes: vec![Pass { report, adjust: Vec::new(), rows: None }],
+            truth: None,
+            offsets: offsets.to_vec(),
+            simulated: false,
+            n_rows,
+            intervals: Some(IntervalChoice { threshold: cand.threshold, count: n_rows, tried: Vec::new() }),
+        })
+    }
+}
+
+/// What [`Runner::solve_rows`] needs besides the rows.
+struct SolveCtx<'a> {
+    si: usize,
+    free: &'a [Slot],
+    gauge: &'a [usize],
+    scales: &'a [f64],
+    estimates: &'a [(usize, Slot, f64)],
+    results: &'a [StageResult],
+}
+
+/// The rows of a stage on intervals: each interval's mean, or with `take`
+/// its first `take` samples; control values from the set's schedule.
+fn interval_rows(
+    model: &Model,
+    si: usize,
+    set: usize,
+    samples: &Samples,
+    used: &[&Interval],
+    take: Option<usize>,
+) -> Result<Table, Diagnostic> {
+    let stage = &model.stages[si];
+    let iv = &model.intervals[set];
+    let layout = crate::data::ChannelLayout::new(model);
+    for c in &stage.channels {
+        if !samples.feeds(*c) {
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!(
+                    "stage `{}` reads `{}`, which recording `{}` does not feed",
+                    stage.name, model.channels[*c].name, model.recordings[iv.recording].name
+                ),
+            )
+            .at(model.recordings[iv.recording].span, "add a `data` line for it"));
+        }
+    }
+    let schedule = iv.schedule.map(|s| &model.schedules[s]);
+    if let Some(sc) = schedule {
+        for r in &sc.rows {
+            if !used.iter().any(|i| i.label == r.label) {
+                return Err(Diagnostic::error(
+                    Kind::Data,
+                    format!("position `{}` of schedule `{}` has no interval in `{}`", r.label, sc.name, iv.name),
+                )
+                .with_note(format!(
+                    "intervals: {}",
+                    used.iter().map(|i| i.label.as_str()).collect::<Vec<_>>().join(", ")
+                ))
+                .at(iv.span, "interval set declared here"));
+            }
+        }
+    }
+    let mut table = Table::default();
+    for i in used {
+        let mut controls = vec![f64::NAN; model.controls.len()];
+        if let Some(sc) = schedule {
+            let Some(row) = sc.rows.iter().find(|r| r.label == i.label) else {
+                let d = Diagnostic::error(
+                    Kind::Data,
+                    format!(
+                        "interval `{}` (samples {}..{}) of `{}` matches no position of schedule `{}`",
+                        i.label, i.start, i.end, iv.name, sc.name
+                    ),
+                )
+                .with_note(format!(
+                    "positions: {}",
+                    sc.rows.iter().map(|r| r.label.as_str()).collect::<Vec<_>>().join(", ")
+                ))
+                .at(iv.span, "interval set declared here");
+                return Err(d);
+            };
+            for (k, c) in sc.columns.iter().enumerate() {
+                controls[*c] = row.values[k];
+            }
+        }
+        let sample_row = |a: usize, b: usize| {
+            let n = (b - a) as f64;
+            let mut row = crate::data::Row {
+                controls: controls.clone(),
+                time: samples.time.as_ref().map(|t| t[a..b].iter().sum::<f64>() / n).unwrap_or(f64::NAN),
+                data: vec![f64::NAN; layout.width],
+                sigma: vec![f64::NAN; layout.width],
+            };
+            for (c, cols) in &samples.channels {
+                let noise =
+                    stage.noise.iter().find(|(k, _)| k == c).map(|(_, nz)| nz).or(model.channels[*c].noise.as_ref());
+                for (k, col) in cols.iter().enumerate() {
+                    let idx = layout.offsets[*c] + k;
+                    row.data[idx] = col[a..b].iter().sum::<f64>() / n;
+                    if let Some(nz) = noise {
+                        row.sigma[idx] = nz.sigma / n.sqrt();
+                    }
+                }
+            }
+            row
+        };
+        match take {
+            None => {
+                table.labels.push(i.label.clone());
+                table.rows.push(sample_row(i.start, i.end));
+            }
+            Some(n) => {
+                for k in 0..n {
+                    table.labels.push(format!("{}#{}", i.label, k + 1));
+                    table.rows.push(sample_row(i.start + k, i.start + k + 1));
+                }
+            }
+        }
+    }
+    Ok(table)
+}
+
+/// The values of the aggregates of interval set `set` over `intervals` at
+/// the parameter values `values` (empty for aggregates of other sets).
+fn aggregate_values(
+    model: &Model,
+    set: usize,
+    samples: &Samples,
+    intervals: &[Interval],
+    values: &[f64],
+    results: &[StageResult],
+) -> Result<Vec<Vec<f64>>, Diagnostic> {
+    let mut out = vec![Vec::new(); model.aggregates.len()];
+    for (a, agg) in model.aggregates.iter().enumerate() {
+        if agg.set != set {
+            continue;
+        }
+        let chosen: Vec<&Interval> = intervals.iter().filter(|i| agg.labels.contains(&i.label)).collect();
+        for l in &agg.labels {
+            if !chosen.iter().any(|i| i.label == *l) {
+                let labels: Vec<&str> = intervals.iter().map(|i| i.label.as_str()).collect();
+                return Err(Diagnostic::error(
+                    Kind::Data,
+                    format!(
+                        "`{}(... in {l})`: interval set `{}` has no interval `{l}`",
+                        agg.kind.name(),
+                        model.intervals[set].name
+                    ),
+                )
+                .with_note(format!("its intervals: {}", labels.join(", ")))
+                .at(agg.span, "aggregated here"));
+            }
+        }
+        let sample = std::cell::Cell::new(0usize);
+        let mut missing = None;
+        let mut sum = vec![0.0; agg.len];
+        let mut count = 0usize;
+        {
+            let inputs = |i: Input| match i {
+                Input::Param(s) => values.get(s).copied(),
+                Input::Channel(c, k) => {
+                    let v = samples.value(c, k, sample.get());
+                    if v.is_none() {
+                        missing = Some(c);
+                    }
+                    Some(v.unwrap_or(f64::NAN))
+                }
+                Input::Estimate(st, s) => results.iter().find(|r| r.stage == st).map(|r| r.values[s]),
+                _ => None,
+            };
+            let mut emit = F64 { inputs };
+            let mut it = Interp::new(&mut emit, model.env());
+            for iv in &chosen {
+                for i in iv.start..iv.end {
+                    sample.set(i);
+                    it.reset_lets();
+                    let v = it.eval(&agg.arg).map_err(|e| Diagnostic::bug(format!("aggregate: {e:?}")))?;
+                    for (s, x) in sum.iter_mut().zip(v.elems()) {
+                        *s += x;
+                    }
+                    count += 1;
+                }
+            }
+        }
+        if let Some(c) = missing {
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!(
+                    "`{}` is not in recording `{}`",
+                    model.channels[c].name, model.recordings[model.intervals[set].recording].name
+                ),
+            )
+            .at(agg.span, "aggregated here"));
+        }
+        let scale = match agg.kind {
+            AggKind::Sum => 1.0,
+            AggKind::Mean => 1.0 / count.max(1) as f64,
+            AggKind::Integral => match samples.dt {
+                Some(dt) => dt,
+                None => {
+                    return Err(Diagnostic::error(Kind::Data, "`integral` needs the recording's sample rate")
+                        .at(agg.span, "integrated here")
+                        .with_help("add `rate ... Hz` to the recording"));
+                }
+            },
+        };
+        out[a] = sum.into_iter().map(|s| s * scale).collect();
+    }
+    Ok(out)
+}
+
+/// Evaluates an expression of parameters, earlier estimates and aggregates.
+fn eval_with(
+    model: &Model,
+    e: &Expr,
+    values: &[f64],
+    results: &[StageResult],
+    aggs: &[Vec<f64>],
+) -> Result<crate::ir::Val<f64>, Diagnostic> {
+    let inputs = |i: Input| match i {
+        Input::Param(s) => values.get(s).copied(),
+        Input::Aggregate(a, k) => aggs.get(a).and_then(|v| v.get(k)).copied(),
+        Input::Estimate(st, s) => results.iter().find(|r| r.stage == st).map(|r| r.values[s]),
+        _ => None,
+    };
+    let mut emit = F64 { inputs };
+    let mut it = Interp::new(&mut emit, model.env());
+    it.eval(e).map_err(|err| Diagnostic::bug(format!("closed form: {err:?}")))
 }
 
 /// Where a stage starts: the values the previous stage left (the initial

@@ -80,6 +80,9 @@ pub struct Problem {
     /// slots, row-major covariance). Observations that read estimates are
     /// weighted by them.
     pub estimate_cov: Vec<(usize, Vec<Slot>, Vec<f64>)>,
+    /// Values of the model's aggregates over the stage's intervals (by
+    /// aggregate id), set before a solve.
+    pub aggregates: Vec<Vec<f64>>,
     /// Estimate inputs of the plan's columns after the data columns.
     est_cols: Vec<(usize, Slot)>,
     tape: Tape,
@@ -185,6 +188,7 @@ impl Problem {
             constraints: Vec::new(),
             estimates: Vec::new(),
             estimate_cov: Vec::new(),
+            aggregates: Vec::new(),
             est_cols,
             tape,
             plan,
@@ -309,6 +313,9 @@ impl Problem {
                             self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s])
                         }
                         Input::Sigma(_) => f64::NAN,
+                        Input::Aggregate(a, k) => {
+                            self.aggregates.get(a).and_then(|v| v.get(k)).copied().unwrap_or(f64::NAN)
+                        }
                     });
                 }
             }

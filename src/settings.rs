@@ -150,3 +150,15 @@ fn short(x: f64) -> String {
     let sci = format!("{x:e}");
     if sci.len() < plain.len() { sci } else { plain }
 }
+
+/// Settings of the still-period detector (`intervals ... detect CH { }`).
+/// `init` is a time (any time unit, here in seconds); `thresholds` is a
+/// vector of multipliers (default 2, 3, ..., 10) and not in this table.
+pub const DETECT: &[SettingSpec] = &[
+    s("init", 30.0, 0.0, 1e9, false, "length of the initial still period whose variance is the reference, in s"),
+    s("window", 101.0, 3.0, 1e6, true, "samples in the sliding variance window (odd)"),
+    s("min_intervals", 12.0, 1.0, 1e6, true, "fewest intervals a threshold must give for its fit to count"),
+];
+
+/// The default threshold multipliers of the detector (as imu_tk tries).
+pub const DETECT_THRESHOLDS: [f64; 9] = [2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0];

@@ -292,6 +292,49 @@ stage S on cands {
     assert_eq!(o.status.code(), Some(0), "{}\n{schedule}", stderr(&o));
 }
 
+#[test]
+fn compare_finds_the_worst_determined_parameter_per_unit() {
+    // One-hot rows and sigma 1e-6: each bound is 1e-6 / |cell| (the
+    // whitened Jacobian is diagonal). `c` is the worst in SI (1e-5 against
+    // 1e-6) but the smallest number (0.001 percent against 1 ppm), so the
+    // bounds must not be compared across units.
+    let model = |v: &str| {
+        format!(
+            "control u, v, w : 1
+param a = 0 show ppm
+param b = 0 show ppm
+param c = 0 show percent
+measure y : 1 = a * u + b * v + c * w
+schedule s (u, v, w) {{
+  1: 1 0 0
+  2: 0 {v} 0
+  3: 0 0 0.1
+}}
+stage fit on s {{
+  observe y sigma 1e-6
+  estimate a, b, c
+  solve lsq
+}}
+"
+        )
+    };
+    let f1 = Scratch::new("cmp_one.cal", &model("2"));
+    let f2 = Scratch::new("cmp_two.cal", &model("0.5"));
+    let o = calc(&["compare", f1.path(), f2.path()]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let rows: Vec<Vec<String>> =
+        stdout(&o).lines().map(|l| l.split_whitespace().map(str::to_string).collect()).collect();
+    let row = |name: &str| rows.iter().find(|r| r[0] == name).unwrap_or_else(|| panic!("no row {name}")).clone();
+    // b: 1e-6 / 2 = 0.5 ppm, 1e-6 / 0.5 = 2 ppm; c: 1e-6 / 0.1 = 0.001 percent.
+    assert_eq!(row("b")[2..], ["0.5", "2"]);
+    assert_eq!(row("c")[2..], ["0.001", "0.001"]);
+    let worst: Vec<&Vec<String>> =
+        rows.iter().filter(|r| r.starts_with(&["worst".into(), "determined".into()])).collect();
+    assert_eq!(worst.len(), 2, "{}", stdout(&o));
+    assert_eq!(worst[0][2..], ["ppm", "a", "b"]);
+    assert_eq!(worst[1][2..], ["percent", "c", "c"]);
+}
+
 fn bad_data(csv: &str, expect: &str) {
     let f = Scratch::new(&format!("bad{}.csv", csv.len()), csv);
     let o = calc(&["run", REF, "--stage", "coarse", "--data", &format!("coarse={}", f.path())]);
@@ -367,4 +410,34 @@ fn usage_errors_exit_64() {
     assert_eq!(calc(&["run"]).status.code(), Some(64));
     assert_eq!(calc(&["frobnicate"]).status.code(), Some(64));
     assert_eq!(calc(&["--help"]).status.code(), Some(0));
+}
+
+#[test]
+fn plot_writes_svgs_and_never_clobbers_a_foreign_file() {
+    let dir = std::env::temp_dir().join(format!("calc-plot-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = dir.to_str().unwrap();
+    let o = calc(&["plot", REF, "--stage", "coarse", "--out", out]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let svg = std::fs::read_to_string(dir.join("coarse_residuals.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
+    // One panel per component of the observation (N[x], N[y], N[z]), 18
+    // positions each.
+    for c in ["N[x]", "N[y]", "N[z]"] {
+        assert!(svg.contains(c), "no panel for {c}");
+    }
+    // A second run replaces its own file.
+    let o = calc(&["plot", REF, "--stage", "coarse", "--out", out]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    // A file calc did not write is left alone, and the run fails.
+    std::fs::write(dir.join("coarse_residuals.svg"), "mine").unwrap();
+    let o = calc(&["plot", REF, "--stage", "coarse", "--out", out]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("not overwriting"), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(dir.join("coarse_residuals.svg")).unwrap(), "mine");
+    // No temporary file is left behind.
+    let names: Vec<String> =
+        std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert_eq!(names, ["coarse_residuals.svg"]);
+    let _ = std::fs::remove_dir_all(&dir);
 }

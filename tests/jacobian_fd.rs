@@ -128,7 +128,8 @@ fn check_model(name: &str, m: &Model, noise: &[f64], tfrac: f64) -> Result<(), T
         compare(&format!("{name} stage {}", st.name), positions.len(), &ad, &fd)?;
         // The channel models the stage reads.
         let env = stage_env(m, st);
-        let exprs: Vec<Expr> = st.channels.iter().map(|c| stage_expr(st, &m.channels[*c].model)).collect();
+        let exprs: Vec<Expr> =
+            st.channels.iter().filter_map(|c| m.channels[*c].model.as_ref()).map(|e| stage_expr(st, e)).collect();
         let refs: Vec<&Expr> = exprs.iter().collect();
         let tape = Tape::compile(env.env(), &refs, &|_| None).map_err(|d| TestCaseError::fail(d.message))?;
         let positions: Vec<usize> =

@@ -357,7 +357,7 @@ impl<'a> Checker<'a> {
                 labels: Vec::new(),
                 unit: Unit::si(Dim::NONE),
                 show: Unit::si(Dim::NONE),
-                model: Expr::Lit(Val::Scalar(0.0)),
+                model: None,
                 noise: None,
                 span: decl.name.span,
             });
@@ -368,15 +368,34 @@ impl<'a> Checker<'a> {
     fn measure_inner(&mut self, decl: &ast::MeasureDecl) -> Option<Ty> {
         let labels = self.labels(decl.labels.as_ref(), &decl.name.name);
         let unit = self.resolve_unit(&decl.unit);
-        let r = self.expr(&decl.value, &Scope::model("a measurement model"));
-        let (labels, unit, (ir, ty)) = (labels?, unit?, r?);
+        let (labels, unit) = (labels?, unit?);
         let want = if labels.is_empty() { Shape::Scalar } else { Shape::Vector(labels.len()) };
+        // A channel without a model is known only from recorded data.
+        let Some(value) = &decl.value else {
+            let noise = match &decl.noise {
+                Some((sigma, rate)) => Some(self.noise(sigma, rate, unit.dim)?),
+                None => None,
+            };
+            let show = self.channel_show(decl, &unit)?;
+            let ty = Ty::new(want, unit.dim, false);
+            self.channels.push(Channel {
+                name: decl.name.name.clone(),
+                labels,
+                unit,
+                show,
+                model: None,
+                noise,
+                span: decl.name.span,
+            });
+            return Some(ty);
+        };
+        let (ir, ty) = self.expr(value, &Scope::model("a measurement model"))?;
         if ty.shape != want {
             let d = Diagnostic::error(
                 Kind::Shape,
                 format!("`{}` is declared as {want} but its model is {}", decl.name.name, ty.shape),
             )
-            .at(decl.value.span, format!("{}", ty.shape))
+            .at(value.span, format!("{}", ty.shape))
             .with_label(decl.name.span, format!("{want}"));
             self.err(d);
             return None;
@@ -386,7 +405,7 @@ impl<'a> Checker<'a> {
                 Kind::Unit,
                 format!("`{}` is declared in {} but its model is in {}", decl.name.name, unit.text, ty.dim),
             )
-            .at(decl.value.span, format!("in {}", ty.dim))
+            .at(value.span, format!("in {}", ty.dim))
             .with_label(decl.unit.span, format!("{} is {}", unit.text, unit.dim));
             self.err(d);
             return None;
@@ -395,32 +414,32 @@ impl<'a> Checker<'a> {
             Some((sigma, rate)) => Some(self.noise(sigma, rate, unit.dim)?),
             None => None,
         };
-        let show = match &decl.show {
-            Some(u) => {
-                let s = self.resolve_unit(u)?;
-                if s.dim != unit.dim {
-                    let d = Diagnostic::error(
-                        Kind::Unit,
-                        format!("`show {}` does not fit `{}`, which is in {}", s.text, decl.name.name, unit.text),
-                    )
-                    .at(u.span, format!("this unit is {}", s.dim));
-                    self.err(d);
-                    return None;
-                }
-                s
-            }
-            None => unit.clone(),
-        };
+        let show = self.channel_show(decl, &unit)?;
         self.channels.push(Channel {
             name: decl.name.name.clone(),
             labels,
             unit,
             show,
-            model: ir,
+            model: Some(ir),
             noise,
             span: decl.name.span,
         });
         Some(ty)
+    }
+
+    fn channel_show(&mut self, decl: &ast::MeasureDecl, unit: &Unit) -> Option<Unit> {
+        let Some(u) = &decl.show else { return Some(unit.clone()) };
+        let s = self.resolve_unit(u)?;
+        if s.dim != unit.dim {
+            let d = Diagnostic::error(
+                Kind::Unit,
+                format!("`show {}` does not fit `{}`, which is in {}", s.text, decl.name.name, unit.text),
+            )
+            .at(u.span, format!("this unit is {}", s.dim));
+            self.err(d);
+            return None;
+        }
+        Some(s)
     }
 
     pub(super) fn noise(&mut self, sigma: &ast::Expr, rate: &ast::Expr, dim: Dim) -> Option<Noise> {
@@ -483,8 +502,15 @@ impl<'a> Checker<'a> {
         let mut let_irs = Vec::new();
         let mut ok = args.iter().all(|a| a.is_some());
         for l in &decl.lets {
-            let scope =
-                Scope { ctx, stage: None, frame: Some(&frame), loop_vars: &[], sigma: false, what: "a binding" };
+            let scope = Scope {
+                ctx,
+                stage: None,
+                frame: Some(&frame),
+                loop_vars: &[],
+                sigma: false,
+                agg: AggMode::No,
+                what: "a binding",
+            };
             let r = self.expr(&l.value, &scope);
             let ty = r.map(|(ir, ty)| {
                 let_irs.push(ir);
@@ -496,8 +522,15 @@ impl<'a> Checker<'a> {
             }
             frame.lets.push((l.name.name.clone(), ty));
         }
-        let scope =
-            Scope { ctx, stage: None, frame: Some(&frame), loop_vars: &[], sigma: false, what: "a function body" };
+        let scope = Scope {
+            ctx,
+            stage: None,
+            frame: Some(&frame),
+            loop_vars: &[],
+            sigma: false,
+            agg: AggMode::No,
+            what: "a function body",
+        };
         let body = self.expr(&decl.body, &scope);
         self.fn_stack.pop();
         let ty = match body {

@@ -52,6 +52,7 @@ impl<'a> Checker<'a> {
                 Some((Expr::Lit(Val::Scalar(value * scale)), Ty { zero, ..Ty::scalar(dim) }))
             }
             ExprKind::Paren(x) => self.expr(x, scope),
+            ExprKind::Aggregate { func, args, over } => self.aggregate(e, func, args, over, scope),
             ExprKind::Name { qualifier: Some(stage), name } => self.estimate_ref(stage, name, scope),
             ExprKind::Name { qualifier: None, name } => self.name(name, scope),
             ExprKind::Vector { elems, unit } => self.vector(e, elems, unit.as_ref(), scope),
@@ -776,8 +777,27 @@ impl<'a> Checker<'a> {
             }
             Builtin::Diag => match t0.shape {
                 Shape::Vector(n) => (Shape::Matrix(n, n), t0.dim),
-                _ => return argerr(self, 0, "a vector"),
+                Shape::Matrix(n, m) if n == m => (Shape::Vector(n), t0.dim),
+                _ => return argerr(self, 0, "a vector or a square matrix"),
             },
+            Builtin::Flatten => match t0.shape {
+                Shape::Matrix(r, c) => (Shape::Vector(r * c), t0.dim),
+                Shape::Vector(n) => (Shape::Vector(n), t0.dim),
+                _ => return argerr(self, 0, "a matrix or a vector"),
+            },
+            Builtin::Reshape => {
+                let Shape::Vector(n) = t0.shape else { return argerr(self, 0, "a vector") };
+                let r = match &parts[1].0 {
+                    Expr::Lit(Val::Scalar(r)) if parts[1].1.dim.is_none() && *r >= 1.0 && *r == r.round() => {
+                        *r as usize
+                    }
+                    _ => return argerr(self, 1, "a constant whole number of rows"),
+                };
+                if n % r != 0 {
+                    return argerr(self, 1, &format!("a number of rows that divides {n}"));
+                }
+                (Shape::Matrix(r, n / r), t0.dim)
+            }
             Builtin::Skew => match t0.shape {
                 Shape::Vector(3) => (Shape::Matrix(3, 3), t0.dim),
                 _ => return argerr(self, 0, "a 3-vector"),

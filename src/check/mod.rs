@@ -8,6 +8,7 @@
 
 mod decls;
 mod expr;
+mod recording;
 mod schedule;
 mod stage;
 pub mod suggest;
@@ -115,6 +116,18 @@ struct StageScope {
     names: HashMap<String, Local>,
     /// Stages declared before this one (usable as qualifiers).
     earlier: Vec<String>,
+    /// The interval set the stage is on, for aggregates.
+    intervals: Option<usize>,
+}
+
+/// Whether an expression may aggregate recorded samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum AggMode {
+    No,
+    /// Aggregates of data only (observations: constants of the stage).
+    Data,
+    /// Aggregates of data and parameters (`set` lines).
+    DataAndParams,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -139,13 +152,14 @@ struct Scope<'s> {
     loop_vars: &'s [(String, i64)],
     /// `sigma(p)` is allowed (iterate-until conditions).
     sigma: bool,
+    agg: AggMode,
     /// What the expression is, for messages ("a constant", ...).
     what: &'static str,
 }
 
 impl<'s> Scope<'s> {
     fn constant(what: &'static str) -> Scope<'static> {
-        Scope { ctx: Ctx::Const, stage: None, frame: None, loop_vars: &[], sigma: false, what }
+        Scope { ctx: Ctx::Const, stage: None, frame: None, loop_vars: &[], sigma: false, agg: AggMode::No, what }
     }
 
     fn model(what: &'static str) -> Scope<'static> {
@@ -171,6 +185,14 @@ struct Checker<'a> {
     names: HashMap<String, (Entry, Span)>,
     schedule_names: HashMap<String, (usize, Span)>,
     stage_names: HashMap<String, (usize, Span)>,
+    recording_names: HashMap<String, (usize, Span)>,
+    interval_names: HashMap<String, (usize, Span)>,
+    correction_names: HashMap<String, Span>,
+    recording_decls: Vec<&'a ast::RecordingDecl>,
+    recordings: Vec<Option<Recording>>,
+    interval_decls: Vec<&'a ast::IntervalsDecl>,
+    interval_sets: Vec<Option<IntervalSet>>,
+    aggregates: Vec<Aggregate>,
 
     const_decls: Vec<&'a ast::ConstDecl>,
     consts: Vec<Lazy<(Val<f64>, Dim)>>,
@@ -208,6 +230,14 @@ impl<'a> Checker<'a> {
             names: HashMap::new(),
             schedule_names: HashMap::new(),
             stage_names: HashMap::new(),
+            recording_names: HashMap::new(),
+            interval_names: HashMap::new(),
+            correction_names: HashMap::new(),
+            recording_decls: Vec::new(),
+            recordings: Vec::new(),
+            interval_decls: Vec::new(),
+            interval_sets: Vec::new(),
+            aggregates: Vec::new(),
             const_decls: Vec::new(),
             consts: Vec::new(),
             let_decls: Vec::new(),
@@ -283,6 +313,14 @@ impl<'a> Checker<'a> {
             let sched = self.schedule(s);
             self.schedules.push(sched);
         }
+        for r in self.recording_decls.clone() {
+            let rec = self.recording(r);
+            self.recordings.push(rec);
+        }
+        for iv in self.interval_decls.clone() {
+            let set = self.interval_set(iv);
+            self.interval_sets.push(set);
+        }
         let sims: Vec<&ast::SimulateDecl> =
             items.iter().filter_map(|i| if let ast::Item::Simulate(s) = i { Some(s) } else { None }).collect();
         let stage_decls: Vec<&ast::StageDecl> =
@@ -300,6 +338,24 @@ impl<'a> Checker<'a> {
             // only the root of a run needs them, which the pipeline checks.
         }
         let simulate = self.simulate(&sims);
+        let mut corrections = Vec::new();
+        let mut exports: Vec<Export> = Vec::new();
+        for item in &items {
+            match item {
+                ast::Item::Correct(c) => corrections.extend(self.correction(c)),
+                ast::Item::Export(e) => {
+                    if let Some(first) = exports.iter().find(|x| x.format == e.format.name) {
+                        let d = Diagnostic::error(Kind::Name, format!("`export {}` is declared twice", e.format.name))
+                            .at(e.format.span, "again")
+                            .with_label(first.span, "first here");
+                        self.err(d);
+                        continue;
+                    }
+                    exports.extend(self.export(e));
+                }
+                _ => {}
+            }
+        }
         if self.sink.has_errors() {
             return;
         }
@@ -326,6 +382,11 @@ impl<'a> Checker<'a> {
             schedules: std::mem::take(&mut self.schedules).into_iter().flatten().collect(),
             stages: std::mem::take(&mut self.stages),
             simulate,
+            recordings: std::mem::take(&mut self.recordings).into_iter().flatten().collect(),
+            intervals: std::mem::take(&mut self.interval_sets).into_iter().flatten().collect(),
+            aggregates: std::mem::take(&mut self.aggregates),
+            corrections,
+            exports,
         });
     }
 
@@ -411,7 +472,45 @@ impl<'a> Checker<'a> {
                         self.stage_names.insert(s.name.name.clone(), (id, s.name.span));
                     }
                 }
-                ast::Item::Simulate(_) => {}
+                ast::Item::Simulate(_) | ast::Item::Export(_) => {}
+                ast::Item::Recording(r) => {
+                    let id = self.recording_decls.len();
+                    self.recording_decls.push(r);
+                    if let Some((_, first)) = self.recording_names.get(&r.name.name) {
+                        let d = Diagnostic::error(Kind::Name, format!("recording `{}` is declared twice", r.name.name))
+                            .at(r.name.span, "declared again here")
+                            .with_label(*first, "first declared here");
+                        self.err(d);
+                    } else {
+                        self.recording_names.insert(r.name.name.clone(), (id, r.name.span));
+                    }
+                }
+                ast::Item::Intervals(iv) => {
+                    let id = self.interval_decls.len();
+                    self.interval_decls.push(iv);
+                    let first = self.interval_names.get(&iv.name.name).or(self.schedule_names.get(&iv.name.name));
+                    if let Some((_, first)) = first {
+                        let d = Diagnostic::error(
+                            Kind::Name,
+                            format!("`{}` is already a schedule or an interval set", iv.name.name),
+                        )
+                        .at(iv.name.span, "declared again here")
+                        .with_label(*first, "first declared here");
+                        self.err(d);
+                    } else {
+                        self.interval_names.insert(iv.name.name.clone(), (id, iv.name.span));
+                    }
+                }
+                ast::Item::Correct(c) => {
+                    if let Some(first) = self.correction_names.get(&c.name.name) {
+                        let d = Diagnostic::error(Kind::Name, format!("`correct {}` is declared twice", c.name.name))
+                            .at(c.name.span, "declared again here")
+                            .with_label(*first, "first declared here");
+                        self.err(d);
+                    } else {
+                        self.correction_names.insert(c.name.name.clone(), c.name.span);
+                    }
+                }
             }
         }
     }
@@ -502,6 +601,7 @@ fn placeholder_stage(name: &ast::Ident) -> Stage {
         samples: None,
         stream: None,
         channels: Vec::new(),
+        sets: Vec::new(),
         span: name.span,
     }
 }

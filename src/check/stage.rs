@@ -10,7 +10,7 @@ use std::collections::BTreeSet;
 impl<'a> Checker<'a> {
     pub(super) fn stage(&mut self, index: usize, s: &'a ast::StageDecl, earlier: Vec<String>) -> Option<Stage> {
         let errors_before = self.sink.diags.len();
-        let mut sc = StageScope { names: HashMap::new(), earlier };
+        let mut sc = StageScope { names: HashMap::new(), earlier, intervals: None };
         let mut st = placeholder_stage(&s.name);
         st.span = s.span;
 
@@ -18,30 +18,72 @@ impl<'a> Checker<'a> {
         let mut columns: Vec<usize> = Vec::new();
         let mut source_failed = false;
         match &s.source {
-            Some(ast::StageSource::Schedule { name, dwell }) => match self.schedule_names.get(&name.name).copied() {
-                Some((i, _)) => {
-                    let dwell = match dwell {
-                        Some(d) => self.positive_time(d, "a dwell time"),
-                        None => None,
-                    };
-                    match self.schedules.get(i) {
-                        Some(Some(sched)) => columns = sched.columns.clone(),
-                        // The schedule has errors of its own: say nothing more.
-                        _ => source_failed = true,
-                    }
-                    st.source = StageSource::Schedule { schedule: i, dwell };
-                }
-                None => {
-                    source_failed = true;
-                    let cands: Vec<&str> = self.schedule_names.keys().map(|s| s.as_str()).collect();
-                    let mut d = Diagnostic::error(Kind::Stage, format!("unknown schedule `{}`", name.name))
-                        .at(name.span, "not declared");
-                    if let Some(c) = suggest::closest(&name.name, cands) {
-                        d = d.with_help(format!("did you mean `{c}`?"));
-                    }
+            Some(ast::StageSource::Schedule { name, dwell, take }) if self.interval_names.contains_key(&name.name) => {
+                let (i, _) = self.interval_names[&name.name];
+                if let Some(d) = dwell {
+                    let d = Diagnostic::error(Kind::Stage, "an interval set has no dwell time")
+                        .at(d.span, "the intervals' own lengths count")
+                        .with_note("`dwell` belongs to stages on a schedule");
                     self.err(d);
                 }
-            },
+                let take = match take {
+                    Some((n, span)) if *n < 1 || *n > 10_000_000 => {
+                        let d = Diagnostic::error(Kind::Value, "`take` must be between 1 and 10000000 samples")
+                            .at(*span, "out of range");
+                        self.err(d);
+                        None
+                    }
+                    Some((n, _)) => Some(*n as usize),
+                    None => None,
+                };
+                match self.interval_sets.get(i) {
+                    Some(Some(set)) => {
+                        if let Some(sched) = set.schedule {
+                            match self.schedules.get(sched) {
+                                Some(Some(s)) => columns = s.columns.clone(),
+                                _ => source_failed = true,
+                            }
+                        }
+                        sc.intervals = Some(i);
+                        st.source = StageSource::Intervals { set: i, take };
+                    }
+                    _ => source_failed = true,
+                }
+            }
+            Some(ast::StageSource::Schedule { name, dwell, take }) => {
+                match self.schedule_names.get(&name.name).copied() {
+                    Some((i, _)) => {
+                        if let Some((_, span)) = take {
+                            let d = Diagnostic::error(Kind::Stage, "`take` needs an interval set")
+                                .at(*span, "not on a schedule")
+                                .with_note("a schedule's positions give one row each");
+                            self.err(d);
+                        }
+                        let dwell = match dwell {
+                            Some(d) => self.positive_time(d, "a dwell time"),
+                            None => None,
+                        };
+                        match self.schedules.get(i) {
+                            Some(Some(sched)) => columns = sched.columns.clone(),
+                            // The schedule has errors of its own: say nothing more.
+                            _ => source_failed = true,
+                        }
+                        st.source = StageSource::Schedule { schedule: i, dwell };
+                    }
+                    None => {
+                        source_failed = true;
+                        let cands: Vec<&str> =
+                            self.schedule_names.keys().chain(self.interval_names.keys()).map(|s| s.as_str()).collect();
+                        let mut d =
+                            Diagnostic::error(Kind::Stage, format!("unknown schedule or interval set `{}`", name.name))
+                                .at(name.span, "not declared");
+                        if let Some(c) = suggest::closest(&name.name, cands) {
+                            d = d.with_help(format!("did you mean `{c}`?"));
+                        }
+                        self.err(d);
+                    }
+                }
+            }
             Some(ast::StageSource::Time { var, start, end, step }) => {
                 let a = self.const_scalar(start, Dim::TIME, "the start time");
                 let b = self.const_scalar(end, Dim::TIME, "the end time");
@@ -323,6 +365,55 @@ impl<'a> Checker<'a> {
                         }
                     }
                 }
+                ast::StageItem::Set { target, value, span } => {
+                    let Some(slots) = self.param_ref_slots(target, Some(&sc)) else { continue };
+                    if st.sets.iter().any(|(s, _)| s.iter().any(|x| slots.contains(x))) {
+                        let d =
+                            Diagnostic::error(Kind::Stage, "a parameter is set twice in this stage").at(*span, "again");
+                        self.err(d);
+                        continue;
+                    }
+                    let scope = Scope {
+                        agg: if sc.intervals.is_some() { AggMode::DataAndParams } else { AggMode::No },
+                        ..self.stage_scope(&sc, false, "a `set` value")
+                    };
+                    let Some((ir, ty)) = self.expr(value, &scope) else { continue };
+                    let g = self.slots[slots[0]].group;
+                    let whole = target.labels.is_empty() && !self.groups[g].labels.is_empty();
+                    let want = if whole { Shape::Vector(slots.len()) } else { Shape::Scalar };
+                    let want = if slots.len() > 1 && !whole { Shape::Vector(slots.len()) } else { want };
+                    if ty.shape != want {
+                        let d = Diagnostic::error(
+                            Kind::Shape,
+                            format!(
+                                "`set {}` needs {want}, found {}",
+                                self.slots[slots[0]].name.split('[').next().unwrap_or(""),
+                                ty.shape
+                            ),
+                        )
+                        .at(value.span, format!("{}", ty.shape))
+                        .with_help("`vec(M)` lists a matrix's elements row by row");
+                        self.err(d);
+                        continue;
+                    }
+                    let dim = self.groups[g].dim;
+                    if !self.expect_dim(value.span, &ty, dim, "the value") {
+                        continue;
+                    }
+                    let mut bad = false;
+                    ir.visit_inputs(self.env(), &mut |i| {
+                        bad |= matches!(i, Input::Channel(..) | Input::Control(_) | Input::Time)
+                    });
+                    if bad {
+                        let d =
+                            Diagnostic::error(Kind::Stage, "a `set` value reads recorded data through aggregates only")
+                                .at(value.span, "reads a sample, a control or the time")
+                                .with_help("aggregate the data: `mean(acc in x_p)`");
+                        self.err(d);
+                        continue;
+                    }
+                    st.sets.push((slots, ir));
+                }
                 ast::StageItem::Simulate(sim) => {
                     let mut dummy = Simulate {
                         truth: vec![],
@@ -359,7 +450,25 @@ impl<'a> Checker<'a> {
                 ));
             self.err(d);
         }
-        if self.sink.diags.len() == errors_before {
+        if !st.sets.is_empty() {
+            // A closed-form stage: its `set` lines are the whole method.
+            let mixed = [
+                (!st.observations.is_empty(), "`observe`"),
+                (!st.estimate.is_empty(), "`estimate`"),
+                (solve_seen.is_some(), "`solve`"),
+                (st.repeat.is_some(), "`repeat`"),
+            ];
+            for (present, what) in mixed {
+                if present {
+                    let d = Diagnostic::error(Kind::Stage, format!("a stage with `set` lines cannot also have {what}"))
+                        .at(s.name.span, "closed-form stage")
+                        .with_note(
+                            "`set` computes estimates in closed form; observations need a solver stage of their own",
+                        );
+                    self.err(d);
+                }
+            }
+        } else if self.sink.diags.len() == errors_before {
             if st.observations.is_empty() && !obs_failed {
                 let d = Diagnostic::error(Kind::Stage, format!("stage `{}` observes nothing", s.name.name))
                     .at(s.name.span, "no `observe` line")
@@ -447,8 +556,8 @@ impl<'a> Checker<'a> {
         {
             let env = self.env();
             for c in &channels {
-                if let Some(ch) = self.channels.get(*c) {
-                    ch.model.visit_inputs(env, &mut |i| {
+                if let Some(Some(m)) = self.channels.get(*c).map(|ch| &ch.model) {
+                    m.visit_inputs(env, &mut |i| {
                         inputs.insert(i);
                     });
                 }
@@ -515,8 +624,16 @@ impl<'a> Checker<'a> {
         {
             let ty = self.channel_type(c)?;
             let ch = &self.channels[c];
+            let Some(model) = ch.model.clone() else {
+                let d = Diagnostic::error(Kind::Stage, format!("`observe {}` needs a model of `{}`", n.name, n.name))
+                    .at(lhs.span, "a channel known only from data")
+                    .with_label(ch.span, "declared without `= MODEL`")
+                    .with_help(format!("observe an expression of the data: `observe f({}) ~ expected`", n.name));
+                self.err(d);
+                return None;
+            };
             let data = Expr::Channel { id: c, len: ch.len(), scalar: ch.labels.is_empty() };
-            let residual = Expr::Binary(IBin::Sub, Box::new(ch.model.clone()), Box::new(data));
+            let residual = Expr::Binary(IBin::Sub, Box::new(model), Box::new(data));
             let sig = self.obs_sigma(sc, sigma, &ty)?;
             return Some(Observation {
                 name: name.unwrap_or_else(|| n.name.clone()),
@@ -723,7 +840,8 @@ impl<'a> Checker<'a> {
     }
 
     fn stage_scope<'s>(&self, sc: &'s StageScope, sigma: bool, what: &'static str) -> Scope<'s> {
-        Scope { ctx: Ctx::Stage, stage: Some(sc), frame: None, loop_vars: &[], sigma, what }
+        let agg = if sc.intervals.is_some() { AggMode::Data } else { AggMode::No };
+        Scope { ctx: Ctx::Stage, stage: Some(sc), frame: None, loop_vars: &[], sigma, agg, what }
     }
 
     fn local_name(&mut self, sc: &mut StageScope, name: &ast::Ident, local: Local) {

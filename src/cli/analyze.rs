@@ -128,14 +128,30 @@ pub fn compare(files: &[PathBuf], point: Point, format: Format) -> i32 {
         tail("rank", &|r| format!("{}/{}", r.rank, r.unknowns));
         tail("positions", &|r| r.rows.to_string());
         tail("total time (s)", &|r| g(r.total_time_s, 6));
-        tail("worst determined", &|r| {
-            r.params
-                .iter()
-                .filter(|p| p.crlb.is_some())
-                .max_by(|a, b| a.crlb.unwrap_or(0.0).total_cmp(&b.crlb.unwrap_or(0.0)))
-                .map(|p| p.name.clone())
-                .unwrap_or_default()
-        });
+        // Bounds in different units do not compare (ppm against ug), so
+        // the worst-determined parameter is found per display unit: the
+        // largest bound among the parameters shown in it.
+        let mut units: Vec<&str> = Vec::new();
+        for (_, u) in &params {
+            if !units.contains(&u.as_str()) {
+                units.push(u);
+            }
+        }
+        for u in units {
+            let worst = |r: &AnalysisReport| {
+                r.params
+                    .iter()
+                    .filter(|p| p.unit == u)
+                    .filter_map(|p| p.crlb.map(|c| (p, c)))
+                    .max_by(|a, b| a.1.total_cmp(&b.1))
+                    .map(|(p, _)| p.name.clone())
+            };
+            if per.iter().any(|r| worst(r).is_some()) {
+                let mut row = vec!["worst determined".to_string(), u.to_string()];
+                row.extend(per.iter().map(|r| worst(r).unwrap_or_else(|| "-".into())));
+                rows.push(row);
+            }
+        }
         out.push_str(&table(&header, &rows));
         out.push('\n');
     }

@@ -5,6 +5,7 @@ mod check;
 mod design;
 mod jacobian;
 mod mc;
+mod plot;
 mod run;
 
 use clap::{Parser, Subcommand, ValueEnum};
@@ -126,6 +127,21 @@ enum Command {
         #[arg(long = "set", value_name = "NAME=VALUE")]
         set: Vec<String>,
     },
+    /// Draw a stage's residuals (and, for a time series, the fit) as SVG files.
+    Plot {
+        file: PathBuf,
+        #[arg(long)]
+        stage: String,
+        /// The folder to write into (created if missing).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long = "set", value_name = "NAME=VALUE")]
+        set: Vec<String>,
+        #[arg(long = "data", value_name = "STAGE=FILE.csv")]
+        data: Vec<String>,
+    },
     /// Parse and check models; report every error.
     Check {
         #[arg(required = true)]
@@ -173,6 +189,9 @@ pub fn main() -> i32 {
         }
         Command::Mc { file, trials, seed, threads, stage, format } => {
             mc::run(&file, trials, seed, threads, stage.as_deref(), format)
+        }
+        Command::Plot { file, stage, out, seed, set, data } => {
+            plot::run(plot::PlotArgs { file, stage, out, seed, set, data })
         }
         Command::Check { files, format } => check::run(&files, format),
         Command::Jacobian { file, stage, at, format, times } => jacobian::run(&file, &stage, at, format, &times),

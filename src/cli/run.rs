@@ -5,6 +5,7 @@ use calc::Model;
 use calc::pipeline::{self, Options};
 use calc::report::RunReport;
 use calc::source::Sources;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 pub struct RunArgs {
@@ -29,7 +30,7 @@ fn parse_pairs(items: &[String], what: &str) -> Result<Vec<(String, String)>, St
         .collect()
 }
 
-fn load(file: &Path, set: &[String]) -> Result<(Sources, Model), i32> {
+pub(super) fn load(file: &Path, set: &[String]) -> Result<(Sources, Model), i32> {
     let overrides = match parse_pairs(set, "NAME=VALUE") {
         Ok(o) => o,
         Err(e) => {
@@ -48,7 +49,7 @@ fn load(file: &Path, set: &[String]) -> Result<(Sources, Model), i32> {
     }
 }
 
-fn stage_index(model: &Model, name: &str, file: &Path) -> Result<usize, i32> {
+pub(super) fn stage_index(model: &Model, name: &str, file: &Path) -> Result<usize, i32> {
     model.stage(name).ok_or_else(|| {
         let names: Vec<&str> = model.stages.iter().map(|s| s.name.as_str()).collect();
         let mut msg = format!("error: no stage `{name}` in {} (stages: {})", file.display(), names.join(", "));
@@ -58,6 +59,40 @@ fn stage_index(model: &Model, name: &str, file: &Path) -> Result<usize, i32> {
         eprintln!("{msg}");
         exit::DATA
     })
+}
+
+/// The `--data STAGE=FILE.csv` files, by stage index, every one read and
+/// checked (their diagnostics printed) before any stage runs.
+pub(super) fn read_data(
+    model: &Model,
+    sources: &mut Sources,
+    items: &[String],
+    file: &Path,
+) -> Result<HashMap<usize, Vec<calc::data::Table>>, i32> {
+    let data = match parse_pairs(items, "STAGE=FILE.csv") {
+        Ok(d) => d,
+        Err(e) => {
+            eprintln!("error: --data {e}");
+            return Err(exit::USAGE);
+        }
+    };
+    let mut tables = HashMap::new();
+    let mut bad = Vec::new();
+    for (stage, path) in &data {
+        let si = stage_index(model, stage, file)?;
+        match calc::datafile::read_csv(model, si, sources, Path::new(path)) {
+            Ok(t) => {
+                tables.insert(si, t);
+            }
+            Err(d) => bad.extend(d),
+        }
+    }
+    if !bad.is_empty() {
+        eprint!("{}", calc::diagnostic::render_all(&bad, sources));
+        eprintln!("{}", super::summary(&bad));
+        return Err(exit::DATA);
+    }
+    Ok(tables)
 }
 
 pub fn run(args: RunArgs) -> i32 {
@@ -72,30 +107,9 @@ pub fn run(args: RunArgs) -> i32 {
             Err(c) => return c,
         }
     }
-    let data = match parse_pairs(&args.data, "STAGE=FILE.csv") {
-        Ok(d) => d,
-        Err(e) => {
-            eprintln!("error: --data {e}");
-            return exit::USAGE;
-        }
-    };
-    let mut bad = Vec::new();
-    for (stage, path) in &data {
-        let si = match stage_index(&model, stage, &args.file) {
-            Ok(i) => i,
-            Err(c) => return c,
-        };
-        match calc::datafile::read_csv(&model, si, &mut sources, Path::new(path)) {
-            Ok(t) => {
-                opts.data.insert(si, t);
-            }
-            Err(d) => bad.extend(d),
-        }
-    }
-    if !bad.is_empty() {
-        eprint!("{}", calc::diagnostic::render_all(&bad, &sources));
-        eprintln!("{}", super::summary(&bad));
-        return exit::DATA;
+    match read_data(&model, &mut sources, &args.data, &args.file) {
+        Ok(d) => opts.data = d,
+        Err(c) => return c,
     }
     let result = match pipeline::run(&model, &opts) {
         Ok(r) => r,

@@ -66,6 +66,7 @@ impl<'a, E: Emit> Interp<'a, E> {
             Expr::Params { first, len, scalar } => self.inputs(*len, *scalar, |k| Input::Param(first + k))?,
             Expr::Input(i) => Val::Scalar(self.input(*i)?),
             Expr::Channel { id, len, scalar } => self.inputs(*len, *scalar, |k| Input::Channel(*id, k))?,
+            Expr::Aggregate { id, len, scalar } => self.inputs(*len, *scalar, |k| Input::Aggregate(*id, k))?,
             Expr::Estimates { stage, first, len, scalar } => {
                 self.inputs(*len, *scalar, |k| Input::Estimate(*stage, first + k))?
             }
@@ -396,6 +397,28 @@ impl<'a, E: Emit> Interp<'a, E> {
                 let (o, z) = (self.emit.num(1.0), self.emit.num(0.0));
                 let data = (0..n * n).map(|k| if k / n == k % n { o } else { z }).collect();
                 Val::Matrix { rows: n, cols: n, data }
+            }
+            Builtin::Diag if matches!(args[0], Val::Matrix { .. }) => {
+                let Val::Matrix { rows, cols, data } = &args[0] else { return bug("diag") };
+                if rows != cols {
+                    return bug("diagonal of a non-square matrix");
+                }
+                Val::Vector((0..*rows).map(|k| data[k * cols + k]).collect())
+            }
+            Builtin::Flatten => match &args[0] {
+                Val::Matrix { data, .. } => Val::Vector(data.clone()),
+                Val::Vector(v) => Val::Vector(v.clone()),
+                Val::Scalar(_) => return bug("vec of a scalar"),
+            },
+            Builtin::Reshape => {
+                let v = vector(&args[0])?;
+                let r = scalar(&args[1])?;
+                let Some(r) = self.emit.as_const(r) else { return bug("mat with a non-constant row count") };
+                let r = r as usize;
+                if r == 0 || v.len() % r != 0 {
+                    return bug("mat rows do not divide the length");
+                }
+                Val::Matrix { rows: r, cols: v.len() / r, data: v }
             }
             Builtin::Diag => {
                 let v = vector(&args[0])?;

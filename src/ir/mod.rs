@@ -30,6 +30,8 @@ pub enum Input {
     Estimate(usize, Slot),
     /// The standard deviation of a stage's current estimate of a slot.
     Sigma(Slot),
+    /// One component of an aggregate of recorded samples.
+    Aggregate(usize, usize),
 }
 
 /// Scalar unary operations (element-wise on vectors and matrices).
@@ -103,6 +105,10 @@ pub enum Builtin {
     Diag,
     Skew,
     Sum,
+    /// `vec(M)`: the elements of a matrix, row by row.
+    Flatten,
+    /// `mat(v, r)`: a vector as a matrix of `r` rows, row by row.
+    Reshape,
     Sigma,
 }
 
@@ -136,6 +142,8 @@ impl Builtin {
         ("diag", Builtin::Diag),
         ("skew", Builtin::Skew),
         ("sum", Builtin::Sum),
+        ("vec", Builtin::Flatten),
+        ("mat", Builtin::Reshape),
         ("sigma", Builtin::Sigma),
     ];
 
@@ -150,7 +158,13 @@ impl Builtin {
     /// Number of arguments.
     pub fn arity(self) -> usize {
         match self {
-            Builtin::Atan2 | Builtin::Min | Builtin::Max | Builtin::Dot | Builtin::Cross | Builtin::Rot => 2,
+            Builtin::Atan2
+            | Builtin::Min
+            | Builtin::Max
+            | Builtin::Dot
+            | Builtin::Cross
+            | Builtin::Rot
+            | Builtin::Reshape => 2,
             _ => 1,
         }
     }
@@ -208,6 +222,13 @@ pub enum Expr {
         len: usize,
         scalar: bool,
     },
+    /// An aggregate of recorded samples as a whole (see
+    /// [`crate::model::Aggregate`]).
+    Aggregate {
+        id: usize,
+        len: usize,
+        scalar: bool,
+    },
     /// An earlier stage's estimate of a whole group.
     Estimates {
         stage: usize,
@@ -258,6 +279,7 @@ impl Expr {
             Expr::Input(i) => f(*i),
             Expr::Params { first, len, .. } => (0..*len).for_each(|k| f(Input::Param(first + k))),
             Expr::Channel { id, len, .. } => (0..*len).for_each(|k| f(Input::Channel(*id, k))),
+            Expr::Aggregate { id, len, .. } => (0..*len).for_each(|k| f(Input::Aggregate(*id, k))),
             Expr::Estimates { stage, first, len, .. } => (0..*len).for_each(|k| f(Input::Estimate(*stage, first + k))),
             _ => {}
         });

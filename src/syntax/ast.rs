@@ -27,6 +27,10 @@ pub enum Item {
     Schedule(ScheduleDecl),
     Stage(StageDecl),
     Simulate(SimulateDecl),
+    Recording(RecordingDecl),
+    Intervals(IntervalsDecl),
+    Correct(CorrectDecl),
+    Export(ExportDecl),
 }
 
 impl Item {
@@ -41,7 +45,10 @@ impl Item {
             Item::Fn(f) => vec![&f.name],
             Item::Schedule(s) => vec![&s.name],
             Item::Stage(s) => vec![&s.name],
-            Item::Model { .. } | Item::Import { .. } | Item::Simulate(_) => vec![],
+            Item::Recording(r) => vec![&r.name],
+            Item::Intervals(i) => vec![&i.name],
+            Item::Correct(c) => vec![&c.name],
+            Item::Model { .. } | Item::Import { .. } | Item::Simulate(_) | Item::Export(_) => vec![],
         }
     }
 }
@@ -97,10 +104,85 @@ pub struct MeasureDecl {
     pub unit: UnitExpr,
     /// Unit to show errors of this channel in (default: `unit`).
     pub show: Option<UnitExpr>,
-    pub value: Expr,
+    /// The forward model; `None` for a channel known only from recorded
+    /// data.
+    pub value: Option<Expr>,
     /// `noise SIGMA at RATE`: white noise, standard deviation of one sample
     /// taken at RATE.
     pub noise: Option<(Expr, Expr)>,
+    pub span: Span,
+}
+
+/// `recording NAME "PATH" { ... }`: a file of samples and how to read it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordingDecl {
+    pub name: Ident,
+    pub path: String,
+    pub path_span: Span,
+    /// Lines to skip before the header or the first sample.
+    pub skip: Option<(i64, Span)>,
+    /// Column names for a file without a header line.
+    pub columns: Option<(Vec<Ident>, Span)>,
+    pub rate: Option<Expr>,
+    /// `time COLUMN UNIT`: the column holding each sample's time.
+    pub time: Option<(Ident, UnitExpr)>,
+    /// The column naming each sample's interval.
+    pub label: Option<Ident>,
+    /// `data CHANNEL = col, col, ...`
+    pub data: Vec<(Ident, Vec<Ident>, Span)>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum IntervalSource {
+    /// `by label`: one interval per run of samples with the same label.
+    Labels(Span),
+    /// `from "FILE"`: start and end sample indices.
+    File(String, Span),
+    /// `detect CHANNEL { settings }`: still periods found in the data.
+    Detect { channel: Ident, settings: Vec<Setting>, span: Span },
+}
+
+/// `intervals NAME in RECORDING SOURCE [for SCHEDULE]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IntervalsDecl {
+    pub name: Ident,
+    pub recording: Ident,
+    pub source: IntervalSource,
+    pub schedule: Option<Ident>,
+    pub span: Span,
+}
+
+/// `correct NAME[labels] : UNIT = EXPR`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CorrectDecl {
+    pub name: Ident,
+    pub labels: Option<Labels>,
+    pub unit: UnitExpr,
+    pub value: Expr,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum ExportValue {
+    Text(String),
+    Null,
+    /// A value, optionally expressed in a unit.
+    Expr(Expr, Option<UnitExpr>),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExportItem {
+    pub key: String,
+    pub value: ExportValue,
+    pub span: Span,
+}
+
+/// `export FORMAT { "key" = value ... }`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExportDecl {
+    pub format: Ident,
+    pub items: Vec<ExportItem>,
     pub span: Span,
 }
 
@@ -171,8 +253,18 @@ pub struct Generator {
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum StageSource {
-    Schedule { name: Ident, dwell: Option<Expr> },
-    Time { var: Ident, start: Expr, end: Expr, step: Expr },
+    /// `on NAME [dwell T] [take N]`: a schedule or an interval set.
+    Schedule {
+        name: Ident,
+        dwell: Option<Expr>,
+        take: Option<(i64, Span)>,
+    },
+    Time {
+        var: Ident,
+        start: Expr,
+        end: Expr,
+        step: Expr,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -239,6 +331,12 @@ pub enum StageItem {
         span: Span,
     },
     Simulate(SimulateDecl),
+    /// `set p = EXPR`: a closed-form estimate.
+    Set {
+        target: ParamRef,
+        value: Expr,
+        span: Span,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -347,6 +445,12 @@ pub enum ExprKind {
     Call {
         func: Box<Expr>,
         args: Vec<Expr>,
+    },
+    /// `mean(EXPR in a, b)`: a function of the samples of intervals.
+    Aggregate {
+        func: Box<Expr>,
+        args: Vec<Expr>,
+        over: Vec<Ident>,
     },
     Index {
         base: Box<Expr>,

@@ -22,8 +22,23 @@ pub const MAX_AFFIX: usize = 8;
 
 /// Words that start a top-level declaration: parsing resumes at a line that
 /// starts with one of them after a syntax error.
-const ITEM_KEYWORDS: &[&str] =
-    &["model", "import", "const", "param", "control", "measure", "fn", "let", "schedule", "stage", "simulate"];
+const ITEM_KEYWORDS: &[&str] = &[
+    "model",
+    "import",
+    "const",
+    "param",
+    "control",
+    "measure",
+    "fn",
+    "let",
+    "schedule",
+    "stage",
+    "simulate",
+    "recording",
+    "intervals",
+    "correct",
+    "export",
+];
 
 /// Parses a lone expression (a `--set` value).
 pub fn parse_expr(file: FileId, text: &str) -> Result<Expr, Diagnostic> {
@@ -373,13 +388,44 @@ fn syntax_error(file: FileId, text: &str, offset: usize, e: &pest::error::Error<
 
 /// The reserved words of `keyword` in the grammar.
 const RESERVED: &[&str] = &[
-    "model", "import", "const", "param", "control", "measure", "fn", "let", "schedule", "stage", "simulate", "observe",
-    "estimate", "fix", "gauge", "solve", "repeat", "adjust", "subject", "truth", "noise", "seed", "for", "in", "and",
-    "or", "not", "dwell",
+    "model",
+    "import",
+    "const",
+    "param",
+    "control",
+    "measure",
+    "fn",
+    "let",
+    "schedule",
+    "stage",
+    "simulate",
+    "observe",
+    "estimate",
+    "fix",
+    "gauge",
+    "solve",
+    "repeat",
+    "adjust",
+    "subject",
+    "truth",
+    "noise",
+    "seed",
+    "for",
+    "in",
+    "and",
+    "or",
+    "not",
+    "dwell",
+    "recording",
+    "intervals",
+    "correct",
+    "export",
+    "set",
 ];
 
 const STAGE_KEYWORDS: &[&str] = &[
-    "control", "let", "param", "observe", "estimate", "fix", "gauge", "solve", "repeat", "subject", "prior", "simulate",
+    "control", "let", "param", "observe", "estimate", "fix", "gauge", "solve", "repeat", "subject", "prior",
+    "simulate", "set",
 ];
 
 fn describe_found(text: &str, at: usize) -> String {
@@ -595,6 +641,27 @@ fn rule_name(r: Rule) -> &'static str {
         kw_repeat | repeat_stmt => "`repeat`",
         kw_adjust | adjust_stmt => "`adjust`",
         kw_subject | constraint_stmt => "`subject to`",
+        kw_recording | recording_decl => "`recording`",
+        kw_intervals | intervals_decl => "`intervals`",
+        kw_correct | correct_decl => "`correct`",
+        kw_export | export_decl => "`export`",
+        kw_set | set_stmt => "`set`",
+        rec_skip => "`skip`",
+        rec_columns => "`columns`",
+        rec_rate => "`rate`",
+        rec_time => "`time`",
+        rec_label => "`label`",
+        rec_data => "`data`",
+        col_name => "a column name",
+        iv_label => "`by label`",
+        iv_file => "`from`",
+        iv_detect => "`detect`",
+        iv_for => "`for`",
+        export_item => "`\"key\" = value`",
+        export_expr => "an expression",
+        null_lit => "`null`",
+        stage_take => "`take`",
+        agg_over => "`in`",
         kw_and => "`and`",
         kw_or => "`or`",
         kw_not => "`not`",
@@ -705,7 +772,7 @@ impl Builder {
                     labels,
                     unit: unit.ok_or_else(|| Diagnostic::bug("measure without unit"))?,
                     show,
-                    value: value.ok_or_else(|| Diagnostic::bug("measure without value"))?,
+                    value,
                     noise,
                     span,
                 })
@@ -741,8 +808,152 @@ impl Builder {
             Rule::schedule_decl => Item::Schedule(self.schedule(span, it)?),
             Rule::stage_decl => Item::Stage(self.stage(span, it)?),
             Rule::simulate_decl => Item::Simulate(self.simulate(span, it)?),
+            Rule::recording_decl => Item::Recording(self.recording(span, it)?),
+            Rule::intervals_decl => Item::Intervals(self.intervals(span, it)?),
+            Rule::correct_decl => {
+                next(&mut it, "keyword")?;
+                let name = self.ident(next(&mut it, "name")?);
+                let mut labels = None;
+                let mut unit = None;
+                let mut value = None;
+                for q in it {
+                    match q.as_rule() {
+                        Rule::labels => labels = Some(self.labels(q)?),
+                        Rule::unit | Rule::unit_one => unit = Some(self.unit(q)?),
+                        Rule::expr => value = Some(self.expr(q)?),
+                        _ => {}
+                    }
+                }
+                Item::Correct(CorrectDecl {
+                    name,
+                    labels,
+                    unit: unit.ok_or_else(|| Diagnostic::bug("correct without unit"))?,
+                    value: value.ok_or_else(|| Diagnostic::bug("correct without value"))?,
+                    span,
+                })
+            }
+            Rule::export_decl => {
+                next(&mut it, "keyword")?;
+                let format = self.ident(next(&mut it, "format")?);
+                let mut items = Vec::new();
+                for q in it {
+                    let qspan = self.span(&q);
+                    let mut e = q.into_inner();
+                    let key = self.string(next(&mut e, "key")?)?;
+                    let v = next(&mut e, "value")?;
+                    let value = match v.as_rule() {
+                        Rule::string => ExportValue::Text(self.string(v)?),
+                        Rule::null_lit => ExportValue::Null,
+                        _ => {
+                            let mut x = v.into_inner();
+                            let expr = self.expr(next(&mut x, "expression")?)?;
+                            let unit = match (x.next(), x.next()) {
+                                (Some(_), Some(u)) => Some(self.unit(u)?),
+                                _ => None,
+                            };
+                            ExportValue::Expr(expr, unit)
+                        }
+                    };
+                    items.push(ExportItem { key, value, span: qspan });
+                }
+                Item::Export(ExportDecl { format, items, span })
+            }
             r => return Err(Diagnostic::bug(format!("unexpected item rule {r:?}"))),
         })
+    }
+
+    fn col_name(&self, p: Pair<Rule>) -> Res<Ident> {
+        let span = self.span(&p);
+        let q = next(&mut p.into_inner(), "column")?;
+        let name = match q.as_rule() {
+            Rule::string => self.string(q)?,
+            _ => q.as_str().to_string(),
+        };
+        Ok(Ident { name, span })
+    }
+
+    fn recording(&self, span: Span, mut it: Pairs<Rule>) -> Res<RecordingDecl> {
+        next(&mut it, "keyword")?;
+        let name = self.ident(next(&mut it, "name")?);
+        let path_pair = next(&mut it, "path")?;
+        let path_span = self.span(&path_pair);
+        let path = self.string(path_pair)?;
+        let mut r = RecordingDecl {
+            name,
+            path,
+            path_span,
+            skip: None,
+            columns: None,
+            rate: None,
+            time: None,
+            label: None,
+            data: Vec::new(),
+            span,
+        };
+        for q in it {
+            let qspan = self.span(&q);
+            let rule = q.as_rule();
+            let mut g = q.into_inner();
+            match rule {
+                Rule::rec_skip => {
+                    let n = next(&mut g, "count")?;
+                    r.skip = Some((self.integer(&n)?, qspan));
+                }
+                Rule::rec_columns => r.columns = Some((g.map(|c| self.col_name(c)).collect::<Res<_>>()?, qspan)),
+                Rule::rec_rate => r.rate = Some(self.expr(next(&mut g, "rate")?)?),
+                Rule::rec_time => {
+                    let col = self.col_name(next(&mut g, "column")?)?;
+                    let unit = self.unit(next(&mut g, "unit")?)?;
+                    r.time = Some((col, unit));
+                }
+                Rule::rec_label => r.label = Some(self.col_name(next(&mut g, "column")?)?),
+                Rule::rec_data => {
+                    let ch = self.ident(next(&mut g, "channel")?);
+                    let cols = g.map(|c| self.col_name(c)).collect::<Res<_>>()?;
+                    r.data.push((ch, cols, qspan));
+                }
+                _ => {}
+            }
+        }
+        Ok(r)
+    }
+
+    fn intervals(&self, span: Span, mut it: Pairs<Rule>) -> Res<IntervalsDecl> {
+        next(&mut it, "keyword")?;
+        let name = self.ident(next(&mut it, "name")?);
+        next(&mut it, "keyword")?;
+        let recording = self.ident(next(&mut it, "recording")?);
+        let src = next(&mut it, "source")?;
+        let src_span = self.span(&src);
+        let source = match src.as_rule() {
+            Rule::iv_label => IntervalSource::Labels(src_span),
+            Rule::iv_file => {
+                let s = next(&mut src.into_inner(), "path")?;
+                let path_span = self.span(&s);
+                IntervalSource::File(self.string(s)?, path_span)
+            }
+            _ => {
+                let mut g = src.into_inner();
+                let channel = self.ident(next(&mut g, "channel")?);
+                let mut settings = Vec::new();
+                for r in g {
+                    let mut si = r.into_inner();
+                    let name = self.ident(next(&mut si, "setting")?);
+                    let value = self.expr(next(&mut si, "value")?)?;
+                    settings.push(Setting { name, value });
+                }
+                IntervalSource::Detect { channel, settings, span: src_span }
+            }
+        };
+        let schedule = match it.next() {
+            Some(f) => {
+                let mut g = f.into_inner();
+                next(&mut g, "keyword")?;
+                Some(self.ident(next(&mut g, "schedule")?))
+            }
+            None => None,
+        };
+        Ok(IntervalsDecl { name, recording, source, schedule, span })
     }
 
     fn let_decl(&self, span: Span, mut it: Pairs<Rule>) -> Res<LetDecl> {
@@ -949,10 +1160,18 @@ impl Builder {
                     let mut o = q.into_inner();
                     let name = self.ident(next(&mut o, "schedule")?);
                     let mut dwell = None;
-                    if o.next().is_some() {
-                        dwell = Some(self.expr(next(&mut o, "dwell")?)?);
+                    let mut take = None;
+                    while let Some(x) = o.next() {
+                        match x.as_rule() {
+                            Rule::stage_take => {
+                                let xs = self.span(&x);
+                                let n = next(&mut x.into_inner(), "count")?;
+                                take = Some((self.integer(&n)?, xs));
+                            }
+                            _ => dwell = Some(self.expr(next(&mut o, "dwell")?)?),
+                        }
                     }
-                    s.source = Some(StageSource::Schedule { name, dwell });
+                    s.source = Some(StageSource::Schedule { name, dwell, take });
                 }
                 Rule::stage_over => {
                     let mut o = q.into_inner();
@@ -1077,6 +1296,13 @@ impl Builder {
                     s.items.push(StageItem::PriorFrom { stages, params, span: qspan });
                 }
                 Rule::simulate_decl => s.items.push(StageItem::Simulate(self.simulate(qspan, q.into_inner())?)),
+                Rule::set_stmt => {
+                    let mut g = q.into_inner();
+                    next(&mut g, "keyword")?;
+                    let target = self.param_ref(next(&mut g, "parameter")?)?;
+                    let value = self.expr(next(&mut g, "value")?)?;
+                    s.items.push(StageItem::Set { target, value, span: qspan });
+                }
                 _ => {}
             }
         }
@@ -1223,8 +1449,31 @@ impl Builder {
                     let s = e.span.to(self.span(&q));
                     e = match q.as_rule() {
                         Rule::call_args => {
-                            let args = q.into_inner().map(|a| self.expr(a)).collect::<Res<_>>()?;
-                            Expr { kind: ExprKind::Call { func: Box::new(e), args }, span: s }
+                            let mut args = Vec::new();
+                            let mut over = None;
+                            for a in q.into_inner() {
+                                if a.as_rule() == Rule::agg_over {
+                                    let mut labels = Vec::new();
+                                    for l in a.into_inner().filter(|l| l.as_rule() == Rule::row_label) {
+                                        let ls = self.span(&l);
+                                        let inner = next(&mut l.into_inner(), "label")?;
+                                        let text = match inner.as_rule() {
+                                            Rule::string => self.string(inner)?,
+                                            _ => inner.as_str().to_string(),
+                                        };
+                                        labels.push(Ident { name: text, span: ls });
+                                    }
+                                    over = Some(labels);
+                                } else {
+                                    args.push(self.expr(a)?);
+                                }
+                            }
+                            match over {
+                                None => Expr { kind: ExprKind::Call { func: Box::new(e), args }, span: s },
+                                Some(over) => {
+                                    Expr { kind: ExprKind::Aggregate { func: Box::new(e), args, over }, span: s }
+                                }
+                            }
                         }
                         Rule::index => {
                             let indices = q.into_inner().map(|a| self.expr(a)).collect::<Res<_>>()?;

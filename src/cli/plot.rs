@@ -1,0 +1,123 @@
+//! `calc plot FILE --stage NAME --out DIR`: SVG plots of a stage's
+//! residuals, written atomically into DIR.
+
+use super::exit;
+use super::run::{load, read_data, stage_index};
+use calc::model::StageSource;
+use calc::pipeline::{self, Options};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+pub struct PlotArgs {
+    pub file: PathBuf,
+    pub stage: String,
+    pub out: PathBuf,
+    pub seed: Option<u64>,
+    pub set: Vec<String>,
+    pub data: Vec<String>,
+}
+
+pub fn run(args: PlotArgs) -> i32 {
+    let (mut sources, model) = match load(&args.file, &args.set) {
+        Ok(x) => x,
+        Err(c) => return c,
+    };
+    let si = match stage_index(&model, &args.stage, &args.file) {
+        Ok(i) => i,
+        Err(c) => return c,
+    };
+    if matches!(model.stages[si].source, StageSource::Estimates) {
+        eprintln!(
+            "error: stage `{}` reads no measurements (its observations compare earlier estimates), \
+             so it has no positions or times to plot over",
+            args.stage
+        );
+        return exit::DATA;
+    }
+    let data = match read_data(&model, &mut sources, &args.data, &args.file) {
+        Ok(d) => d,
+        Err(c) => return c,
+    };
+    let opts = Options { seed: args.seed, last: Some(si), keep_rows: true, data, ..Options::default() };
+    let result = match pipeline::run(&model, &opts) {
+        Ok(r) => r,
+        Err(d) => {
+            eprint!("{}", d.render(&sources));
+            return super::error_code(&d);
+        }
+    };
+    let Some(sr) = result.stages.iter().find(|s| s.stage == si) else {
+        eprintln!("error: an earlier stage did not converge, so `{}` was not reached", args.stage);
+        return exit::NOT_CONVERGED;
+    };
+    let svgs = match calc::residuals::stage_residuals(&model, &result, si).and_then(|t| calc::plot::render(&model, &t))
+    {
+        Ok(s) => s,
+        Err(d) => {
+            eprint!("{}", d.render(&sources));
+            return super::error_code(&d);
+        }
+    };
+    if let Err(e) = std::fs::create_dir_all(&args.out) {
+        eprintln!("error: cannot create the folder `{}`: {e}", args.out.display());
+        return exit::DATA;
+    }
+    // Refuse before writing anything if one of the names is taken by a
+    // file calc plot did not write.
+    for s in &svgs {
+        if let Err(e) = may_replace(&args.out.join(&s.file)) {
+            eprintln!("error: {e}");
+            return exit::DATA;
+        }
+    }
+    let mut written = String::new();
+    for s in &svgs {
+        let path = args.out.join(&s.file);
+        if let Err(e) = write_atomically(&path, &s.text) {
+            eprintln!("error: cannot write `{}`: {e}", path.display());
+            return exit::DATA;
+        }
+        written.push_str(&format!("{}\n", path.display()));
+    }
+    super::out(&written);
+    if !sr.status.ok() {
+        eprintln!(
+            "warning: stage `{}` did not converge ({}): the plots show where it stopped",
+            args.stage,
+            sr.status.name().replace('_', " ")
+        );
+    }
+    exit::OK
+}
+
+/// A file calc plot may write: one that does not exist, or an SVG it wrote
+/// before (it carries [`calc::plot::MARKER`] near its start).
+fn may_replace(path: &Path) -> Result<(), String> {
+    let meta = match std::fs::symlink_metadata(path) {
+        Ok(m) => m,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(format!("cannot read `{}`: {e}", path.display())),
+    };
+    let mut head = Vec::new();
+    let ours = meta.is_file()
+        && std::fs::File::open(path).and_then(|f| f.take(4096).read_to_end(&mut head)).is_ok()
+        && String::from_utf8_lossy(&head).contains(calc::plot::MARKER);
+    if ours {
+        Ok(())
+    } else {
+        Err(format!("`{}` exists and was not written by calc plot; not overwriting it", path.display()))
+    }
+}
+
+/// Writes `text` to a temporary file beside `path`, then renames it over
+/// `path`, so that a reader never sees half a file.
+fn write_atomically(path: &Path, text: &str) -> std::io::Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let r = std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, path));
+    if r.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    r
+}
