@@ -184,8 +184,9 @@ pub struct Recording {
 /// Where an interval set's intervals come from.
 #[derive(Debug, Clone)]
 pub enum IntervalSource {
-    /// One interval per run of samples with the same label.
-    Labels,
+    /// One interval per run of samples with the same label; with `only`,
+    /// just the runs with those labels.
+    Labels { only: Option<Vec<String>> },
     /// Start and end sample indices (0-based, inclusive) in a file.
     File(std::path::PathBuf),
     /// Still periods of a channel, found by a sliding-window variance.
@@ -386,6 +387,10 @@ pub struct Stage {
     pub channels: Vec<usize>,
     /// `set p = EXPR` in order: a closed-form stage (no solver).
     pub sets: Vec<(Vec<Slot>, Expr)>,
+    /// `sigma auto`: every observation has unit weight (sigma 1 in SI), and
+    /// the covariance is scaled by the a-posteriori variance factor
+    /// chi2 / (rows - rank).
+    pub sigma_auto: bool,
     pub span: Span,
 }
 

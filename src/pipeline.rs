@@ -416,14 +416,20 @@ impl<'m> Runner<'m> {
         problem.add_declared_priors(model);
         add_stage_priors(model, stage, ctx.results, problem);
         let x0: Vec<f64> = ctx.free.iter().map(|s| values[*s]).collect();
-        solve::solve(SolveInput {
+        let mut report = solve::solve(SolveInput {
             problem,
             rows,
             x0,
             spec: &stage.solver,
             gauge: ctx.gauge.to_vec(),
             scales: ctx.scales.to_vec(),
-        })
+        })?;
+        if stage.sigma_auto {
+            // An evaluation fits nothing: every value counts.
+            let fitted = if stage.solver.kind == crate::settings::SolverKind::None { 0 } else { report.rank };
+            scale_by_residuals(&mut report, fitted);
+        }
+        Ok(report)
     }
 
     /// A stage on an interval set: one solve per candidate cutting of the
@@ -535,6 +541,7 @@ impl<'m> Runner<'m> {
             gauge_used: false,
             groups: vec![crate::problem::GroupSums::default()],
             message: None,
+            variance_factor: None,
         };
         let n_rows = cand.intervals.len();
         Ok(StageResult {
@@ -551,6 +558,28 @@ impl<'m> Runner<'m> {
             intervals: Some(IntervalChoice { threshold: cand.threshold, count: n_rows, tried: Vec::new() }),
         })
     }
+}
+
+/// `sigma auto`: the observations had unit weight, so the covariance is
+/// the inverse information times the variance of one residual, estimated
+/// from the data residuals as chi2 / (values - rank). With no redundancy
+/// there is nothing to estimate it from, and the covariance is dropped.
+fn scale_by_residuals(report: &mut SolveReport, fitted: usize) {
+    let data = &report.groups[..report.groups.len().saturating_sub(1)];
+    let (chi2, count) = data.iter().fold((0.0, 0usize), |(c, n), g| (c + g.chi2, n + g.count));
+    let dof = count.saturating_sub(fitted);
+    if dof == 0 {
+        report.covariance = None;
+        report.message.get_or_insert_with(|| {
+            "`sigma auto`: as many unknowns as values, so no scatter to estimate the uncertainties from".into()
+        });
+        return;
+    }
+    let factor = chi2 / dof as f64;
+    if let Some(c) = &mut report.covariance {
+        c.iter_mut().for_each(|v| *v *= factor);
+    }
+    report.variance_factor = Some(factor);
 }
 
 /// What [`Runner::solve_rows`] needs besides the rows.

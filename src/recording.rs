@@ -244,7 +244,7 @@ pub fn candidates(
 ) -> Result<Vec<Candidate>, Diagnostic> {
     let iv = &model.intervals[set];
     match &iv.source {
-        IntervalSource::Labels => {
+        IntervalSource::Labels { only } => {
             let Some(labels) = &samples.labels else {
                 return Err(Diagnostic::bug("interval set by label on a recording without labels"));
             };
@@ -254,6 +254,25 @@ pub fn candidates(
                     Some(last) if last.label == *l && last.end == i => last.end = i + 1,
                     _ => out.push(Interval { label: l.clone(), start: i, end: i + 1 }),
                 }
+            }
+            if let Some(only) = only {
+                for l in only {
+                    if !out.iter().any(|i| i.label == *l) {
+                        let mut found: Vec<&str> = Vec::new();
+                        for i in &out {
+                            if !found.contains(&i.label.as_str()) {
+                                found.push(&i.label);
+                            }
+                        }
+                        return Err(Diagnostic::error(
+                            Kind::Data,
+                            format!("interval set `{}`: no sample is labelled `{l}`", iv.name),
+                        )
+                        .with_note(format!("the labels in the recording: {}", found.join(", ")))
+                        .at(iv.span, "`only` lists it"));
+                    }
+                }
+                out.retain(|i| only.contains(&i.label));
             }
             Ok(vec![Candidate { threshold: None, intervals: out }])
         }

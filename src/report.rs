@@ -66,7 +66,58 @@ pub struct StageReport {
     pub outside_bounds: Vec<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub message: Option<String>,
+    /// `sigma auto`: the standard deviation of one residual estimated from
+    /// the scatter (SI of the observations), which scaled the covariance.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub residual_sigma: Option<f64>,
+    /// Pairs of estimates with |correlation| above 0.9.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub correlated: Vec<Correlation>,
+    /// Estimates the data determine poorly: their sigma is more than
+    /// [`POOR_INFLATION`] times what it would be if the other estimates
+    /// were known (the square root of the variance inflation factor).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub poorly_determined: Vec<PoorlyDetermined>,
+    /// For a stage on an interval set: which intervals it used.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub intervals: Option<IntervalsReport>,
 }
+
+/// The intervals a stage on an interval set used, and for a detector the
+/// threshold multipliers it tried.
+#[derive(Debug, Clone, Serialize)]
+pub struct IntervalsReport {
+    pub set: String,
+    pub count: usize,
+    /// The chosen threshold multiplier (detected intervals only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub threshold: Option<f64>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub tried: Vec<ThresholdTried>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ThresholdTried {
+    pub threshold: Option<f64>,
+    pub intervals: usize,
+    /// Final cost (sum of squared whitened residuals); absent when the
+    /// candidate gave too few intervals or did not converge.
+    pub cost: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PoorlyDetermined {
+    pub name: String,
+    /// sigma / (sigma with every other estimate known), >= 1.
+    pub inflation: f64,
+    /// The estimate it is most correlated with, and that correlation.
+    pub partner: Option<Correlation>,
+}
+
+/// Sigma inflation above which an estimate counts as poorly determined:
+/// its uncertainty is ten times what the data would give it alone (a
+/// variance inflation factor of 100).
+pub const POOR_INFLATION: f64 = 10.0;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct ParamReport {
@@ -292,6 +343,10 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         .filter(|s| model.slots[**s].bounds.is_some_and(|(lo, hi)| !(lo..=hi).contains(&r.values[**s])))
         .map(|s| model.slots[*s].name.clone())
         .collect();
+    let (correlated, poorly_determined) = match &r.covariance {
+        Some(c) if meaningful => determination(c, &names),
+        _ => (Vec::new(), Vec::new()),
+    };
     let unobservable = readable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();
     let identifiable =
         identifiable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();
@@ -332,7 +387,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         .collect();
     StageReport {
         name: st.name.clone(),
-        solver: st.solver.kind.name().to_string(),
+        solver: if st.sets.is_empty() { st.solver.kind.name().to_string() } else { "closed form".into() },
         status: r.status.name().to_string(),
         iterations: r.passes.iter().map(|p| p.report.iterations).sum(),
         passes: r.passes.len(),
@@ -348,7 +403,68 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         gauge: rep.gauge_used,
         outside_bounds,
         message: rep.message.clone(),
+        residual_sigma: rep.variance_factor.map(f64::sqrt),
+        correlated,
+        poorly_determined,
+        intervals: intervals_report(model, r),
     }
+}
+
+/// Correlated pairs and poorly determined estimates from a covariance.
+/// The inflation of estimate k is sqrt(C_kk (C^-1)_kk): how much larger its
+/// sigma is than if all the others were known. It does not depend on units.
+fn determination(cov: &[f64], names: &[String]) -> (Vec<Correlation>, Vec<PoorlyDetermined>) {
+    let n = names.len();
+    if n == 0 || cov.len() != n * n {
+        return (Vec::new(), Vec::new());
+    }
+    let rho = |i: usize, j: usize| cov[i * n + j] / (cov[i * n + i] * cov[j * n + j]).sqrt();
+    let mut correlated = Vec::new();
+    for i in 0..n {
+        for j in i + 1..n {
+            let r = rho(i, j);
+            if r.abs() > 0.9 {
+                correlated.push(Correlation { a: names[i].clone(), b: names[j].clone(), rho: r });
+            }
+        }
+    }
+    // Invert the correlation matrix (better conditioned than the covariance
+    // when units differ by orders of magnitude): (R^-1)_kk = C_kk (C^-1)_kk.
+    let corr = nalgebra::DMatrix::from_fn(n, n, |i, j| if i == j { 1.0 } else { rho(i, j) });
+    let Some(inv) = corr.try_inverse() else { return (correlated, Vec::new()) };
+    let poorly = (0..n)
+        .filter_map(|k| {
+            let inflation = inv[(k, k)].max(0.0).sqrt();
+            if !inflation.is_finite() || inflation <= POOR_INFLATION {
+                return None;
+            }
+            let partner = (0..n)
+                .filter(|j| *j != k)
+                .max_by(|a, b| rho(k, *a).abs().total_cmp(&rho(k, *b).abs()))
+                .map(|j| Correlation { a: names[k].clone(), b: names[j].clone(), rho: rho(k, j) });
+            Some(PoorlyDetermined { name: names[k].clone(), inflation, partner })
+        })
+        .collect();
+    (correlated, poorly)
+}
+
+fn intervals_report(model: &Model, r: &StageResult) -> Option<IntervalsReport> {
+    let choice = r.intervals.as_ref()?;
+    let crate::model::StageSource::Intervals { set, .. } = &model.stages[r.stage].source else { return None };
+    Some(IntervalsReport {
+        set: model.intervals[*set].name.clone(),
+        count: choice.count,
+        threshold: choice.threshold,
+        tried: choice
+            .tried
+            .iter()
+            .map(|(threshold, intervals, cost)| ThresholdTried {
+                threshold: *threshold,
+                intervals: *intervals,
+                cost: *cost,
+            })
+            .collect(),
+    })
 }
 
 /// Null-space directions (SI) in display units, brought to reduced row
@@ -520,6 +636,33 @@ pub fn table(header: &[String], rows: &[Vec<String>]) -> String {
     out
 }
 
+fn intervals_line(iv: &IntervalsReport) -> String {
+    let mut out = match iv.threshold {
+        Some(t) => format!(
+            "intervals: {} of `{}`, detected at threshold {} x the initial variance\n",
+            iv.count,
+            iv.set,
+            g(t, 4)
+        ),
+        None => format!("intervals: {} of `{}`\n", iv.count, iv.set),
+    };
+    if iv.tried.len() > 1 {
+        let tried: Vec<String> = iv
+            .tried
+            .iter()
+            .map(|t| {
+                let th = t.threshold.map(|x| g(x, 4)).unwrap_or_else(|| "-".into());
+                match t.cost {
+                    Some(c) => format!("{th}: {} intervals, cost {}", t.intervals, g(c, 4)),
+                    None => format!("{th}: {} intervals, not used", t.intervals),
+                }
+            })
+            .collect();
+        out.push_str(&format!("  thresholds tried: {}\n", tried.join("; ")));
+    }
+    out
+}
+
 fn render_stage(s: &StageReport) -> String {
     let mut out = format!("stage {} ({})\n", s.name, s.solver);
     let with_truth = s.params.iter().any(|p| p.truth_si.is_some());
@@ -553,6 +696,13 @@ fn render_stage(s: &StageReport) -> String {
         })
         .collect();
     out.push_str(&table(&header, &rows));
+    if let Some(iv) = &s.intervals {
+        out.push_str(&intervals_line(iv));
+    }
+    if s.solver == "closed form" {
+        out.push_str(&format!("status {}, computed in closed form from {} intervals\n", s.status, s.rows));
+        return out;
+    }
     out.push_str(&format!(
         "status {}, {} iteration{}{}, rank {} of {}, residual RMS {} (whitened), {} rows\n",
         s.status,
@@ -564,6 +714,30 @@ fn render_stage(s: &StageReport) -> String {
         g(s.residual_rms, 4),
         s.rows
     ));
+    if !s.poorly_determined.is_empty() {
+        out.push_str(&format!(
+            "  poorly determined (sigma over {}x what the data would give it alone):\n",
+            g(POOR_INFLATION, 3)
+        ));
+        for p in &s.poorly_determined {
+            let with = p
+                .partner
+                .as_ref()
+                .map(|c| format!(", most correlated with {} ({:+.3})", c.b, c.rho))
+                .unwrap_or_default();
+            out.push_str(&format!("    {}: {}x{with}\n", p.name, g(p.inflation, 3)));
+        }
+    }
+    if !s.correlated.is_empty() {
+        let pairs: Vec<String> = s.correlated.iter().map(|c| format!("{}~{} {:+.3}", c.a, c.b, c.rho)).collect();
+        out.push_str(&format!("  correlations above 0.9: {}\n", pairs.join(", ")));
+    }
+    if let Some(s0) = s.residual_sigma {
+        out.push_str(&format!(
+            "  sigma auto: the 1-sigma column is scaled by the residual scatter, {} per value (SI)\n",
+            g(s0, 4)
+        ));
+    }
     for grp in &s.groups {
         out.push_str(&format!(
             "  observation {}: RMS {} {} over {} values, chi2 {}\n",

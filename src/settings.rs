@@ -14,11 +14,14 @@ pub enum SolverKind {
     Kalman,
     /// Gauss-Newton whose steps are bound/constraint-respecting QPs.
     Qp,
+    /// No solve: the observations and the information of the `estimate`d
+    /// parameters are evaluated at their current values.
+    None,
 }
 
 impl SolverKind {
-    pub const ALL: [(&'static str, SolverKind); 3] =
-        [("lsq", SolverKind::Lsq), ("kalman", SolverKind::Kalman), ("qp", SolverKind::Qp)];
+    pub const ALL: [(&'static str, SolverKind); 4] =
+        [("lsq", SolverKind::Lsq), ("kalman", SolverKind::Kalman), ("qp", SolverKind::Qp), ("none", SolverKind::None)];
 
     pub fn lookup(name: &str) -> Option<SolverKind> {
         SolverKind::ALL.iter().find(|(n, _)| *n == name).map(|(_, k)| *k)
@@ -29,6 +32,7 @@ impl SolverKind {
             SolverKind::Lsq => "lsq",
             SolverKind::Kalman => "kalman",
             SolverKind::Qp => "qp",
+            SolverKind::None => "none",
         }
     }
 
@@ -37,6 +41,7 @@ impl SolverKind {
             SolverKind::Lsq => LSQ,
             SolverKind::Kalman => KALMAN,
             SolverKind::Qp => QP,
+            SolverKind::None => NONE,
         }
     }
 }
@@ -77,6 +82,15 @@ const LSQ: &[SettingSpec] = &[
         "singular values below this times the largest count as zero (column-scaled)",
     ),
 ];
+
+const NONE: &[SettingSpec] = &[s(
+    "rank_tol",
+    1e-9,
+    1e-16,
+    1e-2,
+    false,
+    "singular values below this times the largest count as zero (column-scaled)",
+)];
 
 const KALMAN: &[SettingSpec] = &[
     s(

@@ -173,8 +173,9 @@ fn malformed_models() {
 #[test]
 fn reference_models_check_clean() {
     let dir = crate_root().join("models");
-    let mut models: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("cannot list {}: {e}", dir.display()))
+    let mut models: Vec<PathBuf> = [dir.clone(), dir.join("peers")]
+        .iter()
+        .flat_map(|d| std::fs::read_dir(d).unwrap_or_else(|e| panic!("cannot list {}: {e}", d.display())))
         .filter_map(|entry| entry.ok().map(|e| e.path()))
         .filter(|p| p.is_file() && p.extension().is_some_and(|x| x == "cal"))
         .collect();

@@ -602,6 +602,7 @@ fn placeholder_stage(name: &ast::Ident) -> Stage {
         stream: None,
         channels: Vec::new(),
         sets: Vec::new(),
+        sigma_auto: false,
         span: name.span,
     }
 }

@@ -65,6 +65,10 @@ impl<'a> Checker<'a> {
             }
             Some((col.name.clone(), u.scale))
         });
+        // A bad `data` line costs only that line: the recording is still
+        // checked against, so interval sets and stages on it report their
+        // own errors too (the model fails either way).
+        let fatal = self.sink.diags.len() > errors;
         let mut data: Vec<(usize, Vec<String>)> = Vec::new();
         for (ch, cols, span) in &r.data {
             let Some((Entry::Channel(c), _)) = self.names.get(&ch.name).copied() else {
@@ -116,7 +120,7 @@ impl<'a> Checker<'a> {
                 .with_help("add `data CHANNEL = column, column, ...`");
             self.err(d);
         }
-        if self.sink.diags.len() > errors {
+        if fatal {
             return None;
         }
         Some(Recording {
@@ -134,6 +138,7 @@ impl<'a> Checker<'a> {
 
     pub(super) fn interval_set(&mut self, iv: &ast::IntervalsDecl) -> Option<IntervalSet> {
         let errors = self.sink.diags.len();
+        let mut later: Vec<Diagnostic> = Vec::new();
         let rec = match self.recording_names.get(&iv.recording.name).copied() {
             Some((i, _)) => i,
             None => {
@@ -150,7 +155,7 @@ impl<'a> Checker<'a> {
         // The recording has errors of its own: say nothing more.
         let recording = self.recordings.get(rec).cloned().flatten()?;
         let source = match &iv.source {
-            ast::IntervalSource::Labels(span) => {
+            ast::IntervalSource::Labels(only, span) => {
                 if recording.label.is_none() {
                     let d =
                         Diagnostic::error(Kind::Data, format!("recording `{}` has no label column", recording.name))
@@ -158,7 +163,20 @@ impl<'a> Checker<'a> {
                             .with_label(recording.span, "add `label COLUMN` to this recording");
                     self.err(d);
                 }
-                IntervalSource::Labels
+                let mut keep: Vec<String> = Vec::new();
+                for l in only {
+                    if keep.contains(&l.name) {
+                        // Harmless for what follows: reported after the
+                        // set is built.
+                        later.push(
+                            Diagnostic::error(Kind::Data, format!("label `{}` is listed twice", l.name))
+                                .at(l.span, "again"),
+                        );
+                        continue;
+                    }
+                    keep.push(l.name.clone());
+                }
+                IntervalSource::Labels { only: (!keep.is_empty()).then_some(keep) }
             }
             ast::IntervalSource::File(path, span) => {
                 if path.trim().is_empty() {
@@ -201,7 +219,9 @@ impl<'a> Checker<'a> {
             },
             None => None,
         };
-        if self.sink.diags.len() > errors {
+        let failed = self.sink.diags.len() > errors;
+        later.into_iter().for_each(|d| self.err(d));
+        if failed {
             return None;
         }
         Some(IntervalSet { name: iv.name.name.clone(), recording: rec, source, schedule, span: iv.name.span })
@@ -451,9 +471,9 @@ impl<'a> Checker<'a> {
             return None;
         }
         if reads_params && mode != AggMode::DataAndParams {
-            let d = Diagnostic::error(Kind::Value, "in an observation, an aggregate may only read recorded data")
+            let d = Diagnostic::error(Kind::Value, "in a solver stage, an aggregate may only read recorded data")
                 .at(args[0].span, "reads parameters")
-                .with_note("an observation's aggregates are constants of the stage; `set` lines may aggregate expressions of parameters");
+                .with_note("its aggregates are constants of the stage; in a closed-form stage (one with `set` lines) they may read parameters set above them");
             self.err(d);
             return None;
         }

@@ -13,6 +13,8 @@ impl<'a> Checker<'a> {
         let mut sc = StageScope { names: HashMap::new(), earlier, intervals: None };
         let mut st = placeholder_stage(&s.name);
         st.span = s.span;
+        let closed_form = s.items.iter().any(|i| matches!(i, ast::StageItem::Set { .. }));
+        let (mut first_auto, mut first_plain): (Option<Span>, Option<Span>) = (None, None);
 
         // Data source.
         let mut columns: Vec<usize> = Vec::new();
@@ -47,7 +49,12 @@ impl<'a> Checker<'a> {
                         sc.intervals = Some(i);
                         st.source = StageSource::Intervals { set: i, take };
                     }
-                    _ => source_failed = true,
+                    // The set has errors of its own: check the stage as if
+                    // it were fine, so its aggregates raise nothing more.
+                    _ => {
+                        sc.intervals = Some(i);
+                        source_failed = true;
+                    }
                 }
             }
             Some(ast::StageSource::Schedule { name, dwell, take }) => {
@@ -157,7 +164,12 @@ impl<'a> Checker<'a> {
                     }
                 }
                 ast::StageItem::Let(l) => {
-                    let scope = self.stage_scope(&sc, false, "a stage binding");
+                    let mut scope = self.stage_scope(&sc, false, "a stage binding");
+                    // In a closed-form stage lets are evaluated with the
+                    // `set` lines, after the parameters they read are set.
+                    if closed_form && scope.agg == AggMode::Data {
+                        scope.agg = AggMode::DataAndParams;
+                    }
                     let r = self.expr(&l.value, &scope);
                     let id = self.lets.len();
                     let ty = r.map(|(ir, ty)| {
@@ -179,11 +191,39 @@ impl<'a> Checker<'a> {
                         sc.names.insert(p.name.name.clone(), Local::Param(g));
                     }
                 }
-                ast::StageItem::Observe { name, lhs, rhs, sigma, span } => {
+                ast::StageItem::Observe { name, lhs, rhs, sigma, sigma_auto, span } => {
                     let k = st.observations.len() + 1;
                     let oname = name.as_ref().map(|n| n.name.clone());
+                    let other = if sigma_auto.is_some() { first_plain } else { first_auto };
+                    if let Some(first) = other {
+                        let (here, there) = if sigma_auto.is_some() {
+                            ("auto here", "declared noise here")
+                        } else {
+                            ("declared noise here", "auto here")
+                        };
+                        let d = Diagnostic::error(
+                            Kind::Stage,
+                            "`sigma auto` applies to every observation of a stage or to none",
+                        )
+                        .at(*span, here)
+                        .with_label(first, there)
+                        .with_note(
+                            "the residual scatter scales one covariance: a stage cannot mix it with declared noise",
+                        );
+                        self.err(d);
+                    }
+                    match sigma_auto {
+                        Some(_) => first_auto = first_auto.or(Some(*span)),
+                        None => first_plain = first_plain.or(Some(*span)),
+                    }
+                    st.sigma_auto |= sigma_auto.is_some();
                     match self.observation(&sc, oname, k, lhs, rhs.as_ref(), sigma.as_ref(), *span) {
-                        Some(o) => st.observations.push(o),
+                        Some(mut o) => {
+                            if sigma_auto.is_some() {
+                                o.sigma = Some(Expr::Lit(Val::Scalar(1.0)));
+                            }
+                            st.observations.push(o)
+                        }
                         None => obs_failed = true,
                     }
                 }
@@ -673,7 +713,8 @@ impl<'a> Checker<'a> {
                     self.err(d);
                     return None;
                 }
-                let ty = if lt.zero { rt } else { lt };
+                let mut ty = if lt.zero { rt } else { lt };
+                ty.constant = lt.constant && rt.constant;
                 (Expr::Binary(IBin::Sub, Box::new(li), Box::new(ri)), ty)
             }
         };

@@ -150,6 +150,7 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
         gauge_used,
         groups: sums,
         message: gauge_used.then(|| "directions the data do not see keep their prior".to_string()),
+        variance_factor: None,
     })
 }
 

@@ -136,6 +136,7 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
         gauge_used,
         groups: sums,
         message: gauge_used.then(|| "unobservable directions resolved by the gauge (minimum norm)".to_string()),
+        variance_factor: None,
     })
 }
 

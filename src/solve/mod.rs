@@ -11,10 +11,13 @@
 //! - [`kalman`]: sequential (iterated extended) Kalman filter.
 //! - [`qp`]: Gauss-Newton whose steps are QPs (clarabel), for bounds and
 //!   linear constraints.
+//! - [`none`]: no solve; the residuals and the information at the given
+//!   values (published parameters, say).
 
 pub mod kalman;
 pub mod linalg;
 pub mod lsq;
+pub mod none;
 pub mod qp;
 
 use crate::data::RowSource;
@@ -81,6 +84,9 @@ pub struct SolveReport {
     /// Per observation group (priors last): final sums.
     pub groups: Vec<GroupSums>,
     pub message: Option<String>,
+    /// `sigma auto`: the a-posteriori variance factor chi2 / (rows - rank)
+    /// the covariance was multiplied by (set by the pipeline, not solvers).
+    pub variance_factor: Option<f64>,
 }
 
 /// What a backend needs besides the problem.
@@ -102,6 +108,7 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
         SolverKind::Lsq => lsq::solve(input),
         SolverKind::Kalman => kalman::solve(input),
         SolverKind::Qp => qp::solve(input),
+        SolverKind::None => none::solve(input),
     }
 }
 
@@ -376,6 +383,7 @@ pub(crate) fn stopped(
         gauge_used: false,
         groups,
         message: Some(message),
+        variance_factor: None,
     }
 }
 

@@ -121,6 +121,7 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
         gauge_used,
         groups: sums,
         message: None,
+        variance_factor: None,
     })
 }
 

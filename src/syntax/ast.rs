@@ -135,8 +135,9 @@ pub struct RecordingDecl {
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum IntervalSource {
-    /// `by label`: one interval per run of samples with the same label.
-    Labels(Span),
+    /// `by label [only a, b]`: one interval per run of samples with the
+    /// same label, optionally only those labels.
+    Labels(Vec<Ident>, Span),
     /// `from "FILE"`: start and end sample indices.
     File(String, Span),
     /// `detect CHANNEL { settings }`: still periods found in the data.
@@ -300,6 +301,8 @@ pub enum StageItem {
         lhs: Expr,
         rhs: Option<Expr>,
         sigma: Option<Expr>,
+        /// `sigma auto` (then `sigma` is `None`).
+        sigma_auto: Option<Span>,
         span: Span,
     },
     Estimate(Vec<ParamRef>, Span),

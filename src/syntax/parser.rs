@@ -599,6 +599,7 @@ fn rule_name(r: Rule) -> &'static str {
         setting => "a setting `name = value`",
         observe_rhs => "`~`",
         observe_sigma => "`sigma`",
+        sigma_auto => "`auto`",
         param_ref => "a parameter",
         fix_item => "a parameter",
         control_def => "`name = value`",
@@ -654,6 +655,7 @@ fn rule_name(r: Rule) -> &'static str {
         rec_data => "`data`",
         col_name => "a column name",
         iv_label => "`by label`",
+        iv_only => "`only LABEL, ...`",
         iv_file => "`from`",
         iv_detect => "`detect`",
         iv_for => "`for`",
@@ -918,6 +920,21 @@ impl Builder {
         Ok(r)
     }
 
+    /// The `row_label`s among `p`'s children, strings unquoted.
+    fn row_labels(&self, p: Pair<Rule>) -> Res<Vec<Ident>> {
+        let mut labels = Vec::new();
+        for l in p.into_inner().filter(|l| l.as_rule() == Rule::row_label) {
+            let ls = self.span(&l);
+            let inner = next(&mut l.into_inner(), "label")?;
+            let text = match inner.as_rule() {
+                Rule::string => self.string(inner)?,
+                _ => inner.as_str().to_string(),
+            };
+            labels.push(Ident { name: text, span: ls });
+        }
+        Ok(labels)
+    }
+
     fn intervals(&self, span: Span, mut it: Pairs<Rule>) -> Res<IntervalsDecl> {
         next(&mut it, "keyword")?;
         let name = self.ident(next(&mut it, "name")?);
@@ -926,7 +943,13 @@ impl Builder {
         let src = next(&mut it, "source")?;
         let src_span = self.span(&src);
         let source = match src.as_rule() {
-            Rule::iv_label => IntervalSource::Labels(src_span),
+            Rule::iv_label => {
+                let only = match src.into_inner().next() {
+                    Some(o) => self.row_labels(o)?,
+                    None => Vec::new(),
+                };
+                IntervalSource::Labels(only, src_span)
+            }
             Rule::iv_file => {
                 let s = next(&mut src.into_inner(), "path")?;
                 let path_span = self.span(&s);
@@ -1202,17 +1225,25 @@ impl Builder {
                     let mut lhs = None;
                     let mut rhs = None;
                     let mut sigma = None;
+                    let mut sigma_auto = None;
                     for r in o {
                         match r.as_rule() {
                             Rule::ident => name = Some(self.ident(r)),
                             Rule::expr => lhs = Some(self.expr(r)?),
                             Rule::observe_rhs => rhs = Some(self.expr(next(&mut r.into_inner(), "model")?)?),
-                            Rule::observe_sigma => sigma = Some(self.expr(next(&mut r.into_inner(), "sigma")?)?),
+                            Rule::observe_sigma => {
+                                let v = next(&mut r.into_inner(), "sigma")?;
+                                if v.as_rule() == Rule::sigma_auto {
+                                    sigma_auto = Some(self.span(&v));
+                                } else {
+                                    sigma = Some(self.expr(v)?);
+                                }
+                            }
                             _ => {}
                         }
                     }
                     let lhs = lhs.ok_or_else(|| Diagnostic::bug("observe without expression"))?;
-                    s.items.push(StageItem::Observe { name, lhs, rhs, sigma, span: qspan });
+                    s.items.push(StageItem::Observe { name, lhs, rhs, sigma, sigma_auto, span: qspan });
                 }
                 Rule::estimate_stmt => {
                     let refs = q
@@ -1453,17 +1484,7 @@ impl Builder {
                             let mut over = None;
                             for a in q.into_inner() {
                                 if a.as_rule() == Rule::agg_over {
-                                    let mut labels = Vec::new();
-                                    for l in a.into_inner().filter(|l| l.as_rule() == Rule::row_label) {
-                                        let ls = self.span(&l);
-                                        let inner = next(&mut l.into_inner(), "label")?;
-                                        let text = match inner.as_rule() {
-                                            Rule::string => self.string(inner)?,
-                                            _ => inner.as_str().to_string(),
-                                        };
-                                        labels.push(Ident { name: text, span: ls });
-                                    }
-                                    over = Some(labels);
+                                    over = Some(self.row_labels(a)?);
                                 } else {
                                     args.push(self.expr(a)?);
                                 }

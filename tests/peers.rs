@@ -1,0 +1,151 @@
+//! The peer models of `models/peers/` on the public recordings copied into
+//! `tests/data/`, against the results their authors published (each
+//! folder's SOURCE.md says where the numbers come from).
+
+mod common;
+use serde_json::Value;
+use std::process::Command;
+
+/// `calc run MODEL --format json`, parsed.
+fn run(model: &str) -> Value {
+    let o = Command::new(env!("CARGO_BIN_EXE_calc"))
+        .args(["run", model, "--format", "json"])
+        .current_dir(common::root())
+        .output()
+        .expect("calc runs");
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).expect("json")
+}
+
+fn stage<'a>(v: &'a Value, name: &str) -> &'a Value {
+    v["stages"].as_array().unwrap().iter().find(|s| s["name"] == name).unwrap_or_else(|| panic!("no stage {name}"))
+}
+
+/// Display-unit values of `group[...]` in label order.
+fn values(st: &Value, group: &str) -> Vec<f64> {
+    let prefix = format!("{group}[");
+    st["params"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|p| p["name"].as_str().unwrap().starts_with(&prefix))
+        .map(|p| p["value"].as_f64().unwrap())
+        .collect()
+}
+
+fn param<'a>(st: &'a Value, name: &str) -> &'a Value {
+    st["params"].as_array().unwrap().iter().find(|p| p["name"] == name).unwrap_or_else(|| panic!("no {name}"))
+}
+
+fn close(got: &[f64], want: &[f64], rel: f64, what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: {got:?}");
+    for (g, w) in got.iter().zip(want) {
+        assert!((g - w).abs() <= rel * w.abs(), "{what}: {g} against {w} (tolerance {rel} relative)");
+    }
+}
+
+fn json_matrix(v: &Value) -> Vec<f64> {
+    v.as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap())).collect()
+}
+
+fn json_vector(v: &Value) -> Vec<f64> {
+    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+}
+
+fn diagonal(m: &[f64]) -> Vec<f64> {
+    vec![m[0], m[4], m[8]]
+}
+
+#[test]
+fn imucal_ferraris_closed_form_matches_imucal() {
+    // imucal's own regression snapshot (tests/snapshots/example_cal.json),
+    // which its test suite asserts by exact equality.
+    let text =
+        std::fs::read_to_string(common::root().join("tests/data/imucal_ferraris/expected_example_cal.json")).unwrap();
+    let want: Value = serde_json::from_str(&text).unwrap();
+    let v = run("models/peers/imucal_ferraris.cal");
+    let st = stage(&v, "ferraris");
+    assert_eq!(st["solver"], "closed form");
+    assert_eq!(st["intervals"]["count"], 9);
+    // K_a in counts per m/s^2 (shown in s^2/m), K_g in counts per deg/s.
+    close(&values(st, "K_a"), &diagonal(&json_matrix(&want["K_a"])), 1e-9, "K_a");
+    close(&values(st, "K_g"), &diagonal(&json_matrix(&want["K_g"])), 1e-9, "K_g");
+    close(&values(st, "b_a"), &json_vector(&want["b_a"]), 1e-9, "b_a");
+    close(&values(st, "b_g"), &json_vector(&want["b_g"]), 1e-9, "b_g");
+    close(&values(st, "R_a"), &json_matrix(&want["R_a"]), 1e-9, "R_a");
+    close(&values(st, "R_g"), &json_matrix(&want["R_g"]), 1e-9, "R_g");
+    close(&values(st, "K_ga"), &json_matrix(&want["K_ga"]), 1e-9, "K_ga");
+}
+
+#[test]
+fn imucal_least_squares_differs_only_in_the_bias() {
+    // First principles (see the model's comment): for the +-g design the
+    // least-squares M = K_a R_a equals the closed form's Ud / (2 g), and the
+    // bias is the mean of all six holds instead of one pair per axis.
+    let v = run("models/peers/imucal_ferraris.cal");
+    let d = stage(&v, "lsq_vs_closed_form");
+    for x in values(d, "dM_a") {
+        assert!(x.abs() < 1e-9 * 200.0, "dM_a {x}");
+    }
+    let db = values(d, "db_a");
+    assert!(db.iter().all(|x| x.abs() > 0.5 && x.abs() < 20.0), "db_a {db:?}");
+    let lsq = stage(&v, "least_squares");
+    assert_eq!(lsq["status"], "converged");
+    assert!(lsq["residual_sigma"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn imu_tk_on_the_xsens_recording() {
+    let v = run("models/peers/imu_tk.cal");
+    let st = stage(&v, "accel");
+    assert_eq!(st["status"], "converged");
+    // The detector: the team's cross-check (SOURCE.md, 3) keeps k = 6 with
+    // 38 intervals.
+    assert_eq!(st["intervals"]["threshold"], 6.0);
+    assert_eq!(st["intervals"]["count"], 38);
+    assert_eq!(st["intervals"]["tried"].as_array().unwrap().len(), 9);
+    let k = values(st, "K");
+    // Within 0.1 % of the cross-check fit, and 1 % of the datasheet
+    // (Xsens factory calibration, 415 / 413 / 415 counts per m/s^2).
+    close(&k, &[414.46, 412.01, 414.65], 1e-3, "inverse scale against the cross-check");
+    close(&k, &[415.0, 413.0, 415.0], 1e-2, "inverse scale against the datasheet");
+    let b = values(st, "b");
+    for (got, want) in b.iter().zip([33124.2, 33275.2, 32364.4]) {
+        assert!((got - want).abs() <= 10.0, "bias {got} against {want}");
+    }
+    // Residual RMS 0.0080 m/s^2 in the cross-check.
+    let rms = st["groups"][0]["rms"].as_f64().unwrap();
+    assert!((rms - 0.0080).abs() < 0.0005, "residual RMS {rms}");
+}
+
+#[test]
+fn mpu6050_fit_is_at_least_as_good_as_the_published_parameters() {
+    let v = run("models/peers/mpu6050_tedaldi.cal");
+    let published = stage(&v, "published");
+    let fit = stage(&v, "fit");
+    assert_eq!(published["solver"], "none");
+    assert_eq!(published["iterations"], 0);
+    assert_eq!(fit["status"], "converged");
+    // The published values are reproduced as given (evaluated, not moved).
+    close(&values(published, "b_pub"), &[-711.5163422327075, 358.5054836108664, 1840.128451085784], 1e-15, "b_pub");
+    let rms = |s: &Value| s["groups"][0]["rms"].as_f64().unwrap();
+    let (mine, theirs) = (rms(fit), rms(published));
+    assert!(mine <= theirs, "fit RMS {mine} above the published parameters' {theirs}");
+    // The team's cross-check (SOURCE.md): the published parameters on the
+    // interval means leave an RMS error of about 0.0045 m/s^2.
+    assert!(theirs > 0.003 && theirs < 0.006, "published RMS {theirs}");
+    // Both on the same ten interval means.
+    assert_eq!(fit["rows"], 10);
+    assert_eq!(published["rows"], 10);
+    // calc names the poorly determined parameters by itself: the
+    // misalignment m[yz] trades against s[y] and b[x].
+    let poor: Vec<&str> =
+        fit["poorly_determined"].as_array().unwrap().iter().map(|p| p["name"].as_str().unwrap()).collect();
+    for p in ["m[yz]", "s[y]", "b[x]"] {
+        assert!(poor.contains(&p), "{p} not reported as poorly determined: {poor:?}");
+    }
+    assert!(!poor.contains(&"s[x]") && !poor.contains(&"s[z]"), "{poor:?}");
+    let sigma = param(fit, "m[yz]")["sigma"].as_f64().unwrap();
+    assert!(sigma > 1.0, "m[yz] sigma {sigma} mrad");
+    assert!(!fit["correlated"].as_array().unwrap().is_empty());
+}
