@@ -27,17 +27,21 @@
 //! ```
 
 pub mod analysis;
+pub mod apply;
+pub mod calfile;
 pub mod check;
 pub mod data;
 pub mod datafile;
 pub mod design;
 pub mod diagnostic;
+pub mod export;
 pub mod ir;
 pub mod jacobian;
 pub mod loader;
 pub mod model;
 pub mod montecarlo;
 pub mod noise;
+pub mod output;
 pub mod pipeline;
 pub mod plot;
 pub mod problem;

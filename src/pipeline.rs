@@ -41,7 +41,7 @@ pub struct Options {
     /// Simulate without noise (the ideal experiment: its estimates are what
     /// the estimators aim at, its covariances the Cramer-Rao bounds).
     pub noise_free: bool,
-    /// Recordings already read (see [`crate::recording::load_all`]); the
+    /// Recordings already read (see [`crate::recording::load`]); the
     /// others are read from their declared paths when a stage needs them.
     pub recordings: crate::recording::Loaded,
 }
@@ -238,6 +238,7 @@ impl<'m> Runner<'m> {
         // A stage without data of its own is "simulated" when what it reads was.
         let simulated = match stage.source {
             StageSource::Estimates => results.iter().any(|r| r.simulated),
+            StageSource::Intervals { .. } => false,
             _ => data_files.is_none(),
         };
         let max_passes = stage.repeat.as_ref().map(|r| r.max as usize).unwrap_or(1);

@@ -48,22 +48,6 @@ impl Samples {
 /// repeated stages).
 pub type Loaded = HashMap<usize, Arc<Samples>>;
 
-/// Loads every recording of the model, `overrides` replacing declared
-/// paths (`--recording NAME=FILE`). Data files go into `sources` so that
-/// their diagnostics can be rendered.
-pub fn load_all(
-    model: &Model,
-    overrides: &HashMap<String, PathBuf>,
-    sources: &mut Sources,
-) -> Result<Loaded, Diagnostic> {
-    let mut out = Loaded::new();
-    for (i, r) in model.recordings.iter().enumerate() {
-        let path = overrides.get(&r.name).cloned().unwrap_or_else(|| r.path.clone());
-        out.insert(i, Arc::new(load(model, i, &path, sources)?));
-    }
-    Ok(out)
-}
-
 /// Reads recording `index` of the model from `path`.
 pub fn load(model: &Model, index: usize, path: &Path, sources: &mut Sources) -> Result<Samples, Diagnostic> {
     let rec = &model.recordings[index];

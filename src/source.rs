@@ -109,6 +109,11 @@ impl Sources {
         self.files.len()
     }
 
+    /// The files in the order they were added.
+    pub fn iter(&self) -> impl Iterator<Item = &SourceFile> {
+        self.files.iter()
+    }
+
     pub fn is_empty(&self) -> bool {
         self.files.is_empty()
     }

@@ -1,6 +1,7 @@
 //! Command-line parsing (clap) and dispatch.
 
 mod analyze;
+mod apply;
 mod check;
 mod design;
 mod jacobian;
@@ -68,6 +69,37 @@ enum Command {
         /// Run the stages up to and including this one.
         #[arg(long)]
         stage: Option<String>,
+        /// Read a recording of the model from another file.
+        #[arg(long = "recording", value_name = "NAME=FILE")]
+        recording: Vec<String>,
+        /// Write a calibration file (atomically) after a successful run.
+        #[arg(long, value_name = "FILE.json")]
+        save: Option<PathBuf>,
+    },
+    /// Correct raw measurements with a calibration file (the model's `correct` equations).
+    Apply {
+        calibration: PathBuf,
+        raw: PathBuf,
+        /// The model's recording whose format RAW has (default: the first
+        /// that feeds every channel the corrections read).
+        #[arg(long)]
+        recording: Option<String>,
+        /// The model file (default: the one the calibration file names).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Write here (atomically) instead of to stdout.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Rewrite a calibration file in another tool's format (the model's `export` declarations).
+    Export {
+        calibration: PathBuf,
+        #[arg(long)]
+        to: String,
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// What each stage can and cannot determine, and how well (Cramer-Rao).
     Analyze {
@@ -178,8 +210,14 @@ pub fn main() -> i32 {
         }
     };
     match cli.command {
-        Command::Run { file, format, seed, set, data, stage } => {
-            run::run(run::RunArgs { file, format, seed, set, data, stage })
+        Command::Run { file, format, seed, set, data, stage, recording, save } => {
+            run::run(run::RunArgs { file, format, seed, set, data, stage, recording, save })
+        }
+        Command::Apply { calibration, raw, recording, model, out } => {
+            apply::apply(&calibration, &raw, recording.as_deref(), model.as_deref(), out.as_deref())
+        }
+        Command::Export { calibration, to, model, out } => {
+            apply::export(&calibration, &to, model.as_deref(), out.as_deref())
         }
         Command::Simulate { file, stage, seed, set } => run::simulate(&file, &stage, seed, &set),
         Command::Analyze { file, stage, at, format } => analyze::analyze(&file, stage.as_deref(), at, format),
@@ -222,7 +260,8 @@ pub fn out(text: &str) {
 /// or unweightable data ("has no noise to weight it by") 2, anything else
 /// 1 (docs/cli.md). Every command maps such errors the same way.
 pub fn error_code(d: &calc::Diagnostic) -> i32 {
-    if d.kind == calc::diagnostic::Kind::Data { exit::DATA } else { exit::MODEL }
+    use calc::diagnostic::Kind;
+    if matches!(d.kind, Kind::Data | Kind::Io) { exit::DATA } else { exit::MODEL }
 }
 
 pub fn summary(diags: &[calc::Diagnostic]) -> String {

@@ -73,7 +73,7 @@ pub fn run(args: PlotArgs) -> i32 {
     let mut written = String::new();
     for s in &svgs {
         let path = args.out.join(&s.file);
-        if let Err(e) = write_atomically(&path, &s.text) {
+        if let Err(e) = calc::output::write_atomic(&path, s.text.as_bytes()) {
             eprintln!("error: cannot write `{}`: {e}", path.display());
             return exit::DATA;
         }
@@ -107,17 +107,4 @@ fn may_replace(path: &Path) -> Result<(), String> {
     } else {
         Err(format!("`{}` exists and was not written by calc plot; not overwriting it", path.display()))
     }
-}
-
-/// Writes `text` to a temporary file beside `path`, then renames it over
-/// `path`, so that a reader never sees half a file.
-fn write_atomically(path: &Path, text: &str) -> std::io::Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    let r = std::fs::write(&tmp, text).and_then(|_| std::fs::rename(&tmp, path));
-    if r.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    r
 }

@@ -15,10 +15,12 @@ pub struct RunArgs {
     pub set: Vec<String>,
     pub data: Vec<String>,
     pub stage: Option<String>,
+    pub recording: Vec<String>,
+    pub save: Option<PathBuf>,
 }
 
 /// `NAME=VALUE` pairs.
-fn parse_pairs(items: &[String], what: &str) -> Result<Vec<(String, String)>, String> {
+pub(super) fn parse_pairs(items: &[String], what: &str) -> Result<Vec<(String, String)>, String> {
     items
         .iter()
         .map(|s| match s.split_once('=') {
@@ -95,11 +97,75 @@ pub(super) fn read_data(
     Ok(tables)
 }
 
+/// The recordings the stages up to `last` read, from `--recording
+/// NAME=FILE` or their declared paths, read and checked before any stage
+/// runs; with each file's hash for a calibration file. (A recording no
+/// stage reads only describes a format, for `calc apply`.)
+pub(super) fn read_recordings(
+    model: &Model,
+    sources: &mut Sources,
+    items: &[String],
+    last: Option<usize>,
+) -> Result<(calc::recording::Loaded, Vec<calc::calfile::DataInput>), i32> {
+    let pairs = match parse_pairs(items, "NAME=FILE") {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("error: --recording {e}");
+            return Err(exit::USAGE);
+        }
+    };
+    let mut overrides = HashMap::new();
+    for (name, path) in pairs {
+        if !model.recordings.iter().any(|r| r.name == name) {
+            let names: Vec<&str> = model.recordings.iter().map(|r| r.name.as_str()).collect();
+            let have = if names.is_empty() { "none".to_string() } else { names.join(", ") };
+            eprintln!("error: --recording {name}=...: the model has no recording `{name}` (recordings: {have})");
+            return Err(exit::USAGE);
+        }
+        overrides.insert(name, PathBuf::from(path));
+    }
+    let end = last.map(|l| l + 1).unwrap_or(model.stages.len());
+    let mut used: Vec<usize> = Vec::new();
+    for st in &model.stages[..end] {
+        if let calc::model::StageSource::Intervals { set, .. } = st.source {
+            let r = model.intervals[set].recording;
+            if !used.contains(&r) {
+                used.push(r);
+            }
+        }
+    }
+    used.sort_unstable();
+    let mut loaded = calc::recording::Loaded::new();
+    let mut inputs = Vec::new();
+    for i in used {
+        let r = &model.recordings[i];
+        let path = overrides.get(&r.name).cloned().unwrap_or_else(|| r.path.clone());
+        match calc::recording::load(model, i, &path, sources) {
+            Ok(s) => {
+                loaded.insert(i, std::sync::Arc::new(s));
+            }
+            Err(d) => {
+                eprint!("{}", d.render(sources));
+                return Err(super::error_code(&d));
+            }
+        }
+        let bytes = std::fs::read(&path).unwrap_or_default();
+        inputs.push(calc::calfile::DataInput {
+            kind: "recording".into(),
+            name: r.name.clone(),
+            path: path.display().to_string(),
+            sha256: calc::calfile::sha256_hex(&bytes),
+        });
+    }
+    Ok((loaded, inputs))
+}
+
 pub fn run(args: RunArgs) -> i32 {
     let (mut sources, model) = match load(&args.file, &args.set) {
         Ok(x) => x,
         Err(c) => return c,
     };
+    let model_sha256 = calc::calfile::model_hash(&sources, &args.set);
     let mut opts = Options { seed: args.seed, ..Options::default() };
     if let Some(s) = &args.stage {
         match stage_index(&model, s, &args.file) {
@@ -110,6 +176,23 @@ pub fn run(args: RunArgs) -> i32 {
     match read_data(&model, &mut sources, &args.data, &args.file) {
         Ok(d) => opts.data = d,
         Err(c) => return c,
+    }
+    let mut inputs = match read_recordings(&model, &mut sources, &args.recording, opts.last) {
+        Ok((loaded, inputs)) => {
+            opts.recordings = loaded;
+            inputs
+        }
+        Err(c) => return c,
+    };
+    if let Ok(pairs) = parse_pairs(&args.data, "STAGE=FILE.csv") {
+        for (stage, path) in pairs {
+            inputs.push(calc::calfile::DataInput {
+                kind: "data".into(),
+                name: stage,
+                sha256: calc::calfile::sha256_hex(&std::fs::read(&path).unwrap_or_default()),
+                path,
+            });
+        }
     }
     let result = match pipeline::run(&model, &opts) {
         Ok(r) => r,
@@ -123,10 +206,31 @@ pub fn run(args: RunArgs) -> i32 {
         Format::Table => report.render(),
         Format::Json => serde_json::to_string_pretty(&report).unwrap_or_default() + "\n",
     };
+    if result.ok()
+        && let Some(path) = &args.save
+    {
+        let prov = calc::calfile::Provenance {
+            model_file: args.file.display().to_string(),
+            model_sha256,
+            overrides: args.set.clone(),
+            inputs,
+            seed: Some(args.seed.unwrap_or(model.simulate.seed)),
+            created: calc::calfile::now_rfc3339(),
+        };
+        let file = calc::calfile::CalFile::new(&model, &result, prov);
+        let json = serde_json::to_string_pretty(&file).unwrap_or_default() + "\n";
+        if let Err(e) = calc::output::write_atomic(path, json.as_bytes()) {
+            eprintln!("error: cannot write the calibration file `{}`: {e}", path.display());
+            return exit::DATA;
+        }
+    }
     super::out(&text);
     if result.ok() {
         exit::OK
     } else {
+        if let Some(path) = &args.save {
+            eprintln!("error: not saving `{}`: a stage did not converge (the file is left as it was)", path.display());
+        }
         for s in result.stages.iter().filter(|s| !s.status.ok()) {
             eprintln!(
                 "error: stage `{}` did not converge: {}",
