@@ -134,6 +134,8 @@ pub fn stage_residuals(model: &Model, run: &RunResult, stage: usize) -> Result<R
         .and_then(|p| p.rows.as_ref())
         .ok_or_else(|| Diagnostic::bug(format!("the rows of stage `{}` were not kept", st.name)))?;
     let values = &sr.values;
+    // `sigma auto`: the unit weights scaled by the scatter the fit found.
+    let scale = sr.passes.last().and_then(|p| p.report.variance_factor).map_or(1.0, f64::sqrt);
     let owned = stage_env(model, st);
     let env = owned.env();
 
@@ -292,7 +294,7 @@ pub fn stage_residuals(model: &Model, run: &RunResult, stage: usize) -> Result<R
                         var.sqrt()
                     }
                 };
-                t.sigmas.push(sigma);
+                t.sigmas.push(sigma * scale);
                 match sides_at[o] {
                     Some(i) => {
                         t.measured.push(out[start[i] + a]);

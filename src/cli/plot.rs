@@ -26,6 +26,13 @@ pub fn run(args: PlotArgs) -> i32 {
         Ok(i) => i,
         Err(c) => return c,
     };
+    if !model.stages[si].sets.is_empty() {
+        eprintln!(
+            "error: stage `{}` is computed in closed form (`set` lines): it has no residuals to plot",
+            args.stage
+        );
+        return exit::DATA;
+    }
     if matches!(model.stages[si].source, StageSource::Estimates) {
         eprintln!(
             "error: stage `{}` reads no measurements (its observations compare earlier estimates), \
