@@ -61,6 +61,16 @@ const fn s(name: &'static str, default: f64, min: f64, max: f64, integer: bool, 
     SettingSpec { name, default, min, max, integer, doc }
 }
 
+/// The rank threshold of the Gauss-Newton solvers and of `none`.
+const RANK_TOL: SettingSpec = s(
+    "rank_tol",
+    1e-9,
+    1e-16,
+    1e-2,
+    false,
+    "singular values below this times the largest count as zero (column-scaled)",
+);
+
 const LSQ: &[SettingSpec] = &[
     s("max_iter", 50.0, 1.0, 1e6, true, "maximum Gauss-Newton iterations"),
     s("tol_step", 1e-10, 0.0, 1.0, false, "stop when every step is below this many sigmas of its parameter"),
@@ -73,24 +83,10 @@ const LSQ: &[SettingSpec] = &[
         "stop when the relative decrease of the cost, achieved or predicted for the next step, is below this",
     ),
     s("lambda", 0.0, 0.0, 1e12, false, "initial Levenberg-Marquardt damping (0: pure Gauss-Newton first)"),
-    s(
-        "rank_tol",
-        1e-9,
-        1e-16,
-        1e-2,
-        false,
-        "singular values below this times the largest count as zero (column-scaled)",
-    ),
+    RANK_TOL,
 ];
 
-const NONE: &[SettingSpec] = &[s(
-    "rank_tol",
-    1e-9,
-    1e-16,
-    1e-2,
-    false,
-    "singular values below this times the largest count as zero (column-scaled)",
-)];
+const NONE: &[SettingSpec] = &[RANK_TOL];
 
 const KALMAN: &[SettingSpec] = &[
     s(
@@ -117,14 +113,7 @@ const QP: &[SettingSpec] = &[
         false,
         "stop when the relative decrease of the cost, achieved or predicted for the next step, is below this",
     ),
-    s(
-        "rank_tol",
-        1e-9,
-        1e-16,
-        1e-2,
-        false,
-        "singular values below this times the largest count as zero (column-scaled)",
-    ),
+    RANK_TOL,
     s("qp_tol", 1e-10, 1e-16, 1e-2, false, "tolerance of each QP subproblem (clarabel tol_gap_rel and tol_feas)"),
 ];
 

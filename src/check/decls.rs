@@ -502,15 +502,7 @@ impl<'a> Checker<'a> {
         let mut let_irs = Vec::new();
         let mut ok = args.iter().all(|a| a.is_some());
         for l in &decl.lets {
-            let scope = Scope {
-                ctx,
-                stage: None,
-                frame: Some(&frame),
-                loop_vars: &[],
-                sigma: false,
-                agg: AggMode::No,
-                what: "a binding",
-            };
+            let scope = Scope::in_function(ctx, &frame, "a binding");
             let r = self.expr(&l.value, &scope);
             let ty = r.map(|(ir, ty)| {
                 let_irs.push(ir);
@@ -522,15 +514,7 @@ impl<'a> Checker<'a> {
             }
             frame.lets.push((l.name.name.clone(), ty));
         }
-        let scope = Scope {
-            ctx,
-            stage: None,
-            frame: Some(&frame),
-            loop_vars: &[],
-            sigma: false,
-            agg: AggMode::No,
-            what: "a function body",
-        };
+        let scope = Scope::in_function(ctx, &frame, "a function body");
         let body = self.expr(&decl.body, &scope);
         self.fn_stack.pop();
         let ty = match body {

@@ -162,6 +162,11 @@ impl<'s> Scope<'s> {
         Scope { ctx: Ctx::Const, stage: None, frame: None, loop_vars: &[], sigma: false, agg: AggMode::No, what }
     }
 
+    /// Inside a function body (its arguments and local lets in `frame`).
+    fn in_function(ctx: Ctx, frame: &'s FnFrame, what: &'static str) -> Scope<'s> {
+        Scope { ctx, stage: None, frame: Some(frame), loop_vars: &[], sigma: false, agg: AggMode::No, what }
+    }
+
     fn model(what: &'static str) -> Scope<'static> {
         Scope { ctx: Ctx::Model, ..Scope::constant(what) }
     }

@@ -4,7 +4,7 @@
 use super::exit;
 use super::run::{load, read_data, stage_index};
 use calc::model::StageSource;
-use calc::pipeline::{self, Options};
+use calc::pipeline::Options;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
@@ -46,17 +46,11 @@ pub fn run(args: PlotArgs) -> i32 {
         Err(c) => return c,
     };
     let opts = Options { seed: args.seed, last: Some(si), keep_rows: true, data, ..Options::default() };
-    let result = match pipeline::run(&model, &opts) {
+    let result = match super::run::run_to(&model, &sources, &opts, si) {
         Ok(r) => r,
-        Err(d) => {
-            eprint!("{}", d.render(&sources));
-            return super::error_code(&d);
-        }
+        Err(c) => return c,
     };
-    let Some(sr) = result.stages.iter().find(|s| s.stage == si) else {
-        eprintln!("error: an earlier stage did not converge, so `{}` was not reached", args.stage);
-        return exit::NOT_CONVERGED;
-    };
+    let sr = result.stages.last().expect("run_to ends at the stage");
     let svgs = match calc::residuals::stage_residuals(&model, &result, si).and_then(|t| calc::plot::render(&model, &t))
     {
         Ok(s) => s,

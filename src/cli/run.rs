@@ -242,6 +242,20 @@ pub fn run(args: RunArgs) -> i32 {
     }
 }
 
+/// Runs the stages up to `si` (`opts.last`), printing what stops it:
+/// the run, whose last stage result is `si`'s.
+pub(super) fn run_to(model: &Model, sources: &Sources, opts: &Options, si: usize) -> Result<pipeline::RunResult, i32> {
+    let result = pipeline::run(model, opts).map_err(|d| {
+        eprint!("{}", d.render(sources));
+        super::error_code(&d)
+    })?;
+    if result.stages.last().map(|s| s.stage) != Some(si) {
+        eprintln!("error: an earlier stage did not converge, so `{}` was not reached", model.stages[si].name);
+        return Err(exit::NOT_CONVERGED);
+    }
+    Ok(result)
+}
+
 pub fn simulate(file: &Path, stage: &str, seed: Option<u64>, set: &[String]) -> i32 {
     let (sources, model) = match load(file, set) {
         Ok(x) => x,
@@ -258,17 +272,11 @@ pub fn simulate(file: &Path, stage: &str, seed: Option<u64>, set: &[String]) -> 
     // Exactly the rows the run would see: the stages before it run too,
     // because a `repeat` pass depends on their estimates.
     let opts = Options { seed, last: Some(si), keep_rows: true, ..Options::default() };
-    let result = match pipeline::run(&model, &opts) {
+    let result = match run_to(&model, &sources, &opts, si) {
         Ok(r) => r,
-        Err(d) => {
-            eprint!("{}", d.render(&sources));
-            return super::error_code(&d);
-        }
+        Err(c) => return c,
     };
-    let Some(sr) = result.stages.iter().find(|s| s.stage == si) else {
-        eprintln!("error: an earlier stage did not converge, so `{stage}` was not reached");
-        return exit::NOT_CONVERGED;
-    };
+    let sr = result.stages.last().expect("run_to ends at the stage");
     let passes: Vec<calc::data::Table> = sr.passes.iter().filter_map(|p| p.rows.clone()).collect();
     super::out(&calc::datafile::write_csv(&model, &model.stages[si], &passes));
     exit::OK
