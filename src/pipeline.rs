@@ -170,11 +170,16 @@ impl<'m> Runner<'m> {
             return Ok(c.clone());
         }
         let mut sources = crate::source::Sources::new();
+        // An interval file is not among the caller's sources: its error
+        // is rendered here, and the caller prints the text as the message
+        // (without the `error[kind]: ` the caller adds again).
         let c = crate::recording::candidates(self.model, set, samples, &mut sources).map_err(|d| {
             if sources.is_empty() {
                 d
             } else {
-                Diagnostic::error(d.kind, crate::diagnostic::render_all(&[d], &sources).trim_end().to_string())
+                let text = crate::diagnostic::render_all(std::slice::from_ref(&d), &sources);
+                let body = text.trim_end().split_once(": ").map_or(text.trim_end(), |(_, rest)| rest).to_string();
+                Diagnostic::error(d.kind, body)
             }
         })?;
         self.candidates.insert(set, c.clone());

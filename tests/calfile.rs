@@ -257,3 +257,48 @@ correct yc : 1 = y / k
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("not JSON"), "{}", stderr(&o));
 }
+
+#[test]
+fn bad_recordings_get_located_errors() {
+    // The MPU-6050 model: 4 lines skipped, then a header `ax,ay,az,gx,gy,gz`.
+    let dir = Dir::new("badrec");
+    let model = "models/peers/mpu6050_tedaldi.cal";
+    let head = "Fs,100\nLogging Type,0\nInitialization time,36.5\nWaiting time,3\n";
+    let cases = [
+        // (file, text, message, where the caret is)
+        (
+            "nan.csv",
+            format!("{head}ax,ay,az,gx,gy,gz\n1,2,3,4,5,6\n1,nan,3,4,5,6\n"),
+            "`nan` is not a measurement",
+            "nan.csv:7:3",
+        ),
+        ("cols.csv", format!("{head}ax,ay,gx,gy,gz\n1,2,4,5,6\n"), "has no column `az`", "mpu6050_tedaldi.cal:"),
+        (
+            "fields.csv",
+            format!("{head}ax,ay,az,gx,gy,gz\n1,2,3,4,5,6\n1,2,3\n"),
+            "3 fields, expected 6",
+            "fields.csv:7:1",
+        ),
+        ("empty.csv", head.to_string(), "has no samples", "empty.csv:"),
+        // Too few samples for the published intervals (which reach 10095):
+        // the caret is on the interval file's first end index.
+        (
+            "short.csv",
+            format!("{head}ax,ay,az,gx,gy,gz\n1,2,3,4,5,6\n1,2,3,4,5,6\n"),
+            "interval 1 ends at sample 3613, after the last (2)",
+            "expected_static_intervals.csv:2:1",
+        ),
+    ];
+    for (name, text, want, at) in cases {
+        let path = dir.file(name);
+        std::fs::write(&path, text).unwrap();
+        let o = calc(&["run", model, "--recording", &format!("mpu={path}")]);
+        assert_eq!(o.status.code(), Some(2), "{name}: {}", stderr(&o));
+        assert!(stderr(&o).contains(want), "{name}: wanted {want:?} in\n{}", stderr(&o));
+        assert!(stderr(&o).contains(at), "{name}: no {at} in\n{}", stderr(&o));
+        assert_eq!(stderr(&o).matches("error[").count(), 1, "{name}: one error\n{}", stderr(&o));
+    }
+    let o = calc(&["run", model, "--recording", "imu=x.csv"]);
+    assert_eq!(o.status.code(), Some(64));
+    assert!(stderr(&o).contains("no recording `imu` (recordings: mpu)"), "{}", stderr(&o));
+}

@@ -12,6 +12,23 @@ fn cases() -> u32 {
 }
 
 const TOKENS: &[&str] = &[
+    "recording ",
+    "intervals ",
+    " by label",
+    " only ",
+    " detect ",
+    " take ",
+    "set ",
+    "mean(",
+    " in ",
+    "integral(",
+    " sigma auto",
+    "solve none",
+    "correct ",
+    "export ",
+    "null",
+    "vec(",
+    "mat(",
     "param ",
     "const ",
     "let ",
@@ -118,6 +135,15 @@ fn reference_text() -> String {
         + &std::fs::read_to_string(common::path("models/lib/space_stable_ins.cal")).unwrap()
 }
 
+/// The peer models exercise recordings, intervals, aggregates, closed
+/// forms, `correct` and `export`.
+fn peer_text() -> String {
+    ["imucal_ferraris", "imu_tk", "mpu6050_tedaldi"]
+        .iter()
+        .map(|m| std::fs::read_to_string(common::path(&format!("models/peers/{m}.cal"))).unwrap())
+        .collect()
+}
+
 fn run(text: &str) {
     let start = Instant::now();
     let loaded = calc::load_str("fuzz.cal", text, &common::path("models"));
@@ -195,6 +221,11 @@ proptest! {
     #[test]
     fn mutated_reference_model_never_panics(edits in prop::collection::vec(edit(), 1..8)) {
         run(&apply(&reference_text(), &edits));
+    }
+
+    #[test]
+    fn mutated_peer_models_never_panic(edits in prop::collection::vec(edit(), 1..8)) {
+        run(&apply(&peer_text(), &edits));
     }
 }
 
