@@ -462,6 +462,10 @@ pub fn noise_free_rows(
         StageSource::Intervals { .. } => Err(Diagnostic::error(
             Kind::Data,
             format!("stage `{}` takes its data from a recording; it has no simulated data", stage.name),
+        )
+        .with_help(
+            "`calc run` reports such a stage's sigmas, strong correlations and poorly determined parameters \
+             from the recorded data",
         )),
         StageSource::Schedule { .. } => simulate_schedule(model, stage, &spec),
         StageSource::Time { start, step, .. } => {
