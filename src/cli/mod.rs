@@ -173,6 +173,8 @@ enum Command {
         set: Vec<String>,
         #[arg(long = "data", value_name = "STAGE=FILE.csv")]
         data: Vec<String>,
+        #[arg(long = "recording", value_name = "NAME=FILE")]
+        recording: Vec<String>,
     },
     /// Parse and check models; report every error.
     Check {
@@ -228,8 +230,8 @@ pub fn main() -> i32 {
         Command::Mc { file, trials, seed, threads, stage, format } => {
             mc::run(&file, trials, seed, threads, stage.as_deref(), format)
         }
-        Command::Plot { file, stage, out, seed, set, data } => {
-            plot::run(plot::PlotArgs { file, stage, out, seed, set, data })
+        Command::Plot { file, stage, out, seed, set, data, recording } => {
+            plot::run(plot::PlotArgs { file, stage, out, seed, set, data, recording })
         }
         Command::Check { files, format } => check::run(&files, format),
         Command::Jacobian { file, stage, at, format, times } => jacobian::run(&file, &stage, at, format, &times),

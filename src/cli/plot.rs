@@ -15,6 +15,7 @@ pub struct PlotArgs {
     pub seed: Option<u64>,
     pub set: Vec<String>,
     pub data: Vec<String>,
+    pub recording: Vec<String>,
 }
 
 pub fn run(args: PlotArgs) -> i32 {
@@ -45,7 +46,11 @@ pub fn run(args: PlotArgs) -> i32 {
         Ok(d) => d,
         Err(c) => return c,
     };
-    let opts = Options { seed: args.seed, last: Some(si), keep_rows: true, data, ..Options::default() };
+    let recordings = match super::run::read_recordings(&model, &mut sources, &args.recording, Some(si)) {
+        Ok((r, _)) => r,
+        Err(c) => return c,
+    };
+    let opts = Options { seed: args.seed, last: Some(si), keep_rows: true, data, recordings, ..Options::default() };
     let result = match super::run::run_to(&model, &sources, &opts, si) {
         Ok(r) => r,
         Err(c) => return c,
