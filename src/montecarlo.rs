@@ -14,7 +14,7 @@
 
 use crate::diagnostic::{Diagnostic, Kind};
 use crate::ir::Slot;
-use crate::model::Model;
+use crate::model::{Model, StageSource};
 use crate::pipeline::{Options, RunResult, Runner};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -97,6 +97,14 @@ pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnost
         return Err(Diagnostic::error(Kind::Value, "at least one trial is needed"));
     }
     let last = opts.last.unwrap_or(model.stages.len().saturating_sub(1));
+    // Every trial would see the same recorded samples: nothing to repeat.
+    if let Some(st) = model.stages.iter().take(last + 1).find(|s| matches!(s.source, StageSource::Intervals { .. })) {
+        return Err(Diagnostic::error(
+            Kind::Data,
+            format!("stage `{}` reads a recording: Monte Carlo needs stages on simulated data", st.name),
+        )
+        .with_help("`calc run` reports the sigmas and correlations of a stage on recorded data"));
+    }
     let n_stages = last + 1;
     let base = Options { seed: opts.seed, last: Some(last), ..Options::default() };
     let ideal = Runner::new(model).run(&Options { noise_free: true, ..base.clone() })?;

@@ -302,3 +302,11 @@ fn bad_recordings_get_located_errors() {
     assert_eq!(o.status.code(), Some(64));
     assert!(stderr(&o).contains("no recording `imu` (recordings: mpu)"), "{}", stderr(&o));
 }
+
+#[test]
+fn monte_carlo_refuses_recorded_data() {
+    // Every trial would see the same samples.
+    let o = calc(&["mc", "models/peers/imu_tk.cal", "--trials", "3"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("reads a recording"), "{}", stderr(&o));
+}
