@@ -310,3 +310,51 @@ fn monte_carlo_refuses_recorded_data() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("reads a recording"), "{}", stderr(&o));
 }
+
+#[test]
+fn intervals_that_match_no_pose_are_named() {
+    // imucal's session has nine labelled parts; a schedule of the six
+    // holds cannot place the three turns, and one without `z_a` misses one.
+    let dir = Dir::new("poses");
+    let session = common::root().join(SESSION);
+    let model = |rows: &str, only: &str| {
+        format!(
+            "measure acc[x, y, z] : 1
+control gx, gy, gz : 1
+param M[1..9] = [200, 0, 0, 0, 200, 0, 0, 0, 200] s^2/m
+param b[x, y, z] = 0
+recording session {:?} {{
+  label part
+  data acc = acc_x, acc_y, acc_z
+}}
+schedule holds (gx, gy, gz) {{
+{rows}}}
+intervals static in session by label{only} for holds
+stage fit on static {{
+  observe acc ~ mat(M, 3) * [gx, gy, gz] * 9.81 m/s^2 + b sigma auto
+  estimate M, b
+}}
+",
+            session.to_str().unwrap()
+        )
+    };
+    let six = "  x_p: 1 0 0\n  x_a: -1 0 0\n  y_p: 0 1 0\n  y_a: 0 -1 0\n  z_p: 0 0 1\n  z_a: 0 0 -1\n";
+    let path = dir.file("m.cal");
+    std::fs::write(&path, model(six, "")).unwrap();
+    let o = calc(&["run", &path]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains("interval `x_rot` (samples "), "{e}");
+    assert!(e.contains("matches no position of schedule `holds`"), "{e}");
+    assert!(e.contains("positions: x_p, x_a, y_p, y_a, z_p, z_a"), "{e}");
+    // A position without an interval.
+    let five = &six.replace("  z_a: 0 0 -1\n", "  z_b: 0 0 -1\n");
+    std::fs::write(&path, model(five, " only x_p, x_a, y_p, y_a, z_p")).unwrap();
+    let o = calc(&["run", &path]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("position `z_b` of schedule `holds` has no interval in `static`"), "{}", stderr(&o));
+    // With `only` the six holds fit.
+    std::fs::write(&path, model(six, " only x_p, x_a, y_p, y_a, z_p, z_a")).unwrap();
+    let o = calc(&["run", &path]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+}
