@@ -237,7 +237,13 @@ fn residuals_by_row(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry
     let labels = &t.labels;
     let x_fmt = |x: &f64| {
         let k = x.round();
-        if (x - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < n { labels[k as usize].clone() } else { String::new() }
+        // A sample of an interval (`take`) is labelled `INTERVAL#k`: the
+        // axis names the interval.
+        if (x - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < n {
+            labels[k as usize].split('#').next().unwrap_or_default().to_string()
+        } else {
+            String::new()
+        }
     };
     let y_fmt = tick(yr.end - yr.start);
     ch.configure_mesh()
