@@ -9,7 +9,7 @@
 
 use crate::diagnostic::{Diagnostic, Kind};
 use crate::ir::{Expr, Input, OwnedEnv, Val};
-use crate::model::{Model, Samples, Stage, StageSource};
+use crate::model::{Model, Noise, Samples, Stage, StageSource};
 use crate::noise::Stream;
 use crate::tape::Tape;
 
@@ -195,19 +195,20 @@ fn add_offset(e: Expr, o: f64) -> Expr {
     if o == 0.0 { e } else { Expr::Binary(crate::ir::BinOp::Add, Box::new(e), Box::new(Expr::Lit(Val::Scalar(o)))) }
 }
 
+/// The noise of channel `c` in `stage`: the stage's `simulate` override,
+/// else the model's `simulate` block, else the channel's declaration.
+pub fn effective_noise<'m>(model: &'m Model, stage: &'m Stage, c: usize) -> Option<&'m Noise> {
+    let find = |list: &'m [(usize, Noise)]| list.iter().find(|(k, _)| *k == c).map(|(_, n)| n);
+    find(&stage.noise).or_else(|| find(&model.simulate.noise)).or(model.channels[c].noise.as_ref())
+}
+
 /// Standard deviation of one row's value of every channel component, for
 /// rows that average `n` samples; NaN where the channel declares no noise.
 fn row_sigmas(model: &Model, stage: &Stage, n: f64) -> Vec<f64> {
     let layout = ChannelLayout::new(model);
     let mut s = vec![f64::NAN; layout.width];
     for (c, ch) in model.channels.iter().enumerate() {
-        let noise = stage
-            .noise
-            .iter()
-            .find(|(k, _)| *k == c)
-            .map(|(_, n)| n)
-            .or_else(|| model.simulate.noise.iter().find(|(k, _)| *k == c).map(|(_, n)| n))
-            .or(ch.noise.as_ref());
+        let noise = effective_noise(model, stage, c);
         if let Some(nz) = noise {
             let samples = (nz.rate * n).max(1.0);
             for k in 0..ch.len() {
@@ -223,13 +224,7 @@ fn channel_noise(model: &Model, stage: &Stage) -> Vec<Option<(f64, f64)>> {
     let layout = ChannelLayout::new(model);
     let mut out = vec![None; layout.width];
     for (c, ch) in model.channels.iter().enumerate() {
-        let noise = stage
-            .noise
-            .iter()
-            .find(|(k, _)| *k == c)
-            .map(|(_, n)| n)
-            .or_else(|| model.simulate.noise.iter().find(|(k, _)| *k == c).map(|(_, n)| n))
-            .or(ch.noise.as_ref());
+        let noise = effective_noise(model, stage, c);
         if let Some(nz) = noise {
             for k in 0..ch.len() {
                 out[layout.offsets[c] + k] = Some((nz.sigma, nz.rate));

@@ -377,13 +377,7 @@ pub fn parse_csv(
             dwell = Some(step);
         }
         for (c, ch) in model.channels.iter().enumerate() {
-            let noise = stage
-                .noise
-                .iter()
-                .find(|(k, _)| *k == c)
-                .map(|(_, n)| n)
-                .or_else(|| model.simulate.noise.iter().find(|(k, _)| *k == c).map(|(_, n)| n))
-                .or(ch.noise.as_ref());
+            let noise = crate::data::effective_noise(model, stage, c);
             for k in 0..ch.len() {
                 let idx = layout.offsets[c] + k;
                 if row.sigma[idx].is_nan()
