@@ -466,7 +466,8 @@ impl<'m> Runner<'m> {
                 continue;
             }
             let mut table = interval_rows(model, ctx.si, set, &samples, &used, take)?;
-            let aggregates = aggregate_values(model, set, &samples, &cand.intervals, values, ctx.results)?;
+            let mut aggregates = vec![Vec::new(); model.aggregates.len()];
+            aggregate_values(model, set, &samples, &cand.intervals, values, ctx.results, &mut aggregates, |_| true)?;
             let report = self.solve_rows(ctx, &mut table, values, aggregates)?;
             let cost: f64 = report.groups.iter().map(|g| g.chi2).sum();
             let ok = report.status.ok();
@@ -515,8 +516,12 @@ impl<'m> Runner<'m> {
         let candidates = self.interval_candidates(*set, &samples)?;
         let Some(cand) = candidates.first() else { return Err(Diagnostic::bug("no interval candidate")) };
         let mut free = Vec::new();
+        // Aggregates of data only are computed once; those that read
+        // parameters again before each line, with the values set so far.
+        let mut aggs = vec![Vec::new(); model.aggregates.len()];
+        aggregate_values(model, *set, &samples, &cand.intervals, &values, results, &mut aggs, |a| !a.reads_params)?;
         for (slots, expr) in &stage.sets {
-            let aggs = aggregate_values(model, *set, &samples, &cand.intervals, &values, results)?;
+            aggregate_values(model, *set, &samples, &cand.intervals, &values, results, &mut aggs, |a| a.reads_params)?;
             let v = eval_with(model, expr, &values, results, &aggs)?;
             let elems = v.elems().to_vec();
             if elems.len() != slots.len() {
@@ -701,6 +706,7 @@ fn interval_rows(
 
 /// The values of the aggregates of interval set `set` over `intervals` at
 /// the parameter values `values` (empty for aggregates of other sets).
+#[allow(clippy::too_many_arguments)]
 fn aggregate_values(
     model: &Model,
     set: usize,
@@ -708,10 +714,11 @@ fn aggregate_values(
     intervals: &[Interval],
     values: &[f64],
     results: &[StageResult],
-) -> Result<Vec<Vec<f64>>, Diagnostic> {
-    let mut out = vec![Vec::new(); model.aggregates.len()];
+    out: &mut [Vec<f64>],
+    which: impl Fn(&crate::model::Aggregate) -> bool,
+) -> Result<(), Diagnostic> {
     for (a, agg) in model.aggregates.iter().enumerate() {
-        if agg.set != set {
+        if agg.set != set || !which(agg) {
             continue;
         }
         let chosen: Vec<&Interval> = intervals.iter().filter(|i| agg.labels.contains(&i.label)).collect();
@@ -785,7 +792,7 @@ fn aggregate_values(
         };
         out[a] = sum.into_iter().map(|s| s * scale).collect();
     }
-    Ok(out)
+    Ok(())
 }
 
 /// Evaluates an expression of parameters, earlier estimates and aggregates.
