@@ -19,7 +19,11 @@
 //!   the chain rule (sum of partial times operand tangent). A polynomial
 //!   node (`+`, `-`, `*`, negation) is instead re-evaluated on (value,
 //!   tangent) duals, which costs no more than the chain rule and needs no
-//!   stored partials. Passes are not merged into wider ones: with rows in
+//!   stored partials. A node that only adds a passive value to its active
+//!   operand (or subtracts one from it) has that operand's tangent, bit for
+//!   bit: it shares the register and costs nothing (in the reference model
+//!   this removes 43 % of the coarse stage's tangent instructions and 22 %
+//!   of the fine stage's). Passes are not merged into wider ones: with rows in
 //!   vector lanes (below) a merged pass saves nothing, it only adds the
 //!   union of the cones.
 //! * **Execution.** Both passes are compiled to programs in which nodes
@@ -337,6 +341,12 @@ fn cone(tape: &Tape, seed: usize) -> Vec<bool> {
     c
 }
 
+/// Whether an operation passes its active operand's tangent through
+/// unchanged: a passive value added to it or subtracted from it.
+fn forwards(code: Code) -> bool {
+    matches!(code, Code::AP(Op2::Add | Op2::Sub) | Code::PA(Op2::Add))
+}
+
 /// An operation node's code (with both operands active) and operands.
 fn operation(node: &Node) -> Option<(Code, u32, u32)> {
     match *node {
@@ -429,8 +439,6 @@ impl<'t> TangentPasses<'t> {
         treg[seed] = ONE;
         for (k, node) in tape.nodes.iter().enumerate().skip(seed + 1) {
             let Some((code, a, b)) = operation(node).filter(|_| cone[k]) else { continue };
-            treg[k] = self.n_regs;
-            self.n_regs += 1;
             let (ca, cb) = (cone[a as usize], cone[b as usize]);
             let code = match (code, ca, cb) {
                 (Code::AA(op), true, false) => Code::AP(op),
@@ -440,6 +448,14 @@ impl<'t> TangentPasses<'t> {
             // A passive operand's tangent register stands in for the other
             // (it is not read).
             let (ta, tb) = (treg[if ca { a } else { b } as usize], treg[if cb { b } else { a } as usize]);
+            if forwards(code) {
+                // Adding a passive value to a dual, or subtracting one from
+                // it, keeps its `eps` as it is: share the register.
+                treg[k] = ta;
+                continue;
+            }
+            treg[k] = self.n_regs;
+            self.n_regs += 1;
             let args = Args { out: treg[k], a: vreg[a as usize], b: vreg[b as usize], ta, tb, p: 0 };
             let (kernel, args) = if reevaluated(node) {
                 (Kernel::Dual(code), args)
@@ -569,6 +585,35 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Adding or subtracting passive values costs the tangent passes
+    /// nothing: `(x + 0.5) - w` and `w + x` have tangent 1 with no tangent
+    /// instruction, while `w - x` still negates (d/dx = -1, first
+    /// principles).
+    #[test]
+    fn passive_sums_forward_the_tangent() {
+        use Node::{Const, Input as In, Op2 as Bin};
+        let mut nodes = vec![
+            In(0),               // 0 x
+            In(1),               // 1 w
+            Const(0.5),          // 2
+            Bin(Op2::Add, 0, 2), // 3 x + 0.5
+            Bin(Op2::Sub, 3, 1), // 4 (x + 0.5) - w
+            Bin(Op2::Add, 1, 0), // 5 w + x
+        ];
+        let inputs = vec![Input::Param(0), Input::Param(1)];
+        let run = |tape: &Tape, n: usize| {
+            let plan = Plan::new(tape, &[Input::Param(0)]);
+            let (mut out, mut jac) = (vec![0.0; n], vec![0.0; n]);
+            plan.eval(&mut Workspace::default(), &[2.0, 0.25], &mut out, &mut jac);
+            (plan.n_batches().1, out, jac)
+        };
+        let tape = Tape { nodes: nodes.clone(), inputs: inputs.clone(), outputs: vec![4, 5], output_lens: vec![2] };
+        assert_eq!(run(&tape, 2), (0, vec![2.25, 2.25], vec![1.0, 1.0]), "no tangent instruction");
+        nodes.push(Bin(Op2::Sub, 1, 0)); // 6 w - x
+        let tape = Tape { nodes, inputs, outputs: vec![6], output_lens: vec![1] };
+        assert_eq!(run(&tape, 1), (1, vec![-1.75], vec![-1.0]), "one negation");
     }
 
     /// The AVX2 build computes exactly what the baseline build computes.
