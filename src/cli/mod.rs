@@ -50,6 +50,23 @@ pub enum Point {
     Truth,
 }
 
+/// What a run reads besides the model: the flags `run` and `plot` share.
+#[derive(clap::Args)]
+pub struct Inputs {
+    /// Noise seed (overrides the model's `seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Override a constant: `--set lat=45deg`.
+    #[arg(long = "set", value_name = "NAME=VALUE")]
+    pub set: Vec<String>,
+    /// Use a data file for a stage instead of simulating it.
+    #[arg(long = "data", value_name = "STAGE=FILE.csv")]
+    pub data: Vec<String>,
+    /// Read a recording of the model from another file.
+    #[arg(long = "recording", value_name = "NAME=FILE")]
+    pub recording: Vec<String>,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run the model's stages in order and report the estimates.
@@ -57,21 +74,11 @@ enum Command {
         file: PathBuf,
         #[arg(long, value_enum, default_value = "table")]
         format: Format,
-        /// Noise seed (overrides the model's `seed`).
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Override a constant: `--set lat=45deg`.
-        #[arg(long = "set", value_name = "NAME=VALUE")]
-        set: Vec<String>,
-        /// Use a data file for a stage instead of simulating it.
-        #[arg(long = "data", value_name = "STAGE=FILE.csv")]
-        data: Vec<String>,
+        #[command(flatten)]
+        inputs: Inputs,
         /// Run the stages up to and including this one.
         #[arg(long)]
         stage: Option<String>,
-        /// Read a recording of the model from another file.
-        #[arg(long = "recording", value_name = "NAME=FILE")]
-        recording: Vec<String>,
         /// Write a calibration file (atomically) after a successful run.
         #[arg(long, value_name = "FILE.json")]
         save: Option<PathBuf>,
@@ -167,14 +174,8 @@ enum Command {
         /// The folder to write into (created if missing).
         #[arg(long)]
         out: PathBuf,
-        #[arg(long)]
-        seed: Option<u64>,
-        #[arg(long = "set", value_name = "NAME=VALUE")]
-        set: Vec<String>,
-        #[arg(long = "data", value_name = "STAGE=FILE.csv")]
-        data: Vec<String>,
-        #[arg(long = "recording", value_name = "NAME=FILE")]
-        recording: Vec<String>,
+        #[command(flatten)]
+        inputs: Inputs,
     },
     /// Parse and check models; report every error.
     Check {
@@ -212,8 +213,8 @@ pub fn main() -> i32 {
         }
     };
     match cli.command {
-        Command::Run { file, format, seed, set, data, stage, recording, save } => {
-            run::run(run::RunArgs { file, format, seed, set, data, stage, recording, save })
+        Command::Run { file, format, inputs, stage, save } => {
+            run::run(run::RunArgs { file, format, inputs, stage, save })
         }
         Command::Apply { calibration, raw, recording, model, out } => {
             apply::apply(&calibration, &raw, recording.as_deref(), model.as_deref(), out.as_deref())
@@ -230,9 +231,7 @@ pub fn main() -> i32 {
         Command::Mc { file, trials, seed, threads, stage, format } => {
             mc::run(&file, trials, seed, threads, stage.as_deref(), format)
         }
-        Command::Plot { file, stage, out, seed, set, data, recording } => {
-            plot::run(plot::PlotArgs { file, stage, out, seed, set, data, recording })
-        }
+        Command::Plot { file, stage, out, inputs } => plot::run(plot::PlotArgs { file, stage, out, inputs }),
         Command::Check { files, format } => check::run(&files, format),
         Command::Jacobian { file, stage, at, format, times } => jacobian::run(&file, &stage, at, format, &times),
     }

@@ -12,14 +12,11 @@ pub struct PlotArgs {
     pub file: PathBuf,
     pub stage: String,
     pub out: PathBuf,
-    pub seed: Option<u64>,
-    pub set: Vec<String>,
-    pub data: Vec<String>,
-    pub recording: Vec<String>,
+    pub inputs: super::Inputs,
 }
 
 pub fn run(args: PlotArgs) -> i32 {
-    let (mut sources, model) = match load(&args.file, &args.set) {
+    let (mut sources, model) = match load(&args.file, &args.inputs.set) {
         Ok(x) => x,
         Err(c) => return c,
     };
@@ -42,15 +39,16 @@ pub fn run(args: PlotArgs) -> i32 {
         );
         return exit::DATA;
     }
-    let data = match read_data(&model, &mut sources, &args.data, &args.file) {
+    let data = match read_data(&model, &mut sources, &args.inputs.data, &args.file) {
         Ok(d) => d,
         Err(c) => return c,
     };
-    let recordings = match super::run::read_recordings(&model, &mut sources, &args.recording, Some(si)) {
+    let recordings = match super::run::read_recordings(&model, &mut sources, &args.inputs.recording, Some(si)) {
         Ok((r, _)) => r,
         Err(c) => return c,
     };
-    let opts = Options { seed: args.seed, last: Some(si), keep_rows: true, data, recordings, ..Options::default() };
+    let opts =
+        Options { seed: args.inputs.seed, last: Some(si), keep_rows: true, data, recordings, ..Options::default() };
     let result = match super::run::run_to(&model, &sources, &opts, si) {
         Ok(r) => r,
         Err(c) => return c,

@@ -11,11 +11,8 @@ use std::path::{Path, PathBuf};
 pub struct RunArgs {
     pub file: PathBuf,
     pub format: Format,
-    pub seed: Option<u64>,
-    pub set: Vec<String>,
-    pub data: Vec<String>,
+    pub inputs: super::Inputs,
     pub stage: Option<String>,
-    pub recording: Vec<String>,
     pub save: Option<PathBuf>,
 }
 
@@ -161,30 +158,30 @@ pub(super) fn read_recordings(
 }
 
 pub fn run(args: RunArgs) -> i32 {
-    let (mut sources, model) = match load(&args.file, &args.set) {
+    let (mut sources, model) = match load(&args.file, &args.inputs.set) {
         Ok(x) => x,
         Err(c) => return c,
     };
-    let model_sha256 = calc::calfile::model_hash(&sources, &args.set);
-    let mut opts = Options { seed: args.seed, ..Options::default() };
+    let model_sha256 = calc::calfile::model_hash(&sources, &args.inputs.set);
+    let mut opts = Options { seed: args.inputs.seed, ..Options::default() };
     if let Some(s) = &args.stage {
         match stage_index(&model, s, &args.file) {
             Ok(i) => opts.last = Some(i),
             Err(c) => return c,
         }
     }
-    match read_data(&model, &mut sources, &args.data, &args.file) {
+    match read_data(&model, &mut sources, &args.inputs.data, &args.file) {
         Ok(d) => opts.data = d,
         Err(c) => return c,
     }
-    let mut inputs = match read_recordings(&model, &mut sources, &args.recording, opts.last) {
+    let mut inputs = match read_recordings(&model, &mut sources, &args.inputs.recording, opts.last) {
         Ok((loaded, inputs)) => {
             opts.recordings = loaded;
             inputs
         }
         Err(c) => return c,
     };
-    if let Ok(pairs) = parse_pairs(&args.data, "STAGE=FILE.csv") {
+    if let Ok(pairs) = parse_pairs(&args.inputs.data, "STAGE=FILE.csv") {
         for (stage, path) in pairs {
             inputs.push(calc::calfile::DataInput {
                 kind: "data".into(),
@@ -212,9 +209,9 @@ pub fn run(args: RunArgs) -> i32 {
         let prov = calc::calfile::Provenance {
             model_file: args.file.display().to_string(),
             model_sha256,
-            overrides: args.set.clone(),
+            overrides: args.inputs.set.clone(),
             inputs,
-            seed: Some(args.seed.unwrap_or(model.simulate.seed)),
+            seed: Some(args.inputs.seed.unwrap_or(model.simulate.seed)),
             created: calc::calfile::now_rfc3339(),
         };
         let file = calc::calfile::CalFile::new(&model, &result, prov);
