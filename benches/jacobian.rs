@@ -8,7 +8,7 @@
 //!   per row (what callers that have not moved to the batched API pay);
 //! * `coarse_18pos/hand_written`: the same residual and Jacobian written out
 //!   analytically in `f64` (the speed limit);
-//! * `stage_jacobian/coarse`: `calc::jacobian::stage_jacobian`, which also
+//! * `stage_jacobian/coarse`: `calc::engine::jacobian::stage_jacobian`, which also
 //!   compiles the tape, plans, allocates and labels (for reference);
 //! * `fine_18pos/derived`: the fine stage's derived Jacobian (18 x 15), one
 //!   `Plan::eval_batch` call.
@@ -18,9 +18,9 @@
 //! largest magnitude).
 
 use calc::Model;
-use calc::data::{ChannelLayout, Table, noise_free_rows};
-use calc::jacobian::{StageResiduals, stage_jacobian, stage_point};
-use calc::tape::jac::Workspace;
+use calc::engine::data::{ChannelLayout, Table, noise_free_rows};
+use calc::engine::jacobian::{StageResiduals, stage_jacobian, stage_point};
+use calc::engine::tape::jac::Workspace;
 use criterion::{Criterion, criterion_group, criterion_main};
 use std::hint::black_box;
 use std::path::Path;

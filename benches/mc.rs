@@ -6,7 +6,7 @@
 //! `TRIALS` trials (plus the one noise-free run that sets the bound) and
 //! the throughput in trials/s.
 
-use calc::montecarlo::{McOptions, monte_carlo};
+use calc::study::montecarlo::{McOptions, monte_carlo};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use std::path::Path;
 

@@ -5,8 +5,8 @@
 //! cargo run --example fit_from_text
 //! ```
 
-use calc::data::{RowSource, Table};
-use calc::pipeline::{self, Options};
+use calc::engine::data::{RowSource, Table};
+use calc::engine::pipeline::{self, Options};
 
 const MODEL: &str = r#"
 model "temperature drift of a bias"
@@ -28,10 +28,10 @@ simulate {
 
 fn main() {
     let loaded = calc::load_str("drift.cal", MODEL, std::path::Path::new("."));
-    let model = loaded.result.unwrap_or_else(|d| panic!("{}", calc::diagnostic::render_all(&d, &loaded.sources)));
+    let model = loaded.result.unwrap_or_else(|d| panic!("{}", calc::base::diagnostic::render_all(&d, &loaded.sources)));
     // Simulated from the model's own `simulate` block.
     let result = pipeline::run(&model, &Options { keep_rows: true, ..Options::default() }).expect("runs");
-    let report = calc::report::RunReport::new(&model, &result);
+    let report = calc::out::report::RunReport::new(&model, &result);
     print!("{}", report.render());
     // The rows the stage saw, as an integrator could log them.
     let rows: &Table = result.stages[0].passes[0].rows.as_ref().expect("kept");

@@ -8,8 +8,8 @@
 //! cargo run --example own_data
 //! ```
 
-use calc::data::{ChannelLayout, Row, Table};
-use calc::pipeline::{self, Options};
+use calc::engine::data::{ChannelLayout, Row, Table};
+use calc::engine::pipeline::{self, Options};
 use std::path::Path;
 
 fn main() {
@@ -20,7 +20,7 @@ fn main() {
     let model = match loaded.result {
         Ok(m) => m,
         Err(diags) => {
-            eprint!("{}", calc::diagnostic::render_all(&diags, &loaded.sources));
+            eprint!("{}", calc::base::diagnostic::render_all(&diags, &loaded.sources));
             std::process::exit(1);
         }
     };
@@ -30,7 +30,7 @@ fn main() {
     // are made up from the schedule (a level triad seeing only gravity along
     // z_p, plus a 1 mg bias on x); in practice they come from the hardware.
     let schedule = match &model.stages[coarse].source {
-        calc::model::StageSource::Schedule { schedule, .. } => &model.schedules[*schedule],
+        calc::lang::model::StageSource::Schedule { schedule, .. } => &model.schedules[*schedule],
         _ => unreachable!("the coarse stage runs on a schedule"),
     };
     let layout = ChannelLayout::new(&model);

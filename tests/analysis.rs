@@ -3,9 +3,9 @@
 //! case derived by hand; Monte Carlo results do not depend on threads.
 
 mod common;
-use calc::analysis::{At, analyze_stage};
-use calc::montecarlo::{McOptions, monte_carlo};
-use calc::report::AnalysisReport;
+use calc::out::report::AnalysisReport;
+use calc::study::analysis::{At, analyze_stage};
+use calc::study::montecarlo::{McOptions, monte_carlo};
 
 fn analysis(m: &calc::Model, stage: &str) -> AnalysisReport {
     let a = analyze_stage(m, m.stage(stage).unwrap(), At::Truth).expect("analyses");
@@ -55,7 +55,7 @@ stage fit on pts {
   estimate a, b
 }";
     let l = calc::load_str("line.cal", text, &common::path("tests"));
-    let m = l.result.unwrap_or_else(|d| panic!("{}", calc::diagnostic::render_all(&d, &l.sources)));
+    let m = l.result.unwrap_or_else(|d| panic!("{}", calc::base::diagnostic::render_all(&d, &l.sources)));
     let a = analysis(&m, "fit");
     let (n, su, suu): (f64, f64, f64) = (5.0, 10.0, 30.0);
     let det = n * suu - su * su;
@@ -133,12 +133,12 @@ fn design_beats_or_matches_the_paper_schedule() {
             m.schedules[cand].rows.iter().position(|r| r.label == format!("{a}.{b}.{c}")).expect("a candidate")
         })
         .collect();
-    let d = calc::design::design(&m, si, cand, 18).unwrap();
-    let paper_score = calc::design::score(&m, si, cand, &set).unwrap();
+    let d = calc::study::design::design(&m, si, cand, 18).unwrap();
+    let paper_score = calc::study::design::score(&m, si, cand, &set).unwrap();
     assert!(d.log_det >= paper_score - 1e-9, "{} < {}", d.log_det, paper_score);
     assert!(d.crlb.iter().all(|c| c.is_some()));
     // The text is a schedule calc accepts.
     let text = format!("control t1, t2, t3 : rad\n{}", d.text);
     let l = calc::load_str("designed.cal", &text, &common::path("tests"));
-    assert!(l.result.is_ok(), "{}", calc::diagnostic::render_all(l.diagnostics(), &l.sources));
+    assert!(l.result.is_ok(), "{}", calc::base::diagnostic::render_all(l.diagnostics(), &l.sources));
 }

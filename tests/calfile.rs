@@ -71,7 +71,7 @@ fn save_writes_a_versioned_file_with_provenance() {
     let bytes = std::fs::read(common::root().join(SESSION)).unwrap();
     let input = &v["data"]["inputs"][0];
     assert_eq!(input["name"], "session");
-    assert_eq!(input["sha256"], calc::calfile::sha256_hex(&bytes));
+    assert_eq!(input["sha256"], calc::out::calfile::sha256_hex(&bytes));
     assert_eq!(v["data"]["simulated"].as_array().unwrap().len(), 0);
     assert!(v["created"].as_str().unwrap().ends_with('Z'));
     // Every parameter, with value, sigma and unit; the least-squares stage
@@ -118,7 +118,7 @@ fn a_failed_run_leaves_an_earlier_file_intact() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert_eq!(dir.entries(), ["cal.json"]);
     // The write itself is atomic: tested with an injected failure before
-    // the rename in calc::output (unit tests).
+    // the rename in calc::base::output (unit tests).
 }
 
 #[test]

@@ -10,7 +10,7 @@
 //! `INSTA_UPDATE=always cargo test --test diagnostics`, then read the new
 //! snapshot: it must point at the right place and say what was expected.
 
-use calc::diagnostic::{Diagnostic, Kind};
+use calc::base::diagnostic::{Diagnostic, Kind};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::Duration;
@@ -161,7 +161,7 @@ fn malformed_models() {
         };
         let diags = loaded.diagnostics();
         problems.extend(structural_problems(&case, &loaded, diags));
-        let rendered = redact_root(&calc::diagnostic::render_all(diags, &loaded.sources));
+        let rendered = redact_root(&calc::base::diagnostic::render_all(diags, &loaded.sources));
         insta::with_settings!({ description => what, omit_expression => true }, {
             insta::assert_snapshot!(rendered);
         });
@@ -188,7 +188,7 @@ fn reference_models_check_clean() {
             Ok(loaded) => {
                 let diags = loaded.diagnostics();
                 if !diags.is_empty() || loaded.result.is_err() {
-                    failures.push(redact_root(&calc::diagnostic::render_all(diags, &loaded.sources)));
+                    failures.push(redact_root(&calc::base::diagnostic::render_all(diags, &loaded.sources)));
                 }
             }
             Err(msg) => failures.push(format!("{}: {msg}", rel.display())),

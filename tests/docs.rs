@@ -6,11 +6,11 @@
 //! - every top-level `docs/examples/*.cal` checks without diagnostics;
 //! - the solver settings table of `docs/language.md` lists exactly the
 //!   solvers, settings, defaults, ranges and meanings of
-//!   `calc::settings::SolverKind`.
+//!   `calc::base::settings::SolverKind`.
 
 mod common;
 
-use calc::settings::SolverKind;
+use calc::base::settings::SolverKind;
 use std::path::PathBuf;
 
 /// `docs/*.md`, sorted, as (path relative to the crate root, text).
@@ -123,7 +123,8 @@ fn example_models_check_clean() {
     for ex in example_models() {
         let loaded = calc::load(&common::path(&ex));
         if loaded.result.is_err() || !loaded.diagnostics().is_empty() {
-            problems.push(format!("{ex}:\n{}", calc::diagnostic::render_all(loaded.diagnostics(), &loaded.sources)));
+            problems
+                .push(format!("{ex}:\n{}", calc::base::diagnostic::render_all(loaded.diagnostics(), &loaded.sources)));
         }
     }
     assert!(problems.is_empty(), "example models with diagnostics:\n{}", problems.join("\n"));

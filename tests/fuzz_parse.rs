@@ -148,7 +148,7 @@ fn run(text: &str) {
     let start = Instant::now();
     let loaded = calc::load_str("fuzz.cal", text, &common::path("models"));
     // Rendering must not panic either.
-    let _ = calc::diagnostic::render_all(loaded.diagnostics(), &loaded.sources);
+    let _ = calc::base::diagnostic::render_all(loaded.diagnostics(), &loaded.sources);
     for d in loaded.diagnostics() {
         let _ = d.to_json(&loaded.sources);
     }

@@ -5,11 +5,11 @@
 
 mod common;
 use calc::Model;
-use calc::data::{noise_free_rows, stage_env, stage_expr};
-use calc::ir::{Expr, Input};
-use calc::jacobian::{StageResiduals, stage_point};
-use calc::tape::Tape;
-use calc::tape::jac::{Plan, Workspace};
+use calc::engine::data::{noise_free_rows, stage_env, stage_expr};
+use calc::engine::jacobian::{StageResiduals, stage_point};
+use calc::engine::tape::Tape;
+use calc::engine::tape::jac::{Plan, Workspace};
+use calc::lang::ir::{Expr, Input};
 use proptest::prelude::*;
 
 fn models() -> Vec<(String, Model)> {
@@ -104,7 +104,7 @@ fn check_model(name: &str, m: &Model, noise: &[f64], tfrac: f64) -> Result<(), T
     let pt = point(m, noise);
     for (si, st) in m.stages.iter().enumerate() {
         let times: Option<Vec<f64>> = match st.source {
-            calc::model::StageSource::Time { start, end, .. } => {
+            calc::lang::model::StageSource::Time { start, end, .. } => {
                 Some(vec![start, start + tfrac * (end - start), start + (1.0 - tfrac) * (end - start)])
             }
             _ => None,

@@ -29,7 +29,7 @@ fn scale_for(name: &str) -> f64 {
     }
 }
 
-fn scaled(t: &calc::jacobian::JacobianTable) -> Vec<f64> {
+fn scaled(t: &calc::engine::jacobian::JacobianTable) -> Vec<f64> {
     let mut v = t.values.clone();
     for r in 0..t.n_rows() {
         for c in 0..t.n_cols() {

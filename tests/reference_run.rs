@@ -3,7 +3,7 @@
 //! section 4 shows is reachable; plus the round trip through data files.
 
 mod common;
-use calc::pipeline::{Options, RunResult, run};
+use calc::engine::pipeline::{Options, RunResult, run};
 
 const G: f64 = 9.8;
 
@@ -80,12 +80,12 @@ fn simulate_then_run_with_data_equals_the_built_in_simulation() {
     let built_in = run(&m, &Options { last: m.stage("fine"), keep_rows: true, ..Options::default() }).unwrap();
     // Write every stage's rows as `calc simulate` does, read them back.
     let mut opts = Options { last: m.stage("fine"), ..Options::default() };
-    let mut sources = calc::source::Sources::new();
+    let mut sources = calc::base::source::Sources::new();
     for s in &built_in.stages {
-        let passes: Vec<calc::data::Table> = s.passes.iter().filter_map(|p| p.rows.clone()).collect();
-        let csv = calc::datafile::write_csv(&m, &m.stages[s.stage], &passes);
+        let passes: Vec<calc::engine::data::Table> = s.passes.iter().filter_map(|p| p.rows.clone()).collect();
+        let csv = calc::engine::datafile::write_csv(&m, &m.stages[s.stage], &passes);
         let id = sources.add("x.csv", "x.csv", csv.clone());
-        let back = calc::datafile::parse_csv(&m, s.stage, &mut sources, id, &csv).expect("reads back");
+        let back = calc::engine::datafile::parse_csv(&m, s.stage, &mut sources, id, &csv).expect("reads back");
         assert_eq!(back.len(), passes.len());
         for (a, b) in back.iter().zip(&passes) {
             assert_eq!(a.rows, b.rows, "rows differ after the round trip");

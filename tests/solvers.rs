@@ -4,16 +4,16 @@
 
 mod common;
 use calc::Model;
-use calc::data::Table;
-use calc::pipeline::{Options, RunResult, run};
-use calc::solve::Status;
-use calc::source::Sources;
+use calc::base::source::Sources;
+use calc::engine::data::Table;
+use calc::engine::pipeline::{Options, RunResult, run};
+use calc::engine::solve::Status;
 
 fn model(text: &str) -> Model {
     let l = calc::load_str("t.cal", text, &common::path("tests"));
     match l.result {
         Ok(m) => m,
-        Err(d) => panic!("{}", calc::diagnostic::render_all(&d, &l.sources)),
+        Err(d) => panic!("{}", calc::base::diagnostic::render_all(&d, &l.sources)),
     }
 }
 
@@ -21,9 +21,9 @@ fn data(m: &Model, stage: &str, csv: &str) -> Vec<Table> {
     let mut sources = Sources::new();
     let id = sources.add("d.csv", "d.csv", csv);
     let si = m.stage(stage).unwrap();
-    match calc::datafile::parse_csv(m, si, &mut sources, id, csv) {
+    match calc::engine::datafile::parse_csv(m, si, &mut sources, id, csv) {
         Ok(t) => t,
-        Err(d) => panic!("{}", calc::diagnostic::render_all(&d, &sources)),
+        Err(d) => panic!("{}", calc::base::diagnostic::render_all(&d, &sources)),
     }
 }
 
@@ -152,7 +152,7 @@ stage fit on pts dwell 1 s {
     let s = &r.stages[0];
     assert_eq!(s.status, Status::RankDeficient);
     assert!(s.covariance.is_none(), "no covariance for a rank-deficient stage");
-    let rep = calc::report::RunReport::new(&m, &r);
+    let rep = calc::out::report::RunReport::new(&m, &r);
     let st = &rep.stages[0];
     assert_eq!(st.rank, 2);
     assert_eq!(st.unobservable.len(), 1);
@@ -190,7 +190,7 @@ fn lsq_reports_an_estimate_outside_its_bounds() {
     let text = LINE.replace("param b = 0", "param b = 0 show ppm in [-10 ppm, 1.5 ppm]").replace("SOLVER", "lsq");
     let m = model(&text);
     let r = run_with(&m, "fit", LINE_DATA);
-    let rep = calc::report::RunReport::new(&m, &r);
+    let rep = calc::out::report::RunReport::new(&m, &r);
     assert_eq!(rep.stages[0].outside_bounds, vec!["b".to_string()]);
     assert!(rep.render().contains("outside the declared bounds: b"));
 }
@@ -285,6 +285,6 @@ stage fit on pts dwell 1 s {
     let r = run_with(&m, "fit", "label,u,y\n1,0,1e-6\n2,1,2e-6\n3,2,3.1e-6\n");
     let s = &r.stages[0];
     assert_eq!(s.status, Status::RankDeficient);
-    let rep = calc::report::RunReport::new(&m, &r);
+    let rep = calc::out::report::RunReport::new(&m, &r);
     assert_eq!(rep.stages[0].unobservable[0].text, "a - c");
 }

@@ -58,7 +58,7 @@ fn peak(n: usize) -> usize {
     let m = l.result.expect("checks");
     let base = LIVE.load(Ordering::Relaxed);
     PEAK.store(base, Ordering::Relaxed);
-    let r = calc::pipeline::run(&m, &calc::pipeline::Options::default()).expect("runs");
+    let r = calc::engine::pipeline::run(&m, &calc::engine::pipeline::Options::default()).expect("runs");
     assert!(r.ok());
     assert_eq!(r.stages[0].n_rows, n);
     PEAK.load(Ordering::Relaxed) - base

@@ -4,7 +4,7 @@
 
 mod common;
 use calc::Model;
-use calc::pipeline::{Options, RunResult, run};
+use calc::engine::pipeline::{Options, RunResult, run};
 
 /// Table 4 of the paper, magnitudes (the signs were lost in extraction;
 /// model-notes section 9 gives the signs that reproduce them).
@@ -131,7 +131,7 @@ fn physics_separation_has_rank_4_and_names_what_it_determines() {
     let m = common::reference();
     let r = run(&m, &Options::default()).unwrap();
     assert!(r.ok());
-    let rep = calc::report::RunReport::new(&m, &r);
+    let rep = calc::out::report::RunReport::new(&m, &r);
     let sep = rep.stages.iter().find(|s| s.name == "separation").unwrap();
     // A and B separate; the six-parameter block of Eq. (41) has rank 4.
     assert_eq!((sep.rank, sep.unknowns), (6, 8));
@@ -152,7 +152,7 @@ fn three_stages_reach_one_microg() {
     let m = common::reference();
     let r = run(&m, &Options { seed: Some(21), ..Options::default() }).unwrap();
     assert!(r.ok());
-    let rep = calc::report::RunReport::new(&m, &r);
+    let rep = calc::out::report::RunReport::new(&m, &r);
     let s = rep.summary.expect("simulated");
     assert_eq!(s.stages.last().map(|x| x.as_str()), Some("corrected"));
     assert_eq!(s.equivalent_unit, "ug");

@@ -1,8 +1,9 @@
 //! `calc analyze FILE` and `calc compare FILE...`
 
 use super::{Format, Point, exit};
-use calc::analysis::{At, analyze_stage};
-use calc::report::{AnalysisReport, g, table};
+use calc::base::fmt::{g, table};
+use calc::out::report::AnalysisReport;
+use calc::study::analysis::{At, analyze_stage};
 use std::path::PathBuf;
 
 fn at(p: Point) -> At {
@@ -26,7 +27,7 @@ pub fn analyze(file: &std::path::Path, stage: Option<&str>, point: Point, format
             }
         },
         None => (0..model.stages.len())
-            .filter(|i| !matches!(model.stages[*i].source, calc::model::StageSource::Estimates))
+            .filter(|i| !matches!(model.stages[*i].source, calc::lang::model::StageSource::Estimates))
             .collect(),
     };
     let mut reports = Vec::new();
@@ -61,7 +62,7 @@ pub fn compare(files: &[PathBuf], point: Point, format: Format) -> i32 {
         };
         let mut reps = Vec::new();
         for si in 0..model.stages.len() {
-            if matches!(model.stages[si].source, calc::model::StageSource::Estimates) {
+            if matches!(model.stages[si].source, calc::lang::model::StageSource::Estimates) {
                 continue;
             }
             match analyze_stage(&model, si, at(point)) {

@@ -3,9 +3,9 @@
 
 use super::exit;
 use calc::Model;
-use calc::calfile::CalFile;
-use calc::ir::Input;
-use calc::source::Sources;
+use calc::base::source::Sources;
+use calc::lang::ir::Input;
+use calc::out::calfile::CalFile;
 use std::path::Path;
 
 /// The calibration file, its model (checked against the recorded hash)
@@ -29,7 +29,7 @@ fn open(calibration: &Path, model_arg: Option<&Path>) -> Result<(CalFile, Source
         return Err(exit::USAGE);
     }
     let (sources, model) = super::run::load(&model_path, &cal.model.overrides)?;
-    let hash = calc::calfile::model_hash(&sources, &cal.model.overrides);
+    let hash = calc::out::calfile::model_hash(&sources, &cal.model.overrides);
     if hash != cal.model.sha256 {
         if model_arg.is_none() {
             eprintln!(
@@ -64,7 +64,7 @@ fn short(h: &str) -> &str {
 /// Writes `text` to `out` atomically, or to stdout.
 fn emit(text: &str, out: Option<&Path>) -> i32 {
     match out {
-        Some(p) => match calc::output::write_atomic(p, text.as_bytes()) {
+        Some(p) => match calc::base::output::write_atomic(p, text.as_bytes()) {
             Ok(()) => exit::OK,
             Err(e) => {
                 eprintln!("error: cannot write `{}`: {e}", p.display());
@@ -84,14 +84,14 @@ pub fn apply(calibration: &Path, raw: &Path, recording: Option<&str>, model: Opt
         Err(c) => return c,
     };
     let Some(rec) = pick_recording(&model, recording) else { return exit::USAGE };
-    let samples = match calc::recording::load(&model, rec, raw, &mut sources) {
+    let samples = match calc::engine::recording::load(&model, rec, raw, &mut sources) {
         Ok(s) => s,
         Err(d) => {
             eprint!("{}", d.render(&sources));
             return super::error_code(&d);
         }
     };
-    match calc::apply::apply(&model, &values, &samples) {
+    match calc::out::apply::apply(&model, &values, &samples) {
         Ok(csv) => emit(&csv, out),
         Err(d) => {
             eprint!("{}", d.render(&sources));
@@ -141,7 +141,7 @@ pub fn export(calibration: &Path, to: &str, model: Option<&Path>, out: Option<&P
         Ok(x) => x,
         Err(c) => return c,
     };
-    match calc::export::export(&model, to, &values) {
+    match calc::out::export::export(&model, to, &values) {
         Ok(v) => emit(&(serde_json::to_string_pretty(&v).unwrap_or_default() + "\n"), out),
         Err(d) => {
             eprint!("{}", d.render(&sources));

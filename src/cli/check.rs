@@ -26,7 +26,7 @@ pub fn run(files: &[PathBuf], format: DiagFormat) -> i32 {
                         ));
                     }
                 } else {
-                    eprint!("{}", calc::diagnostic::render_all(diags, &loaded.sources));
+                    eprint!("{}", calc::base::diagnostic::render_all(diags, &loaded.sources));
                     eprintln!("{}: {}", f.display(), super::summary(diags));
                 }
             }

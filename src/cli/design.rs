@@ -1,7 +1,7 @@
 //! `calc design FILE --stage S --candidates NAME --choose K`
 
 use super::{Format, exit};
-use calc::report::{g, table};
+use calc::base::fmt::{g, table};
 use std::path::Path;
 
 pub fn run(file: &Path, stage: &str, candidates: &str, k: usize, format: Format) -> i32 {
@@ -18,7 +18,7 @@ pub fn run(file: &Path, stage: &str, candidates: &str, k: usize, format: Format)
         eprintln!("error: no schedule `{candidates}` in {} (schedules: {})", file.display(), names.join(", "));
         return exit::DATA;
     };
-    let d = match calc::design::design(&model, si, ci, k) {
+    let d = match calc::study::design::design(&model, si, ci, k) {
         Ok(d) => d,
         Err(e) => {
             eprint!("{}", e.render(&sources));

@@ -1,8 +1,8 @@
 //! `calc jacobian FILE --stage NAME`
 
 use super::{Format, Point, exit};
-use calc::data::noise_free_rows;
-use calc::jacobian::stage_jacobian;
+use calc::engine::data::noise_free_rows;
+use calc::engine::jacobian::stage_jacobian;
 use std::path::Path;
 
 pub fn run(file: &Path, stage: &str, at: Point, format: Format, times: &[String]) -> i32 {
@@ -61,13 +61,13 @@ pub fn run(file: &Path, stage: &str, at: Point, format: Format, times: &[String]
 }
 
 /// The text form of a Jacobian table.
-pub fn render(t: &calc::jacobian::JacobianTable, at: Point) -> String {
+pub fn render(t: &calc::engine::jacobian::JacobianTable, at: Point) -> String {
     let mut header = vec!["row".to_string(), "unit".to_string()];
     header.extend(t.columns.iter().zip(&t.column_units).map(|(c, u)| format!("{c} [{u}]")));
     let rows: Vec<Vec<String>> = (0..t.n_rows())
         .map(|r| {
             let mut row = vec![t.rows[r].clone(), t.row_units[r].clone()];
-            row.extend((0..t.n_cols()).map(|c| calc::report::g(t.get(r, c), 6)));
+            row.extend((0..t.n_cols()).map(|c| calc::base::fmt::g(t.get(r, c), 6)));
             row
         })
         .collect();
@@ -80,7 +80,7 @@ pub fn render(t: &calc::jacobian::JacobianTable, at: Point) -> String {
         t.stage,
         t.n_rows(),
         t.n_cols(),
-        calc::report::table(&header, &rows)
+        calc::base::fmt::table(&header, &rows)
     )
 }
 
@@ -106,9 +106,9 @@ fn parse_times(ts: &[String]) -> Result<Vec<f64>, String> {
 }
 
 /// At most 13 samples spread over a time-series stage.
-fn default_sample_times(st: &calc::model::Stage) -> Vec<f64> {
+fn default_sample_times(st: &calc::lang::model::Stage) -> Vec<f64> {
     match st.source {
-        calc::model::StageSource::Time { start, end, .. } => {
+        calc::lang::model::StageSource::Time { start, end, .. } => {
             (0..=12).map(|k| start + (end - start) * k as f64 / 12.0).collect()
         }
         _ => Vec::new(),

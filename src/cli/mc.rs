@@ -1,7 +1,7 @@
 //! `calc mc FILE --trials N`
 
 use super::{Format, exit};
-use calc::montecarlo::{McOptions, monte_carlo};
+use calc::study::montecarlo::{McOptions, monte_carlo};
 use std::io::IsTerminal;
 use std::path::Path;
 
@@ -11,7 +11,7 @@ use std::path::Path;
 fn code(d: &calc::Diagnostic) -> i32 {
     // `monte_carlo` reports the noise-free run's failure with this message
     // (src/montecarlo.rs); tests/cli.rs checks the code.
-    if d.kind == calc::diagnostic::Kind::Solver && d.message.starts_with("the noise-free run does not converge") {
+    if d.kind == calc::base::diagnostic::Kind::Solver && d.message.starts_with("the noise-free run does not converge") {
         exit::NOT_CONVERGED
     } else {
         super::error_code(d)

@@ -238,12 +238,12 @@ pub fn main() -> i32 {
 }
 
 /// Loads a model, printing its diagnostics on failure.
-pub fn load_or_report(file: &std::path::Path) -> Result<(calc::source::Sources, calc::Model), i32> {
+pub fn load_or_report(file: &std::path::Path) -> Result<(calc::base::source::Sources, calc::Model), i32> {
     let loaded = calc::load(file);
     match loaded.result {
         Ok(m) => Ok((loaded.sources, m)),
         Err(diags) => {
-            eprint!("{}", calc::diagnostic::render_all(&diags, &loaded.sources));
+            eprint!("{}", calc::base::diagnostic::render_all(&diags, &loaded.sources));
             eprintln!("{}", summary(&diags));
             Err(exit::MODEL)
         }
@@ -261,7 +261,7 @@ pub fn out(text: &str) {
 /// or unweightable data ("has no noise to weight it by") 2, anything else
 /// 1 (docs/cli.md). Every command maps such errors the same way.
 pub fn error_code(d: &calc::Diagnostic) -> i32 {
-    use calc::diagnostic::Kind;
+    use calc::base::diagnostic::Kind;
     if matches!(d.kind, Kind::Data | Kind::Io) { exit::DATA } else { exit::MODEL }
 }
 

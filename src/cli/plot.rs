@@ -3,8 +3,8 @@
 
 use super::exit;
 use super::run::{load, read_data, stage_index};
-use calc::model::StageSource;
-use calc::pipeline::Options;
+use calc::engine::pipeline::Options;
+use calc::lang::model::StageSource;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
@@ -54,7 +54,8 @@ pub fn run(args: PlotArgs) -> i32 {
         Err(c) => return c,
     };
     let sr = result.stages.last().expect("run_to ends at the stage");
-    let svgs = match calc::residuals::stage_residuals(&model, &result, si).and_then(|t| calc::plot::render(&model, &t))
+    let svgs = match calc::study::residuals::stage_residuals(&model, &result, si)
+        .and_then(|t| calc::out::plot::render(&model, &t))
     {
         Ok(s) => s,
         Err(d) => {
@@ -77,7 +78,7 @@ pub fn run(args: PlotArgs) -> i32 {
     let mut written = String::new();
     for s in &svgs {
         let path = args.out.join(&s.file);
-        if let Err(e) = calc::output::write_atomic(&path, s.text.as_bytes()) {
+        if let Err(e) = calc::base::output::write_atomic(&path, s.text.as_bytes()) {
             eprintln!("error: cannot write `{}`: {e}", path.display());
             return exit::DATA;
         }
@@ -95,7 +96,7 @@ pub fn run(args: PlotArgs) -> i32 {
 }
 
 /// A file calc plot may write: one that does not exist, or an SVG it wrote
-/// before (it carries [`calc::plot::MARKER`] near its start).
+/// before (it carries [`calc::out::plot::MARKER`] near its start).
 fn may_replace(path: &Path) -> Result<(), String> {
     let meta = match std::fs::symlink_metadata(path) {
         Ok(m) => m,
@@ -105,7 +106,7 @@ fn may_replace(path: &Path) -> Result<(), String> {
     let mut head = Vec::new();
     let ours = meta.is_file()
         && std::fs::File::open(path).and_then(|f| f.take(4096).read_to_end(&mut head)).is_ok()
-        && String::from_utf8_lossy(&head).contains(calc::plot::MARKER);
+        && String::from_utf8_lossy(&head).contains(calc::out::plot::MARKER);
     if ours {
         Ok(())
     } else {

@@ -2,9 +2,9 @@
 
 use super::{Format, exit};
 use calc::Model;
-use calc::pipeline::{self, Options};
-use calc::report::RunReport;
-use calc::source::Sources;
+use calc::base::source::Sources;
+use calc::engine::pipeline::{self, Options};
+use calc::out::report::RunReport;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -41,7 +41,7 @@ pub(super) fn load(file: &Path, set: &[String]) -> Result<(Sources, Model), i32>
     match loaded.result {
         Ok(m) => Ok((loaded.sources, m)),
         Err(diags) => {
-            eprint!("{}", calc::diagnostic::render_all(&diags, &loaded.sources));
+            eprint!("{}", calc::base::diagnostic::render_all(&diags, &loaded.sources));
             eprintln!("{}", super::summary(&diags));
             Err(exit::MODEL)
         }
@@ -52,7 +52,7 @@ pub(super) fn stage_index(model: &Model, name: &str, file: &Path) -> Result<usiz
     model.stage(name).ok_or_else(|| {
         let names: Vec<&str> = model.stages.iter().map(|s| s.name.as_str()).collect();
         let mut msg = format!("error: no stage `{name}` in {} (stages: {})", file.display(), names.join(", "));
-        if let Some(c) = calc::check::suggest::closest(name, names.iter().copied()) {
+        if let Some(c) = calc::base::suggest::closest(name, names.iter().copied()) {
             msg.push_str(&format!("; did you mean `{c}`?"));
         }
         eprintln!("{msg}");
@@ -67,7 +67,7 @@ pub(super) fn read_data(
     sources: &mut Sources,
     items: &[String],
     file: &Path,
-) -> Result<HashMap<usize, Vec<calc::data::Table>>, i32> {
+) -> Result<HashMap<usize, Vec<calc::engine::data::Table>>, i32> {
     let data = match parse_pairs(items, "STAGE=FILE.csv") {
         Ok(d) => d,
         Err(e) => {
@@ -79,7 +79,7 @@ pub(super) fn read_data(
     let mut bad = Vec::new();
     for (stage, path) in &data {
         let si = stage_index(model, stage, file)?;
-        match calc::datafile::read_csv(model, si, sources, Path::new(path)) {
+        match calc::engine::datafile::read_csv(model, si, sources, Path::new(path)) {
             Ok(t) => {
                 tables.insert(si, t);
             }
@@ -87,7 +87,7 @@ pub(super) fn read_data(
         }
     }
     if !bad.is_empty() {
-        eprint!("{}", calc::diagnostic::render_all(&bad, sources));
+        eprint!("{}", calc::base::diagnostic::render_all(&bad, sources));
         eprintln!("{}", super::summary(&bad));
         return Err(exit::DATA);
     }
@@ -103,7 +103,7 @@ pub(super) fn read_recordings(
     sources: &mut Sources,
     items: &[String],
     last: Option<usize>,
-) -> Result<(calc::recording::Loaded, Vec<calc::calfile::DataInput>), i32> {
+) -> Result<(calc::engine::recording::Loaded, Vec<calc::out::calfile::DataInput>), i32> {
     let pairs = match parse_pairs(items, "NAME=FILE") {
         Ok(p) => p,
         Err(e) => {
@@ -124,7 +124,7 @@ pub(super) fn read_recordings(
     let end = last.map(|l| l + 1).unwrap_or(model.stages.len());
     let mut used: Vec<usize> = Vec::new();
     for st in &model.stages[..end] {
-        if let calc::model::StageSource::Intervals { set, .. } = st.source {
+        if let calc::lang::model::StageSource::Intervals { set, .. } = st.source {
             let r = model.intervals[set].recording;
             if !used.contains(&r) {
                 used.push(r);
@@ -132,12 +132,12 @@ pub(super) fn read_recordings(
         }
     }
     used.sort_unstable();
-    let mut loaded = calc::recording::Loaded::new();
+    let mut loaded = calc::engine::recording::Loaded::new();
     let mut inputs = Vec::new();
     for i in used {
         let r = &model.recordings[i];
         let path = overrides.get(&r.name).cloned().unwrap_or_else(|| r.path.clone());
-        match calc::recording::load(model, i, &path, sources) {
+        match calc::engine::recording::load(model, i, &path, sources) {
             Ok(s) => {
                 loaded.insert(i, std::sync::Arc::new(s));
             }
@@ -147,11 +147,11 @@ pub(super) fn read_recordings(
             }
         }
         let bytes = std::fs::read(&path).unwrap_or_default();
-        inputs.push(calc::calfile::DataInput {
+        inputs.push(calc::out::calfile::DataInput {
             kind: "recording".into(),
             name: r.name.clone(),
             path: path.display().to_string(),
-            sha256: calc::calfile::sha256_hex(&bytes),
+            sha256: calc::out::calfile::sha256_hex(&bytes),
         });
     }
     Ok((loaded, inputs))
@@ -162,7 +162,7 @@ pub fn run(args: RunArgs) -> i32 {
         Ok(x) => x,
         Err(c) => return c,
     };
-    let model_sha256 = calc::calfile::model_hash(&sources, &args.inputs.set);
+    let model_sha256 = calc::out::calfile::model_hash(&sources, &args.inputs.set);
     let mut opts = Options { seed: args.inputs.seed, ..Options::default() };
     if let Some(s) = &args.stage {
         match stage_index(&model, s, &args.file) {
@@ -183,10 +183,10 @@ pub fn run(args: RunArgs) -> i32 {
     };
     if let Ok(pairs) = parse_pairs(&args.inputs.data, "STAGE=FILE.csv") {
         for (stage, path) in pairs {
-            inputs.push(calc::calfile::DataInput {
+            inputs.push(calc::out::calfile::DataInput {
                 kind: "data".into(),
                 name: stage,
-                sha256: calc::calfile::sha256_hex(&std::fs::read(&path).unwrap_or_default()),
+                sha256: calc::out::calfile::sha256_hex(&std::fs::read(&path).unwrap_or_default()),
                 path,
             });
         }
@@ -206,17 +206,17 @@ pub fn run(args: RunArgs) -> i32 {
     if result.ok()
         && let Some(path) = &args.save
     {
-        let prov = calc::calfile::Provenance {
+        let prov = calc::out::calfile::Provenance {
             model_file: args.file.display().to_string(),
             model_sha256,
             overrides: args.inputs.set.clone(),
             inputs,
             seed: Some(args.inputs.seed.unwrap_or(model.simulate.seed)),
-            created: calc::calfile::now_rfc3339(),
+            created: calc::out::calfile::now_rfc3339(),
         };
-        let file = calc::calfile::CalFile::new(&model, &result, prov);
+        let file = calc::out::calfile::CalFile::new(&model, &result, prov);
         let json = serde_json::to_string_pretty(&file).unwrap_or_default() + "\n";
-        if let Err(e) = calc::output::write_atomic(path, json.as_bytes()) {
+        if let Err(e) = calc::base::output::write_atomic(path, json.as_bytes()) {
             eprintln!("error: cannot write the calibration file `{}`: {e}", path.display());
             return exit::DATA;
         }
@@ -262,7 +262,7 @@ pub fn simulate(file: &Path, stage: &str, seed: Option<u64>, set: &[String]) -> 
         Ok(i) => i,
         Err(c) => return c,
     };
-    if matches!(model.stages[si].source, calc::model::StageSource::Estimates) {
+    if matches!(model.stages[si].source, calc::lang::model::StageSource::Estimates) {
         eprintln!("error: stage `{stage}` reads no measurements, so there is nothing to simulate");
         return exit::DATA;
     }
@@ -274,7 +274,7 @@ pub fn simulate(file: &Path, stage: &str, seed: Option<u64>, set: &[String]) -> 
         Err(c) => return c,
     };
     let sr = result.stages.last().expect("run_to ends at the stage");
-    let passes: Vec<calc::data::Table> = sr.passes.iter().filter_map(|p| p.rows.clone()).collect();
-    super::out(&calc::datafile::write_csv(&model, &model.stages[si], &passes));
+    let passes: Vec<calc::engine::data::Table> = sr.passes.iter().filter_map(|p| p.rows.clone()).collect();
+    super::out(&calc::engine::datafile::write_csv(&model, &model.stages[si], &passes));
     exit::OK
 }

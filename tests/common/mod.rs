@@ -2,8 +2,8 @@
 #![allow(dead_code)]
 
 use calc::Model;
-use calc::data::noise_free_rows;
-use calc::jacobian::{JacobianTable, stage_jacobian};
+use calc::engine::data::noise_free_rows;
+use calc::engine::jacobian::{JacobianTable, stage_jacobian};
 use std::path::{Path, PathBuf};
 
 pub fn root() -> PathBuf {
@@ -16,7 +16,7 @@ pub fn model(rel: &str) -> Model {
     let loaded = calc::load(&root().join(rel));
     match loaded.result {
         Ok(m) => m,
-        Err(d) => panic!("{rel} does not check:\n{}", calc::diagnostic::render_all(&d, &loaded.sources)),
+        Err(d) => panic!("{rel} does not check:\n{}", calc::base::diagnostic::render_all(&d, &loaded.sources)),
     }
 }
 

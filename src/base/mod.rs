@@ -1,0 +1,12 @@
+//! Layer 0: what every other layer uses and that knows no `.cal` construct:
+//! source files and spans, the one diagnostic type, physical units, solver
+//! settings tables, counter-based noise, number formatting, atomic writes.
+
+pub mod diagnostic;
+pub mod fmt;
+pub mod noise;
+pub mod output;
+pub mod settings;
+pub mod source;
+pub mod suggest;
+pub mod units;

@@ -1,0 +1,498 @@
+//! The rows a stage sees: one per schedule position (or per sample at a
+//! position), or one per time sample, each with the control values the
+//! model uses, the time, the measured channel values and their standard
+//! deviations.
+//!
+//! Rows come from a [`RowSource`]: a materialised [`Table`] (schedule
+//! stages, data files) or a [`SimulatedSeries`] that computes each time
+//! sample on demand, so that a long time series never sits in memory.
+
+use crate::base::diagnostic::{Diagnostic, Kind};
+use crate::base::noise::Stream;
+use crate::engine::tape::Tape;
+use crate::lang::ir::{Expr, Input, OwnedEnv, Val};
+use crate::lang::model::{Model, Noise, Samples, Stage, StageSource};
+
+/// One row.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Row {
+    /// Control values the model uses, indexed by control (NaN where unset).
+    pub controls: Vec<f64>,
+    pub time: f64,
+    /// Every channel's components, flattened in channel order
+    /// ([`ChannelLayout`]); NaN for channels the stage does not read.
+    pub data: Vec<f64>,
+    /// Standard deviation of each entry of `data` (NaN when unknown).
+    pub sigma: Vec<f64>,
+}
+
+/// A source of rows, read in order (possibly several times).
+pub trait RowSource {
+    fn len(&self) -> usize;
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    fn label(&self, k: usize) -> String;
+    /// Writes row `k` into `row` (whose vectors are reused).
+    fn fill(&mut self, k: usize, row: &mut Row);
+}
+
+/// Materialised rows.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Table {
+    pub labels: Vec<String>,
+    pub rows: Vec<Row>,
+}
+
+impl RowSource for Table {
+    fn len(&self) -> usize {
+        self.rows.len()
+    }
+    fn label(&self, k: usize) -> String {
+        self.labels[k].clone()
+    }
+    fn fill(&mut self, k: usize, row: &mut Row) {
+        row.clone_from(&self.rows[k]);
+    }
+}
+
+/// Where each channel's components sit in a row's data vector.
+#[derive(Debug, Clone)]
+pub struct ChannelLayout {
+    pub offsets: Vec<usize>,
+    pub width: usize,
+}
+
+impl ChannelLayout {
+    pub fn new(model: &Model) -> ChannelLayout {
+        let mut offsets = Vec::new();
+        let mut w = 0;
+        for c in &model.channels {
+            offsets.push(w);
+            w += c.len();
+        }
+        ChannelLayout { offsets, width: w }
+    }
+}
+
+/// The environment of a stage: its control definitions inlined into every
+/// let and function body.
+pub fn stage_env(model: &Model, stage: &Stage) -> OwnedEnv {
+    let defs = stage.controls.clone();
+    OwnedEnv::substituted(model.env(), &|i| control_def(&defs, i))
+}
+
+fn control_def(defs: &[(usize, Expr)], i: Input) -> Option<Expr> {
+    match i {
+        Input::Control(c) => defs.iter().find(|(k, _)| *k == c).map(|(_, e)| e.clone()),
+        _ => None,
+    }
+}
+
+/// Inlines a stage's control definitions into an expression.
+pub fn stage_expr(stage: &Stage, e: &Expr) -> Expr {
+    e.substitute(&|i| control_def(&stage.controls, i))
+}
+
+/// Number of samples of a time-series stage and their times.
+pub fn sample_count(stage: &Stage) -> u64 {
+    match stage.source {
+        StageSource::Time { start, end, step } => ((end - start) / step + 1e-9).floor() as u64 + 1,
+        _ => 0,
+    }
+}
+
+/// Times of a time-series stage's samples, or `None` for other stages.
+pub fn sample_times(stage: &Stage) -> Option<impl Iterator<Item = f64>> {
+    match stage.source {
+        StageSource::Time { start, step, .. } => {
+            let n = sample_count(stage);
+            Some((0..n).map(move |k| start + k as f64 * step))
+        }
+        _ => None,
+    }
+}
+
+/// Prints a time for row labels: `t=6h`, `t=90s`.
+pub fn fmt_time(t: f64) -> String {
+    if t != 0.0 && (t / 3600.0).fract() == 0.0 { format!("t={}h", t / 3600.0) } else { format!("t={t}s") }
+}
+
+/// How one stage's data are simulated.
+#[derive(Debug, Clone)]
+pub struct SimSpec {
+    /// Parameter values of the simulated instrument.
+    pub truth: Vec<f64>,
+    pub stream: Stream,
+    /// Physical control offsets (from `repeat ... adjust`), by control.
+    pub offsets: Vec<f64>,
+    /// Add noise (false: the noise-free model).
+    pub noisy: bool,
+}
+
+/// Compiles the models of the channels a stage reads, with the parameters
+/// at `truth` and the physical control offsets of controls the stage
+/// defines applied (schedule columns are offset numerically, per row).
+pub fn channel_tape(model: &Model, stage: &Stage, truth: &[f64], offsets: &[f64]) -> Result<Tape, Diagnostic> {
+    let columns = schedule_columns(model, stage);
+    let offsets: Vec<f64> =
+        offsets.iter().enumerate().map(|(c, o)| if columns.contains(&c) { 0.0 } else { *o }).collect();
+    let spec_offsets = offsets.clone();
+    let shift = move |i: Input| match i {
+        Input::Control(c) if offsets.get(c).is_some_and(|o| *o != 0.0) => Some(Expr::Binary(
+            crate::lang::ir::BinOp::Add,
+            Box::new(Expr::Input(i)),
+            Box::new(Expr::Lit(Val::Scalar(offsets[c]))),
+        )),
+        _ => None,
+    };
+    // Stage-defined controls are inlined first, then shifted: a control
+    // defined by the stage and adjusted moves by the same offset.
+    let defs: Vec<(usize, Expr)> = stage.controls.iter().map(|(c, e)| (*c, e.substitute(&shift))).collect();
+    let sub = |i: Input| match i {
+        Input::Control(c) => match defs.iter().find(|(k, _)| *k == c) {
+            Some((_, e)) => Some(add_offset(e.clone(), spec_offsets.get(c).copied().unwrap_or(0.0))),
+            None => shift(i),
+        },
+        _ => None,
+    };
+    let env = OwnedEnv::substituted(model.env(), &sub);
+    let mut exprs: Vec<Expr> = Vec::new();
+    for c in &stage.channels {
+        let ch = &model.channels[*c];
+        let Some(m) = &ch.model else {
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!("`{}` has no model, so stage `{}` cannot be simulated", ch.name, stage.name),
+            )
+            .with_help("give the stage data: `--data` with a data file, or put it `on` intervals of a recording"));
+        };
+        exprs.push(m.substitute(&sub));
+    }
+    let refs: Vec<&Expr> = exprs.iter().collect();
+    let truth = truth.to_vec();
+    let known = move |i: Input| match i {
+        Input::Param(s) => truth.get(s).copied(),
+        _ => None,
+    };
+    Tape::compile(env.env(), &refs, &known)
+}
+
+/// The offsets of `offsets` that a channel tape of this stage bakes in.
+pub fn tape_offsets(model: &Model, stage: &Stage, offsets: &[f64]) -> Vec<f64> {
+    let columns = schedule_columns(model, stage);
+    offsets.iter().enumerate().map(|(c, o)| if columns.contains(&c) { 0.0 } else { *o }).collect()
+}
+
+fn schedule_columns(model: &Model, stage: &Stage) -> Vec<usize> {
+    match &stage.source {
+        StageSource::Schedule { schedule, .. } => model.schedules[*schedule].columns.clone(),
+        _ => Vec::new(),
+    }
+}
+
+fn add_offset(e: Expr, o: f64) -> Expr {
+    if o == 0.0 {
+        e
+    } else {
+        Expr::Binary(crate::lang::ir::BinOp::Add, Box::new(e), Box::new(Expr::Lit(Val::Scalar(o))))
+    }
+}
+
+/// The noise of channel `c` in `stage`: the stage's `simulate` override,
+/// else the model's `simulate` block, else the channel's declaration.
+pub fn effective_noise<'m>(model: &'m Model, stage: &'m Stage, c: usize) -> Option<&'m Noise> {
+    let find = |list: &'m [(usize, Noise)]| list.iter().find(|(k, _)| *k == c).map(|(_, n)| n);
+    find(&stage.noise).or_else(|| find(&model.simulate.noise)).or(model.channels[c].noise.as_ref())
+}
+
+/// Standard deviation of one row's value of every channel component, for
+/// rows that average `n` samples; NaN where the channel declares no noise.
+fn row_sigmas(model: &Model, stage: &Stage, n: f64) -> Vec<f64> {
+    let layout = ChannelLayout::new(model);
+    let mut s = vec![f64::NAN; layout.width];
+    for (c, ch) in model.channels.iter().enumerate() {
+        let noise = effective_noise(model, stage, c);
+        if let Some(nz) = noise {
+            let samples = (nz.rate * n).max(1.0);
+            for k in 0..ch.len() {
+                s[layout.offsets[c] + k] = nz.sigma / samples.sqrt();
+            }
+        }
+    }
+    s
+}
+
+/// The declared noise of every channel component, as (sigma, rate).
+fn channel_noise(model: &Model, stage: &Stage) -> Vec<Option<(f64, f64)>> {
+    let layout = ChannelLayout::new(model);
+    let mut out = vec![None; layout.width];
+    for (c, ch) in model.channels.iter().enumerate() {
+        let noise = effective_noise(model, stage, c);
+        if let Some(nz) = noise {
+            for k in 0..ch.len() {
+                out[layout.offsets[c] + k] = Some((nz.sigma, nz.rate));
+            }
+        }
+    }
+    out
+}
+
+fn samples_mode(model: &Model, stage: &Stage) -> Samples {
+    stage.samples.unwrap_or(model.simulate.samples)
+}
+
+/// Simulates the rows of a schedule stage (one per position, or one per
+/// sample with `samples kept`).
+pub fn simulate_schedule(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<Table, Diagnostic> {
+    let tape = channel_tape(model, stage, &spec.truth, &spec.offsets)?;
+    simulate_schedule_with(model, stage, &tape, spec)
+}
+
+/// [`simulate_schedule`] with the channel tape compiled already (see
+/// [`channel_tape`]).
+pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &SimSpec) -> Result<Table, Diagnostic> {
+    let StageSource::Schedule { schedule, dwell } = &stage.source else {
+        return Err(Diagnostic::bug("simulate_schedule on a stage without a schedule"));
+    };
+    let sched = &model.schedules[*schedule];
+    let layout = ChannelLayout::new(model);
+    let noise = channel_noise(model, stage);
+    // The noise of the channels this stage reads; the others are not
+    // simulated here, so their rates and noise do not matter.
+    let read: Vec<(f64, f64)> = stage
+        .channels
+        .iter()
+        .flat_map(|c| {
+            let o = layout.offsets[*c];
+            (o..o + model.channels[*c].len()).filter_map(|idx| noise[idx])
+        })
+        .collect();
+    let fastest = read.iter().map(|(_, r)| *r).fold(0.0, f64::max);
+    let mode = samples_mode(model, stage);
+    let nc = model.controls.len();
+    let mut table = Table::default();
+    let mut regs = Vec::new();
+    let mut out = vec![0.0; tape.n_outputs()];
+    let mut row_index = 0u64;
+    for r in &sched.rows {
+        let dwell = dwell.or(r.dwell);
+        let mut ctl = vec![f64::NAN; nc];
+        for (k, c) in sched.columns.iter().enumerate() {
+            ctl[*c] = r.values[k];
+        }
+        // The data are taken where the controls physically are: nominal
+        // plus the offsets `repeat ... adjust` applied.
+        let inputs: Vec<f64> = tape
+            .inputs
+            .iter()
+            .map(|i| match i {
+                Input::Control(c) => ctl[*c] + spec.offsets.get(*c).copied().unwrap_or(0.0),
+                _ => f64::NAN,
+            })
+            .collect();
+        tape.eval_f64(&inputs, &mut regs, &mut out);
+        let (reps, per_row) = match (mode, dwell) {
+            (Samples::Averaged, Some(d)) => (1u64, d),
+            (Samples::Averaged, None) => (1, 0.0),
+            (Samples::Kept, Some(d)) => (((fastest * d).round() as u64).max(1), 0.0),
+            (Samples::Kept, None) => (1, 0.0),
+        };
+        if spec.noisy && dwell.is_none() && !read.is_empty() {
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!("stage `{}` needs a dwell time to simulate position `{}`", stage.name, r.label),
+            )
+            .with_help("give the stage `on SCHEDULE dwell T`, or the schedule or row a `dwell`"));
+        }
+        for rep in 0..reps {
+            let mut row = Row {
+                controls: ctl.clone(),
+                time: 0.0,
+                data: vec![f64::NAN; layout.width],
+                sigma: vec![f64::NAN; layout.width],
+            };
+            let mut k = 0;
+            for c in &stage.channels {
+                let n = model.channels[*c].len();
+                for j in 0..n {
+                    let idx = layout.offsets[*c] + j;
+                    let mut v = out[k + j];
+                    let sig = noise[idx].map(|(s, rate)| s / (rate * per_row).max(1.0).sqrt()).unwrap_or(f64::NAN);
+                    if spec.noisy && sig.is_finite() {
+                        v += sig * spec.stream.normal(row_index, idx as u64);
+                    }
+                    row.data[idx] = v;
+                    row.sigma[idx] = sig;
+                }
+                k += n;
+            }
+            table.labels.push(if reps == 1 { r.label.clone() } else { format!("{}#{}", r.label, rep + 1) });
+            table.rows.push(row);
+            row_index += 1;
+        }
+    }
+    Ok(table)
+}
+
+/// A time-series stage's samples, computed on demand.
+pub struct SimulatedSeries {
+    tape: Tape,
+    layout: ChannelLayout,
+    channels: Vec<(usize, usize)>,
+    noise: Vec<f64>,
+    stream: Stream,
+    noisy: bool,
+    start: f64,
+    step: f64,
+    n: u64,
+    nc: usize,
+    regs: Vec<f64>,
+    inputs: Vec<f64>,
+    out: Vec<f64>,
+}
+
+impl SimulatedSeries {
+    pub fn new(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<SimulatedSeries, Diagnostic> {
+        let tape = channel_tape(model, stage, &spec.truth, &spec.offsets)?;
+        SimulatedSeries::with_tape(model, stage, tape, spec)
+    }
+
+    /// With the channel tape compiled already (see [`channel_tape`]).
+    pub fn with_tape(model: &Model, stage: &Stage, tape: Tape, spec: &SimSpec) -> Result<SimulatedSeries, Diagnostic> {
+        let StageSource::Time { start, step, .. } = stage.source else {
+            return Err(Diagnostic::bug("SimulatedSeries on a stage without a time span"));
+        };
+        let layout = ChannelLayout::new(model);
+        let sig = row_sigmas(model, stage, step);
+        let channels = stage.channels.iter().map(|c| (*c, model.channels[*c].len())).collect();
+        let n_out = tape.n_outputs();
+        let n_in = tape.inputs.len();
+        Ok(SimulatedSeries {
+            tape,
+            layout,
+            channels,
+            noise: sig,
+            stream: spec.stream,
+            noisy: spec.noisy,
+            start,
+            step,
+            n: sample_count(stage),
+            nc: model.controls.len(),
+            regs: Vec::new(),
+            inputs: vec![0.0; n_in],
+            out: vec![0.0; n_out],
+        })
+    }
+}
+
+impl RowSource for SimulatedSeries {
+    fn len(&self) -> usize {
+        self.n as usize
+    }
+
+    fn label(&self, k: usize) -> String {
+        fmt_time(self.start + k as f64 * self.step)
+    }
+
+    fn fill(&mut self, k: usize, row: &mut Row) {
+        let t = self.start + k as f64 * self.step;
+        self.fill_at(k, t, row);
+    }
+}
+
+impl SimulatedSeries {
+    /// Sample `k`'s noise at time `t` (off the grid for noise-free
+    /// evaluation at chosen times).
+    pub fn fill_at(&mut self, k: usize, t: f64, row: &mut Row) {
+        for (j, i) in self.tape.inputs.iter().enumerate() {
+            self.inputs[j] = match i {
+                Input::Time => t,
+                _ => f64::NAN,
+            };
+        }
+        self.tape.eval_f64(&self.inputs, &mut self.regs, &mut self.out);
+        row.controls.clear();
+        row.controls.resize(self.nc, f64::NAN);
+        row.time = t;
+        row.data.clear();
+        row.data.resize(self.layout.width, f64::NAN);
+        row.sigma.clone_from(&self.noise);
+        let mut o = 0;
+        // Components come in pairs from one Box-Muller transform.
+        let mut pair: Option<(usize, [f64; 2])> = None;
+        for (c, n) in &self.channels {
+            for j in 0..*n {
+                let idx = self.layout.offsets[*c] + j;
+                let mut v = self.out[o + j];
+                if self.noisy && self.noise[idx].is_finite() {
+                    let z = match pair {
+                        Some((p, z)) if p == idx / 2 => z,
+                        _ => {
+                            let z = self.stream.pair(k as u64, (idx / 2) as u64);
+                            pair = Some((idx / 2, z));
+                            z
+                        }
+                    };
+                    v += self.noise[idx] * z[idx % 2];
+                }
+                row.data[idx] = v;
+            }
+            o += n;
+        }
+    }
+}
+
+/// The rows of a stage with noise-free measurements simulated at `point`.
+/// For time series, `times` selects the samples (all of them if `None`).
+pub fn noise_free_rows(
+    model: &Model,
+    stage: &Stage,
+    point: &[f64],
+    times: Option<&[f64]>,
+) -> Result<Table, Diagnostic> {
+    let spec = SimSpec {
+        truth: point.to_vec(),
+        stream: Stream { seed: 0, stage: 0, trial: 0, pass: 0 },
+        offsets: vec![0.0; model.controls.len()],
+        noisy: false,
+    };
+    match &stage.source {
+        StageSource::Intervals { .. } => Err(Diagnostic::error(
+            Kind::Data,
+            format!("stage `{}` takes its data from a recording; it has no simulated data", stage.name),
+        )
+        .with_help(
+            "`calc run` reports such a stage's sigmas, strong correlations and poorly determined parameters \
+             from the recorded data",
+        )),
+        StageSource::Schedule { .. } => simulate_schedule(model, stage, &spec),
+        StageSource::Time { start, step, .. } => {
+            let mut series = SimulatedSeries::new(model, stage, &spec)?;
+            let ts: Vec<f64> = match times {
+                Some(ts) => ts.to_vec(),
+                None => (0..series.len()).map(|k| start + k as f64 * step).collect(),
+            };
+            let mut table = Table::default();
+            for (k, t) in ts.into_iter().enumerate() {
+                let mut row = Row::default();
+                series.fill_at(k, t, &mut row);
+                table.labels.push(fmt_time(t));
+                table.rows.push(row);
+            }
+            Ok(table)
+        }
+        StageSource::Estimates => {
+            let layout = ChannelLayout::new(model);
+            Ok(Table {
+                labels: vec!["estimates".into()],
+                rows: vec![Row {
+                    controls: vec![f64::NAN; model.controls.len()],
+                    time: 0.0,
+                    data: vec![f64::NAN; layout.width],
+                    sigma: vec![f64::NAN; layout.width],
+                }],
+            })
+        }
+    }
+}

@@ -1,0 +1,13 @@
+//! Layer 2: a checked model made numerical. Expressions become [`tape`]s
+//! with exact Jacobians, stages get their rows ([`data`], [`datafile`],
+//! [`recording`]), become whitened least-squares [`problem`]s, are solved
+//! ([`solve`]) and run in order ([`pipeline`]).
+
+pub mod data;
+pub mod datafile;
+pub mod jacobian;
+pub mod pipeline;
+pub mod problem;
+pub mod recording;
+pub mod solve;
+pub mod tape;

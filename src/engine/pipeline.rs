@@ -1,0 +1,909 @@
+//! The pipeline: a model's stages run in order.
+//!
+//! A stage starts from the initial values, or from the results of the
+//! stages it names with `from`; fixes its declared values; gets its data
+//! (a data file, or simulated from the model's sensor equations with the
+//! model's truth and noise); solves; and, with `repeat ... until`, adjusts
+//! controls and solves again on new data until the condition holds. The
+//! first stage that does not converge stops the run.
+
+use crate::base::diagnostic::{Diagnostic, Kind};
+use crate::base::noise::Stream;
+use crate::engine::data::{
+    RowSource, SimSpec, SimulatedSeries, Table, channel_tape, simulate_schedule_with, tape_offsets,
+};
+use crate::engine::jacobian::stage_point;
+use crate::engine::problem::{Prior, Problem};
+use crate::engine::recording::{Candidate, Interval, Samples};
+use crate::engine::solve::{self, SolveInput, SolveReport, Status};
+use crate::engine::tape::Tape;
+use crate::lang::ir::interp::{F64, Interp};
+use crate::lang::ir::{Expr, Input, Slot};
+use crate::lang::model::AggKind;
+use crate::lang::model::{Model, StageSource};
+use std::collections::HashMap;
+use std::sync::Arc;
+
+/// How to run.
+#[derive(Debug, Clone, Default)]
+pub struct Options {
+    /// Overrides the model's seed.
+    pub seed: Option<u64>,
+    /// Monte Carlo trial number (selects independent noise streams).
+    pub trial: u64,
+    /// Data files by stage index (rows per pass).
+    pub data: HashMap<usize, Vec<Table>>,
+    /// Start at this stage (the earlier ones are skipped: it starts from
+    /// the initial values).
+    pub first: Option<usize>,
+    /// Stop after this stage.
+    pub last: Option<usize>,
+    /// Keep the rows each stage saw (for `calc simulate`).
+    pub keep_rows: bool,
+    /// Simulate without noise (the ideal experiment: its estimates are what
+    /// the estimators aim at, its covariances the Cramer-Rao bounds).
+    pub noise_free: bool,
+    /// Recordings already read (see [`crate::engine::recording::load`]); the
+    /// others are read from their declared paths when a stage needs them.
+    pub recordings: crate::engine::recording::Loaded,
+}
+
+/// Which intervals a stage on a detected interval set used: the threshold
+/// whose fit was best, and what every threshold gave.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IntervalChoice {
+    pub threshold: Option<f64>,
+    /// Intervals the stage used (after `take`'s length filter).
+    pub count: usize,
+    /// Every candidate: threshold, intervals used, final cost (`None` when
+    /// it gave too few intervals or did not converge).
+    pub tried: Vec<(Option<f64>, usize, Option<f64>)>,
+}
+
+/// One pass of a stage (more than one with `repeat`).
+#[derive(Debug, Clone)]
+pub struct Pass {
+    pub report: SolveReport,
+    /// Control adjustments made after this pass: (control, amount).
+    pub adjust: Vec<(usize, f64)>,
+    /// The rows of this pass, when kept.
+    pub rows: Option<Table>,
+}
+
+#[derive(Debug, Clone)]
+pub struct StageResult {
+    pub stage: usize,
+    pub status: Status,
+    /// The estimated slots, in column order of `covariance`.
+    pub free: Vec<Slot>,
+    /// Every slot's value after the stage.
+    pub values: Vec<f64>,
+    /// Covariance of the estimated slots (row-major), when meaningful.
+    pub covariance: Option<Vec<f64>>,
+    pub passes: Vec<Pass>,
+    /// Truth the estimates are compared with, where simulated and known:
+    /// the declared truth, moved by adjustments that cancel a parameter.
+    pub truth: Option<Vec<Option<f64>>>,
+    /// Accumulated control offsets after the stage.
+    pub offsets: Vec<f64>,
+    /// The data were simulated.
+    pub simulated: bool,
+    pub n_rows: usize,
+    /// For a stage on an interval set: the intervals it used.
+    pub intervals: Option<IntervalChoice>,
+}
+
+impl StageResult {
+    pub fn report(&self) -> &SolveReport {
+        &self.passes.last().expect("a stage has at least one pass").report
+    }
+
+    /// Standard deviation of an estimated slot.
+    pub fn sigma(&self, slot: Slot) -> Option<f64> {
+        let k = self.free.iter().position(|s| *s == slot)?;
+        let n = self.free.len();
+        self.covariance.as_ref().map(|c| c[k * n + k].sqrt())
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct RunResult {
+    pub stages: Vec<StageResult>,
+}
+
+impl RunResult {
+    pub fn ok(&self) -> bool {
+        self.stages.iter().all(|s| s.status.ok())
+    }
+}
+
+/// Runs the stages of `model` in order.
+pub fn run(model: &Model, opts: &Options) -> Result<RunResult, Diagnostic> {
+    Runner::new(model).run(opts)
+}
+
+/// Runs a model repeatedly (Monte Carlo trials), compiling each stage's
+/// problem and simulation once.
+pub struct Runner<'m> {
+    model: &'m Model,
+    problems: HashMap<usize, Problem>,
+    /// Channel tapes by stage and the control offsets they bake in.
+    tapes: Vec<(usize, Vec<u64>, Tape)>,
+    /// Recordings read by this runner (those `Options` did not supply).
+    samples: crate::engine::recording::Loaded,
+    /// Interval candidates by interval set.
+    candidates: HashMap<usize, Vec<Candidate>>,
+}
+
+impl<'m> Runner<'m> {
+    pub fn new(model: &'m Model) -> Runner<'m> {
+        Runner {
+            model,
+            problems: HashMap::new(),
+            tapes: Vec::new(),
+            samples: HashMap::new(),
+            candidates: HashMap::new(),
+        }
+    }
+
+    /// The samples of recording `r`: from `opts`, else read once.
+    fn samples(&mut self, r: usize, opts: &Options) -> Result<Arc<Samples>, Diagnostic> {
+        if let Some(s) = opts.recordings.get(&r).or(self.samples.get(&r)) {
+            return Ok(s.clone());
+        }
+        let mut sources = crate::base::source::Sources::new();
+        let path = self.model.recordings[r].path.clone();
+        match crate::engine::recording::load(self.model, r, &path, &mut sources) {
+            Ok(s) => {
+                let s = Arc::new(s);
+                self.samples.insert(r, s.clone());
+                Ok(s)
+            }
+            // Without the caller's sources, carry the rendered location in
+            // the message.
+            Err(d) => Err(Diagnostic::error(
+                d.kind,
+                crate::base::diagnostic::render_all(&[d], &sources).trim_end().to_string(),
+            )),
+        }
+    }
+
+    fn interval_candidates(&mut self, set: usize, samples: &Samples) -> Result<Vec<Candidate>, Diagnostic> {
+        if let Some(c) = self.candidates.get(&set) {
+            return Ok(c.clone());
+        }
+        let mut sources = crate::base::source::Sources::new();
+        // An interval file is not among the caller's sources: its error
+        // is rendered here, and the caller prints the text as the message
+        // (without the `error[kind]: ` the caller adds again).
+        let c = crate::engine::recording::candidates(self.model, set, samples, &mut sources).map_err(|d| {
+            if sources.is_empty() {
+                d
+            } else {
+                let text = crate::base::diagnostic::render_all(std::slice::from_ref(&d), &sources);
+                let body = text.trim_end().split_once(": ").map_or(text.trim_end(), |(_, rest)| rest).to_string();
+                Diagnostic::error(d.kind, body)
+            }
+        })?;
+        self.candidates.insert(set, c.clone());
+        Ok(c)
+    }
+
+    pub fn run(&mut self, opts: &Options) -> Result<RunResult, Diagnostic> {
+        let model = self.model;
+        if model.stages.is_empty() {
+            return Err(Diagnostic::error(Kind::Stage, "the model declares no stage to run"));
+        }
+        let mut results: Vec<StageResult> = Vec::new();
+        let mut offsets = vec![0.0; model.controls.len()];
+        let mut truth_shift = vec![0.0; model.slots.len()];
+        let last = opts.last.unwrap_or(model.stages.len() - 1);
+        for si in opts.first.unwrap_or(0)..=last.min(model.stages.len() - 1) {
+            let r = self.run_stage(si, opts, &results, &mut offsets, &mut truth_shift)?;
+            let ok = r.status.ok();
+            results.push(r);
+            if !ok {
+                break;
+            }
+        }
+        Ok(RunResult { stages: results })
+    }
+
+    fn tape(&mut self, si: usize, offsets: &[f64]) -> Result<Tape, Diagnostic> {
+        let model = self.model;
+        let stage = &model.stages[si];
+        let key: Vec<u64> = tape_offsets(model, stage, offsets).iter().map(|o| o.to_bits()).collect();
+        if let Some((_, _, t)) = self.tapes.iter().find(|(s, k, _)| *s == si && *k == key) {
+            return Ok(t.clone());
+        }
+        let t = channel_tape(model, stage, &model.simulate.truth, offsets)?;
+        self.tapes.push((si, key, t.clone()));
+        Ok(t)
+    }
+
+    fn run_stage(
+        &mut self,
+        si: usize,
+        opts: &Options,
+        results: &[StageResult],
+        offsets: &mut [f64],
+        truth_shift: &mut [f64],
+    ) -> Result<StageResult, Diagnostic> {
+        let model = self.model;
+        let stage = &model.stages[si];
+        let mut values = start_values(model, si, results);
+        if !stage.sets.is_empty() {
+            return self.closed_form(si, opts, results, values, offsets);
+        }
+        let free = stage.estimate.clone();
+        let seed = opts.seed.unwrap_or(model.simulate.seed);
+        let estimates: Vec<(usize, Slot, f64)> =
+            results.iter().flat_map(|r| (0..model.slots.len()).map(move |s| (r.stage, s, r.values[s]))).collect();
+        let gauge: Vec<usize> =
+            stage.gauges.iter().flat_map(|g| g.slots.iter().filter_map(|s| free.iter().position(|f| f == s))).collect();
+        let scales: Vec<f64> = free.iter().map(|s| model.groups[model.slots[*s].group].show.scale).collect();
+        let data_files = opts.data.get(&si);
+        // A stage without data of its own is "simulated" when what it reads was.
+        let simulated = match stage.source {
+            StageSource::Estimates => results.iter().any(|r| r.simulated),
+            StageSource::Intervals { .. } => false,
+            _ => data_files.is_none(),
+        };
+        let max_passes = stage.repeat.as_ref().map(|r| r.max as usize).unwrap_or(1);
+        let mut passes: Vec<Pass> = Vec::new();
+        let mut status = Status::Converged;
+        let mut covariance = None;
+        let mut n_rows = 0;
+        let mut intervals = None;
+        for pass in 0..max_passes {
+            let spec = SimSpec {
+                truth: model.simulate.truth.clone(),
+                stream: Stream { seed, stage: stage.stream.unwrap_or(si) as u64, trial: opts.trial, pass: pass as u64 },
+                offsets: offsets.to_vec(),
+                noisy: !opts.noise_free,
+            };
+            let ctx = SolveCtx { si, free: &free, gauge: &gauge, scales: &scales, estimates: &estimates, results };
+            let (report, mut rows, choice) = match (data_files, &stage.source) {
+                (None, StageSource::Intervals { set, take }) => {
+                    let (report, rows, choice) = self.on_intervals(&ctx, *set, *take, &values, opts)?;
+                    (report, rows, Some(choice))
+                }
+                _ => {
+                    let mut rows: Box<dyn RowSource> = match (data_files, &stage.source) {
+                        (Some(files), _) => match files.get(pass) {
+                            Some(t) => Box::new(t.clone()),
+                            None => {
+                                // No data for another pass: the last pass stands.
+                                let msg = format!("the data hold {} pass(es); `repeat` needed another", files.len());
+                                if let Some(last) = passes.last_mut() {
+                                    last.report.message = Some(msg);
+                                }
+                                status = Status::MaxIterations;
+                                break;
+                            }
+                        },
+                        (None, StageSource::Schedule { .. }) => {
+                            let tape = self.tape(si, offsets)?;
+                            Box::new(simulate_schedule_with(model, stage, &tape, &spec)?)
+                        }
+                        (None, StageSource::Time { .. }) => {
+                            let tape = self.tape(si, offsets)?;
+                            Box::new(SimulatedSeries::with_tape(model, stage, tape, &spec)?)
+                        }
+                        (None, StageSource::Estimates) => {
+                            Box::new(crate::engine::data::noise_free_rows(model, stage, &values, None)?)
+                        }
+                        (None, StageSource::Intervals { .. }) => unreachable!("handled above"),
+                    };
+                    let report = self.solve_rows(&ctx, rows.as_mut(), &values, Vec::new())?;
+                    (report, rows, None)
+                }
+            };
+            n_rows = rows.len();
+            intervals = choice;
+            for (k, s) in free.iter().enumerate() {
+                values[*s] = report.x[k];
+            }
+            status = report.status;
+            covariance = report.covariance.clone();
+            let kept = if opts.keep_rows { Some(collect_rows(rows.as_mut())) } else { None };
+            let mut pass_rec = Pass { report, adjust: Vec::new(), rows: kept };
+            if !status.ok() {
+                passes.push(pass_rec);
+                break;
+            }
+            let Some(rep) = &stage.repeat else {
+                passes.push(pass_rec);
+                break;
+            };
+            let sig = |s: Slot| -> f64 {
+                let n = free.len();
+                match (free.iter().position(|f| *f == s), &covariance) {
+                    (Some(k), Some(c)) => c[k * n + k].sqrt(),
+                    _ => 0.0,
+                }
+            };
+            let eval = |e: &Expr| -> Result<f64, Diagnostic> {
+                let env = model.env();
+                let mut emit = F64 {
+                    inputs: |i: Input| match i {
+                        Input::Param(s) => Some(values[s]),
+                        Input::Sigma(s) => Some(sig(s)),
+                        Input::Estimate(st, s) => results.iter().find(|r| r.stage == st).map(|r| r.values[s]),
+                        _ => None,
+                    },
+                };
+                let mut it = Interp::new(&mut emit, env);
+                match it.eval(e) {
+                    Ok(v) => v.as_scalar().ok_or_else(|| Diagnostic::bug("a non-scalar repeat expression")),
+                    Err(err) => Err(Diagnostic::bug(format!("repeat condition: {err:?}"))),
+                }
+            };
+            let done = eval(&rep.until)? != 0.0;
+            if done || pass + 1 == max_passes {
+                if !done {
+                    status = Status::MaxIterations;
+                    pass_rec.report.message = Some(format!("`until` still false after {max_passes} passes"));
+                }
+                passes.push(pass_rec);
+                break;
+            }
+            let amounts: Vec<f64> = rep.adjust.iter().map(|(_, e)| eval(e)).collect::<Result<_, _>>()?;
+            for ((c, e), amount) in rep.adjust.iter().zip(amounts) {
+                offsets[*c] += amount;
+                pass_rec.adjust.push((*c, amount));
+                // Turning a control by minus a parameter cancels that much of
+                // it: the next pass estimates what is left.
+                if let Some(s) = cancelled_param(e) {
+                    truth_shift[s] += amount;
+                    values[s] += amount;
+                }
+            }
+            passes.push(pass_rec);
+        }
+        // A slot has a truth when it is declared or when the simulated
+        // instrument uses it (then it is the initial value); parameters only
+        // observations read (fitted coefficients) have none.
+        let mut used = vec![false; model.slots.len()];
+        for ch in &model.channels {
+            let Some(m) = &ch.model else { continue };
+            m.visit_inputs(model.env(), &mut |i| {
+                if let Input::Param(s) = i {
+                    used[s] = true;
+                }
+            });
+        }
+        let truth = simulated.then(|| {
+            (0..model.slots.len())
+                .map(|s| (model.simulate.declared[s] || used[s]).then(|| model.simulate.truth[s] + truth_shift[s]))
+                .collect()
+        });
+        Ok(StageResult {
+            stage: si,
+            status,
+            free,
+            values,
+            covariance,
+            passes,
+            truth,
+            offsets: offsets.to_vec(),
+            simulated,
+            n_rows,
+            intervals,
+        })
+    }
+
+    /// Compiles (once) and prepares the stage's problem, then solves it on
+    /// `rows` from the current `values`.
+    fn solve_rows(
+        &mut self,
+        ctx: &SolveCtx,
+        rows: &mut dyn RowSource,
+        values: &[f64],
+        aggregates: Vec<Vec<f64>>,
+    ) -> Result<SolveReport, Diagnostic> {
+        let model = self.model;
+        let stage = &model.stages[ctx.si];
+        if let std::collections::hash_map::Entry::Vacant(e) = self.problems.entry(ctx.si) {
+            e.insert(Problem::new(model, ctx.si, ctx.free, values)?);
+        }
+        let problem = self.problems.get_mut(&ctx.si).expect("just inserted");
+        problem.set_point(values);
+        problem.priors.clear();
+        problem.estimates = ctx.estimates.to_vec();
+        problem.aggregates = aggregates;
+        // Earlier estimates an observation reads are uncertain
+        // measurements, weighted by their covariance; except those of
+        // stages the prior comes from, whose uncertainty the prior
+        // already carries (they are the values compensated with).
+        problem.estimate_cov = ctx
+            .results
+            .iter()
+            .filter(|r| !stage.prior_from.contains(&r.stage))
+            .filter_map(|r| r.covariance.as_ref().map(|c| (r.stage, r.free.clone(), c.clone())))
+            .collect();
+        problem.add_declared_priors(model);
+        add_stage_priors(model, stage, ctx.results, problem);
+        let x0: Vec<f64> = ctx.free.iter().map(|s| values[*s]).collect();
+        let mut report = solve::solve(SolveInput {
+            problem,
+            rows,
+            x0,
+            spec: &stage.solver,
+            gauge: ctx.gauge.to_vec(),
+            scales: ctx.scales.to_vec(),
+        })?;
+        if stage.sigma_auto {
+            // An evaluation fits nothing: every value counts.
+            let fitted = if stage.solver.kind == crate::base::settings::SolverKind::None { 0 } else { report.rank };
+            scale_by_residuals(&mut report, fitted);
+        }
+        Ok(report)
+    }
+
+    /// A stage on an interval set: one solve per candidate cutting of the
+    /// recording (one, unless intervals are detected), keeping the fit with
+    /// the lowest cost among those with enough intervals.
+    fn on_intervals(
+        &mut self,
+        ctx: &SolveCtx,
+        set: usize,
+        take: Option<usize>,
+        values: &[f64],
+        opts: &Options,
+    ) -> Result<(SolveReport, Box<dyn RowSource>, IntervalChoice), Diagnostic> {
+        let model = self.model;
+        let iv = &model.intervals[set];
+        let samples = self.samples(iv.recording, opts)?;
+        let candidates = self.interval_candidates(set, &samples)?;
+        let min = match &iv.source {
+            crate::lang::model::IntervalSource::Detect { settings, .. } => settings.min_intervals,
+            _ => 1,
+        };
+        let mut best: Option<(f64, SolveReport, Table, Option<f64>, usize)> = None;
+        let mut tried = Vec::new();
+        for cand in &candidates {
+            let used: Vec<&Interval> = cand.intervals.iter().filter(|i| take.is_none_or(|n| i.len() >= n)).collect();
+            if used.len() < min {
+                tried.push((cand.threshold, used.len(), None));
+                continue;
+            }
+            let mut table = interval_rows(model, ctx.si, set, &samples, &used, take)?;
+            let mut aggregates = vec![Vec::new(); model.aggregates.len()];
+            aggregate_values(model, set, &samples, &cand.intervals, values, ctx.results, &mut aggregates, |_| true)?;
+            let report = self.solve_rows(ctx, &mut table, values, aggregates)?;
+            let cost: f64 = report.groups.iter().map(|g| g.chi2).sum();
+            let ok = report.status.ok();
+            tried.push((cand.threshold, used.len(), ok.then_some(cost)));
+            let better = best.as_ref().is_none_or(|b| ok && (cost < b.0 || !b.1.status.ok()));
+            if better {
+                best = Some((cost, report, table, cand.threshold, used.len()));
+            }
+        }
+        let Some((_, report, table, threshold, count)) = best else {
+            let what: Vec<String> = tried
+                .iter()
+                .map(|(t, n, _)| match t {
+                    Some(t) => format!("{} x: {n}", crate::base::fmt::g(*t, 3)),
+                    None => format!("{n}"),
+                })
+                .collect();
+            let need = if take.is_some() { " long enough for `take`" } else { "" };
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!("interval set `{}` gives fewer than {min} intervals{need}", iv.name),
+            )
+            .with_note(format!("intervals found: {}", what.join(", ")))
+            .at(iv.span, "declared here"));
+        };
+        Ok((report, Box::new(table), IntervalChoice { threshold, count, tried }))
+    }
+
+    /// A closed-form stage: its `set` lines evaluated in order, each seeing
+    /// the values the earlier ones set.
+    fn closed_form(
+        &mut self,
+        si: usize,
+        opts: &Options,
+        results: &[StageResult],
+        mut values: Vec<f64>,
+        offsets: &[f64],
+    ) -> Result<StageResult, Diagnostic> {
+        let model = self.model;
+        let stage = &model.stages[si];
+        let StageSource::Intervals { set, .. } = &stage.source else {
+            return Err(Diagnostic::bug("a closed-form stage without an interval set"));
+        };
+        let iv = &model.intervals[*set];
+        let samples = self.samples(iv.recording, opts)?;
+        let candidates = self.interval_candidates(*set, &samples)?;
+        let Some(cand) = candidates.first() else { return Err(Diagnostic::bug("no interval candidate")) };
+        let mut free = Vec::new();
+        // Aggregates of data only are computed once; those that read
+        // parameters again before each line, with the values set so far.
+        let mut aggs = vec![Vec::new(); model.aggregates.len()];
+        aggregate_values(model, *set, &samples, &cand.intervals, &values, results, &mut aggs, |a| !a.reads_params)?;
+        for (slots, expr) in &stage.sets {
+            aggregate_values(model, *set, &samples, &cand.intervals, &values, results, &mut aggs, |a| a.reads_params)?;
+            let v = eval_with(model, expr, &values, results, &aggs)?;
+            let elems = v.elems().to_vec();
+            if elems.len() != slots.len() {
+                return Err(Diagnostic::bug("`set` value of the wrong length"));
+            }
+            for (s, x) in slots.iter().zip(elems) {
+                if !x.is_finite() {
+                    return Err(Diagnostic::error(
+                        Kind::Data,
+                        format!("stage `{}` sets `{}` to {x}", stage.name, model.slots[*s].name),
+                    )
+                    .with_note("the closed form divides by zero or takes a root of a negative number on these data"));
+                }
+                values[*s] = x;
+                if !free.contains(s) {
+                    free.push(*s);
+                }
+            }
+        }
+        let report = SolveReport {
+            status: Status::Converged,
+            x: free.iter().map(|s| values[*s]).collect(),
+            covariance: None,
+            iterations: 0,
+            trace: Vec::new(),
+            rank: free.len(),
+            null_space: Vec::new(),
+            gauge_used: false,
+            groups: vec![crate::engine::problem::GroupSums::default()],
+            message: None,
+            variance_factor: None,
+        };
+        let n_rows = cand.intervals.len();
+        Ok(StageResult {
+            stage: si,
+            status: Status::Converged,
+            free,
+            values,
+            covariance: None,
+            passes: vec![Pass { report, adjust: Vec::new(), rows: None }],
+            truth: None,
+            offsets: offsets.to_vec(),
+            simulated: false,
+            n_rows,
+            intervals: Some(IntervalChoice { threshold: cand.threshold, count: n_rows, tried: Vec::new() }),
+        })
+    }
+}
+
+/// `sigma auto`: the observations had unit weight, so the covariance is
+/// the inverse information times the variance of one residual, estimated
+/// from the data residuals as chi2 / (values - rank). With no redundancy
+/// there is nothing to estimate it from, and the covariance is dropped.
+fn scale_by_residuals(report: &mut SolveReport, fitted: usize) {
+    let data = &report.groups[..report.groups.len().saturating_sub(1)];
+    let (chi2, count) = data.iter().fold((0.0, 0usize), |(c, n), g| (c + g.chi2, n + g.count));
+    let dof = count.saturating_sub(fitted);
+    if dof == 0 {
+        report.covariance = None;
+        report.message.get_or_insert_with(|| {
+            "`sigma auto`: as many unknowns as values, so no scatter to estimate the uncertainties from".into()
+        });
+        return;
+    }
+    let factor = chi2 / dof as f64;
+    if let Some(c) = &mut report.covariance {
+        c.iter_mut().for_each(|v| *v *= factor);
+    }
+    report.variance_factor = Some(factor);
+}
+
+/// What [`Runner::solve_rows`] needs besides the rows.
+struct SolveCtx<'a> {
+    si: usize,
+    free: &'a [Slot],
+    gauge: &'a [usize],
+    scales: &'a [f64],
+    estimates: &'a [(usize, Slot, f64)],
+    results: &'a [StageResult],
+}
+
+/// The rows of a stage on intervals: each interval's mean, or with `take`
+/// its first `take` samples; control values from the set's schedule.
+fn interval_rows(
+    model: &Model,
+    si: usize,
+    set: usize,
+    samples: &Samples,
+    used: &[&Interval],
+    take: Option<usize>,
+) -> Result<Table, Diagnostic> {
+    let stage = &model.stages[si];
+    let iv = &model.intervals[set];
+    let layout = crate::engine::data::ChannelLayout::new(model);
+    for c in &stage.channels {
+        if !samples.feeds(*c) {
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!(
+                    "stage `{}` reads `{}`, which recording `{}` does not feed",
+                    stage.name, model.channels[*c].name, model.recordings[iv.recording].name
+                ),
+            )
+            .at(model.recordings[iv.recording].span, "add a `data` line for it"));
+        }
+    }
+    let schedule = iv.schedule.map(|s| &model.schedules[s]);
+    if let Some(sc) = schedule {
+        for r in &sc.rows {
+            if !used.iter().any(|i| i.label == r.label) {
+                return Err(Diagnostic::error(
+                    Kind::Data,
+                    format!("position `{}` of schedule `{}` has no interval in `{}`", r.label, sc.name, iv.name),
+                )
+                .with_note(format!(
+                    "intervals: {}",
+                    used.iter().map(|i| i.label.as_str()).collect::<Vec<_>>().join(", ")
+                ))
+                .at(iv.span, "interval set declared here"));
+            }
+        }
+    }
+    let mut table = Table::default();
+    for i in used {
+        let mut controls = vec![f64::NAN; model.controls.len()];
+        if let Some(sc) = schedule {
+            let Some(row) = sc.rows.iter().find(|r| r.label == i.label) else {
+                let d = Diagnostic::error(
+                    Kind::Data,
+                    format!(
+                        "interval `{}` (samples {}..{}) of `{}` matches no position of schedule `{}`",
+                        i.label, i.start, i.end, iv.name, sc.name
+                    ),
+                )
+                .with_note(format!(
+                    "positions: {}",
+                    sc.rows.iter().map(|r| r.label.as_str()).collect::<Vec<_>>().join(", ")
+                ))
+                .at(iv.span, "interval set declared here");
+                return Err(d);
+            };
+            for (k, c) in sc.columns.iter().enumerate() {
+                controls[*c] = row.values[k];
+            }
+        }
+        let sample_row = |a: usize, b: usize| {
+            let n = (b - a) as f64;
+            let mut row = crate::engine::data::Row {
+                controls: controls.clone(),
+                time: samples.time.as_ref().map(|t| t[a..b].iter().sum::<f64>() / n).unwrap_or(f64::NAN),
+                data: vec![f64::NAN; layout.width],
+                sigma: vec![f64::NAN; layout.width],
+            };
+            for (c, cols) in &samples.channels {
+                let noise =
+                    stage.noise.iter().find(|(k, _)| k == c).map(|(_, nz)| nz).or(model.channels[*c].noise.as_ref());
+                for (k, col) in cols.iter().enumerate() {
+                    let idx = layout.offsets[*c] + k;
+                    row.data[idx] = col[a..b].iter().sum::<f64>() / n;
+                    if let Some(nz) = noise {
+                        row.sigma[idx] = nz.sigma / n.sqrt();
+                    }
+                }
+            }
+            row
+        };
+        match take {
+            None => {
+                table.labels.push(i.label.clone());
+                table.rows.push(sample_row(i.start, i.end));
+            }
+            Some(n) => {
+                for k in 0..n {
+                    table.labels.push(format!("{}#{}", i.label, k + 1));
+                    table.rows.push(sample_row(i.start + k, i.start + k + 1));
+                }
+            }
+        }
+    }
+    Ok(table)
+}
+
+/// The values of the aggregates of interval set `set` over `intervals` at
+/// the parameter values `values` (empty for aggregates of other sets).
+#[allow(clippy::too_many_arguments)]
+fn aggregate_values(
+    model: &Model,
+    set: usize,
+    samples: &Samples,
+    intervals: &[Interval],
+    values: &[f64],
+    results: &[StageResult],
+    out: &mut [Vec<f64>],
+    which: impl Fn(&crate::lang::model::Aggregate) -> bool,
+) -> Result<(), Diagnostic> {
+    for (a, agg) in model.aggregates.iter().enumerate() {
+        if agg.set != set || !which(agg) {
+            continue;
+        }
+        let chosen: Vec<&Interval> = intervals.iter().filter(|i| agg.labels.contains(&i.label)).collect();
+        for l in &agg.labels {
+            if !chosen.iter().any(|i| i.label == *l) {
+                let labels: Vec<&str> = intervals.iter().map(|i| i.label.as_str()).collect();
+                return Err(Diagnostic::error(
+                    Kind::Data,
+                    format!(
+                        "`{}(... in {l})`: interval set `{}` has no interval `{l}`",
+                        agg.kind.name(),
+                        model.intervals[set].name
+                    ),
+                )
+                .with_note(format!("its intervals: {}", labels.join(", ")))
+                .at(agg.span, "aggregated here"));
+            }
+        }
+        let sample = std::cell::Cell::new(0usize);
+        let mut missing = None;
+        let mut sum = vec![0.0; agg.len];
+        let mut count = 0usize;
+        {
+            let inputs = |i: Input| match i {
+                Input::Param(s) => values.get(s).copied(),
+                Input::Channel(c, k) => {
+                    let v = samples.value(c, k, sample.get());
+                    if v.is_none() {
+                        missing = Some(c);
+                    }
+                    Some(v.unwrap_or(f64::NAN))
+                }
+                Input::Estimate(st, s) => results.iter().find(|r| r.stage == st).map(|r| r.values[s]),
+                _ => None,
+            };
+            let mut emit = F64 { inputs };
+            let mut it = Interp::new(&mut emit, model.env());
+            for iv in &chosen {
+                for i in iv.start..iv.end {
+                    sample.set(i);
+                    it.reset_lets();
+                    let v = it.eval(&agg.arg).map_err(|e| Diagnostic::bug(format!("aggregate: {e:?}")))?;
+                    for (s, x) in sum.iter_mut().zip(v.elems()) {
+                        *s += x;
+                    }
+                    count += 1;
+                }
+            }
+        }
+        if let Some(c) = missing {
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!(
+                    "`{}` is not in recording `{}`",
+                    model.channels[c].name, model.recordings[model.intervals[set].recording].name
+                ),
+            )
+            .at(agg.span, "aggregated here"));
+        }
+        let scale = match agg.kind {
+            AggKind::Sum => 1.0,
+            AggKind::Mean => 1.0 / count.max(1) as f64,
+            AggKind::Integral => match samples.dt {
+                Some(dt) => dt,
+                None => {
+                    return Err(Diagnostic::error(Kind::Data, "`integral` needs the recording's sample rate")
+                        .at(agg.span, "integrated here")
+                        .with_help("add `rate ... Hz` to the recording"));
+                }
+            },
+        };
+        out[a] = sum.into_iter().map(|s| s * scale).collect();
+    }
+    Ok(())
+}
+
+/// Evaluates an expression of parameters, earlier estimates and aggregates.
+fn eval_with(
+    model: &Model,
+    e: &Expr,
+    values: &[f64],
+    results: &[StageResult],
+    aggs: &[Vec<f64>],
+) -> Result<crate::lang::ir::Val<f64>, Diagnostic> {
+    let inputs = |i: Input| match i {
+        Input::Param(s) => values.get(s).copied(),
+        Input::Aggregate(a, k) => aggs.get(a).and_then(|v| v.get(k)).copied(),
+        Input::Estimate(st, s) => results.iter().find(|r| r.stage == st).map(|r| r.values[s]),
+        _ => None,
+    };
+    let mut emit = F64 { inputs };
+    let mut it = Interp::new(&mut emit, model.env());
+    it.eval(e).map_err(|err| Diagnostic::bug(format!("closed form: {err:?}")))
+}
+
+/// Where a stage starts: the values the previous stage left (the initial
+/// values for the first), or, with `from`, those of the named stages (the
+/// first in full, the others for what they estimated).
+fn start_values(model: &Model, si: usize, results: &[StageResult]) -> Vec<f64> {
+    let stage = &model.stages[si];
+    let mut v = match (stage.from.is_empty(), results.last()) {
+        (true, Some(prev)) => prev.values.clone(),
+        _ => model.initial_values(),
+    };
+    for (k, f) in stage.from.iter().enumerate() {
+        if let Some(r) = results.iter().find(|r| r.stage == *f) {
+            if k == 0 {
+                v.clone_from(&r.values);
+            } else {
+                for s in &r.free {
+                    v[*s] = r.values[*s];
+                }
+            }
+        }
+    }
+    stage_point(stage, &v)
+}
+
+/// The parameter an `adjust c by -p` amount cancels. Turning the control by
+/// minus the estimate leaves `p - p_hat` of the offset in the instrument.
+pub(crate) fn cancelled_param(e: &Expr) -> Option<Slot> {
+    let Expr::Neg(inner) = e else { return None };
+    // A scalar parameter reads as a one-element group; an element as an input.
+    match inner.as_ref() {
+        Expr::Input(Input::Param(s)) => Some(*s),
+        Expr::Params { first, len: 1, scalar: true } => Some(*first),
+        _ => None,
+    }
+}
+
+fn collect_rows(rows: &mut dyn RowSource) -> Table {
+    let mut t = Table::default();
+    for k in 0..rows.len() {
+        let mut r = crate::engine::data::Row::default();
+        rows.fill(k, &mut r);
+        t.labels.push(rows.label(k));
+        t.rows.push(r);
+    }
+    t
+}
+
+/// `prior from S`: the earlier stage's estimate and covariance, for the
+/// parameters both stages estimate, as square-root-information rows.
+fn add_stage_priors(model: &Model, stage: &crate::lang::model::Stage, results: &[StageResult], problem: &mut Problem) {
+    let n = problem.n_free();
+    for ps in &stage.prior_from {
+        let Some(r) = results.iter().find(|r| r.stage == *ps) else { continue };
+        let Some(cov) = &r.covariance else { continue };
+        let shared: Vec<(usize, usize)> = problem
+            .free
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| stage.prior_slots.is_empty() || stage.prior_slots.contains(s))
+            .filter_map(|(k, s)| r.free.iter().position(|f| f == s).map(|j| (k, j)))
+            .collect();
+        if shared.is_empty() {
+            continue;
+        }
+        let m = shared.len();
+        let rn = r.free.len();
+        let sub: Vec<f64> = (0..m * m).map(|i| cov[shared[i / m].1 * rn + shared[i % m].1]).collect();
+        // Information = V S^-1 V' over the positive part: sqrt-info rows S^-1/2 V'.
+        let Some((_, s, v)) = crate::engine::solve::linalg::svd(&sub, m, m) else { continue };
+        let smax = s.first().copied().unwrap_or(0.0);
+        let mut rows = Vec::new();
+        let mut count = 0;
+        for j in 0..m {
+            if s[j] <= 1e-12 * smax {
+                continue;
+            }
+            let mut row = vec![0.0; n];
+            for (a, (k, _)) in shared.iter().enumerate() {
+                row[*k] = v[a * m + j] / s[j].sqrt();
+            }
+            rows.extend(row);
+            count += 1;
+        }
+        let mut x0 = vec![0.0; n];
+        for (k, j) in &shared {
+            x0[*k] = r.values[r.free[*j]];
+        }
+        let _ = model;
+        problem.priors.push(Prior { x0, sqrt_info: rows, rows: count });
+    }
+}

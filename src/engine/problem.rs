@@ -1,0 +1,593 @@
+//! Problem assembly: one stage, its data and the current parameter values,
+//! turned into whitened residuals and their Jacobian with respect to the
+//! free parameters.
+//!
+//! Whitening is by square-root information: each observation's residual is
+//! multiplied by `L^-1`, where `L L' = D S D'` is the covariance the data
+//! noise `S` induces through the observation (`D` is the residual's
+//! derivative with respect to the measured values, derived like every other
+//! derivative), or the declared `sigma`. Priors enter as pseudo-observation
+//! rows. Bounds and linear constraints are collected for the QP backend.
+
+use crate::base::diagnostic::{Diagnostic, Kind};
+use crate::engine::data::{ChannelLayout, Row, RowSource, stage_env, stage_expr};
+use crate::engine::tape::Tape;
+use crate::engine::tape::jac::{Plan, Workspace};
+use crate::lang::ir::{Expr, Input, Slot};
+use crate::lang::model::{ConstraintKind, Model, Stage};
+
+/// One observation group of a stage.
+#[derive(Debug, Clone)]
+pub struct Group {
+    pub name: String,
+    /// Offset of its components in a row's residual vector.
+    pub start: usize,
+    pub len: usize,
+    /// SI unit of its raw residual.
+    pub unit: String,
+    /// Output offset and length of its declared sigma, if any.
+    sigma: Option<(usize, usize)>,
+}
+
+/// A prior as square-root-information rows: `A (x - x0)`, one row per
+/// entry, over the free parameters.
+#[derive(Debug, Clone)]
+pub struct Prior {
+    pub x0: Vec<f64>,
+    /// Row-major, rows by free parameters.
+    pub sqrt_info: Vec<f64>,
+    pub rows: usize,
+}
+
+/// A linear constraint on the free parameters: `a . x + c (== | <=) 0`.
+#[derive(Debug, Clone)]
+pub struct LinearConstraint {
+    pub a: Vec<f64>,
+    pub c: f64,
+    pub kind: ConstraintKind,
+}
+
+/// Per-group sums of one evaluation.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct GroupSums {
+    /// Sum of squared whitened residuals.
+    pub chi2: f64,
+    /// Sum of squared raw residuals (SI).
+    pub raw2: f64,
+    pub count: usize,
+}
+
+/// A whitened row block handed to a solver.
+pub struct WhiteRows<'a> {
+    /// Whitened residuals (model minus measurement, in sigmas).
+    pub r: &'a [f64],
+    /// Row-major, `r.len()` by free parameters.
+    pub j: &'a [f64],
+}
+
+/// The compiled problem of one stage.
+pub struct Problem {
+    pub free: Vec<Slot>,
+    /// Values of every slot (the free ones are overwritten by `x`).
+    pub point: Vec<f64>,
+    pub groups: Vec<Group>,
+    pub priors: Vec<Prior>,
+    pub bounds: Vec<Option<(f64, f64)>>,
+    pub constraints: Vec<LinearConstraint>,
+    /// Estimates of earlier stages, by (stage, slot).
+    pub estimates: Vec<(usize, Slot, f64)>,
+    /// Covariances of earlier stages' estimates: (stage, its estimated
+    /// slots, row-major covariance). Observations that read estimates are
+    /// weighted by them.
+    pub estimate_cov: Vec<(usize, Vec<Slot>, Vec<f64>)>,
+    /// Values of the model's aggregates over the stage's intervals (by
+    /// aggregate id), set before a solve.
+    pub aggregates: Vec<Vec<f64>>,
+    /// Estimate inputs of the plan's columns after the data columns.
+    est_cols: Vec<(usize, Slot)>,
+    tape: Tape,
+    plan: Plan,
+    /// Flattened data index of each data column of the plan.
+    data_cols: Vec<usize>,
+    n_resid: usize,
+    layout: ChannelLayout,
+    ws: Workspace,
+    inputs: Vec<f64>,
+    out: Vec<f64>,
+    jac: Vec<f64>,
+    /// The rows of the batch being evaluated.
+    batch: Vec<Row>,
+    wr: Vec<f64>,
+    wj: Vec<f64>,
+    /// Per-row scratch for the whitening (no allocation per row).
+    scratch: Scratch,
+}
+
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    cov: Vec<f64>,
+    chol: Vec<f64>,
+    comps: Vec<usize>,
+    /// Residual components weighted jointly (groups without a sigma).
+    joint: Vec<usize>,
+}
+
+impl Problem {
+    /// Compiles `stage` with `free` as the unknowns; other parameters are
+    /// held at their values in `point`.
+    pub fn new(model: &Model, stage_idx: usize, free: &[Slot], point: &[f64]) -> Result<Problem, Diagnostic> {
+        let stage = &model.stages[stage_idx];
+        let env = stage_env(model, stage);
+        let mut exprs: Vec<Expr> = stage.observations.iter().map(|o| stage_expr(stage, &o.residual)).collect();
+        let n_obs = exprs.len();
+        for o in &stage.observations {
+            if let Some(s) = &o.sigma {
+                exprs.push(stage_expr(stage, s));
+            }
+        }
+        let refs: Vec<&Expr> = exprs.iter().collect();
+        // Fold what can never change: parameters declared `fixed` and the
+        // stage's fixed values. Every other parameter stays an input, so
+        // that one compiled problem serves every pass and every trial.
+        let free_v = free.to_vec();
+        let constants: Vec<(Slot, f64)> = (0..model.slots.len())
+            .filter(|s| !free_v.contains(s))
+            .filter_map(|s| {
+                let declared = model.groups[model.slots[s].group].fixed.then_some(model.slots[s].init);
+                let by_stage = stage.fixes.iter().find(|(f, _)| *f == s).and_then(|(_, v)| *v);
+                by_stage.or(declared).map(|v| (s, v))
+            })
+            .collect();
+        let known = move |i: Input| match i {
+            Input::Param(s) => constants.iter().find(|(k, _)| *k == s).map(|(_, v)| *v),
+            _ => None,
+        };
+        let tape = Tape::compile(env.env(), &refs, &known)?;
+        let layout = ChannelLayout::new(model);
+        let data_inputs: Vec<Input> = tape.inputs.iter().copied().filter(|i| matches!(i, Input::Channel(..))).collect();
+        let data_cols = data_inputs
+            .iter()
+            .map(|i| match i {
+                Input::Channel(c, k) => layout.offsets[*c] + k,
+                _ => 0,
+            })
+            .collect();
+        let mut cols: Vec<Input> = free.iter().map(|s| Input::Param(*s)).collect();
+        cols.extend(&data_inputs);
+        let est_inputs: Vec<Input> = tape.inputs.iter().copied().filter(|i| matches!(i, Input::Estimate(..))).collect();
+        let est_cols: Vec<(usize, Slot)> = est_inputs
+            .iter()
+            .filter_map(|i| if let Input::Estimate(st, s) = i { Some((*st, *s)) } else { None })
+            .collect();
+        cols.extend(&est_inputs);
+        let plan = Plan::new(&tape, &cols);
+        let mut groups = Vec::new();
+        let mut start = 0;
+        let mut sig_expr = n_obs;
+        for (k, o) in stage.observations.iter().enumerate() {
+            let len = tape.output_lens[k];
+            let sigma = o.sigma.as_ref().map(|_| {
+                let at: usize = tape.output_lens[..sig_expr].iter().sum();
+                let l = tape.output_lens[sig_expr];
+                sig_expr += 1;
+                (at, l)
+            });
+            groups.push(Group { name: o.name.clone(), start, len, unit: format!("{:#}", o.dim), sigma });
+            start += len;
+        }
+        let n_resid = start;
+        let bounds = free.iter().map(|s| model.slots[*s].bounds).collect();
+        let n_out = tape.n_outputs();
+        let ncols = cols.len();
+        let mut p = Problem {
+            free: free.to_vec(),
+            point: point.to_vec(),
+            groups,
+            priors: Vec::new(),
+            bounds,
+            constraints: Vec::new(),
+            estimates: Vec::new(),
+            estimate_cov: Vec::new(),
+            aggregates: Vec::new(),
+            est_cols,
+            tape,
+            plan,
+            data_cols,
+            n_resid,
+            layout,
+            ws: Workspace::default(),
+            inputs: Vec::new(),
+            out: vec![0.0; n_out],
+            jac: vec![0.0; n_out * ncols],
+            batch: Vec::new(),
+            wr: Vec::new(),
+            wj: Vec::new(),
+            scratch: Scratch::default(),
+        };
+        p.constraints = linear_constraints(model, stage, free, point)?;
+        Ok(p)
+    }
+
+    /// The parameter slots the compiled residuals read (free or not).
+    pub fn reads_params(&self) -> Vec<Slot> {
+        let mut v: Vec<Slot> =
+            self.tape.inputs.iter().filter_map(|i| if let Input::Param(s) = i { Some(*s) } else { None }).collect();
+        v.sort();
+        v
+    }
+
+    pub fn n_free(&self) -> usize {
+        self.free.len()
+    }
+
+    /// Residual components per row.
+    pub fn row_len(&self) -> usize {
+        self.n_resid
+    }
+
+    /// Adds declared per-parameter priors (`prior SIGMA` at the initial
+    /// value) for the free parameters that have one.
+    pub fn add_declared_priors(&mut self, model: &Model) {
+        let n = self.free.len();
+        for (k, s) in self.free.iter().enumerate() {
+            if let Some(sig) = model.slots[*s].prior_sigma {
+                let mut row = vec![0.0; n];
+                row[k] = 1.0 / sig;
+                let mut x0 = vec![f64::NAN; n];
+                x0[k] = model.slots[*s].init;
+                self.priors.push(Prior { x0, sqrt_info: row, rows: 1 });
+            }
+        }
+    }
+
+    /// Evaluates every row at the free values `x`: whitened residuals and
+    /// Jacobian go to `sink`, per-group sums are returned (priors last).
+    pub fn evaluate(
+        &mut self,
+        rows: &mut dyn RowSource,
+        x: &[f64],
+        sink: &mut dyn FnMut(WhiteRows),
+    ) -> Result<Vec<GroupSums>, Diagnostic> {
+        let mut point = std::mem::take(&mut self.point);
+        for (k, s) in self.free.iter().enumerate() {
+            point[*s] = x[k];
+        }
+        let r = self.evaluate_at(rows, x, &point, sink);
+        self.point = point;
+        r
+    }
+
+    /// Sets the values of the parameters the stage does not estimate.
+    pub fn set_point(&mut self, point: &[f64]) {
+        self.point.clear();
+        self.point.extend_from_slice(point);
+    }
+
+    fn evaluate_at(
+        &mut self,
+        rows: &mut dyn RowSource,
+        x: &[f64],
+        point: &[f64],
+        sink: &mut dyn FnMut(WhiteRows),
+    ) -> Result<Vec<GroupSums>, Diagnostic> {
+        let n = self.free.len();
+        let mut sums = vec![GroupSums::default(); self.groups.len() + 1];
+        let nd = self.data_cols.len();
+        let ncols = n + nd + self.est_cols.len();
+        // Covariance among the estimate inputs (stages are independent).
+        let ne = self.est_cols.len();
+        let mut est_cov = vec![0.0; ne * ne];
+        for a in 0..ne {
+            for b in 0..ne {
+                let ((sa, xa), (sb, xb)) = (self.est_cols[a], self.est_cols[b]);
+                if sa != sb {
+                    continue;
+                }
+                if let Some((_, free, c)) = self.estimate_cov.iter().find(|e| e.0 == sa)
+                    && let (Some(i), Some(j)) = (free.iter().position(|s| *s == xa), free.iter().position(|s| *s == xb))
+                {
+                    est_cov[a * ne + b] = c[i * free.len() + j];
+                }
+            }
+        }
+        let n_out = self.tape.n_outputs();
+        let total = rows.len();
+        let mut start = 0;
+        while start < total {
+            // Rows are evaluated BATCH at a time (the tape evaluator runs
+            // them together in vector lanes), then whitened one by one.
+            let m = BATCH.min(total - start);
+            if self.batch.len() < m {
+                self.batch.resize_with(m, Row::default);
+            }
+            self.inputs.clear();
+            for (k, row) in self.batch[..m].iter_mut().enumerate() {
+                rows.fill(start + k, row);
+                for i in &self.tape.inputs {
+                    self.inputs.push(match *i {
+                        Input::Param(s) => point[s],
+                        Input::Control(c) => row.controls.get(c).copied().unwrap_or(f64::NAN),
+                        Input::Channel(c, k) => row.data.get(self.layout.offsets[c] + k).copied().unwrap_or(f64::NAN),
+                        Input::Time => row.time,
+                        Input::Estimate(st, s) => {
+                            self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s])
+                        }
+                        Input::Sigma(_) => f64::NAN,
+                        Input::Aggregate(a, k) => {
+                            self.aggregates.get(a).and_then(|v| v.get(k)).copied().unwrap_or(f64::NAN)
+                        }
+                    });
+                }
+            }
+            self.out.resize(m * n_out, 0.0);
+            self.jac.resize(m * n_out * ncols, 0.0);
+            self.plan.eval_batch(&mut self.ws, &self.inputs, m, &mut self.out, &mut self.jac);
+            for k in 0..m {
+                let r = start + k;
+                let out = &self.out[k * n_out..(k + 1) * n_out];
+                let jac = &self.jac[k * n_out * ncols..(k + 1) * n_out * ncols];
+                let row = &self.batch[k];
+                // Groups with a declared sigma are weighted on their own; the
+                // others together, by the covariance the data noise and the
+                // estimates' covariances induce through the observations (so
+                // observations sharing inputs are weighted as correlated).
+                let sc = &mut self.scratch;
+                for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_some()) {
+                    let (so, sl) = g.sigma.unwrap_or((0, 1));
+                    let l = g.len;
+                    sc.cov.clear();
+                    sc.cov.resize(l * l, 0.0);
+                    for a in 0..l {
+                        let s = out[so + if sl == 1 { 0 } else { a }];
+                        sc.cov[a * l + a] = s * s;
+                    }
+                    sc.comps.clear();
+                    sc.comps.extend(g.start..g.start + l);
+                    if !cholesky(&sc.cov, l, &mut sc.chol) {
+                        return Err(no_noise(&g.name, &rows.label(r)));
+                    }
+                    Self::whiten(&sc.comps, &sc.chol, out, jac, ncols, n, &mut self.wr, &mut self.wj, &mut sums[gi]);
+                    if !finite(&self.wr, &self.wj) {
+                        return Err(not_finite(&g.name, &rows.label(r)));
+                    }
+                    sink(WhiteRows { r: &self.wr, j: &self.wj });
+                }
+                if sc.joint.is_empty() {
+                    sc.joint.extend(
+                        self.groups.iter().filter(|g| g.sigma.is_none()).flat_map(|g| g.start..g.start + g.len),
+                    );
+                }
+                let joint = &sc.joint;
+                if joint.is_empty() {
+                    continue;
+                }
+                let l = joint.len();
+                let cov = &mut sc.cov;
+                cov.clear();
+                cov.resize(l * l, 0.0);
+                for (a, ra) in joint.iter().enumerate() {
+                    for (b, rb) in joint.iter().enumerate().take(a + 1) {
+                        let mut c = 0.0;
+                        for (d, idx) in self.data_cols.iter().enumerate() {
+                            let da = jac[ra * ncols + n + d];
+                            let db = jac[rb * ncols + n + d];
+                            if da != 0.0 && db != 0.0 {
+                                let sd = row.sigma.get(*idx).copied().unwrap_or(f64::NAN);
+                                c += da * db * sd * sd;
+                            }
+                        }
+                        for e in 0..ne {
+                            let de = jac[ra * ncols + n + nd + e];
+                            if de == 0.0 {
+                                continue;
+                            }
+                            for f in 0..ne {
+                                let df = jac[rb * ncols + n + nd + f];
+                                if df != 0.0 {
+                                    c += de * est_cov[e * ne + f] * df;
+                                }
+                            }
+                        }
+                        cov[a * l + b] = c;
+                        cov[b * l + a] = c;
+                    }
+                }
+                if !cholesky(cov, l, &mut sc.chol) {
+                    let name =
+                        self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
+                    return Err(no_noise(&name, &rows.label(r)));
+                }
+                Self::whiten(
+                    joint,
+                    &sc.chol,
+                    out,
+                    jac,
+                    ncols,
+                    n,
+                    &mut self.wr,
+                    &mut self.wj,
+                    &mut GroupSums::default(),
+                );
+                // Per-group sums: each whitened component to the group it comes from.
+                for (k, comp) in joint.iter().enumerate() {
+                    if let Some(gi) = self.groups.iter().position(|g| (g.start..g.start + g.len).contains(comp)) {
+                        let raw = out[*comp];
+                        sums[gi].raw2 += raw * raw;
+                        sums[gi].chi2 += self.wr[k] * self.wr[k];
+                        sums[gi].count += 1;
+                    }
+                }
+                if !finite(&self.wr, &self.wj) {
+                    let first =
+                        self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
+                    return Err(not_finite(&first, &rows.label(r)));
+                }
+                sink(WhiteRows { r: &self.wr, j: &self.wj });
+            }
+            start += m;
+        }
+        // Priors.
+        let prior_sums = sums.last_mut().expect("one slot for priors");
+        for p in &self.priors {
+            let mut r = vec![0.0; p.rows];
+            for (i, ri) in r.iter_mut().enumerate() {
+                for ((a, xk), x0k) in p.sqrt_info[i * n..(i + 1) * n].iter().zip(x).zip(&p.x0) {
+                    if *a != 0.0 {
+                        *ri += a * (xk - x0k);
+                    }
+                }
+            }
+            for v in &r {
+                prior_sums.chi2 += v * v;
+            }
+            prior_sums.count += p.rows;
+            sink(WhiteRows { r: &r, j: &p.sqrt_info });
+        }
+        Ok(sums)
+    }
+}
+
+fn no_noise(group: &str, row: &str) -> Diagnostic {
+    Diagnostic::error(Kind::Data, format!("observation `{group}` has no noise to weight it by (row `{row}`)"))
+        .with_help("declare `noise SIGMA at RATE` on the measured channel, or `sigma EXPR` on the observation")
+}
+
+impl Problem {
+    /// Whitens residual components `comps` (and their Jacobian rows) by the
+    /// Cholesky factor of their covariance.
+    #[allow(clippy::too_many_arguments)]
+    fn whiten(
+        comps: &[usize],
+        chol: &[f64],
+        out: &[f64],
+        jac: &[f64],
+        ncols: usize,
+        n: usize,
+        wr: &mut Vec<f64>,
+        wj: &mut Vec<f64>,
+        sums: &mut GroupSums,
+    ) {
+        let l = comps.len();
+        wr.clear();
+        wj.clear();
+        for c in comps {
+            wr.push(out[*c]);
+            sums.raw2 += out[*c] * out[*c];
+            wj.extend_from_slice(&jac[c * ncols..c * ncols + n]);
+        }
+        sums.count += l;
+        forward_solve(chol, l, wr, 1);
+        forward_solve(chol, l, wj, n);
+        for v in wr.iter() {
+            sums.chi2 += v * v;
+        }
+    }
+}
+
+fn not_finite(group: &str, row: &str) -> Diagnostic {
+    Diagnostic::error(Kind::Solver, format!("observation `{group}` is not finite at row `{row}`"))
+        .with_note("the residual or its derivative is NaN or infinite at the current estimates")
+}
+
+/// Rows evaluated together: enough to fill the evaluator's vector lanes.
+const BATCH: usize = 32;
+
+/// Lower Cholesky factor of a small symmetric matrix into `l`; false when
+/// it is not positive definite.
+pub fn cholesky(a: &[f64], n: usize, l: &mut Vec<f64>) -> bool {
+    l.clear();
+    l.resize(n * n, 0.0);
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = a[i * n + j];
+            for k in 0..j {
+                s -= l[i * n + k] * l[j * n + k];
+            }
+            if i == j {
+                if s.is_nan() || s <= 0.0 || !s.is_finite() {
+                    return false;
+                }
+                l[i * n + i] = s.sqrt();
+            } else {
+                l[i * n + j] = s / l[j * n + j];
+            }
+        }
+    }
+    true
+}
+
+fn finite(wr: &[f64], wj: &[f64]) -> bool {
+    wr.iter().chain(wj).all(|v| v.is_finite())
+}
+
+/// Solves `L Y = B` in place for `B` with `cols` columns (row-major).
+fn forward_solve(l: &[f64], n: usize, b: &mut [f64], cols: usize) {
+    for i in 0..n {
+        for c in 0..cols {
+            let mut s = b[i * cols + c];
+            for k in 0..i {
+                s -= l[i * n + k] * b[k * cols + c];
+            }
+            b[i * cols + c] = s / l[i * n + i];
+        }
+    }
+}
+
+/// The stage's `subject to` constraints as linear functions of the free
+/// parameters. A constraint that is not linear in them is an error.
+fn linear_constraints(
+    model: &Model,
+    stage: &Stage,
+    free: &[Slot],
+    point: &[f64],
+) -> Result<Vec<LinearConstraint>, Diagnostic> {
+    if stage.constraints.is_empty() {
+        return Ok(Vec::new());
+    }
+    let env = stage_env(model, stage);
+    let mut out = Vec::new();
+    for c in &stage.constraints {
+        let e = stage_expr(stage, &c.expr);
+        let fixed = point.to_vec();
+        let free_v = free.to_vec();
+        let known = move |i: Input| match i {
+            Input::Param(s) if !free_v.contains(&s) => fixed.get(s).copied(),
+            _ => None,
+        };
+        let tape = Tape::compile(env.env(), &[&e], &known)?;
+        if tape.inputs.iter().any(|i| !matches!(i, Input::Param(_))) {
+            return Err(Diagnostic::error(Kind::Stage, "a constraint may only involve parameters")
+                .at(c.span, "reads data, controls or time"));
+        }
+        let cols: Vec<Input> = free.iter().map(|s| Input::Param(*s)).collect();
+        let plan = Plan::new(&tape, &cols);
+        let mut ws = Workspace::default();
+        let eval = |x: &[f64], ws: &mut Workspace| {
+            let inputs: Vec<f64> = tape
+                .inputs
+                .iter()
+                .map(|i| match i {
+                    Input::Param(s) => free.iter().position(|f| f == s).map(|k| x[k]).unwrap_or(point[*s]),
+                    _ => f64::NAN,
+                })
+                .collect();
+            let mut v = [0.0];
+            let mut g = vec![0.0; free.len()];
+            plan.eval(ws, &inputs, &mut v, &mut g);
+            (v[0], g)
+        };
+        let x0: Vec<f64> = free.iter().map(|s| point[*s]).collect();
+        let (v0, g0) = eval(&x0, &mut ws);
+        // Linear means: the gradient is the same elsewhere.
+        let x1: Vec<f64> = x0.iter().enumerate().map(|(k, v)| v + (1.0 + v.abs()) * 0.37 * (k as f64 + 1.0)).collect();
+        let (_, g1) = eval(&x1, &mut ws);
+        let scale = g0.iter().map(|v| v.abs()).fold(0.0, f64::max).max(1e-300);
+        if g0.iter().zip(&g1).any(|(a, b)| (a - b).abs() > 1e-9 * scale) {
+            return Err(Diagnostic::error(Kind::Stage, "a constraint must be linear in the estimated parameters")
+                .at(c.span, "not linear"));
+        }
+        let c0 = v0 - g0.iter().zip(&x0).map(|(a, x)| a * x).sum::<f64>();
+        out.push(LinearConstraint { a: g0, c: c0, kind: c.kind });
+    }
+    Ok(out)
+}

@@ -1,0 +1,415 @@
+//! Solvers: one interface, three backends.
+//!
+//! Every backend takes a [`Problem`] (whitened residuals of a stage), its
+//! rows and a starting point, and returns a [`SolveReport`] whose
+//! [`Status`] says how it ended. Backends never print. Rank deficiency is
+//! found on the column-scaled whitened Jacobian; the report names the
+//! unobservable directions and carries no covariance unless the stage's
+//! gauge resolves them.
+//!
+//! - [`lsq`]: Gauss-Newton with Levenberg-Marquardt damping.
+//! - [`kalman`]: sequential (iterated extended) Kalman filter.
+//! - [`qp`]: Gauss-Newton whose steps are QPs (clarabel), for bounds and
+//!   linear constraints.
+//! - [`none`]: no solve; the residuals and the information at the given
+//!   values (published parameters, say).
+
+pub mod kalman;
+pub mod linalg;
+pub mod lsq;
+pub mod none;
+pub mod qp;
+
+use crate::base::diagnostic::Diagnostic;
+use crate::base::settings::{SolverKind, SolverSpec};
+use crate::engine::data::RowSource;
+use crate::engine::problem::{GroupSums, Problem};
+use linalg::{Accumulator, Factor, svd};
+use serde::Serialize;
+
+/// How a solve ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Status {
+    Converged,
+    MaxIterations,
+    /// The data cannot determine some combination of the unknowns and the
+    /// stage declares no gauge that covers it.
+    RankDeficient,
+    /// Bounds or constraints admit no solution.
+    Infeasible,
+    NumericalError,
+}
+
+impl Status {
+    pub fn ok(self) -> bool {
+        self == Status::Converged
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Status::Converged => "converged",
+            Status::MaxIterations => "max_iterations",
+            Status::RankDeficient => "rank_deficient",
+            Status::Infeasible => "infeasible",
+            Status::NumericalError => "numerical_error",
+        }
+    }
+}
+
+/// One accepted iteration.
+#[derive(Debug, Clone, Serialize)]
+pub struct Iteration {
+    pub cost: f64,
+    /// Largest step, in standard deviations of its parameter.
+    pub step_sigmas: f64,
+    pub lambda: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SolveReport {
+    pub status: Status,
+    /// Final values of the free parameters.
+    pub x: Vec<f64>,
+    /// Row-major covariance of `x`; `None` when it would mean nothing.
+    pub covariance: Option<Vec<f64>>,
+    pub iterations: usize,
+    pub trace: Vec<Iteration>,
+    /// Rank of the whitened Jacobian (column-scaled).
+    pub rank: usize,
+    /// Unobservable directions in free-parameter coordinates (SI).
+    pub null_space: Vec<Vec<f64>>,
+    /// The stage's gauge fixed the unobservable directions.
+    pub gauge_used: bool,
+    /// Per observation group (priors last): final sums.
+    pub groups: Vec<GroupSums>,
+    pub message: Option<String>,
+    /// `sigma auto`: the a-posteriori variance factor chi2 / (rows - rank)
+    /// the covariance was multiplied by (set by the pipeline, not solvers).
+    pub variance_factor: Option<f64>,
+}
+
+/// What a backend needs besides the problem.
+pub struct SolveInput<'a> {
+    pub problem: &'a mut Problem,
+    pub rows: &'a mut dyn RowSource,
+    pub x0: Vec<f64>,
+    pub spec: &'a SolverSpec,
+    /// Free indices a declared `gauge min_norm` covers.
+    pub gauge: Vec<usize>,
+    /// Display-unit scale of each free parameter (SI per display unit):
+    /// the metric of the minimum-norm gauge.
+    pub scales: Vec<f64>,
+}
+
+/// Runs the stage's backend.
+pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
+    match input.spec.kind {
+        SolverKind::Lsq => lsq::solve(input),
+        SolverKind::Kalman => kalman::solve(input),
+        SolverKind::Qp => qp::solve(input),
+        SolverKind::None => none::solve(input),
+    }
+}
+
+/// Evaluates and accumulates the whitened problem at `x`.
+pub(crate) fn accumulate(
+    p: &mut Problem,
+    rows: &mut dyn RowSource,
+    x: &[f64],
+) -> Result<(Factor, Vec<GroupSums>), Diagnostic> {
+    let n = p.n_free();
+    let mut acc = Accumulator::new(n);
+    let sums = p.evaluate(rows, x, &mut |w| {
+        for (i, r) in w.r.iter().enumerate() {
+            acc.push(&w.j[i * n..(i + 1) * n], *r);
+        }
+    })?;
+    Ok((acc.finish(), sums))
+}
+
+/// Rank analysis of an upper-triangular factor (or any square root of the
+/// information), with columns scaled to unit norm so that the result does
+/// not depend on units.
+#[derive(Debug, Clone)]
+pub(crate) struct Analysis {
+    pub n: usize,
+    /// Column norms (the scaling).
+    pub d: Vec<f64>,
+    pub u: Vec<f64>,
+    pub s: Vec<f64>,
+    /// Right singular vectors in scaled coordinates, n x n row-major.
+    pub v: Vec<f64>,
+    pub rank: usize,
+}
+
+impl Analysis {
+    pub fn new(r: &[f64], m: usize, n: usize, rank_tol: f64) -> Option<Analysis> {
+        let mut d = vec![0.0; n];
+        for i in 0..m {
+            for k in 0..n {
+                d[k] += r[i * n + k] * r[i * n + k];
+            }
+        }
+        let d: Vec<f64> = d.iter().map(|x| if *x > 0.0 { x.sqrt() } else { 1.0 }).collect();
+        let scaled: Vec<f64> = (0..m * n).map(|i| r[i] / d[i % n]).collect();
+        // Pad to square so that V is complete (n x n).
+        let rows = m.max(n);
+        let mut sq = vec![0.0; rows * n];
+        sq[..m * n].copy_from_slice(&scaled);
+        let (u, s, v) = svd(&sq, rows, n)?;
+        let smax = s.first().copied().unwrap_or(0.0);
+        let rank = s.iter().filter(|x| **x > rank_tol * smax && **x > 0.0).count();
+        Some(Analysis { n, d, u, s, v, rank })
+    }
+
+    /// Unobservable directions in SI coordinates, each of unit scaled norm.
+    pub fn null_space(&self) -> Vec<Vec<f64>> {
+        (self.rank..self.n).map(|j| (0..self.n).map(|k| self.v[k * self.n + j] / self.d[k]).collect()).collect()
+    }
+
+    /// Whether every unobservable direction lies within `gauge`: at most 1 %
+    /// of its (column-scaled) length outside. Small-angle models make null
+    /// spaces only approximately aligned with the parameters a user names.
+    pub fn gauge_covers(&self, gauge: &[usize]) -> bool {
+        if self.rank == self.n {
+            return true;
+        }
+        (self.rank..self.n).all(|j| {
+            let outside: f64 =
+                (0..self.n).filter(|k| !gauge.contains(k)).map(|k| self.v[k * self.n + j].powi(2)).sum::<f64>();
+            outside.sqrt() < 1e-2
+        })
+    }
+
+    /// Covariance `(J'J)^+` over the observable part, SI, row-major.
+    pub fn covariance(&self) -> Vec<f64> {
+        let n = self.n;
+        let mut c = vec![0.0; n * n];
+        for j in 0..self.rank {
+            let w = 1.0 / (self.s[j] * self.s[j]);
+            for a in 0..n {
+                let va = self.v[a * n + j] / self.d[a];
+                if va == 0.0 {
+                    continue;
+                }
+                for b in 0..n {
+                    c[a * n + b] += w * va * self.v[b * n + j] / self.d[b];
+                }
+            }
+        }
+        c
+    }
+
+    /// The damped step `-(J'J + lambda D'D)^+ J' r` for the factor whose
+    /// scaled SVD this is, given `z = Q' r` (length m of the factor).
+    pub fn step(&self, z: &[f64], m: usize, lambda: f64) -> Vec<f64> {
+        let n = self.n;
+        let k = self.s.len();
+        let mut y = vec![0.0; n];
+        for j in 0..self.rank {
+            let mut uz = 0.0;
+            for (i, zi) in z.iter().enumerate().take(m) {
+                uz += self.u[i * k + j] * zi;
+            }
+            let f = self.s[j] / (self.s[j] * self.s[j] + lambda);
+            for (a, ya) in y.iter_mut().enumerate() {
+                *ya -= self.v[a * n + j] * f * uz;
+            }
+        }
+        (0..n).map(|a| y[a] / self.d[a]).collect()
+    }
+
+    /// The diagonal of `covariance()`, without forming the matrix.
+    pub fn variances(&self) -> Vec<f64> {
+        let n = self.n;
+        (0..n)
+            .map(|a| {
+                let row = &self.v[a * n..a * n + self.rank];
+                let q: f64 = row.iter().zip(&self.s).map(|(v, s)| (v / s) * (v / s)).sum();
+                q / (self.d[a] * self.d[a])
+            })
+            .collect()
+    }
+
+    /// Largest |step_k| / sigma_k.
+    pub fn step_sigmas(&self, step: &[f64]) -> f64 {
+        sigmas_of(step, &self.variances())
+    }
+}
+
+/// The undamped Gauss-Newton step, variances and covariance from the
+/// triangular factor alone, for a factor proven to have full rank:
+/// back-substitution instead of an SVD.
+///
+/// The proof: with columns scaled to unit norm (`R~ = R D^-1`, as
+/// [`Analysis`] scales them), `s_max(R~) <= |R~|_F = sqrt(n)` and
+/// `s_min(R~) >= 1 / |R~^-1|_F`, so `|R~^-1|_F < 1 / (rank_tol sqrt(n))`
+/// implies `s_min > rank_tol s_max`: the SVD would find rank `n` too.
+#[derive(Debug, Clone)]
+pub(crate) struct Triangular {
+    n: usize,
+    /// `R^-1`, upper triangular, row-major.
+    rinv: Vec<f64>,
+}
+
+impl Triangular {
+    /// `None` unless the factor certifiably has full rank at `rank_tol`;
+    /// then only the SVD can say what the data determine.
+    pub fn new(r: &[f64], n: usize, rank_tol: f64) -> Option<Triangular> {
+        if (0..n).any(|i| !(r[i * n + i].is_finite() && r[i * n + i] != 0.0)) {
+            return None;
+        }
+        // Solve R X = I column by column (X upper triangular).
+        let mut rinv = vec![0.0; n * n];
+        for j in 0..n {
+            rinv[j * n + j] = 1.0 / r[j * n + j];
+            for i in (0..j).rev() {
+                let s: f64 = (i + 1..=j).map(|k| r[i * n + k] * rinv[k * n + j]).sum();
+                rinv[i * n + j] = -s / r[i * n + i];
+            }
+        }
+        let t = Triangular { n, rinv };
+        // |R~^-1|_F^2 = sum_i d_i^2 var_i, d_i the column norms of R.
+        let frob2: f64 = t
+            .variances()
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v * (0..=i).map(|k| r[k * n + i] * r[k * n + i]).sum::<f64>())
+            .sum();
+        (frob2.is_finite() && frob2 * rank_tol * rank_tol * (n as f64) < 1.0).then_some(t)
+    }
+
+    /// `-R^-1 z`.
+    pub fn step(&self, z: &[f64]) -> Vec<f64> {
+        let n = self.n;
+        (0..n).map(|i| -(i..n).map(|k| self.rinv[i * n + k] * z[k]).sum::<f64>()).collect()
+    }
+
+    /// The diagonal of `(R'R)^-1 = R^-1 R^-T`.
+    pub fn variances(&self) -> Vec<f64> {
+        let n = self.n;
+        (0..n).map(|i| self.rinv[i * n + i..(i + 1) * n].iter().map(|v| v * v).sum()).collect()
+    }
+
+    /// `(R'R)^-1`, row-major.
+    pub fn covariance(&self) -> Vec<f64> {
+        let n = self.n;
+        let mut c = vec![0.0; n * n];
+        for a in 0..n {
+            for b in a..n {
+                let v: f64 = (b..n).map(|k| self.rinv[a * n + k] * self.rinv[b * n + k]).sum();
+                c[a * n + b] = v;
+                c[b * n + a] = v;
+            }
+        }
+        c
+    }
+}
+
+/// The decrease of the cost the linearisation predicts for `step`:
+/// `|z|^2 - |R step + z|^2`. Below the cost's rounding level a solver has
+/// nothing left to gain, however large the step looks in sigmas.
+pub(crate) fn predicted_decrease(f: &Factor, step: &[f64]) -> f64 {
+    let n = f.n;
+    let after: f64 = (0..n)
+        .map(|i| {
+            let v = f.z[i] + (i..n).map(|k| f.r[i * n + k] * step[k]).sum::<f64>();
+            v * v
+        })
+        .sum();
+    f.z.iter().map(|v| v * v).sum::<f64>() - after
+}
+
+/// Largest |step_k| / sigma_k given the variances.
+pub(crate) fn sigmas_of(step: &[f64], variances: &[f64]) -> f64 {
+    variances.iter().zip(step).filter(|(v, _)| **v > 0.0).map(|(v, s)| s.abs() / v.sqrt()).fold(0.0, f64::max)
+}
+
+/// Removes from `step` its component along the unobservable directions,
+/// measured in the display units of the gauge parameters: among equally
+/// good steps, the one that changes the gauge parameters least.
+pub(crate) fn min_norm_in_gauge(step: &mut [f64], null: &[Vec<f64>], gauge: &[usize], scales: &[f64]) {
+    let k = null.len();
+    if k == 0 {
+        return;
+    }
+    let w = |i: usize| if gauge.contains(&i) { 1.0 / (scales[i] * scales[i]) } else { 0.0 };
+    let n = step.len();
+    // Solve (N' W N) c = N' W step, then step -= N c.
+    let mut g = vec![0.0; k * k];
+    let mut rhs = vec![0.0; k];
+    for a in 0..k {
+        for b in 0..k {
+            g[a * k + b] = (0..n).map(|i| null[a][i] * w(i) * null[b][i]).sum();
+        }
+        rhs[a] = (0..n).map(|i| null[a][i] * w(i) * step[i]).sum();
+    }
+    let Some((u, s, v)) = svd(&g, k, k) else { return };
+    let smax = s.first().copied().unwrap_or(0.0);
+    let mut c = vec![0.0; k];
+    for j in 0..k {
+        if s[j] <= 1e-12 * smax {
+            continue;
+        }
+        let uz: f64 = (0..k).map(|i| u[i * k + j] * rhs[i]).sum();
+        for a in 0..k {
+            c[a] += v[a * k + j] * uz / s[j];
+        }
+    }
+    for (a, ca) in c.iter().enumerate() {
+        for i in 0..n {
+            step[i] -= ca * null[a][i];
+        }
+    }
+}
+
+/// A report for a solve that cannot start or continue.
+pub(crate) fn stopped(
+    status: Status,
+    x: Vec<f64>,
+    a: Option<&Analysis>,
+    groups: Vec<GroupSums>,
+    message: String,
+) -> SolveReport {
+    SolveReport {
+        status,
+        x,
+        covariance: None,
+        iterations: 0,
+        trace: Vec::new(),
+        rank: a.map(|a| a.rank).unwrap_or(0),
+        null_space: a.map(|a| a.null_space()).unwrap_or_default(),
+        gauge_used: false,
+        groups,
+        message: Some(message),
+        variance_factor: None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// On a full-rank factor the back-substitution path and the SVD path
+    /// are the same linear algebra: equal steps and variances.
+    #[test]
+    fn triangular_path_equals_the_svd_path() {
+        let n = 3;
+        let r = [2.0, 0.5, -1.0, 0.0, 1.5, 0.25, 0.0, 0.0, 0.75];
+        let z = [0.3, -1.2, 0.9];
+        let t = Triangular::new(&r, n, 1e-9).expect("well conditioned");
+        let a = Analysis::new(&r, n, n, 1e-12).expect("svd");
+        for (x, y) in t.step(&z).iter().zip(a.step(&z, n, 0.0)) {
+            assert!((x - y).abs() < 1e-13, "{x} vs {y}");
+        }
+        for (x, y) in t.covariance().iter().zip(a.covariance()) {
+            assert!((x - y).abs() < 1e-13, "{x} vs {y}");
+        }
+        // The last column within 1e-10 of the span of the first two: the
+        // SVD finds rank 2 at rank_tol 1e-9, and the certificate fails.
+        let singular = [1.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1e-10];
+        assert_eq!(Analysis::new(&singular, n, n, 1e-9).unwrap().rank, 2);
+        assert!(Triangular::new(&singular, n, 1e-9).is_none());
+    }
+}

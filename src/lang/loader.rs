@@ -1,0 +1,258 @@
+//! Loading a model: the root file and its imports, parsed and checked.
+//!
+//! Imports are resolved relative to the importing file and must stay inside
+//! the root file's folder tree; a file imported twice is loaded once, and a
+//! cycle of imports is an error that names the cycle.
+
+use crate::base::diagnostic::{Diagnostic, Kind};
+use crate::base::source::{FileId, Sources, Span};
+use crate::lang::check;
+use crate::lang::model::Model;
+use crate::lang::syntax::{self, ast};
+use std::path::{Path, PathBuf};
+
+/// A model with the sources its diagnostics point into.
+#[derive(Debug)]
+pub struct Loaded {
+    pub sources: Sources,
+    pub result: Result<Model, Vec<Diagnostic>>,
+}
+
+impl Loaded {
+    pub fn diagnostics(&self) -> &[Diagnostic] {
+        match &self.result {
+            Ok(_) => &[],
+            Err(d) => d,
+        }
+    }
+}
+
+/// Loads, parses and checks the model in `path`.
+pub fn load(path: &Path) -> Loaded {
+    load_with(path, &[])
+}
+
+/// [`load`] with constants overridden: `(name, value text)` pairs, the
+/// value written as in a model (`45 deg`).
+pub fn load_with(path: &Path, overrides: &[(String, String)]) -> Loaded {
+    let mut sources = Sources::new();
+    let mut diags = Vec::new();
+    let root_dir = match path.canonicalize() {
+        Ok(p) => p.parent().map(Path::to_path_buf).unwrap_or_default(),
+        Err(e) => {
+            diags.push(Diagnostic::error(Kind::Io, format!("cannot read `{}` ({})", path.display(), e.kind())));
+            return Loaded { sources, result: Err(diags) };
+        }
+    };
+    let mut files = Vec::new();
+    let mut poisoned = Vec::new();
+    let mut stack = Vec::new();
+    let display = path.display().to_string();
+    let names =
+        Names { root_dir: root_dir.clone(), shown_dir: path.parent().map(Path::to_path_buf).unwrap_or_default() };
+    visit(path, display, None, &names, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
+    let mut parsed = Vec::new();
+    for (name, text) in overrides {
+        let id = sources.add(PathBuf::from(format!("--set {name}")), format!("--set {name}"), text.clone());
+        let span = crate::base::source::Span::new(id, 0, text.len());
+        match syntax::parse_expr(id, text) {
+            Ok(e) => parsed.push((ast::Ident { name: name.clone(), span }, e)),
+            Err(d) => diags.push(d),
+        }
+    }
+    finish(sources, files, diags, poisoned, &parsed)
+}
+
+/// Parses and checks a model given as text (imports resolve against `dir`).
+pub fn load_str(name: &str, text: &str, dir: &Path) -> Loaded {
+    let mut sources = Sources::new();
+    let mut diags = Vec::new();
+    let mut files = Vec::new();
+    let mut poisoned = Vec::new();
+    let root_dir = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
+    let id = sources.add(root_dir.join(name), name, text);
+    let mut stack = vec![root_dir.join(name)];
+    let names = Names { root_dir: root_dir.clone(), shown_dir: dir.to_path_buf() };
+    parse_and_follow(id, &names, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
+    finish(sources, files, diags, poisoned, &[])
+}
+
+fn finish(
+    sources: Sources,
+    files: Vec<ast::File>,
+    mut diags: Vec<Diagnostic>,
+    poisoned: Vec<String>,
+    overrides: &[(ast::Ident, ast::Expr)],
+) -> Loaded {
+    match check::check_full(&sources, &files, &poisoned, overrides) {
+        Ok(model) if diags.is_empty() => Loaded { sources, result: Ok(model) },
+        Ok(_) => Loaded { sources, result: Err(diags) },
+        Err(more) => {
+            diags.extend(more);
+            Loaded { sources, result: Err(diags) }
+        }
+    }
+}
+
+/// The root folder, and how to show paths inside it: relative to the folder
+/// the root file was named from, so that every file of a model is shown the
+/// same way.
+struct Names {
+    root_dir: PathBuf,
+    shown_dir: PathBuf,
+}
+
+impl Names {
+    fn show(&self, canon: &Path) -> String {
+        match canon.strip_prefix(&self.root_dir) {
+            Ok(rel) => self.shown_dir.join(rel).display().to_string(),
+            Err(_) => canon.display().to_string(),
+        }
+    }
+}
+
+/// Resolves `.` and `..` without touching the file system.
+fn lexical(p: &Path) -> PathBuf {
+    let mut out = PathBuf::new();
+    for c in p.components() {
+        match c {
+            std::path::Component::ParentDir => {
+                out.pop();
+            }
+            std::path::Component::CurDir => {}
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+#[allow(clippy::too_many_arguments)]
+fn visit(
+    path: &Path,
+    display: String,
+    from: Option<Span>,
+    names: &Names,
+    sources: &mut Sources,
+    files: &mut Vec<ast::File>,
+    stack: &mut Vec<PathBuf>,
+    diags: &mut Vec<Diagnostic>,
+    poisoned: &mut Vec<String>,
+) {
+    let root_dir = names.root_dir.as_path();
+    // Refuse paths that leave the root folder before asking the file system
+    // anything about them.
+    if from.is_some() {
+        let abs = if path.is_absolute() {
+            path.to_path_buf()
+        } else {
+            std::env::current_dir().unwrap_or_default().join(path)
+        };
+        if !lexical(&abs).starts_with(root_dir) {
+            let d = escape_error(&display, from, names);
+            diags.push(d);
+            return;
+        }
+    }
+    let canon = match path.canonicalize() {
+        Ok(p) => p,
+        Err(e) => {
+            let mut d = Diagnostic::error(Kind::Import, format!("cannot find `{display}` ({})", e.kind()));
+            if let Some(s) = from {
+                d = d.at(s, "imported here");
+            }
+            diags.push(d);
+            return;
+        }
+    };
+    if let Some(pos) = stack.iter().position(|p| *p == canon) {
+        let chain: Vec<String> = stack[pos..].iter().chain(std::iter::once(&canon)).map(|p| names.show(p)).collect();
+        let mut d =
+            Diagnostic::error(Kind::Import, "cyclic import").with_note(format!("import chain: {}", chain.join(" -> ")));
+        if let Some(s) = from {
+            d = d.at(s, "this import closes the cycle");
+        }
+        diags.push(d);
+        return;
+    }
+    if sources.find_path(&canon).is_some() {
+        return; // already loaded through another import
+    }
+    if !canon.starts_with(root_dir) {
+        diags.push(escape_error(&display, from, names));
+        return;
+    }
+    let text = match std::fs::read_to_string(&canon) {
+        Ok(t) => t,
+        Err(e) => {
+            let mut d = Diagnostic::error(Kind::Io, format!("cannot read `{display}` ({})", e.kind()));
+            if let Some(s) = from {
+                d = d.at(s, "imported here");
+            }
+            diags.push(d);
+            return;
+        }
+    };
+    let shown = if from.is_some() { names.show(&canon) } else { display };
+    let id = sources.add(canon.clone(), shown, text);
+    stack.push(canon);
+    parse_and_follow(id, names, sources, files, stack, diags, poisoned);
+}
+
+fn escape_error(display: &str, from: Option<Span>, names: &Names) -> Diagnostic {
+    let shown =
+        if names.shown_dir.as_os_str().is_empty() { ".".to_string() } else { names.shown_dir.display().to_string() };
+    let mut d = Diagnostic::error(Kind::Import, format!("`{display}` is outside the model's folder"))
+        .with_note(format!("imports must stay inside the folder of the root model ({shown})"));
+    if let Some(s) = from {
+        d = d.at(s, "escapes the root folder");
+    }
+    d
+}
+
+fn parse_and_follow(
+    id: FileId,
+    names: &Names,
+    sources: &mut Sources,
+    files: &mut Vec<ast::File>,
+    stack: &mut Vec<PathBuf>,
+    diags: &mut Vec<Diagnostic>,
+    poisoned: &mut Vec<String>,
+) {
+    let (text, path) = match sources.get(id) {
+        Some(f) => (f.text.clone(), f.path.clone()),
+        None => return,
+    };
+    let (file, syntax_errors) = syntax::parse(id, &text);
+    if !syntax_errors.is_empty() {
+        poisoned.extend(declared_words(&text));
+    }
+    diags.extend(syntax_errors);
+    let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+    for item in &file.items {
+        if let ast::Item::Import { path: p, span } = item {
+            let target = dir.join(p);
+            visit(&target, p.clone(), Some(*span), names, sources, files, stack, diags, poisoned);
+        }
+    }
+    stack.pop();
+    files.push(file);
+}
+
+/// Names that lines of a file declare, read without the parser: used after
+/// a syntax error so that references to a broken declaration stay silent.
+fn declared_words(text: &str) -> Vec<String> {
+    const DECL: &[&str] = &["const", "param", "let", "fn", "measure", "control", "schedule", "stage"];
+    let mut out = Vec::new();
+    for line in text.lines() {
+        let mut words = line.split(|c: char| !(c.is_ascii_alphanumeric() || c == '_')).filter(|w| !w.is_empty());
+        if let (Some(kw), Some(name)) = (words.next(), words.next())
+            && DECL.contains(&kw)
+        {
+            out.push(name.to_string());
+            if kw == "control" {
+                out.extend(words.take_while(|w| *w != "rad").map(str::to_string));
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,406 @@
+//! The checked model: plain data, every name resolved, every constant in SI.
+//!
+//! This is what checking produces and what everything downstream (tapes,
+//! simulation, solvers, analysis) reads. It holds no syntax and no spans
+//! beyond those kept for later diagnostics.
+
+use crate::base::settings::SolverSpec;
+use crate::base::source::Span;
+use crate::base::units::{Dim, Unit};
+use crate::lang::ir::{Env, Expr, FnDef, Slot, Val};
+
+#[derive(Debug, Clone)]
+pub struct Model {
+    pub name: String,
+    pub consts: Vec<ConstDef>,
+    pub groups: Vec<ParamGroup>,
+    /// One entry per parameter scalar, in slot order.
+    pub slots: Vec<SlotInfo>,
+    pub controls: Vec<Control>,
+    pub channels: Vec<Channel>,
+    /// Every `let` (model- and stage-level), indexed by [`Expr::Let`].
+    pub lets: Vec<Expr>,
+    pub fns: Vec<FnDef>,
+    pub schedules: Vec<Schedule>,
+    pub stages: Vec<Stage>,
+    pub simulate: Simulate,
+    pub recordings: Vec<Recording>,
+    pub intervals: Vec<IntervalSet>,
+    /// Every aggregate (`mean(acc in x_p)`), indexed by [`Expr::Aggregate`].
+    pub aggregates: Vec<Aggregate>,
+    /// `correct` declarations: what `calc apply` writes.
+    pub corrections: Vec<Correction>,
+    /// `export` declarations, by format name.
+    pub exports: Vec<Export>,
+}
+
+impl Model {
+    pub fn env(&self) -> Env<'_> {
+        Env { lets: &self.lets, fns: &self.fns }
+    }
+
+    pub fn stage(&self, name: &str) -> Option<usize> {
+        self.stages.iter().position(|s| s.name == name)
+    }
+
+    pub fn group(&self, name: &str) -> Option<&ParamGroup> {
+        self.groups.iter().find(|g| g.name == name)
+    }
+
+    /// The slot of `name` or `name[label]`.
+    pub fn slot(&self, name: &str) -> Option<Slot> {
+        self.slots.iter().position(|s| s.name == name)
+    }
+
+    pub fn initial_values(&self) -> Vec<f64> {
+        self.slots.iter().map(|s| s.init).collect()
+    }
+
+    pub fn truth_values(&self) -> Vec<f64> {
+        self.simulate.truth.clone()
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct ConstDef {
+    pub name: String,
+    pub value: Val<f64>,
+    pub dim: Dim,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct ParamGroup {
+    pub name: String,
+    /// Element labels; empty for a scalar parameter.
+    pub labels: Vec<String>,
+    pub first: Slot,
+    pub len: usize,
+    pub dim: Dim,
+    /// The unit estimates are shown in.
+    pub show: Unit,
+    pub fixed: bool,
+    /// The stage that declares it, for stage-local parameters.
+    pub stage: Option<usize>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct SlotInfo {
+    /// `b[x]`, or `c` for a scalar parameter.
+    pub name: String,
+    pub group: usize,
+    pub init: f64,
+    pub prior_sigma: Option<f64>,
+    pub bounds: Option<(f64, f64)>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Control {
+    pub name: String,
+    pub dim: Dim,
+    pub unit: Unit,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct Noise {
+    /// Standard deviation of one sample, SI.
+    pub sigma: f64,
+    /// Sample rate, Hz.
+    pub rate: f64,
+}
+
+/// A measured quantity and its forward model.
+#[derive(Debug, Clone)]
+pub struct Channel {
+    pub name: String,
+    pub labels: Vec<String>,
+    /// The unit of data files.
+    pub unit: Unit,
+    /// The unit errors of this channel are shown in.
+    pub show: Unit,
+    /// Forward model in terms of parameters and controls; `None` for a
+    /// channel known only from recorded data (it cannot be simulated).
+    pub model: Option<Expr>,
+    pub noise: Option<Noise>,
+    pub span: Span,
+}
+
+impl Channel {
+    pub fn len(&self) -> usize {
+        self.labels.len().max(1)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// `N[x]`, or `N` for a scalar channel.
+    pub fn component_name(&self, k: usize) -> String {
+        if self.labels.is_empty() { self.name.clone() } else { format!("{}[{}]", self.name, self.labels[k]) }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Schedule {
+    pub name: String,
+    /// Control index of each column.
+    pub columns: Vec<usize>,
+    pub rows: Vec<ScheduleRow>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct ScheduleRow {
+    pub label: String,
+    /// SI values, one per column, "unchanged" marks already filled in.
+    pub values: Vec<f64>,
+    /// Dwell time in seconds, if the row or the schedule declares one.
+    pub dwell: Option<f64>,
+}
+
+/// A file of samples (`recording`): where it is and how to read it.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    pub name: String,
+    /// Resolved against the folder of the file that declares it.
+    pub path: std::path::PathBuf,
+    /// Lines skipped before the header or the first sample.
+    pub skip: usize,
+    /// Column names of a file without a header line.
+    pub columns: Option<Vec<String>>,
+    /// Samples per second.
+    pub rate: Option<f64>,
+    /// The column holding each sample's time and its scale to seconds.
+    pub time: Option<(String, f64)>,
+    /// The column naming each sample's interval.
+    pub label: Option<String>,
+    /// Measured channels and the columns of their components.
+    pub data: Vec<(usize, Vec<String>)>,
+    pub span: Span,
+}
+
+/// Where an interval set's intervals come from.
+#[derive(Debug, Clone)]
+pub enum IntervalSource {
+    /// One interval per run of samples with the same label; with `only`,
+    /// just the runs with those labels.
+    Labels { only: Option<Vec<String>> },
+    /// Start and end sample indices (0-based, inclusive) in a file.
+    File(std::path::PathBuf),
+    /// Still periods of a channel, found by a sliding-window variance.
+    Detect { channel: usize, settings: DetectSettings },
+}
+
+/// Settings of the still-period detector (documented in docs/recordings.md).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectSettings {
+    /// Length of the initial still period whose variance is the reference, s.
+    pub init: f64,
+    /// Samples in the variance window (odd).
+    pub window: usize,
+    /// Multiples of the reference variance tried as thresholds.
+    pub thresholds: Vec<f64>,
+    /// Fewest intervals a threshold must give to be tried.
+    pub min_intervals: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct IntervalSet {
+    pub name: String,
+    pub recording: usize,
+    pub source: IntervalSource,
+    /// The schedule whose positions the intervals are: row labels match
+    /// interval labels, and give each interval its control values.
+    pub schedule: Option<usize>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AggKind {
+    Mean,
+    Sum,
+    /// The sum times the sample interval.
+    Integral,
+}
+
+impl AggKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            AggKind::Mean => "mean",
+            AggKind::Sum => "sum",
+            AggKind::Integral => "integral",
+        }
+    }
+}
+
+/// `mean(EXPR in a, b)`: `EXPR` evaluated on every sample of the intervals
+/// labelled `a` and `b` of the stage's interval set, then reduced.
+#[derive(Debug, Clone)]
+pub struct Aggregate {
+    pub kind: AggKind,
+    pub arg: Expr,
+    pub labels: Vec<String>,
+    /// The interval set of the stage it appears in.
+    pub set: usize,
+    /// Number of scalar elements (1 for a scalar).
+    pub len: usize,
+    /// Whether `arg` reads parameters (then it is re-evaluated as they change).
+    pub reads_params: bool,
+    pub span: Span,
+}
+
+/// `correct NAME : UNIT = EXPR`: corrected output, per sample.
+#[derive(Debug, Clone)]
+pub struct Correction {
+    pub name: String,
+    pub labels: Vec<String>,
+    pub unit: Unit,
+    pub expr: Expr,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub enum ExportValue {
+    Text(String),
+    Null,
+    /// An expression of the parameters, written in a unit (SI per unit).
+    Number {
+        expr: Expr,
+        scale: f64,
+    },
+}
+
+#[derive(Debug, Clone)]
+pub struct Export {
+    pub format: String,
+    pub items: Vec<(String, ExportValue)>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub enum StageSource {
+    /// One row of data per schedule position.
+    Schedule { schedule: usize, dwell: Option<f64> },
+    /// One row per interval of a recording (the mean of its samples), or
+    /// with `take`, its first `take` samples as rows.
+    Intervals { set: usize, take: Option<usize> },
+    /// A time series: samples at `start + k * step` up to `end`.
+    Time { start: f64, end: f64, step: f64 },
+    /// No data of its own: observations read earlier stages' estimates.
+    Estimates,
+}
+
+impl StageSource {
+    pub fn is_time(&self) -> bool {
+        matches!(self, StageSource::Time { .. })
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Observation {
+    pub name: String,
+    /// The residual: model minus measurement, or `lhs - rhs`.
+    pub residual: Expr,
+    /// Number of scalar residuals.
+    pub len: usize,
+    pub dim: Dim,
+    /// Explicit standard deviation of the residual, if declared.
+    pub sigma: Option<Expr>,
+    /// `observe N`: the residual is channel N's model minus its data.
+    pub channel: Option<usize>,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GaugeKind {
+    /// Among equally good solutions, the smallest change of these slots.
+    MinNorm,
+}
+
+#[derive(Debug, Clone)]
+pub struct Gauge {
+    pub kind: GaugeKind,
+    pub slots: Vec<Slot>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConstraintKind {
+    /// `expr == 0`
+    Eq,
+    /// `expr <= 0`
+    Le,
+}
+
+#[derive(Debug, Clone)]
+pub struct Constraint {
+    pub expr: Expr,
+    pub kind: ConstraintKind,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct Repeat {
+    pub max: u64,
+    /// Evaluated after each solve; stop when true.
+    pub until: Expr,
+    /// Control offsets added before the next pass: (control, amount).
+    pub adjust: Vec<(usize, Expr)>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Samples {
+    /// One averaged row per position (noise sigma / sqrt(rate * dwell)).
+    Averaged,
+    /// Every sample is its own row.
+    Kept,
+}
+
+#[derive(Debug, Clone)]
+pub struct Stage {
+    pub name: String,
+    pub source: StageSource,
+    /// Stages whose estimates this one starts from, in order.
+    pub from: Vec<usize>,
+    /// Stages whose estimates and covariance become this stage's prior,
+    /// and the slots the prior is for (empty: every slot they share).
+    pub prior_from: Vec<usize>,
+    pub prior_slots: Vec<Slot>,
+    /// Controls the stage defines (for time series, functions of time).
+    pub controls: Vec<(usize, Expr)>,
+    pub observations: Vec<Observation>,
+    /// Slots estimated, in declaration order.
+    pub estimate: Vec<Slot>,
+    /// Slots held fixed, with the value to hold them at if given.
+    pub fixes: Vec<(Slot, Option<f64>)>,
+    pub gauges: Vec<Gauge>,
+    pub solver: SolverSpec,
+    pub repeat: Option<Repeat>,
+    pub constraints: Vec<Constraint>,
+    /// Noise overrides for simulation in this stage: (channel, noise).
+    pub noise: Vec<(usize, Noise)>,
+    pub samples: Option<Samples>,
+    /// Simulate with this stage's noise stream instead of its own.
+    pub stream: Option<usize>,
+    /// Channels the stage's observations read as data.
+    pub channels: Vec<usize>,
+    /// `set p = EXPR` in order: a closed-form stage (no solver).
+    pub sets: Vec<(Vec<Slot>, Expr)>,
+    /// `sigma auto`: every observation has unit weight (sigma 1 in SI), and
+    /// the covariance is scaled by the a-posteriori variance factor
+    /// chi2 / (rows - rank).
+    pub sigma_auto: bool,
+    pub span: Span,
+}
+
+#[derive(Debug, Clone)]
+pub struct Simulate {
+    /// Truth value of every slot (the initial value unless declared).
+    pub truth: Vec<f64>,
+    /// Which slots had a declared truth.
+    pub declared: Vec<bool>,
+    pub noise: Vec<(usize, Noise)>,
+    pub seed: u64,
+    pub samples: Samples,
+}

@@ -1,0 +1,491 @@
+//! SVG plots of a stage's residuals, drawn with plotters' SVG backend.
+//!
+//! Pure rendering of a [`ResidualTable`]: every number drawn comes from
+//! [`crate::study::residuals`]; here they are only scaled to a display unit and,
+//! for long time series, decimated. Decimation is deterministic: the rows
+//! are cut into at most [`BUCKETS`] consecutive buckets and each bucket
+//! contributes its smallest and its largest value (in row order), so that
+//! the envelope of the noise and every outlier stay visible.
+//!
+//! Text is written as SVG `<text>` elements for the viewer to render;
+//! plotters lays it out with its built-in estimate of text extents, so no
+//! font file or font library is involved.
+
+use crate::base::diagnostic::{Diagnostic, Kind};
+use crate::base::fmt::g;
+use crate::base::units::Unit;
+use crate::lang::model::Model;
+use crate::study::residuals::{ResidualTable, Sides};
+use plotters::coord::Shift;
+use plotters::coord::types::RangedCoordf64;
+use plotters::prelude::*;
+use std::ops::Range;
+
+/// Written right after the opening `<svg ...>` tag of every file: `calc
+/// plot` overwrites only files that carry it.
+pub const MARKER: &str = "<!-- written by calc plot -->";
+
+/// At most this many buckets per series of a time series (each gives two
+/// points).
+pub const BUCKETS: usize = 1500;
+
+/// Buckets of the averaged data in the lower panel of a fit plot.
+const MEAN_BUCKETS: usize = 240;
+
+const WIDTH: u32 = 1200;
+/// Width of the legend right of each panel.
+const LEGEND: u32 = 230;
+const PANEL: u32 = 260;
+const TITLE: u32 = 56;
+
+const BAND: RGBColor = RGBColor(190, 215, 245);
+const EDGE: RGBColor = RGBColor(230, 120, 20);
+const RESID: RGBColor = RGBColor(25, 80, 160);
+const DATA: RGBColor = RGBColor(160, 160, 160);
+const MEAN: RGBColor = RGBColor(40, 40, 40);
+const FIT: RGBColor = RGBColor(200, 40, 30);
+
+/// One rendered file.
+#[derive(Debug, Clone)]
+pub struct Svg {
+    /// The file name: `<stage>_residuals.svg`, `<stage>_fit.svg`.
+    pub file: String,
+    pub text: String,
+}
+
+/// The plots of a stage: its residuals, and for a time series with a
+/// measured side the data and the fitted model.
+pub fn render(model: &Model, t: &ResidualTable) -> Result<Vec<Svg>, Diagnostic> {
+    let stage = &model.stages[t.stage].name;
+    if t.n_components() == 0 || t.n_rows() == 0 {
+        return Err(Diagnostic::error(Kind::Data, format!("stage `{stage}` has no residuals to plot")));
+    }
+    let pass = if t.pass > 0 { format!(" (pass {})", t.pass + 1) } else { String::new() };
+    let rows = if t.time_series { "samples" } else { "rows" };
+    let sub = format!("{}; {} {rows}", model.name, t.n_rows());
+    let mut out = Vec::new();
+    let head = format!("stage {stage}{pass}: residuals at the final estimates");
+    let text = if t.time_series {
+        draw(t.n_components(), &head, &sub, |area, c| residuals_over_time(area, t, c))?
+    } else {
+        draw(t.n_components(), &head, &sub, |area, c| residuals_by_row(area, t, c))?
+    };
+    out.push(Svg { file: format!("{stage}_residuals.svg"), text });
+    let fits: Vec<usize> = (0..t.n_components()).filter(|c| t.components[*c].has_fit()).collect();
+    if t.time_series && !fits.is_empty() {
+        let head = format!("stage {stage}{pass}: the data and the fitted model");
+        let text = draw(2 * fits.len(), &head, &sub, |area, k| {
+            let c = fits[k / 2];
+            if k % 2 == 0 { fit_over_time(area, t, c) } else { fit_averaged(area, t, c) }
+        })?;
+        out.push(Svg { file: format!("{stage}_fit.svg"), text });
+    }
+    Ok(out)
+}
+
+type Area<'a> = DrawingArea<SVGBackend<'a>, Shift>;
+type Chart<'a, 'b> = ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+type Drawn<T = ()> = Result<T, Box<dyn std::error::Error>>;
+
+/// How a legend entry is drawn.
+#[derive(Clone, Copy)]
+enum Swatch {
+    Fill(RGBColor),
+    Line(RGBColor, u32),
+    Dot(RGBColor),
+}
+
+/// A legend entry: its swatch, its text and an optional second line.
+struct Entry(Swatch, String, Option<String>);
+
+/// A file of `panels` panels stacked under a title and a subtitle, each
+/// with its legend on the right.
+fn draw(
+    panels: usize,
+    title: &str,
+    sub: &str,
+    mut panel: impl FnMut(&Area, usize) -> Drawn<Vec<Entry>>,
+) -> Result<String, Diagnostic> {
+    let mut buf = String::new();
+    let height = TITLE + PANEL * panels as u32;
+    let r: Drawn = (|| {
+        let root = SVGBackend::with_string(&mut buf, (WIDTH, height)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let (head, body) = root.split_vertically(TITLE);
+        head.draw(&Text::new(title.to_string(), (16, 10), ("sans-serif", 19).into_font()))?;
+        head.draw(&Text::new(sub.to_string(), (16, 34), ("sans-serif", 13).into_font().color(&RGBColor(90, 90, 90))))?;
+        for (k, area) in body.split_evenly((panels, 1)).iter().enumerate() {
+            let (plot, side) = area.split_horizontally(WIDTH - LEGEND);
+            let entries = panel(&plot, k)?;
+            legend(&side, &entries)?;
+        }
+        root.present()?;
+        Ok(())
+    })();
+    r.map_err(|e| Diagnostic::bug(format!("drawing a plot: {e}")))?;
+    // The marker goes inside the root element, after its opening tag.
+    match buf.find("<svg").and_then(|s| buf[s..].find('>').map(|e| s + e + 1)) {
+        Some(at) => buf.insert_str(at, &format!("\n{MARKER}")),
+        None => return Err(Diagnostic::bug("plotters wrote no <svg> element")),
+    }
+    Ok(buf)
+}
+
+fn legend(area: &Area, entries: &[Entry]) -> Drawn {
+    let font = ("sans-serif", 13).into_font();
+    let small = ("sans-serif", 11).into_font().color(&RGBColor(90, 90, 90));
+    let mut y = 44;
+    for Entry(swatch, text, more) in entries {
+        let (x0, x1) = (8, 30);
+        match *swatch {
+            Swatch::Fill(c) => area.draw(&Rectangle::new([(x0, y - 6), (x1, y + 6)], c.filled()))?,
+            Swatch::Line(c, w) => area.draw(&PathElement::new(vec![(x0, y), (x1, y)], c.stroke_width(w)))?,
+            Swatch::Dot(c) => area.draw(&Circle::new(((x0 + x1) / 2, y), 3, c.filled()))?,
+        }
+        area.draw(&Text::new(text.clone(), (38, y - 7), font.clone()))?;
+        if let Some(m) = more {
+            y += 16;
+            area.draw(&Text::new(m.clone(), (38, y - 7), small.clone()))?;
+        }
+        y += 24;
+    }
+    Ok(())
+}
+
+/// A display unit for values shown in `show`: `show` itself, times a power
+/// of 1000 when the values are far from 1 in it (`ppm` for dimensionless
+/// millionths).
+fn display_unit(show: &Unit, largest: f64) -> (f64, String) {
+    let base = show.scale;
+    let m = largest / base;
+    if !(m.is_finite() && m > 0.0) || (1e-2..1e4).contains(&m) {
+        return (base, show.text.clone());
+    }
+    let e = 3 * (m.log10() / 3.0).floor() as i32;
+    let text = match (show.text.as_str(), e) {
+        ("1", -6) => "ppm".to_string(),
+        ("1", -9) => "ppb".to_string(),
+        ("1", _) => format!("1e{e}"),
+        (u, _) => format!("1e{e} {u}"),
+    };
+    (base * 10f64.powi(e), text)
+}
+
+fn largest(vals: impl Iterator<Item = f64>) -> f64 {
+    vals.filter(|v| v.is_finite()).map(f64::abs).fold(0.0, f64::max)
+}
+
+fn bounds(vals: impl Iterator<Item = f64>) -> (f64, f64) {
+    vals.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)))
+}
+
+/// A y range holding `lo..hi` with a margin (a unit range around a
+/// constant).
+fn y_range(lo: f64, hi: f64) -> Range<f64> {
+    if !(lo.is_finite() && hi.is_finite()) || lo > hi {
+        return -1.0..1.0;
+    }
+    let span = hi - lo;
+    let pad = if span > 0.0 { 0.08 * span } else { lo.abs().max(1.0) * 0.1 };
+    (lo - pad)..(hi + pad)
+}
+
+fn x_range(x: &[f64]) -> Range<f64> {
+    let (lo, hi) = bounds(x.iter().copied());
+    if lo.is_finite() && hi > lo { lo..hi } else { y_range(lo, hi) }
+}
+
+/// Tick labels in 4 significant digits; a tick that is zero up to rounding
+/// is `0`.
+fn tick(span: f64) -> impl Fn(&f64) -> String {
+    move |v: &f64| if v.abs() <= 1e-9 * span { "0".to_string() } else { g(*v, 4) }
+}
+
+/// A chart in `area` with light axes and no minor grid.
+fn chart<'a, 'b>(area: &'a Area<'b>, caption: &str, x: Range<f64>, y: Range<f64>) -> Drawn<Chart<'a, 'b>> {
+    Ok(ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 15))
+        .margin(8)
+        .x_label_area_size(36)
+        .y_label_area_size(64)
+        .build_cartesian_2d(x, y)?)
+}
+
+/// The caption of a residual panel: the component, the unit and what the
+/// residual is.
+fn residual_caption(t: &ResidualTable, c: usize, unit: &str) -> String {
+    let comp = &t.components[c];
+    let what = match comp.sides {
+        Some(Sides::ModelMinusData) => ", model - data",
+        Some(Sides::DataMinusModel) => ", data - model",
+        None => "",
+    };
+    format!("{} [{unit}]{what}", comp.name)
+}
+
+/// Schedule rows: one x position per row, labelled.
+fn residuals_by_row(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry>> {
+    let n = t.n_rows();
+    let r: Vec<f64> = (0..n).map(|k| t.residual(k, c)).collect();
+    let s: Vec<f64> = (0..n).map(|k| t.sigma(k, c)).collect();
+    let (scale, unit) = display_unit(&t.components[c].show, largest(r.iter().chain(&s).copied()));
+    let r: Vec<f64> = r.iter().map(|v| v / scale).collect();
+    let s: Vec<f64> = s.iter().map(|v| v / scale).collect();
+    let (lo, hi) = bounds(r.iter().copied().chain(s.iter().flat_map(|v| [*v, -v])).chain([0.0]));
+    let yr = y_range(lo, hi);
+    let mut ch = chart(area, &residual_caption(t, c, &unit), -0.5..n as f64 - 0.5, yr.clone())?;
+    let labels = &t.labels;
+    let x_fmt = |x: &f64| {
+        let k = x.round();
+        // A sample of an interval (`take`) is labelled `INTERVAL#k`: the
+        // axis names the interval.
+        if (x - k).abs() < 1e-6 && k >= 0.0 && (k as usize) < n {
+            labels[k as usize].split('#').next().unwrap_or_default().to_string()
+        } else {
+            String::new()
+        }
+    };
+    let y_fmt = tick(yr.end - yr.start);
+    ch.configure_mesh()
+        .disable_x_mesh()
+        .light_line_style(TRANSPARENT)
+        .bold_line_style(BLACK.mix(0.12))
+        .x_labels(n.min(40))
+        .x_label_formatter(&x_fmt)
+        .y_label_formatter(&y_fmt)
+        .x_desc(if t.time_series { "sample" } else { "position" })
+        .y_desc(format!("residual [{unit}]"))
+        .draw()?;
+    ch.draw_series(s.iter().enumerate().filter(|(_, v)| v.is_finite()).map(|(k, v)| {
+        let x = k as f64;
+        Rectangle::new([(x - 0.5, -v), (x + 0.5, *v)], BAND.filled())
+    }))?;
+    ch.draw_series(std::iter::once(PathElement::new(vec![(-0.5, 0.0), (n as f64 - 0.5, 0.0)], BLACK.mix(0.5))))?;
+    let pts: Vec<(f64, f64)> =
+        r.iter().enumerate().filter(|(_, v)| v.is_finite()).map(|(k, v)| (k as f64, *v)).collect();
+    ch.draw_series(std::iter::once(PathElement::new(pts.clone(), RESID.mix(0.45))))?;
+    ch.draw_series(pts.iter().map(|p| Circle::new(*p, 3, RESID.filled())))?;
+    let mut entries = vec![Entry(Swatch::Dot(RESID), "residual".into(), None)];
+    if s.iter().any(|v| v.is_finite()) {
+        entries.push(Entry(Swatch::Fill(BAND), "±1 sigma".into(), Some("the row's standard deviation".into())));
+    }
+    Ok(entries)
+}
+
+/// The time axis: hours, minutes or seconds, whichever suits the span.
+fn time_unit(t: &ResidualTable) -> (f64, &'static str) {
+    let (lo, hi) = bounds(t.times.iter().copied());
+    let span = hi - lo;
+    if span >= 2.0 * 3600.0 {
+        (3600.0, "h")
+    } else if span >= 120.0 {
+        (60.0, "min")
+    } else {
+        (1.0, "s")
+    }
+}
+
+/// Row ranges of at most `max` consecutive buckets covering `n` rows.
+fn buckets(n: usize, max: usize) -> impl Iterator<Item = Range<usize>> {
+    let b = n.min(max).max(1);
+    (0..b).map(move |k| (k * n / b)..((k + 1) * n / b)).filter(|r| !r.is_empty())
+}
+
+/// Min/max decimation of `v` against `x`: every point if there are few, else
+/// each bucket's smallest and largest value, in row order.
+fn decimate(x: &[f64], v: &[f64]) -> Vec<(f64, f64)> {
+    let n = v.len();
+    if n <= 2 * BUCKETS {
+        return x.iter().zip(v).filter(|(_, v)| v.is_finite()).map(|(x, v)| (*x, *v)).collect();
+    }
+    let mut out = Vec::with_capacity(2 * BUCKETS);
+    for b in buckets(n, BUCKETS) {
+        let (mut lo, mut hi) = (None::<usize>, None::<usize>);
+        for k in b {
+            if !v[k].is_finite() {
+                continue;
+            }
+            if lo.is_none_or(|j| v[k] < v[j]) {
+                lo = Some(k);
+            }
+            if hi.is_none_or(|j| v[k] > v[j]) {
+                hi = Some(k);
+            }
+        }
+        let mut ks: Vec<usize> = lo.into_iter().chain(hi).collect();
+        ks.sort_unstable();
+        ks.dedup();
+        out.extend(ks.into_iter().map(|k| (x[k], v[k])));
+    }
+    out
+}
+
+/// A note on how many rows each pair of drawn points stands for.
+fn per_bucket(n: usize) -> Option<String> {
+    (n > 2 * BUCKETS).then(|| format!("min and max of each {} samples", n.div_ceil(BUCKETS)))
+}
+
+/// The largest finite value of each bucket, at the bucket's first and last
+/// time (a step curve).
+fn bucket_max(x: &[f64], v: &[f64]) -> Vec<(f64, f64)> {
+    buckets(v.len(), BUCKETS)
+        .filter_map(|b| {
+            let m = v[b.clone()].iter().copied().filter(|s| s.is_finite()).fold(f64::NAN, f64::max);
+            m.is_finite().then(|| [(x[b.start], m), (x[b.end - 1], m)])
+        })
+        .flatten()
+        .collect()
+}
+
+/// The mean of each bucket, at the bucket's middle time.
+fn bucket_mean(x: &[f64], v: &[f64], max: usize) -> Vec<(f64, f64)> {
+    buckets(v.len(), max)
+        .filter_map(|b| {
+            let vals: Vec<f64> = v[b.clone()].iter().copied().filter(|s| s.is_finite()).collect();
+            let mean = vals.iter().sum::<f64>() / vals.len() as f64;
+            (!vals.is_empty()).then(|| ((x[b.start] + x[b.end - 1]) / 2.0, mean))
+        })
+        .collect()
+}
+
+fn time_mesh(ch: &mut Chart, x: &Range<f64>, y: &Range<f64>, tu: &str, ydesc: &str) -> Drawn {
+    let xf = tick(x.end - x.start);
+    let yf = tick(y.end - y.start);
+    ch.configure_mesh()
+        .light_line_style(TRANSPARENT)
+        .bold_line_style(BLACK.mix(0.12))
+        .x_label_formatter(&xf)
+        .y_label_formatter(&yf)
+        .x_desc(format!("time [{tu}]"))
+        .y_desc(ydesc)
+        .draw()?;
+    Ok(())
+}
+
+fn residuals_over_time(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry>> {
+    let n = t.n_rows();
+    let (ts, tu) = time_unit(t);
+    let x: Vec<f64> = t.times.iter().map(|v| v / ts).collect();
+    let r: Vec<f64> = (0..n).map(|k| t.residual(k, c)).collect();
+    let s: Vec<f64> = (0..n).map(|k| t.sigma(k, c)).collect();
+    let (scale, unit) = display_unit(&t.components[c].show, largest(s.iter().chain(&r).copied()));
+    let r: Vec<f64> = r.iter().map(|v| v / scale).collect();
+    let s: Vec<f64> = s.iter().map(|v| v / scale).collect();
+    let line = decimate(&x, &r);
+    let band = bucket_max(&x, &s);
+    let (lo, hi) = bounds(line.iter().map(|p| p.1).chain(band.iter().flat_map(|p| [p.1, -p.1])).chain([0.0]));
+    let (xr, yr) = (x_range(&x), y_range(lo, hi));
+    let mut ch = chart(area, &residual_caption(t, c, &unit), xr.clone(), yr.clone())?;
+    time_mesh(&mut ch, &xr, &yr, tu, &format!("residual [{unit}]"))?;
+    let lower: Vec<(f64, f64)> = band.iter().map(|(x, s)| (*x, -s)).collect();
+    if !band.is_empty() {
+        let poly: Vec<(f64, f64)> = band.iter().copied().chain(lower.iter().rev().copied()).collect();
+        ch.draw_series(std::iter::once(Polygon::new(poly, BAND.filled())))?;
+    }
+    ch.draw_series(std::iter::once(PathElement::new(line, RESID.mix(0.8))))?;
+    // The band's edges go over the residuals, which cover most of it.
+    if !band.is_empty() {
+        ch.draw_series([PathElement::new(band.clone(), EDGE), PathElement::new(lower, EDGE)])?;
+    }
+    let mut entries = vec![Entry(Swatch::Line(RESID, 1), "residual".into(), per_bucket(n))];
+    if !band.is_empty() {
+        entries.push(Entry(Swatch::Line(EDGE, 1), "±1 sigma".into(), Some("the sample's standard deviation".into())));
+    }
+    Ok(entries)
+}
+
+/// The fit panels' common display unit and the measured and fitted values
+/// of `c` in it.
+fn fit_values(t: &ResidualTable, c: usize) -> (Vec<f64>, Vec<f64>, String) {
+    let n = t.n_rows();
+    let m: Vec<f64> = (0..n).map(|k| t.measured(k, c)).collect();
+    let f: Vec<f64> = (0..n).map(|k| t.fitted(k, c)).collect();
+    let (scale, unit) = display_unit(&t.components[c].show, largest(m.iter().chain(&f).copied()));
+    (m.iter().map(|v| v / scale).collect(), f.iter().map(|v| v / scale).collect(), unit)
+}
+
+/// The data (min/max envelope) with the fitted model over them.
+fn fit_over_time(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry>> {
+    let (ts, tu) = time_unit(t);
+    let x: Vec<f64> = t.times.iter().map(|v| v / ts).collect();
+    let (m, f, unit) = fit_values(t, c);
+    let data = decimate(&x, &m);
+    let fit = decimate(&x, &f);
+    let (lo, hi) = bounds(data.iter().chain(&fit).map(|p| p.1));
+    let (xr, yr) = (x_range(&x), y_range(lo, hi));
+    let name = &t.components[c].name;
+    let mut ch = chart(area, &format!("{name} [{unit}]: the data and the model"), xr.clone(), yr.clone())?;
+    time_mesh(&mut ch, &xr, &yr, tu, &format!("{name} [{unit}]"))?;
+    ch.draw_series(std::iter::once(PathElement::new(data, DATA)))?;
+    ch.draw_series(std::iter::once(PathElement::new(fit, FIT.stroke_width(2))))?;
+    Ok(vec![
+        Entry(Swatch::Line(DATA, 1), "data".into(), per_bucket(t.n_rows())),
+        Entry(Swatch::Line(FIT, 2), "fitted model".into(), None),
+    ])
+}
+
+/// The data averaged over buckets, with the fitted model: the fit at the
+/// scale of the signal rather than of the noise.
+fn fit_averaged(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry>> {
+    let (ts, tu) = time_unit(t);
+    let x: Vec<f64> = t.times.iter().map(|v| v / ts).collect();
+    let (m, f, unit) = fit_values(t, c);
+    let n = t.n_rows();
+    let mean = bucket_mean(&x, &m, MEAN_BUCKETS);
+    let fit = decimate(&x, &f);
+    let (lo, hi) = bounds(mean.iter().chain(&fit).map(|p| p.1));
+    let (xr, yr) = (x_range(&x), y_range(lo, hi));
+    let per = n.div_ceil(MEAN_BUCKETS.min(n).max(1));
+    let name = &t.components[c].name;
+    let caption = format!("{name} [{unit}]: the data averaged, and the model");
+    let mut ch = chart(area, &caption, xr.clone(), yr.clone())?;
+    time_mesh(&mut ch, &xr, &yr, tu, &format!("{name} [{unit}]"))?;
+    ch.draw_series(std::iter::once(PathElement::new(mean.clone(), MEAN.mix(0.7))))?;
+    ch.draw_series(mean.iter().map(|p| Circle::new(*p, 2, MEAN.filled())))?;
+    ch.draw_series(std::iter::once(PathElement::new(fit, FIT.stroke_width(2))))?;
+    let what = if per > 1 { Some(format!("mean of each {per} samples")) } else { None };
+    Ok(vec![Entry(Swatch::Dot(MEAN), "data".into(), what), Entry(Swatch::Line(FIT, 2), "fitted model".into(), None)])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn decimation_keeps_extremes_in_order() {
+        let n = 10 * BUCKETS;
+        let x: Vec<f64> = (0..n).map(|k| k as f64).collect();
+        let mut v: Vec<f64> = (0..n).map(|k| (k as f64 * 0.1).sin()).collect();
+        v[1234] = 50.0;
+        v[777] = -50.0;
+        let d = decimate(&x, &v);
+        assert!(d.len() <= 2 * BUCKETS);
+        assert!(d.contains(&(1234.0, 50.0)) && d.contains(&(777.0, -50.0)));
+        assert!(d.windows(2).all(|w| w[0].0 < w[1].0));
+        // Deterministic, and every point is a real sample.
+        assert_eq!(d, decimate(&x, &v));
+        assert!(d.iter().all(|(x, y)| v[*x as usize] == *y));
+    }
+
+    #[test]
+    fn buckets_cover_every_row_once() {
+        for (n, max) in [(10, 3), (3, 10), (1_000_001, 1500)] {
+            let bs: Vec<_> = buckets(n, max).collect();
+            assert!(bs.len() <= max);
+            assert_eq!(bs.first().unwrap().start, 0);
+            assert_eq!(bs.last().unwrap().end, n);
+            assert!(bs.windows(2).all(|w| w[0].end == w[1].start));
+        }
+    }
+
+    #[test]
+    fn display_units() {
+        let one = Unit::si(crate::base::units::Dim::NONE);
+        assert_eq!(display_unit(&one, 5e-6), (1e-6, "ppm".to_string()));
+        assert_eq!(display_unit(&one, 0.5), (1.0, "1".to_string()));
+        let acc = crate::base::units::Dim([2, -4, 0, 0]);
+        let ug = Unit { text: "ug".into(), scale: 9.80665e-6, dim: acc };
+        assert_eq!(display_unit(&ug, 3e-5).1, "ug");
+        assert_eq!(display_unit(&Unit::si(acc), 3e-5), (1e-6, "1e-6 m/s^2".to_string()));
+    }
+}

@@ -1,0 +1,233 @@
+//! Monte Carlo: repeated simulate-and-estimate, compared with the truth and
+//! with the Cramer-Rao bound.
+//!
+//! Trial `k` runs the pipeline on noise stream `k` (see [`crate::base::noise`]);
+//! trials run in parallel on rayon, each thread with its own compiled
+//! [`Runner`], and the statistics are reduced in trial order, so the result
+//! is the same for every thread count.
+//!
+//! The bound and the target come from one noise-free run of the same
+//! pipeline (the ideal experiment): its estimates are what the estimators
+//! aim at (they differ from the truth where a stage's model leaves an error
+//! term out, as the coarse stage leaves out K2), its covariances are the
+//! Cramer-Rao bounds of the stages as declared (priors included).
+
+use crate::base::diagnostic::{Diagnostic, Kind};
+use crate::engine::pipeline::{Options, RunResult, Runner};
+use crate::lang::ir::Slot;
+use crate::lang::model::{Model, StageSource};
+use rayon::prelude::*;
+use serde::Serialize;
+
+pub struct McOptions<'a> {
+    pub trials: usize,
+    pub seed: Option<u64>,
+    /// Worker threads (`None`: rayon's default).
+    pub threads: Option<usize>,
+    /// Stop after this stage.
+    pub last: Option<usize>,
+    /// Called after each trial (from any thread).
+    pub progress: Option<&'a (dyn Fn() + Sync)>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct McParam {
+    pub stage: String,
+    pub name: String,
+    pub unit: String,
+    /// All SI.
+    pub truth: Option<f64>,
+    /// The noise-free estimate.
+    pub target: f64,
+    /// Cramer-Rao bound (1-sigma) of the stage as declared.
+    pub crlb: Option<f64>,
+    /// Mean error against the truth.
+    pub bias: Option<f64>,
+    /// RMS error against the truth.
+    pub rms: Option<f64>,
+    pub mean_sigma: f64,
+    /// CRLB^2 / mean squared error against the truth.
+    pub efficiency: Option<f64>,
+    /// CRLB^2 / mean squared error about the target.
+    pub efficiency_about_target: Option<f64>,
+    /// Display-unit scale (SI per display unit).
+    pub scale: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct McReport {
+    pub model: String,
+    pub trials: usize,
+    /// Trials in which some stage did not converge (left out of the
+    /// statistics).
+    pub failed: usize,
+    pub params: Vec<McParam>,
+}
+
+/// One trial's outcome: per stage, the estimates, sigmas and truths of its
+/// unknowns (the truth can differ between trials where `repeat ... adjust`
+/// turned a control by an estimated amount).
+struct Trial {
+    ok: bool,
+    stages: Vec<StageTrial>,
+}
+
+struct StageTrial {
+    values: Vec<f64>,
+    sigmas: Vec<f64>,
+    truth: Vec<Option<f64>>,
+}
+
+fn summarise(r: &RunResult, n_stages: usize) -> Trial {
+    let ok = r.ok() && r.stages.len() == n_stages;
+    let stages = r
+        .stages
+        .iter()
+        .map(|s| StageTrial {
+            values: s.free.iter().map(|f| s.values[*f]).collect(),
+            sigmas: s.free.iter().map(|f| s.sigma(*f).unwrap_or(f64::NAN)).collect(),
+            truth: s.free.iter().map(|f| s.truth.as_ref().and_then(|t| t[*f])).collect(),
+        })
+        .collect();
+    Trial { ok, stages }
+}
+
+pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnostic> {
+    if opts.trials == 0 {
+        return Err(Diagnostic::error(Kind::Value, "at least one trial is needed"));
+    }
+    let last = opts.last.unwrap_or(model.stages.len().saturating_sub(1));
+    // Every trial would see the same recorded samples: nothing to repeat.
+    if let Some(st) = model.stages.iter().take(last + 1).find(|s| matches!(s.source, StageSource::Intervals { .. })) {
+        return Err(Diagnostic::error(
+            Kind::Data,
+            format!("stage `{}` reads a recording: Monte Carlo needs stages on simulated data", st.name),
+        )
+        .with_help("`calc run` reports the sigmas and correlations of a stage on recorded data"));
+    }
+    let n_stages = last + 1;
+    let base = Options { seed: opts.seed, last: Some(last), ..Options::default() };
+    let ideal = Runner::new(model).run(&Options { noise_free: true, ..base.clone() })?;
+    if !ideal.ok() {
+        return Err(Diagnostic::error(
+            Kind::Solver,
+            "the noise-free run does not converge, so there is no bound to compare with",
+        )
+        .with_help("`calc run` shows which stage fails"));
+    }
+    let work = || -> Result<Vec<Trial>, Diagnostic> {
+        (0..opts.trials)
+            .into_par_iter()
+            .map_init(
+                || Runner::new(model),
+                |runner, k| {
+                    let r = runner.run(&Options { trial: k as u64 + 1, ..base.clone() });
+                    if let Some(p) = opts.progress {
+                        p();
+                    }
+                    r.map(|r| summarise(&r, n_stages))
+                },
+            )
+            .collect()
+    };
+    let trials = match opts.threads {
+        Some(t) => rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build()
+            .map_err(|e| Diagnostic::error(Kind::Io, format!("cannot start {t} threads: {e}")))?
+            .install(work)?,
+        None => work()?,
+    };
+    let good: Vec<&Trial> = trials.iter().filter(|t| t.ok).collect();
+    let failed = trials.len() - good.len();
+    let mut params = Vec::new();
+    for (k, st) in ideal.stages.iter().enumerate() {
+        for (j, s) in st.free.iter().enumerate() {
+            params.push(param(model, st, k, j, *s, &good));
+        }
+    }
+    Ok(McReport { model: model.name.clone(), trials: opts.trials, failed, params })
+}
+
+fn param(
+    model: &Model,
+    ideal: &crate::engine::pipeline::StageResult,
+    k: usize,
+    j: usize,
+    s: Slot,
+    good: &[&Trial],
+) -> McParam {
+    let n = good.len().max(1) as f64;
+    let truth = ideal.truth.as_ref().and_then(|t| t[s]);
+    let target = ideal.values[s];
+    let sigmas: Vec<f64> = good.iter().map(|t| t.stages[k].sigmas[j]).collect();
+    let crlb = ideal.sigma(s);
+    // Errors against each trial's own truth; about the target, the
+    // noise-free run's error is taken off.
+    let errors: Option<Vec<f64>> =
+        good.iter().map(|t| t.stages[k].truth[j].map(|tr| t.stages[k].values[j] - tr)).collect();
+    let (bias, rms, efficiency, about) = match (&errors, truth) {
+        (Some(e), Some(t)) if !e.is_empty() => {
+            let m = e.iter().map(|x| x * x).sum::<f64>() / n;
+            let offset = target - t;
+            let mt = e.iter().map(|x| (x - offset) * (x - offset)).sum::<f64>() / n;
+            (Some(e.iter().sum::<f64>() / n), Some(m.sqrt()), crlb.map(|c| c * c / m), crlb.map(|c| c * c / mt))
+        }
+        _ => {
+            let values: Vec<f64> = good.iter().map(|t| t.stages[k].values[j]).collect();
+            let mt = values.iter().map(|v| (v - target) * (v - target)).sum::<f64>() / n;
+            (None, None, None, crlb.map(|c| c * c / mt))
+        }
+    };
+    let g = &model.groups[model.slots[s].group];
+    McParam {
+        stage: model.stages[ideal.stage].name.clone(),
+        name: model.slots[s].name.clone(),
+        unit: g.show.text.clone(),
+        truth,
+        target,
+        crlb,
+        bias,
+        rms,
+        mean_sigma: sigmas.iter().sum::<f64>() / n,
+        efficiency,
+        efficiency_about_target: about,
+        scale: g.show.scale,
+    }
+}
+
+impl McReport {
+    pub fn render(&self) -> String {
+        use crate::base::fmt::{g, table};
+        let mut out = format!(
+            "{} trials{}\n",
+            self.trials,
+            if self.failed > 0 { format!(", {} failed", self.failed) } else { String::new() }
+        );
+        let header: Vec<String> =
+            ["stage", "parameter", "unit", "bias", "RMS error", "mean sigma", "CRLB", "efficiency", "about target"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect();
+        let d = |v: Option<f64>, s: f64| v.map(|x| g(x / s, 3)).unwrap_or_else(|| "-".into());
+        let rows: Vec<Vec<String>> = self
+            .params
+            .iter()
+            .map(|p| {
+                vec![
+                    p.stage.clone(),
+                    p.name.clone(),
+                    p.unit.clone(),
+                    d(p.bias, p.scale),
+                    d(p.rms, p.scale),
+                    g(p.mean_sigma / p.scale, 3),
+                    d(p.crlb, p.scale),
+                    p.efficiency.map(|e| format!("{e:.3}")).unwrap_or_else(|| "-".into()),
+                    p.efficiency_about_target.map(|e| format!("{e:.3}")).unwrap_or_else(|| "-".into()),
+                ]
+            })
+            .collect();
+        out.push_str(&table(&header, &rows));
+        out
+    }
+}
