@@ -51,7 +51,7 @@ const COARSE_FREE: [&str; N_FREE] = [
 
 fn load_model() -> Model {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/space_stable_18pos.cal");
-    let loaded = calc::load(&path);
+    let loaded = calc::lang::loader::load(&path);
     match loaded.result {
         Ok(m) => m,
         Err(d) => panic!("{} does not load: {d:?}", path.display()),

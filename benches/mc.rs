@@ -14,7 +14,7 @@ const TRIALS: usize = 200;
 
 fn bench(c: &mut Criterion) {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/space_stable_18pos.cal");
-    let loaded = calc::load(&path);
+    let loaded = calc::lang::loader::load(&path);
     let model = loaded.result.expect("the reference model checks");
     let last = model.stage("fine");
     let mut g = c.benchmark_group("mc_device_level");

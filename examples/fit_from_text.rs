@@ -5,9 +5,6 @@
 //! cargo run --example fit_from_text
 //! ```
 
-use calc::engine::data::{RowSource, Table};
-use calc::engine::pipeline::{self, Options};
-
 const MODEL: &str = r#"
 model "temperature drift of a bias"
 control T : 1                      # temperature, in degrees above 20 C
@@ -27,13 +24,15 @@ simulate {
 "#;
 
 fn main() {
-    let loaded = calc::load_str("drift.cal", MODEL, std::path::Path::new("."));
-    let model = loaded.result.unwrap_or_else(|d| panic!("{}", calc::base::diagnostic::render_all(&d, &loaded.sources)));
+    let model: calc::Model = MODEL.parse().unwrap_or_else(|e| panic!("{e}"));
     // Simulated from the model's own `simulate` block.
-    let result = pipeline::run(&model, &Options { keep_rows: true, ..Options::default() }).expect("runs");
-    let report = calc::out::report::RunReport::new(&model, &result);
-    print!("{}", report.render());
+    let opts = calc::Options { keep_rows: true, ..calc::Options::default() };
+    let results = calc::run(&model, &opts).unwrap_or_else(|e| panic!("{e}"));
+    print!("{}", results.report().render());
+    let drift = results.stage("drift").expect("the stage ran");
+    let b1 = drift.estimate("b1").expect("b1 is estimated");
+    println!("b1 = {:.2} +- {:.2} {}", b1.value, b1.sigma.unwrap_or(f64::NAN), b1.unit);
     // The rows the stage saw, as an integrator could log them.
-    let rows: &Table = result.stages[0].passes[0].rows.as_ref().expect("kept");
-    println!("{} rows, first: {} -> {:?}", rows.len(), rows.label(0), &rows.rows[0].data);
+    let rows = drift.rows().expect("kept");
+    println!("{} rows, first: {} -> {:?}", rows.rows.len(), rows.labels[0], &rows.rows[0].data);
 }

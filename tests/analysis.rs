@@ -54,7 +54,7 @@ stage fit on pts {
   observe y
   estimate a, b
 }";
-    let l = calc::load_str("line.cal", text, &common::path("tests"));
+    let l = calc::lang::loader::load_str("line.cal", text, &common::path("tests"));
     let m = l.result.unwrap_or_else(|d| panic!("{}", calc::base::diagnostic::render_all(&d, &l.sources)));
     let a = analysis(&m, "fit");
     let (n, su, suu): (f64, f64, f64) = (5.0, 10.0, 30.0);
@@ -139,6 +139,6 @@ fn design_beats_or_matches_the_paper_schedule() {
     assert!(d.crlb.iter().all(|c| c.is_some()));
     // The text is a schedule calc accepts.
     let text = format!("control t1, t2, t3 : rad\n{}", d.text);
-    let l = calc::load_str("designed.cal", &text, &common::path("tests"));
+    let l = calc::lang::loader::load_str("designed.cal", &text, &common::path("tests"));
     assert!(l.result.is_ok(), "{}", calc::base::diagnostic::render_all(l.diagnostics(), &l.sources));
 }

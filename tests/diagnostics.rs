@@ -63,13 +63,13 @@ fn redact_root(text: &str) -> String {
 
 /// Loads a model on a separate thread, so that a panic or a hang becomes a
 /// reported failure instead of taking the whole suite down.
-fn load_guarded(path: &Path) -> Result<calc::Loaded, String> {
+fn load_guarded(path: &Path) -> Result<calc::lang::loader::Loaded, String> {
     let (tx, rx) = mpsc::channel();
     let owned = path.to_path_buf();
     let worker = std::thread::Builder::new()
         .name(format!("load {}", path.display()))
         .spawn(move || {
-            let _ = tx.send(calc::load(&owned));
+            let _ = tx.send(calc::lang::loader::load(&owned));
         })
         .map_err(|e| format!("cannot spawn a loader thread: {e}"))?;
     match rx.recv_timeout(TIMEOUT) {
@@ -101,7 +101,7 @@ fn description(text: &str) -> Option<String> {
 }
 
 /// Problems with the diagnostics of one case that a snapshot cannot show.
-fn structural_problems(case: &str, loaded: &calc::Loaded, diags: &[Diagnostic]) -> Vec<String> {
+fn structural_problems(case: &str, loaded: &calc::lang::loader::Loaded, diags: &[Diagnostic]) -> Vec<String> {
     let mut problems = Vec::new();
     if !diags.iter().any(Diagnostic::is_error) {
         problems.push(format!("{case}: expected at least one error, got none"));

@@ -121,7 +121,7 @@ fn included_files_match_the_fenced_blocks() {
 fn example_models_check_clean() {
     let mut problems = Vec::new();
     for ex in example_models() {
-        let loaded = calc::load(&common::path(&ex));
+        let loaded = calc::lang::loader::load(&common::path(&ex));
         if loaded.result.is_err() || !loaded.diagnostics().is_empty() {
             problems
                 .push(format!("{ex}:\n{}", calc::base::diagnostic::render_all(loaded.diagnostics(), &loaded.sources)));

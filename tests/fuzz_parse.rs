@@ -146,7 +146,7 @@ fn peer_text() -> String {
 
 fn run(text: &str) {
     let start = Instant::now();
-    let loaded = calc::load_str("fuzz.cal", text, &common::path("models"));
+    let loaded = calc::lang::loader::load_str("fuzz.cal", text, &common::path("models"));
     // Rendering must not panic either.
     let _ = calc::base::diagnostic::render_all(loaded.diagnostics(), &loaded.sources);
     for d in loaded.diagnostics() {

@@ -12,7 +12,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 /// The layers, lowest first. A layer may use itself and every layer before it.
-const LAYERS: [&str; 5] = ["base", "lang", "engine", "study", "out"];
+const LAYERS: [&str; 6] = ["base", "lang", "engine", "study", "out", "api"];
 
 fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
     for e in std::fs::read_dir(dir).unwrap() {

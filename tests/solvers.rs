@@ -10,7 +10,7 @@ use calc::engine::pipeline::{Options, RunResult, run};
 use calc::engine::solve::Status;
 
 fn model(text: &str) -> Model {
-    let l = calc::load_str("t.cal", text, &common::path("tests"));
+    let l = calc::lang::loader::load_str("t.cal", text, &common::path("tests"));
     match l.result {
         Ok(m) => m,
         Err(d) => panic!("{}", calc::base::diagnostic::render_all(&d, &l.sources)),

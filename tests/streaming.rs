@@ -54,7 +54,7 @@ simulate {
 /// Peak live heap bytes during a run with `n` samples per stage.
 fn peak(n: usize) -> usize {
     let text = MODEL.replace("SPAN", &format!("{} s", n - 1));
-    let l = calc::load_str("stream.cal", &text, std::path::Path::new("."));
+    let l = calc::lang::loader::load_str("stream.cal", &text, std::path::Path::new("."));
     let m = l.result.expect("checks");
     let base = LIVE.load(Ordering::Relaxed);
     PEAK.store(base, Ordering::Relaxed);

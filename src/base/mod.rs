@@ -4,6 +4,7 @@
 
 pub mod diagnostic;
 pub mod fmt;
+pub mod matrix;
 pub mod noise;
 pub mod output;
 pub mod settings;

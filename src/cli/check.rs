@@ -7,7 +7,7 @@ pub fn run(files: &[PathBuf], format: DiagFormat) -> i32 {
     let mut code = exit::OK;
     let mut json = Vec::new();
     for f in files {
-        let loaded = calc::load(f);
+        let loaded = calc::lang::loader::load(f);
         let diags = loaded.diagnostics();
         if !diags.is_empty() {
             code = exit::MODEL;

@@ -239,7 +239,7 @@ pub fn main() -> i32 {
 
 /// Loads a model, printing its diagnostics on failure.
 pub fn load_or_report(file: &std::path::Path) -> Result<(calc::base::source::Sources, calc::Model), i32> {
-    let loaded = calc::load(file);
+    let loaded = calc::lang::loader::load(file);
     match loaded.result {
         Ok(m) => Ok((loaded.sources, m)),
         Err(diags) => {

@@ -37,7 +37,7 @@ pub(super) fn load(file: &Path, set: &[String]) -> Result<(Sources, Model), i32>
             return Err(exit::USAGE);
         }
     };
-    let loaded = calc::load_with(file, &overrides);
+    let loaded = calc::lang::loader::load_with(file, &overrides);
     match loaded.result {
         Ok(m) => Ok((loaded.sources, m)),
         Err(diags) => {

@@ -85,7 +85,10 @@ fn finish(
     overrides: &[(ast::Ident, ast::Expr)],
 ) -> Loaded {
     match check::check_full(&sources, &files, &poisoned, overrides) {
-        Ok(model) if diags.is_empty() => Loaded { sources, result: Ok(model) },
+        Ok(mut model) if diags.is_empty() => {
+            model.sources = sources.clone();
+            Loaded { sources, result: Ok(model) }
+        }
         Ok(_) => Loaded { sources, result: Err(diags) },
         Err(more) => {
             diags.extend(more);

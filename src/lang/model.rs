@@ -5,13 +5,16 @@
 //! beyond those kept for later diagnostics.
 
 use crate::base::settings::SolverSpec;
-use crate::base::source::Span;
+use crate::base::source::{Sources, Span};
 use crate::base::units::{Dim, Unit};
 use crate::lang::ir::{Env, Expr, FnDef, Slot, Val};
 
 #[derive(Debug, Clone)]
 pub struct Model {
     pub name: String,
+    /// The text of every file of the model: what the spans of its
+    /// diagnostics (checking, data, solving) point into.
+    pub sources: Sources,
     pub consts: Vec<ConstDef>,
     pub groups: Vec<ParamGroup>,
     /// One entry per parameter scalar, in slot order.

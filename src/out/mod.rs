@@ -5,5 +5,6 @@
 pub mod apply;
 pub mod calfile;
 pub mod export;
+#[cfg(feature = "plot")]
 pub mod plot;
 pub mod report;

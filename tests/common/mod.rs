@@ -13,7 +13,7 @@ pub fn root() -> PathBuf {
 /// Loads a model relative to the crate root; panics with the rendered
 /// diagnostics if it does not check.
 pub fn model(rel: &str) -> Model {
-    let loaded = calc::load(&root().join(rel));
+    let loaded = calc::lang::loader::load(&root().join(rel));
     match loaded.result {
         Ok(m) => m,
         Err(d) => panic!("{rel} does not check:\n{}", calc::base::diagnostic::render_all(&d, &loaded.sources)),

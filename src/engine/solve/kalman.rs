@@ -16,7 +16,6 @@
 //! Estimation*, 2006, ch. 6.
 
 use super::*;
-use faer::Mat;
 
 pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
     let SolveInput { problem, rows, x0, spec, gauge, scales: _ } = input;
@@ -193,7 +192,8 @@ impl Filter {
         }
         let n = self.n;
         // QR of [R z; h y].
-        let m = Mat::<f64>::from_fn(n + 1, n + 1, |i, k| {
+        let w = n + 1;
+        let rr = qr_r(w, w, |i, k| {
             if i < n {
                 if k < n { self.r[i * n + k] } else { self.z[i] }
             } else if k < n {
@@ -202,13 +202,11 @@ impl Filter {
                 y
             }
         });
-        let qr = m.qr();
-        let rr = qr.thin_R();
         for i in 0..n {
             for k in 0..n {
-                self.r[i * n + k] = if k >= i { rr[(i, k)] } else { 0.0 };
+                self.r[i * n + k] = rr[i * w + k];
             }
-            self.z[i] = rr[(i, n)];
+            self.z[i] = rr[i * w + n];
         }
         self.time_update();
     }
@@ -220,7 +218,8 @@ impl Filter {
             return;
         }
         let n = self.n;
-        let m = Mat::<f64>::from_fn(2 * n, 2 * n + 1, |i, k| {
+        let w = 2 * n + 1;
+        let rr = qr_r(2 * n, w, |i, k| {
             if i < n {
                 if k == i { 1.0 / self.qs[i].max(f64::MIN_POSITIVE) } else { 0.0 }
             } else {
@@ -234,13 +233,11 @@ impl Filter {
                 }
             }
         });
-        let qr = m.qr();
-        let rr = qr.thin_R();
         for i in 0..n {
             for k in 0..n {
-                self.r[i * n + k] = if k >= i { rr[(n + i, n + k)] } else { 0.0 };
+                self.r[i * n + k] = if k >= i { rr[(n + i) * w + n + k] } else { 0.0 };
             }
-            self.z[i] = rr[(n + i, 2 * n)];
+            self.z[i] = rr[(n + i) * w + 2 * n];
         }
     }
 

@@ -1,9 +1,14 @@
-//! The dense linear algebra of the solvers, in one place (faer, run
-//! sequentially: at these sizes threads only cost time).
+//! The dense linear algebra of the solvers, in one place (nalgebra).
 //!
-//! Matrices cross this boundary as row-major `Vec<f64>`.
+//! Matrices cross this boundary as row-major `Vec<f64>`. nalgebra replaced
+//! faer here: at the sizes calc solves (a reference stage has 14 to 18
+//! unknowns, a model at most about 64) it is as fast or faster (QR of
+//! 527 x 15: 45 against 69 us; SVD of 54 x 14: 33 against 46 us; faer wins
+//! from about 33 columns up, by 1.2x to 1.6x at 65), and it saves faer's
+//! 49 crates in every build. The figures are from a criterion comparison
+//! of the two on one machine, recorded in ARCHITECTURE.md.
 
-use faer::Mat;
+use nalgebra::DMatrix;
 
 /// Streams whitened rows `[j | r]` into the triangular factor of the
 /// augmented least-squares matrix, a block of rows at a time, so that
@@ -37,7 +42,6 @@ pub struct Factor {
 
 impl Accumulator {
     pub fn new(n: usize) -> Accumulator {
-        faer::set_global_parallelism(faer::Par::Seq);
         Accumulator { n, r: vec![0.0; (n + 1) * (n + 1)], buf: Vec::new(), buf_rows: 0, cost: 0.0, rows: 0 }
     }
 
@@ -71,14 +75,7 @@ impl Accumulator {
             return;
         }
         let m = w + self.buf_rows;
-        let a = Mat::<f64>::from_fn(m, w, |i, k| if i < w { self.r[i * w + k] } else { self.buf[(i - w) * w + k] });
-        let qr = a.qr();
-        let r = qr.thin_R();
-        for i in 0..w {
-            for k in 0..w {
-                self.r[i * w + k] = if k >= i { r[(i, k)] } else { 0.0 };
-            }
-        }
+        self.r = qr_r(m, w, |i, k| if i < w { self.r[i * w + k] } else { self.buf[(i - w) * w + k] });
         self.buf.clear();
         self.buf_rows = 0;
     }
@@ -131,18 +128,40 @@ impl Accumulator {
     }
 }
 
+/// The triangular factor `R` (min(m, n) x n, row-major, zero below the
+/// diagonal) of the QR decomposition of the m x n matrix with entries
+/// `a(i, k)`.
+pub fn qr_r(m: usize, n: usize, a: impl Fn(usize, usize) -> f64) -> Vec<f64> {
+    let k = m.min(n);
+    if k == 0 {
+        return Vec::new();
+    }
+    let r = DMatrix::from_fn(m, n, a).qr().r();
+    let mut out = vec![0.0; k * n];
+    for i in 0..k {
+        for j in i..n {
+            out[i * n + j] = r[(i, j)];
+        }
+    }
+    out
+}
+
 /// Thin SVD `A = U S V'` of a row-major m x n matrix: (U m x k, S, V n x k),
-/// singular values in decreasing order. `None` if the SVD fails.
+/// singular values in decreasing order. `None` if the matrix is not finite
+/// or the SVD does not converge.
 pub fn svd(a: &[f64], m: usize, n: usize) -> Option<(Vec<f64>, Vec<f64>, Vec<f64>)> {
-    faer::set_global_parallelism(faer::Par::Seq);
     if m == 0 || n == 0 {
         return Some((Vec::new(), Vec::new(), Vec::new()));
     }
-    let mat = Mat::<f64>::from_fn(m, n, |i, j| a[i * n + j]);
-    let svd = mat.thin_svd().ok()?;
+    if a.iter().any(|x| !x.is_finite()) {
+        return None;
+    }
+    // Bounded iterations: a matrix that does not converge is reported, not
+    // iterated on forever. Sorted in decreasing order by nalgebra.
+    let svd = DMatrix::from_row_slice(m, n, a).try_svd(true, true, f64::EPSILON, 100 * (m + n) * m.min(n))?;
     let k = m.min(n);
-    let s: Vec<f64> = (0..k).map(|i| svd.S().column_vector()[i]).collect();
-    let (u, v) = (svd.U(), svd.V());
+    let s: Vec<f64> = svd.singular_values.iter().copied().collect();
+    let (u, vt) = (svd.u?, svd.v_t?);
     let mut uu = vec![0.0; m * k];
     let mut vv = vec![0.0; n * k];
     for i in 0..m {
@@ -152,7 +171,7 @@ pub fn svd(a: &[f64], m: usize, n: usize) -> Option<(Vec<f64>, Vec<f64>, Vec<f64
     }
     for i in 0..n {
         for j in 0..k {
-            vv[i * k + j] = v[(i, j)];
+            vv[i * k + j] = vt[(j, i)];
         }
     }
     if s.iter().any(|x| !x.is_finite()) {

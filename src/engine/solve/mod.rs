@@ -24,7 +24,7 @@ use crate::base::diagnostic::Diagnostic;
 use crate::base::settings::{SolverKind, SolverSpec};
 use crate::engine::data::RowSource;
 use crate::engine::problem::{GroupSums, Problem};
-use linalg::{Accumulator, Factor, svd};
+use linalg::{Accumulator, Factor, qr_r, svd};
 use serde::Serialize;
 
 /// How a solve ended.

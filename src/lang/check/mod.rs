@@ -367,6 +367,7 @@ impl<'a> Checker<'a> {
         let name = self.model_name.as_ref().map(|(n, _)| n.clone()).unwrap_or_default();
         self.model = Some(Model {
             name,
+            sources: Sources::default(),
             consts: self
                 .const_decls
                 .iter()
