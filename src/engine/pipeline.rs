@@ -679,8 +679,7 @@ fn interval_rows(
                 sigma: vec![f64::NAN; layout.width],
             };
             for (c, cols) in &samples.channels {
-                let noise =
-                    stage.noise.iter().find(|(k, _)| k == c).map(|(_, nz)| nz).or(model.channels[*c].noise.as_ref());
+                let noise = crate::engine::data::effective_noise(model, stage, *c);
                 for (k, col) in cols.iter().enumerate() {
                     let idx = layout.offsets[*c] + k;
                     row.data[idx] = col[a..b].iter().sum::<f64>() / n;

@@ -275,21 +275,7 @@ impl Problem {
         let nd = self.data_cols.len();
         let ncols = n + nd + self.est_cols.len();
         // Covariance among the estimate inputs (stages are independent).
-        let ne = self.est_cols.len();
-        let mut est_cov = vec![0.0; ne * ne];
-        for a in 0..ne {
-            for b in 0..ne {
-                let ((sa, xa), (sb, xb)) = (self.est_cols[a], self.est_cols[b]);
-                if sa != sb {
-                    continue;
-                }
-                if let Some((_, free, c)) = self.estimate_cov.iter().find(|e| e.0 == sa)
-                    && let (Some(i), Some(j)) = (free.iter().position(|s| *s == xa), free.iter().position(|s| *s == xb))
-                {
-                    est_cov[a * ne + b] = c[i * free.len() + j];
-                }
-            }
-        }
+        let est_cov = estimate_covariance(&self.est_cols, &self.estimate_cov);
         let n_out = self.tape.n_outputs();
         let total = rows.len();
         let mut start = 0;
@@ -367,27 +353,13 @@ impl Problem {
                 cov.resize(l * l, 0.0);
                 for (a, ra) in joint.iter().enumerate() {
                     for (b, rb) in joint.iter().enumerate().take(a + 1) {
-                        let mut c = 0.0;
-                        for (d, idx) in self.data_cols.iter().enumerate() {
-                            let da = jac[ra * ncols + n + d];
-                            let db = jac[rb * ncols + n + d];
-                            if da != 0.0 && db != 0.0 {
-                                let sd = row.sigma.get(*idx).copied().unwrap_or(f64::NAN);
-                                c += da * db * sd * sd;
-                            }
-                        }
-                        for e in 0..ne {
-                            let de = jac[ra * ncols + n + nd + e];
-                            if de == 0.0 {
-                                continue;
-                            }
-                            for f in 0..ne {
-                                let df = jac[rb * ncols + n + nd + f];
-                                if df != 0.0 {
-                                    c += de * est_cov[e * ne + f] * df;
-                                }
-                            }
-                        }
+                        let c = induced_covariance(
+                            &jac[ra * ncols + n..(ra + 1) * ncols],
+                            &jac[rb * ncols + n..(rb + 1) * ncols],
+                            &self.data_cols,
+                            &row.sigma,
+                            &est_cov,
+                        );
                         cov[a * l + b] = c;
                         cov[b * l + a] = c;
                     }
@@ -445,6 +417,59 @@ impl Problem {
         }
         Ok(sums)
     }
+}
+
+/// Covariance among the earlier estimates an observation reads, in the
+/// order of `est_cols` (stage, slot): from each stage's covariance, zero
+/// across stages (they are independent). The one rule `Problem` weights by
+/// and `study::residuals` shows.
+pub fn estimate_covariance(est_cols: &[(usize, Slot)], stages: &[(usize, Vec<Slot>, Vec<f64>)]) -> Vec<f64> {
+    let ne = est_cols.len();
+    let mut est_cov = vec![0.0; ne * ne];
+    for a in 0..ne {
+        for b in 0..ne {
+            let ((sa, xa), (sb, xb)) = (est_cols[a], est_cols[b]);
+            if sa != sb {
+                continue;
+            }
+            if let Some((_, free, c)) = stages.iter().find(|e| e.0 == sa)
+                && let (Some(i), Some(j)) = (free.iter().position(|s| *s == xa), free.iter().position(|s| *s == xb))
+            {
+                est_cov[a * ne + b] = c[i * free.len() + j];
+            }
+        }
+    }
+    est_cov
+}
+
+/// The covariance two residual components inherit from the data noise and
+/// the earlier estimates: `ja` and `jb` are their derivatives with respect
+/// to the data inputs (`data_cols` index `sigma`, the row's standard
+/// deviations), then the estimate inputs (covariance `est_cov`).
+pub fn induced_covariance(ja: &[f64], jb: &[f64], data_cols: &[usize], sigma: &[f64], est_cov: &[f64]) -> f64 {
+    let nd = data_cols.len();
+    let ne = ja.len() - nd;
+    let mut c = 0.0;
+    for (d, idx) in data_cols.iter().enumerate() {
+        let (da, db) = (ja[d], jb[d]);
+        if da != 0.0 && db != 0.0 {
+            let sd = sigma.get(*idx).copied().unwrap_or(f64::NAN);
+            c += da * db * sd * sd;
+        }
+    }
+    for e in 0..ne {
+        let de = ja[nd + e];
+        if de == 0.0 {
+            continue;
+        }
+        for f in 0..ne {
+            let df = jb[nd + f];
+            if df != 0.0 {
+                c += de * est_cov[e * ne + f] * df;
+            }
+        }
+    }
+    c
 }
 
 fn no_noise(group: &str, row: &str) -> Diagnostic {

@@ -22,6 +22,7 @@ use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::units::Unit;
 use crate::engine::data::{ChannelLayout, Row, stage_env, stage_expr};
 use crate::engine::pipeline::RunResult;
+use crate::engine::problem::{estimate_covariance, induced_covariance};
 use crate::engine::tape::Tape;
 use crate::engine::tape::jac::{Plan, Workspace};
 use crate::lang::ir::{BinOp, Env, Expr, Input, Slot};
@@ -218,20 +219,12 @@ pub fn stage_residuals(model: &Model, run: &RunResult, stage: usize) -> Result<R
     let ncols = nd + ne;
     // Covariance among the estimate inputs (stages are independent), from
     // the stages the problem weights them by.
-    let mut est_cov = vec![0.0; ne * ne];
-    for (a, (sa, xa)) in est_in.iter().enumerate() {
-        for (b, (sb, xb)) in est_in.iter().enumerate() {
-            if sa != sb || st.prior_from.contains(sa) {
-                continue;
-            }
-            if let Some(r) = earlier.iter().find(|r| r.stage == *sa)
-                && let Some(c) = &r.covariance
-                && let (Some(i), Some(j)) = (r.free.iter().position(|s| s == xa), r.free.iter().position(|s| s == xb))
-            {
-                est_cov[a * ne + b] = c[i * r.free.len() + j];
-            }
-        }
-    }
+    let weighted: Vec<(usize, Vec<Slot>, Vec<f64>)> = earlier
+        .iter()
+        .filter(|r| !st.prior_from.contains(&r.stage))
+        .filter_map(|r| r.covariance.as_ref().map(|c| (r.stage, r.free.clone(), c.clone())))
+        .collect();
+    let est_cov = estimate_covariance(&est_in, &weighted);
     let estimate =
         |s: usize, x: Slot| -> f64 { earlier.iter().find(|r| r.stage == s).map(|r| r.values[x]).unwrap_or(values[x]) };
 
@@ -277,21 +270,7 @@ pub fn stage_residuals(model: &Model, run: &RunResult, stage: usize) -> Result<R
                     }
                     None => {
                         let jr = &jac[at * ncols..(at + 1) * ncols];
-                        let mut var = 0.0;
-                        for (d, idx) in data_idx.iter().enumerate() {
-                            if jr[d] != 0.0 {
-                                let sd = row.sigma.get(*idx).copied().unwrap_or(f64::NAN);
-                                var += jr[d] * jr[d] * sd * sd;
-                            }
-                        }
-                        for e in 0..ne {
-                            for f in 0..ne {
-                                if jr[nd + e] != 0.0 && jr[nd + f] != 0.0 {
-                                    var += jr[nd + e] * est_cov[e * ne + f] * jr[nd + f];
-                                }
-                            }
-                        }
-                        var.sqrt()
+                        induced_covariance(jr, jr, &data_idx, &row.sigma, &est_cov).sqrt()
                     }
                 };
                 t.sigmas.push(sigma * scale);
