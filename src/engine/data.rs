@@ -102,17 +102,6 @@ pub fn sample_count(stage: &Stage) -> u64 {
     }
 }
 
-/// Times of a time-series stage's samples, or `None` for other stages.
-pub fn sample_times(stage: &Stage) -> Option<impl Iterator<Item = f64>> {
-    match stage.source {
-        StageSource::Time { start, step, .. } => {
-            let n = sample_count(stage);
-            Some((0..n).map(move |k| start + k as f64 * step))
-        }
-        _ => None,
-    }
-}
-
 /// Prints a time for row labels: `t=6h`, `t=90s`.
 pub fn fmt_time(t: f64) -> String {
     if t != 0.0 && (t / 3600.0).fract() == 0.0 { format!("t={}h", t / 3600.0) } else { format!("t={t}s") }

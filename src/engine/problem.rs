@@ -89,7 +89,6 @@ pub struct Problem {
     plan: Plan,
     /// Flattened data index of each data column of the plan.
     data_cols: Vec<usize>,
-    n_resid: usize,
     layout: ChannelLayout,
     ws: Workspace,
     inputs: Vec<f64>,
@@ -175,7 +174,6 @@ impl Problem {
             groups.push(Group { name: o.name.clone(), start, len, unit: format!("{:#}", o.dim), sigma });
             start += len;
         }
-        let n_resid = start;
         let bounds = free.iter().map(|s| model.slots[*s].bounds).collect();
         let n_out = tape.n_outputs();
         let ncols = cols.len();
@@ -193,7 +191,6 @@ impl Problem {
             tape,
             plan,
             data_cols,
-            n_resid,
             layout,
             ws: Workspace::default(),
             inputs: Vec::new(),
@@ -218,11 +215,6 @@ impl Problem {
 
     pub fn n_free(&self) -> usize {
         self.free.len()
-    }
-
-    /// Residual components per row.
-    pub fn row_len(&self) -> usize {
-        self.n_resid
     }
 
     /// Adds declared per-parameter priors (`prior SIGMA` at the initial

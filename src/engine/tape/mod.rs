@@ -12,7 +12,7 @@ mod lanes;
 
 use crate::base::diagnostic::Diagnostic;
 use crate::lang::ir::interp::{Emit, EvalError, Interp, apply1, apply2};
-use crate::lang::ir::{Env, Expr, Input, Op1, Op2, Val};
+use crate::lang::ir::{Env, Expr, Input, Op1, Op2};
 use std::collections::HashMap;
 
 /// Index of a node (its register) in a tape.
@@ -272,21 +272,3 @@ impl Emit for Builder<'_> {
     }
 }
 
-/// Flattened values of a tape's outputs, split back per expression.
-pub fn split_outputs<'v>(tape: &Tape, values: &'v [f64]) -> Vec<&'v [f64]> {
-    let mut out = Vec::new();
-    let mut k = 0;
-    for n in &tape.output_lens {
-        out.push(&values[k..k + n]);
-        k += n;
-    }
-    out
-}
-
-/// Evaluates a constant-free expression list once in f64 (convenience for
-/// callers that need a value, not a tape).
-pub fn eval_once(env: Env, exprs: &[&Expr], value: &dyn Fn(Input) -> Option<f64>) -> Result<Vec<Val<f64>>, EvalError> {
-    let mut emit = crate::lang::ir::interp::F64 { inputs: |i| value(i) };
-    let mut it = Interp::new(&mut emit, env);
-    exprs.iter().map(|e| it.eval(e)).collect()
-}
