@@ -130,15 +130,14 @@ fn estimates_and_covariance_by_name_match_the_pipeline() {
     let c = fine.covariance().expect("fine has a covariance");
     let names = fine.estimated();
     assert_eq!(c.names().len(), names.len());
-    let n = names.len();
     let cov = raw.covariance.as_ref().unwrap();
     for (i, a) in names.iter().enumerate() {
         for (j, b) in names.iter().enumerate() {
-            assert_eq!(c.get(a, b).unwrap().to_bits(), cov[i * n + j].to_bits());
+            assert_eq!(c.get(a, b).unwrap().to_bits(), cov[(i, j)].to_bits());
         }
         let e = fine.estimate(a).unwrap();
         assert_eq!(e.value_si.to_bits(), raw.values[model.slot(a).unwrap()].to_bits());
-        assert_eq!(e.sigma_si.unwrap().to_bits(), cov[i * n + i].sqrt().to_bits());
+        assert_eq!(e.sigma_si.unwrap().to_bits(), cov[(i, i)].sqrt().to_bits());
     }
     let r = c.correlation(names[0], names[1]).unwrap();
     assert!(r.abs() <= 1.0);

@@ -93,8 +93,8 @@ fn kalman_equals_lsq_on_a_linear_static_problem() {
     let rk = run_with(&mk, "fit", LINE_DATA);
     let (l, k) = (&rl.stages[0], &rk.stages[0]);
     assert_eq!(k.status, Status::Converged);
-    let cl = l.covariance.as_ref().unwrap();
-    let ck = k.covariance.as_ref().unwrap();
+    let cl = l.covariance.as_ref().unwrap().as_slice();
+    let ck = k.covariance.as_ref().unwrap().as_slice();
     for s in 0..2 {
         let rel = (l.values[s] - k.values[s]).abs() / l.values[s].abs();
         assert!(rel < 1e-9, "value {s}: {} vs {} ({rel})", l.values[s], k.values[s]);

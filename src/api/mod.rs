@@ -304,8 +304,7 @@ impl<'a> StageResults<'a> {
     /// the stage has no meaningful covariance.
     pub fn covariance(&self) -> Option<Covariance> {
         let c = self.result.covariance.as_ref()?;
-        let matrix = Matrix::square(c.clone())?;
-        Some(Covariance { names: self.estimated().into_iter().map(String::from).collect(), matrix })
+        Some(Covariance { names: self.estimated().into_iter().map(String::from).collect(), matrix: c.clone() })
     }
 
     /// The rows the stage saw in its last pass, when [`Options::keep_rows`].

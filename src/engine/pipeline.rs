@@ -8,6 +8,7 @@
 //! first stage that does not converge stops the run.
 
 use crate::base::diagnostic::{Diagnostic, Kind};
+use crate::base::matrix::Matrix;
 use crate::base::noise::Stream;
 use crate::engine::data::{
     RowSource, SimSpec, SimulatedSeries, Table, channel_tape, simulate_schedule_with, tape_offsets,
@@ -78,8 +79,9 @@ pub struct StageResult {
     pub free: Vec<Slot>,
     /// Every slot's value after the stage.
     pub values: Vec<f64>,
-    /// Covariance of the estimated slots (row-major), when meaningful.
-    pub covariance: Option<Vec<f64>>,
+    /// Covariance of the estimated slots (in the order of `free`), when
+    /// meaningful.
+    pub covariance: Option<Matrix>,
     pub passes: Vec<Pass>,
     /// Truth the estimates are compared with, where simulated and known:
     /// the declared truth, moved by adjustments that cancel a parameter.
@@ -101,8 +103,7 @@ impl StageResult {
     /// Standard deviation of an estimated slot.
     pub fn sigma(&self, slot: Slot) -> Option<f64> {
         let k = self.free.iter().position(|s| *s == slot)?;
-        let n = self.free.len();
-        self.covariance.as_ref().map(|c| c[k * n + k].sqrt())
+        self.covariance.as_ref().map(|c| c[(k, k)].sqrt())
     }
 }
 
@@ -305,7 +306,7 @@ impl<'m> Runner<'m> {
                 values[*s] = report.x[k];
             }
             status = report.status;
-            covariance = report.covariance.clone();
+            covariance = report.covariance.clone().and_then(Matrix::square);
             let kept = if opts.keep_rows { Some(collect_rows(rows.as_mut())) } else { None };
             let mut pass_rec = Pass { report, adjust: Vec::new(), rows: kept };
             if !status.ok() {
@@ -317,9 +318,8 @@ impl<'m> Runner<'m> {
                 break;
             };
             let sig = |s: Slot| -> f64 {
-                let n = free.len();
                 match (free.iter().position(|f| *f == s), &covariance) {
-                    (Some(k), Some(c)) => c[k * n + k].sqrt(),
+                    (Some(k), Some(c)) => c[(k, k)].sqrt(),
                     _ => 0.0,
                 }
             };
@@ -420,7 +420,7 @@ impl<'m> Runner<'m> {
             .results
             .iter()
             .filter(|r| !stage.prior_from.contains(&r.stage))
-            .filter_map(|r| r.covariance.as_ref().map(|c| (r.stage, r.free.clone(), c.clone())))
+            .filter_map(|r| r.covariance.as_ref().map(|c| (r.stage, r.free.clone(), c.as_slice().to_vec())))
             .collect();
         problem.add_declared_priors(model);
         add_stage_priors(model, stage, ctx.results, problem);
@@ -880,8 +880,7 @@ fn add_stage_priors(model: &Model, stage: &crate::lang::model::Stage, results: &
             continue;
         }
         let m = shared.len();
-        let rn = r.free.len();
-        let sub: Vec<f64> = (0..m * m).map(|i| cov[shared[i / m].1 * rn + shared[i % m].1]).collect();
+        let sub: Vec<f64> = (0..m * m).map(|i| cov[(shared[i / m].1, shared[i % m].1)]).collect();
         // Information = V S^-1 V' over the positive part: sqrt-info rows S^-1/2 V'.
         let Some((_, s, v)) = crate::engine::solve::linalg::svd(&sub, m, m) else { continue };
         let smax = s.first().copied().unwrap_or(0.0);

@@ -3,6 +3,7 @@
 //! it came from (names, paths and SHA-256 hashes), every parameter's value,
 //! sigma and unit, and each stage's covariance. Schema in docs/cli.md.
 
+use crate::base::matrix::Matrix;
 use crate::base::source::Sources;
 use crate::engine::pipeline::RunResult;
 use crate::lang::model::Model;
@@ -166,12 +167,11 @@ impl CalFile {
             .stages
             .iter()
             .map(|r| {
-                let n = r.free.len();
                 CalStage {
                     name: model.stages[r.stage].name.clone(),
                     status: r.status.name().to_string(),
                     params: r.free.iter().map(|s| model.slots[*s].name.clone()).collect(),
-                    covariance_si: r.covariance.as_ref().map(|c| c.chunks(n.max(1)).map(|row| row.to_vec()).collect()),
+                    covariance_si: r.covariance.as_ref().map(Matrix::to_rows),
                 }
             })
             .collect();

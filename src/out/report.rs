@@ -279,7 +279,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         .map(|s| model.slots[*s].name.clone())
         .collect();
     let (correlated, poorly_determined) = match &r.covariance {
-        Some(c) if meaningful => determination(c, &names),
+        Some(c) if meaningful => determination(c.as_slice(), &names),
         _ => (Vec::new(), Vec::new()),
     };
     let unobservable = readable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();

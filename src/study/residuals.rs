@@ -222,7 +222,7 @@ pub fn stage_residuals(model: &Model, run: &RunResult, stage: usize) -> Result<R
     let weighted: Vec<(usize, Vec<Slot>, Vec<f64>)> = earlier
         .iter()
         .filter(|r| !st.prior_from.contains(&r.stage))
-        .filter_map(|r| r.covariance.as_ref().map(|c| (r.stage, r.free.clone(), c.clone())))
+        .filter_map(|r| r.covariance.as_ref().map(|c| (r.stage, r.free.clone(), c.as_slice().to_vec())))
         .collect();
     let est_cov = estimate_covariance(&est_in, &weighted);
     let estimate =
