@@ -9,4 +9,5 @@ pub mod output;
 pub mod settings;
 pub mod source;
 pub mod suggest;
+pub mod table;
 pub mod units;

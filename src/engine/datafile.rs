@@ -10,13 +10,17 @@
 //! standard deviation of each value (otherwise derived from the declared
 //! noise and the dwell time; `calc simulate` leaves it out for a channel
 //! without noise). Units are written as declared, `1` for dimensionless.
-//! Lines starting with `#` are comments.
+//! Lines starting with `#` are comments. Fields may be quoted (RFC 4180),
+//! lines may end in CRLF, and a leading UTF-8 byte order mark is ignored
+//! (the reader is `base::table`).
 
 use crate::base::diagnostic::{Diagnostic, Kind};
-use crate::base::source::{FileId, Sources, Span};
+use crate::base::source::{FileId, Sources};
+use crate::base::table::{self, Format, Origin, Sep};
 use crate::base::units::Dim;
 use crate::engine::data::{ChannelLayout, Row, Table};
 use crate::lang::model::{Model, Stage, StageSource};
+use std::io::BufRead;
 use std::path::Path;
 
 /// Writes the rows of a stage, one table per pass.
@@ -115,32 +119,19 @@ enum Col {
 }
 
 /// Reads a stage's data file. Every problem in the file is reported, each
-/// at its line and column.
+/// at its line and column. The file is read as a stream; it is added to
+/// `sources` only if there is a problem to show in it.
 pub fn read_csv(
     model: &Model,
     stage_idx: usize,
     sources: &mut Sources,
     path: &Path,
 ) -> Result<Vec<Table>, Vec<Diagnostic>> {
-    let text = std::fs::read_to_string(path).map_err(|e| {
-        vec![Diagnostic::error(Kind::Io, format!("cannot read data file `{}` ({})", path.display(), e.kind()))]
-    })?;
-    let file = sources.add(path.to_path_buf(), path.display().to_string(), text.clone());
-    parse_csv(model, stage_idx, sources, file, &text)
+    let input = table::open(path).map_err(|e| vec![io_error(path, &e)])?;
+    read(model, stage_idx, sources, input, &mut Origin::file(path))
 }
 
-fn cells(line: &str, start: usize) -> Vec<(String, usize, usize)> {
-    let mut out = Vec::new();
-    let mut pos = 0;
-    for part in line.split(',') {
-        let lead = part.len() - part.trim_start().len();
-        let t = part.trim();
-        out.push((t.to_string(), start + pos + lead, start + pos + lead + t.len().max(1)));
-        pos += part.len() + 1;
-    }
-    out
-}
-
+/// Reads a data file whose text is already in `sources` as `file`.
 pub fn parse_csv(
     model: &Model,
     stage_idx: usize,
@@ -148,33 +139,50 @@ pub fn parse_csv(
     file: FileId,
     text: &str,
 ) -> Result<Vec<Table>, Vec<Diagnostic>> {
+    let mut origin = Origin::loaded(sources, file);
+    read(model, stage_idx, sources, text.as_bytes(), &mut origin)
+}
+
+fn io_error(path: &Path, e: &std::io::Error) -> Diagnostic {
+    Diagnostic::error(Kind::Io, format!("cannot read data file `{}` ({})", path.display(), e.kind()))
+}
+
+/// Comma-separated, `#` comments.
+const FORMAT: Format = Format { sep: Sep::Comma, skip: 0, comments: true };
+
+/// A field's span: its bytes, at least one.
+fn cell(r: std::ops::Range<usize>) -> std::ops::Range<usize> {
+    r.start..r.end.max(r.start + 1)
+}
+
+fn read<R: BufRead>(
+    model: &Model,
+    stage_idx: usize,
+    sources: &mut Sources,
+    input: R,
+    origin: &mut Origin,
+) -> Result<Vec<Table>, Vec<Diagnostic>> {
     let stage = &model.stages[stage_idx];
     let layout = ChannelLayout::new(model);
     let want = columns(model, stage);
     let mut diags = Vec::new();
-    let sp = |a: usize, b: usize| Span::new(file, a, b);
-    let mut lines = Vec::new();
-    let mut off = 0;
-    for l in text.split_inclusive('\n') {
-        let body = l.trim_end_matches(['\n', '\r']);
-        if !body.trim().is_empty() && !body.trim_start().starts_with('#') {
-            lines.push((body, off));
-        }
-        off += l.len();
-    }
-    let Some(&(header, hoff)) = lines.first() else {
+    let io = |e: std::io::Error, origin: &Origin| vec![io_error(origin.path(), &e)];
+    let mut reader = table::Reader::new(input, FORMAT).map_err(|e| io(e, origin))?;
+    let mut header = table::Row::default();
+    if !reader.next_row(&mut header).map_err(|e| io(e, origin))? {
         return Err(vec![
             Diagnostic::error(Kind::Data, "the data file is empty").with_note("expected a header row and data rows"),
         ]);
-    };
+    }
     // Header: names and units.
     let mut cols: Vec<(Col, f64)> = Vec::new();
-    for (name, a, b) in cells(header, hoff) {
+    for (name, at) in header.fields() {
+        let r = cell(at);
         let (base, unit) = match name.find('(') {
             Some(i) if name.ends_with(')') => {
                 (name[..i].trim().to_string(), Some(name[i + 1..name.len() - 1].trim().to_string()))
             }
-            _ => (name.clone(), None),
+            _ => (name.to_string(), None),
         };
         let col = if base == "pass" {
             Some((Col::Pass, Dim::NONE))
@@ -199,7 +207,7 @@ pub fn parse_csv(
             let mut names: Vec<String> = want.data.iter().map(|(c, k)| model.channels[*c].component_name(*k)).collect();
             names.extend(want.controls.iter().map(|c| model.controls[*c].name.clone()));
             let d = Diagnostic::error(Kind::Data, format!("unknown column `{base}` for stage `{}`", stage.name))
-                .at(sp(a, b), "not a column of this stage")
+                .at(origin.span(sources, r), "not a column of this stage")
                 .with_note(format!("columns: pass, label or t, {}", names.join(", ")));
             diags.push(d);
             continue;
@@ -207,11 +215,10 @@ pub fn parse_csv(
         // Default unit: the model's declared unit for the column.
         let scale = match unit {
             Some(u) => {
-                let uid =
-                    sources.add(sources.get(file).map(|f| f.path.clone()).unwrap_or_default(), "header", u.clone());
-                match crate::lang::syntax::parse_unit(uid, &u).map_err(|d| d.at(sp(a, b), "in this header")).and_then(
-                    |ue| ue.resolve().map_err(|(_, m)| Diagnostic::error(Kind::Unit, m).at(sp(a, b), "in this header")),
-                ) {
+                let uid = sources.add(origin.path().to_path_buf(), "header", u.clone());
+                let unit = crate::lang::syntax::parse_unit(uid, &u)
+                    .and_then(|ue| ue.resolve().map_err(|(_, m)| Diagnostic::error(Kind::Unit, m)));
+                match unit.map_err(|d| d.at(origin.span(sources, r.clone()), "in this header")) {
                     Ok(unit) if unit.dim == dim => unit.scale,
                     Ok(unit) => {
                         diags.push(
@@ -219,7 +226,7 @@ pub fn parse_csv(
                                 Kind::Data,
                                 format!("column `{base}` is declared in {} but must be in {dim}", unit.text),
                             )
-                            .at(sp(a, b), format!("{} is {}", unit.text, unit.dim)),
+                            .at(origin.span(sources, r.clone()), format!("{} is {}", unit.text, unit.dim)),
                         );
                         1.0
                     }
@@ -237,15 +244,19 @@ pub fn parse_csv(
         };
         cols.push((col, scale));
     }
-    let header_span = sp(hoff, hoff + header.len().max(1));
+    let header_range = cell(header.range());
     let is_time = stage.source.is_time();
     let has = |f: &dyn Fn(&Col) -> bool| cols.iter().any(|(c, _)| f(c));
     if is_time && !has(&|c| matches!(c, Col::Time)) {
-        diags.push(Diagnostic::error(Kind::Data, "missing column `t` (time, s)").at(header_span, "header"));
+        diags.push(
+            Diagnostic::error(Kind::Data, "missing column `t` (time, s)")
+                .at(origin.span(sources, header_range.clone()), "header"),
+        );
     }
     if !is_time && !has(&|c| matches!(c, Col::Label)) {
         diags.push(
-            Diagnostic::error(Kind::Data, "missing column `label` (schedule position)").at(header_span, "header"),
+            Diagnostic::error(Kind::Data, "missing column `label` (schedule position)")
+                .at(origin.span(sources, header_range.clone()), "header"),
         );
     }
     for (c, k) in &want.data {
@@ -253,7 +264,7 @@ pub fn parse_csv(
             let name = model.channels[*c].component_name(*k);
             diags.push(
                 Diagnostic::error(Kind::Data, format!("missing column `{name}`"))
-                    .at(header_span, "header")
+                    .at(origin.span(sources, header_range.clone()), "header")
                     .with_note(format!("stage `{}` reads {name}", stage.name)),
             );
         }
@@ -268,12 +279,12 @@ pub fn parse_csv(
     };
     let mut passes: Vec<Table> = Vec::new();
     let nc = model.controls.len();
-    for &(line, loff) in &lines[1..] {
-        let fields = cells(line, loff);
-        if fields.len() != cols.len() {
+    let mut line = table::Row::default();
+    while reader.next_row(&mut line).map_err(|e| io(e, origin))? {
+        if line.len() != cols.len() {
             diags.push(
-                Diagnostic::error(Kind::Data, format!("{} values, expected {}", fields.len(), cols.len()))
-                    .at(sp(loff, loff + line.len().max(1)), "this row"),
+                Diagnostic::error(Kind::Data, format!("{} values, expected {}", line.len(), cols.len()))
+                    .at(origin.span(sources, cell(line.range())), "this row"),
             );
             continue;
         }
@@ -286,9 +297,10 @@ pub fn parse_csv(
         let mut pass = 1usize;
         let mut label = String::new();
         let mut bad = false;
-        for ((col, scale), (t, a, b)) in cols.iter().zip(&fields) {
+        for ((col, scale), (t, at)) in cols.iter().zip(line.fields()) {
+            let at = cell(at);
             if let Col::Label = col {
-                label = t.clone();
+                label = t.to_string();
                 continue;
             }
             let v = match t.parse::<f64>() {
@@ -296,7 +308,7 @@ pub fn parse_csv(
                 Ok(_) => {
                     diags.push(
                         Diagnostic::error(Kind::Data, format!("`{t}` is not a measurement"))
-                            .at(sp(*a, *b), "not finite"),
+                            .at(origin.span(sources, at.clone()), "not finite"),
                     );
                     bad = true;
                     continue;
@@ -304,7 +316,7 @@ pub fn parse_csv(
                 Err(_) => {
                     diags.push(
                         Diagnostic::error(Kind::Data, format!("`{t}` is not a number"))
-                            .at(sp(*a, *b), "expected a number"),
+                            .at(origin.span(sources, at.clone()), "expected a number"),
                     );
                     bad = true;
                     continue;
@@ -314,7 +326,8 @@ pub fn parse_csv(
                 Col::Pass => {
                     if v < 1.0 || v.fract() != 0.0 {
                         diags.push(
-                            Diagnostic::error(Kind::Data, "a pass number counts from 1").at(sp(*a, *b), "not a pass"),
+                            Diagnostic::error(Kind::Data, "a pass number counts from 1")
+                                .at(origin.span(sources, at.clone()), "not a pass"),
                         );
                         bad = true;
                     }
@@ -327,7 +340,7 @@ pub fn parse_csv(
                     if v <= 0.0 {
                         diags.push(
                             Diagnostic::error(Kind::Data, "a standard deviation must be positive")
-                                .at(sp(*a, *b), "not positive"),
+                                .at(origin.span(sources, at.clone()), "not positive"),
                         );
                         bad = true;
                     }
@@ -356,15 +369,14 @@ pub fn parse_csv(
                     }
                 }
                 None => {
-                    let (a, b) = fields
+                    let at = cols
                         .iter()
-                        .zip(&cols)
-                        .find(|(_, c)| matches!(c.0, Col::Label))
-                        .map(|(f, _)| (f.1, f.2))
-                        .unwrap_or((loff, loff + 1));
+                        .position(|c| matches!(c.0, Col::Label))
+                        .map(|i| cell(line.at(i)))
+                        .unwrap_or(cell(line.range().start..line.range().start));
                     let mut d =
                         Diagnostic::error(Kind::Data, format!("schedule `{}` has no position `{label}`", s.name))
-                            .at(sp(a, b), "unknown position");
+                            .at(origin.span(sources, at), "unknown position");
                     if let Some(c) = crate::base::suggest::closest(&label, s.rows.iter().map(|r| r.label.as_str())) {
                         d = d.with_help(format!("did you mean `{c}`?"));
                     }
@@ -405,13 +417,14 @@ pub fn parse_csv(
                     Kind::Data,
                     format!("too few rows: {what} {} value(s) for {free} unknowns of stage `{}`", n_values, stage.name),
                 )
-                .at(header_span, "in this file"),
+                .at(origin.span(sources, header_range.clone()), "in this file"),
             ]);
         }
     }
     if passes.is_empty() {
         return Err(vec![
-            Diagnostic::error(Kind::Data, "the data file has a header but no rows").at(header_span, "header"),
+            Diagnostic::error(Kind::Data, "the data file has a header but no rows")
+                .at(origin.span(sources, header_range.clone()), "header"),
         ]);
     }
     Ok(passes)

@@ -4,13 +4,16 @@
 //! Files are comma- or whitespace-separated text, optionally gzip-compressed
 //! (`.gz`), with `skip` lines first, then either a header line naming the
 //! columns or (with `columns`) none. Every error points at the offending
-//! line and column of the data file.
+//! line and column of the data file. Both files are read by `base::table`
+//! as streams (quoted fields, CRLF and a byte order mark are accepted).
 
 use crate::base::diagnostic::{Diagnostic, Kind};
-use crate::base::source::{FileId, Sources, Span};
+use crate::base::source::Sources;
+use crate::base::table::{self, Format, Origin, Row, Sep};
 use crate::lang::model::{IntervalSource, Model};
 use std::collections::HashMap;
-use std::io::Read;
+use std::io::BufRead;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -48,76 +51,33 @@ impl Samples {
 /// repeated stages).
 pub type Loaded = HashMap<usize, Arc<Samples>>;
 
-/// Reads recording `index` of the model from `path`.
+/// Reads recording `index` of the model from `path`, as a stream: only the
+/// columns the recording feeds (and its time and labels) are kept, and the
+/// file is added to `sources` only if there is a problem to show in it.
 pub fn load(model: &Model, index: usize, path: &Path, sources: &mut Sources) -> Result<Samples, Diagnostic> {
     let rec = &model.recordings[index];
-    let text = read_text(path).map_err(|e| {
+    let io = |e: std::io::Error| {
         Diagnostic::error(Kind::Io, format!("cannot read recording `{}` from {}: {e}", rec.name, path.display()))
             .at(rec.span, "declared here")
-    })?;
-    let shown = path.display().to_string();
-    let id = sources.add(path, shown, text.clone());
-    parse(model, index, path, id, &text)
-}
-
-fn read_text(path: &Path) -> std::io::Result<String> {
-    let bytes = std::fs::read(path)?;
-    if path.extension().is_some_and(|e| e == "gz") {
-        let mut s = String::new();
-        flate2::read::GzDecoder::new(&bytes[..]).read_to_string(&mut s)?;
-        Ok(s)
-    } else {
-        String::from_utf8(bytes).map_err(|_| std::io::Error::new(std::io::ErrorKind::InvalidData, "not UTF-8 text"))
-    }
-}
-
-/// A line of the file with its byte offset.
-struct Line<'t> {
-    text: &'t str,
-    start: usize,
-    number: usize,
-}
-
-fn fields<'t>(line: &Line<'t>, comma: bool) -> Vec<(&'t str, usize)> {
-    let mut out = Vec::new();
-    if comma {
-        let mut at = 0;
-        for f in line.text.split(',') {
-            let lead = f.len() - f.trim_start().len();
-            out.push((f.trim(), line.start + at + lead));
-            at += f.len() + 1;
-        }
-    } else {
-        let mut at = 0;
-        for f in line.text.split_whitespace() {
-            let off = line.text[at..].find(f).map(|p| p + at).unwrap_or(at);
-            out.push((f, line.start + off));
-            at = off + f.len();
-        }
-    }
-    out
-}
-
-fn parse(model: &Model, index: usize, path: &Path, file: FileId, text: &str) -> Result<Samples, Diagnostic> {
-    let rec = &model.recordings[index];
-    let span = |start: usize, len: usize| Span::new(file, start, start + len.max(1));
-    let mut lines = Vec::new();
-    let mut start = 0;
-    for (n, raw) in text.split('\n').enumerate() {
-        let t = raw.strip_suffix('\r').unwrap_or(raw);
-        lines.push(Line { text: t, start, number: n + 1 });
-        start += raw.len() + 1;
-    }
-    let mut body = lines.into_iter().skip(rec.skip).filter(|l| !l.text.trim().is_empty());
-    let first = body.next().ok_or_else(|| {
-        Diagnostic::error(Kind::Data, format!("recording `{}` has no samples", rec.name))
-            .at(span(text.len().saturating_sub(1), 1), format!("after skipping {} line(s)", rec.skip))
-    })?;
-    let comma = first.text.contains(',');
-    let (names, first_data): (Vec<String>, Option<Line>) = match &rec.columns {
-        Some(cols) => (cols.clone(), Some(first)),
-        None => (fields(&first, comma).iter().map(|(f, _)| f.to_string()).collect(), None),
     };
+    let input = table::open(path).map_err(io)?;
+    let format = Format { sep: Sep::Auto, skip: rec.skip, comments: false };
+    let mut reader = table::Reader::new(input, format).map_err(io)?;
+    let mut origin = Origin::file(path);
+    let mut row = Row::default();
+    if !reader.next_row(&mut row).map_err(io)? {
+        let end = reader.bytes_read();
+        return Err(Diagnostic::error(Kind::Data, format!("recording `{}` has no samples", rec.name)).at(
+            origin.span(sources, end.saturating_sub(1)..end.max(1)),
+            format!("after skipping {} line(s)", rec.skip),
+        ));
+    }
+    // Without `columns`, the first row is the header.
+    let names: Vec<String> = match &rec.columns {
+        Some(cols) => cols.clone(),
+        None => row.fields().map(|(f, _)| f.to_string()).collect(),
+    };
+    let mut more = rec.columns.is_some() || reader.next_row(&mut row).map_err(io)?;
     let col = |name: &str| names.iter().position(|n| n == name);
     let need = |name: &str, what: &str| -> Result<usize, Diagnostic> {
         col(name).ok_or_else(|| {
@@ -147,22 +107,22 @@ fn parse(model: &Model, index: usize, path: &Path, file: FileId, text: &str) -> 
     let mut times = Vec::new();
     let mut labels = Vec::new();
     let mut len = 0;
-    for line in first_data.into_iter().chain(body) {
-        let f = fields(&line, comma);
-        if f.len() != names.len() {
-            let d = Diagnostic::error(
+    // A field's span: its bytes, at least one.
+    let cell = |r: std::ops::Range<usize>| r.start..r.end.max(r.start + 1);
+    while more {
+        if row.len() != names.len() {
+            return Err(Diagnostic::error(
                 Kind::Data,
-                format!("{} fields, expected {} ({})", f.len(), names.len(), names.join(", ")),
+                format!("{} fields, expected {} ({})", row.len(), names.len(), names.join(", ")),
             )
-            .at(span(line.start, line.text.len()), format!("line {}", line.number));
-            return Err(d);
+            .at(origin.span(sources, cell(row.range())), format!("line {}", row.line())));
         }
-        let number = |k: usize| -> Result<f64, Diagnostic> {
-            let (s, at) = f[k];
+        let mut number = |k: usize| -> Result<f64, Diagnostic> {
+            let s = row.get(k);
             match s.parse::<f64>() {
                 Ok(v) if v.is_finite() => Ok(v),
                 _ => Err(Diagnostic::error(Kind::Data, format!("`{s}` is not a measurement (column `{}`)", names[k]))
-                    .at(span(at, s.len()), "expected a finite number")),
+                    .at(origin.span(sources, cell(row.at(k))), "expected a finite number")),
             }
         };
         for ((c, idx), (_, out)) in data_cols.iter().zip(values.iter_mut()) {
@@ -175,13 +135,14 @@ fn parse(model: &Model, index: usize, path: &Path, file: FileId, text: &str) -> 
             times.push(number(i)? * scale);
         }
         if let Some(i) = label_col {
-            labels.push(f[i].0.to_string());
+            labels.push(row.get(i).to_string());
         }
         len += 1;
         if len > MAX_SAMPLES {
             return Err(Diagnostic::error(Kind::Data, format!("more than {MAX_SAMPLES} samples"))
-                .at(span(line.start, line.text.len()), "here"));
+                .at(origin.span(sources, cell(row.range())), "here"));
         }
+        more = reader.next_row(&mut row).map_err(io)?;
     }
     let dt = rec.rate.map(|r| 1.0 / r);
     let time = match (time_col, dt) {
@@ -261,15 +222,19 @@ pub fn candidates(
             Ok(vec![Candidate { threshold: None, intervals: out }])
         }
         IntervalSource::File(path) => {
-            let text = std::fs::read_to_string(path).map_err(|e| {
+            let io = |e: std::io::Error| {
                 Diagnostic::error(
                     Kind::Io,
                     format!("cannot read the intervals of `{}` from {}: {e}", iv.name, path.display()),
                 )
                 .at(iv.span, "declared here")
-            })?;
-            let id = sources.add(path, path.display().to_string(), text.clone());
-            let intervals = interval_file(&text, id, samples.len)?;
+            };
+            let input = table::open(path).map_err(io)?;
+            let intervals =
+                interval_file(input, &mut Origin::file(path), sources, samples.len).map_err(|e| match e {
+                    Failed::Io(e) => io(e),
+                    Failed::Bad(d) => d,
+                })?;
             Ok(vec![Candidate { threshold: None, intervals }])
         }
         IntervalSource::Detect { channel, settings } => {
@@ -302,60 +267,82 @@ pub fn candidates(
     }
 }
 
+enum Failed {
+    Io(std::io::Error),
+    Bad(Diagnostic),
+}
+
 /// `start` and `end` indices (end exclusive, 0-based, as Python slices):
-/// two lines (starts, ends) or one `start, end` pair per line.
-fn interval_file(text: &str, file: FileId, n: usize) -> Result<Vec<Interval>, Diagnostic> {
-    let mut rows: Vec<Vec<(f64, Span)>> = Vec::new();
-    let mut at = 0;
-    for raw in text.split('\n') {
-        let line = raw.strip_suffix('\r').unwrap_or(raw);
+/// two lines (starts, ends) or one `start, end` pair per line, the numbers
+/// separated by commas, whitespace or both.
+fn interval_file<R: BufRead>(
+    input: R,
+    origin: &mut Origin,
+    sources: &mut Sources,
+    n: usize,
+) -> Result<Vec<Interval>, Failed> {
+    let format = Format { sep: Sep::Comma, skip: 0, comments: false };
+    let mut reader = table::Reader::new(input, format).map_err(Failed::Io)?;
+    let mut rows: Vec<Vec<(f64, Range<usize>)>> = Vec::new();
+    let mut line = Row::default();
+    while reader.next_row(&mut line).map_err(Failed::Io)? {
         let mut row = Vec::new();
-        let mut off = 0;
-        for f in line.split(|c: char| c == ',' || c.is_whitespace()) {
-            let s = Span::new(file, at + off, at + off + f.len().max(1));
-            off += f.len() + 1;
-            if f.is_empty() {
-                continue;
-            }
-            match f.parse::<f64>() {
-                Ok(v) if v >= 0.0 && v == v.round() => row.push((v, s)),
-                _ => {
-                    return Err(Diagnostic::error(Kind::Data, format!("`{f}` is not a sample index"))
-                        .at(s, "expected a whole number >= 0"));
+        for (field, at) in line.fields() {
+            // A comma-separated field may hold several numbers apart by
+            // whitespace; a quoted one starts a byte later.
+            let first = at.start + usize::from(field.len() < at.len());
+            let mut off = 0;
+            for f in field.split(|c: char| c == ',' || c.is_whitespace()) {
+                let r = first + off..first + off + f.len().max(1);
+                off += f.len() + 1;
+                if f.is_empty() {
+                    continue;
+                }
+                match f.parse::<f64>() {
+                    Ok(v) if v >= 0.0 && v == v.round() => row.push((v, r)),
+                    _ => {
+                        return Err(Failed::Bad(
+                            Diagnostic::error(Kind::Data, format!("`{f}` is not a sample index"))
+                                .at(origin.span(sources, r), "expected a whole number >= 0"),
+                        ));
+                    }
                 }
             }
         }
         if !row.is_empty() {
             rows.push(row);
         }
-        at += raw.len() + 1;
     }
-    let pairs: Vec<((f64, Span), (f64, Span))> =
-        if rows.len() == 2 && rows[0].len() == rows[1].len() && rows[0].len() != 2 {
-            rows[0].iter().copied().zip(rows[1].iter().copied()).collect()
-        } else if rows.iter().all(|r| r.len() == 2) {
-            rows.iter().map(|r| (r[0], r[1])).collect()
-        } else {
-            let s = Span::new(file, 0, text.len().clamp(1, 40));
-            return Err(Diagnostic::error(
+    type Pair = ((f64, Range<usize>), (f64, Range<usize>));
+    let pairs: Vec<Pair> = if rows.len() == 2 && rows[0].len() == rows[1].len() && rows[0].len() != 2 {
+        rows[0].iter().cloned().zip(rows[1].iter().cloned()).collect()
+    } else if rows.iter().all(|r| r.len() == 2) {
+        rows.iter().map(|r| (r[0].clone(), r[1].clone())).collect()
+    } else {
+        let s = origin.span(sources, 0..reader.bytes_read().clamp(1, 40));
+        return Err(Failed::Bad(
+            Diagnostic::error(
                 Kind::Data,
                 "an interval file holds two rows (starts, ends) or one `start, end` pair per line",
             )
-            .at(s, "neither layout"));
-        };
+            .at(s, "neither layout"),
+        ));
+    };
     let mut out = Vec::new();
     for (k, ((a, sa), (b, sb))) in pairs.into_iter().enumerate() {
         if b <= a {
-            return Err(Diagnostic::error(Kind::Data, format!("interval {} ends before it starts", k + 1))
-                .at(sb, "end")
-                .with_label(sa, "start"));
+            let (sb, sa) = (origin.span(sources, sb), origin.span(sources, sa));
+            return Err(Failed::Bad(
+                Diagnostic::error(Kind::Data, format!("interval {} ends before it starts", k + 1))
+                    .at(sb, "end")
+                    .with_label(sa, "start"),
+            ));
         }
         if b as usize > n {
-            return Err(Diagnostic::error(
-                Kind::Data,
-                format!("interval {} ends at sample {b}, after the last ({n})", k + 1),
-            )
-            .at(sb, "beyond the recording"));
+            return Err(Failed::Bad(
+                Diagnostic::error(Kind::Data, format!("interval {} ends at sample {b}, after the last ({n})", k + 1))
+                    .at(origin.span(sources, sb), "beyond the recording"),
+            ));
         }
         out.push(Interval { label: (k + 1).to_string(), start: a as usize, end: b as usize });
     }
