@@ -146,15 +146,20 @@ pub(super) fn read_recordings(
                 return Err(super::error_code(&d));
             }
         }
-        let bytes = std::fs::read(&path).unwrap_or_default();
         inputs.push(calc::out::calfile::DataInput {
             kind: "recording".into(),
             name: r.name.clone(),
             path: path.display().to_string(),
-            sha256: calc::out::calfile::sha256_hex(&bytes),
+            sha256: file_hash(&path),
         });
     }
     Ok((loaded, inputs))
+}
+
+/// The SHA-256 of an input file, streamed (of no bytes if it cannot be read
+/// again).
+fn file_hash(path: &Path) -> String {
+    calc::out::calfile::sha256_file(path).unwrap_or_else(|_| calc::out::calfile::sha256_hex(&[]))
 }
 
 pub fn run(args: RunArgs) -> i32 {
@@ -186,7 +191,7 @@ pub fn run(args: RunArgs) -> i32 {
             inputs.push(calc::out::calfile::DataInput {
                 kind: "data".into(),
                 name: stage,
-                sha256: calc::out::calfile::sha256_hex(&std::fs::read(&path).unwrap_or_default()),
+                sha256: file_hash(Path::new(&path)),
                 path,
             });
         }
