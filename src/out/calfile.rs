@@ -92,6 +92,13 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     hex(&Sha256::digest(bytes))
 }
 
+/// Lower-case hex SHA-256 of a file's bytes, read as a stream.
+pub fn sha256_file(path: &std::path::Path) -> std::io::Result<String> {
+    let mut h = Sha256::new();
+    std::io::copy(&mut std::fs::File::open(path)?, &mut h)?;
+    Ok(hex(&h.finalize()))
+}
+
 fn hex(d: &[u8]) -> String {
     d.iter().map(|b| format!("{b:02x}")).collect()
 }
@@ -166,13 +173,11 @@ impl CalFile {
         let stages = result
             .stages
             .iter()
-            .map(|r| {
-                CalStage {
-                    name: model.stages[r.stage].name.clone(),
-                    status: r.status.name().to_string(),
-                    params: r.free.iter().map(|s| model.slots[*s].name.clone()).collect(),
-                    covariance_si: r.covariance.as_ref().map(Matrix::to_rows),
-                }
+            .map(|r| CalStage {
+                name: model.stages[r.stage].name.clone(),
+                status: r.status.name().to_string(),
+                params: r.free.iter().map(|s| model.slots[*s].name.clone()).collect(),
+                covariance_si: r.covariance.as_ref().map(Matrix::to_rows),
             })
             .collect();
         let simulated: Vec<String> =

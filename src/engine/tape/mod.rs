@@ -271,4 +271,3 @@ impl Emit for Builder<'_> {
         self.konst(s)
     }
 }
-
