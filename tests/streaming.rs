@@ -103,7 +103,7 @@ fn recording_peak(n: usize) -> (usize, usize) {
     }
     std::fs::write(&path, &text).unwrap();
     let model = RECORDING.replace("PATH", &format!("{:?}", path.to_str().unwrap()));
-    let l = calc::load_str("rec.cal", &model, std::path::Path::new("."));
+    let l = calc::lang::loader::load_str("rec.cal", &model, std::path::Path::new("."));
     let m = l.result.expect("checks");
     let mut sources = calc::base::source::Sources::new();
     let base = LIVE.load(Ordering::Relaxed);
