@@ -1,7 +1,10 @@
 //! Solver kinds and their settings: names, documented defaults and valid
-//! ranges. Checking validates a stage's `solve` block against these tables;
-//! the solvers read the resolved values; docs/language.md lists them (a test
-//! checks the two agree).
+//! ranges. Each table is the one source of its names; checking validates a
+//! stage's `solve` block (and a detector's settings) against it and builds
+//! the typed struct of the kind from it ([`Settings::from_values`]), which
+//! the solver then reads by field. docs/language.md lists the tables (a
+//! test checks the two agree); a test here checks that each struct and its
+//! table name the same settings, one to one.
 
 use serde::Serialize;
 
@@ -117,33 +120,248 @@ const QP: &[SettingSpec] = &[
     s("qp_tol", 1e-10, 1e-16, 1e-2, false, "tolerance of each QP subproblem (clarabel tol_gap_rel and tol_feas)"),
 ];
 
+impl SettingSpec {
+    /// Checks one value against this spec; the error says what is allowed.
+    pub fn validate(&self, v: f64) -> Result<(), String> {
+        if !v.is_finite() || v < self.min || v > self.max {
+            return Err(format!("`{}` must be between {} and {}", self.name, short(self.min), short(self.max)));
+        }
+        if self.integer && v != v.round() {
+            return Err(format!("`{}` must be a whole number", self.name));
+        }
+        Ok(())
+    }
+}
+
+/// Settings built from their table: one value per row of `TABLE`, in its
+/// order (declared or default, each already validated against its row).
+pub trait Settings: Sized {
+    /// Names, defaults, ranges and docs: the one source of each of them.
+    const TABLE: &'static [SettingSpec];
+
+    /// Builds the settings from one value per row of `TABLE`.
+    fn from_values(values: &[f64]) -> Self;
+
+    /// Every setting at its default.
+    fn defaults() -> Self {
+        Self::from_values(&defaults(Self::TABLE))
+    }
+}
+
+/// The defaults of a table, in its order.
+pub fn defaults(table: &[SettingSpec]) -> Vec<f64> {
+    table.iter().map(|s| s.default).collect()
+}
+
+/// Where `name` is in `table`. Evaluated at compile time by [`build!`], so
+/// a field whose name the table does not hold does not compile.
+const fn position(table: &[SettingSpec], name: &str) -> usize {
+    let mut i = 0;
+    while i < table.len() {
+        if same(table[i].name.as_bytes(), name.as_bytes()) {
+            return i;
+        }
+        i += 1;
+    }
+    panic!("a settings field has no row of its name in the table");
+}
+
+const fn same(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    let mut i = 0;
+    while i < a.len() {
+        if a[i] != b[i] {
+            return false;
+        }
+        i += 1;
+    }
+    true
+}
+
+/// A field type a setting's value converts to.
+trait FromValue {
+    fn from_value(v: f64) -> Self;
+}
+
+impl FromValue for f64 {
+    fn from_value(v: f64) -> f64 {
+        v
+    }
+}
+
+/// Whole-number settings (`integer` in the table); validation has made
+/// the value whole and positive.
+impl FromValue for usize {
+    fn from_value(v: f64) -> usize {
+        v as usize
+    }
+}
+
+/// `build!(Type, TABLE, values, [field, ...]; extra: expr, ...)` builds
+/// `Type` with each listed field read from the row of `TABLE` of the same
+/// name (found at compile time) and the extra fields, which are not
+/// numbers of the table, given. Each field is named once; the struct
+/// literal makes the compiler require every field.
+macro_rules! build {
+    ($ty:ident, $table:expr, $values:expr, [$($field:ident),* $(,)?] $(; $($extra:ident: $e:expr),*)?) => {
+        $ty {
+            $($field: FromValue::from_value($values[const { position($table, stringify!($field)) }]),)*
+            $($($extra: $e,)*)?
+        }
+    };
+}
+
+/// Settings of `solve lsq`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LsqSettings {
+    /// Maximum Gauss-Newton iterations (accepted steps). Default 50: the
+    /// calibration models are nearly linear in their parameters and
+    /// converge in a handful of iterations (the stages of
+    /// `models/space_stable_18pos.cal` in 1 to 3); 50 leaves room for
+    /// damped steps from a poor start and still bounds a solve that does
+    /// not converge.
+    pub max_iter: usize,
+    /// Stop when every undamped step is below this many standard deviations
+    /// of its parameter. Default 1e-10: such a step changes no digit a
+    /// report shows, and the cost test usually stops the solve first.
+    pub tol_step: f64,
+    /// Stop when the relative decrease of the cost, achieved or predicted
+    /// for the next step, is below this. Default 1e-12: a few thousand
+    /// times the rounding of a sum of squares in f64 (2.2e-16), so a
+    /// smaller decrease cannot be told from none.
+    pub tol_cost: f64,
+    /// Initial Levenberg-Marquardt damping. Default 0, pure Gauss-Newton
+    /// first: on nearly linear models the undamped step is accepted, and
+    /// damping (1e-6 times the largest squared singular value, then ten
+    /// times more per rejection) starts only when a step raises the cost.
+    pub lambda: f64,
+    /// Singular values of the column-scaled Jacobian below this times the
+    /// largest count as zero. Default 1e-9: far above the rounding of the
+    /// SVD (about 1e-16 relative), where unobservable combinations lie, and
+    /// far below the weakest combination a calibration determines.
+    pub rank_tol: f64,
+}
+
+impl Settings for LsqSettings {
+    const TABLE: &'static [SettingSpec] = LSQ;
+
+    fn from_values(v: &[f64]) -> Self {
+        build!(LsqSettings, LSQ, v, [max_iter, tol_step, tol_cost, lambda, rank_tol])
+    }
+}
+
+/// Settings of `solve kalman`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct KalmanSettings {
+    /// White process noise added to the state covariance per step, as a
+    /// fraction of the initial variance. Default 0: the parameters are
+    /// constants (F = I), and then one pass over a linear model is batch
+    /// least squares with the same prior.
+    pub process_noise: f64,
+    /// Passes over the data, each re-linearising about the previous pass's
+    /// estimate. Default 1, the classical extended filter; more passes make
+    /// it an iterated filter for strongly non-linear models.
+    pub iterations: usize,
+    /// Initial standard deviation (SI) of parameters with no prior. Default
+    /// 1e3: diffuse next to the calibration parameters (biases, scale
+    /// factors and misalignments are all far smaller in SI) while keeping
+    /// the information of the start finite; 0 demands a prior for every
+    /// unknown.
+    pub init_sigma: f64,
+    /// Relative information below which a direction counts as unobserved.
+    /// Default 1e-9, as `lsq`'s `rank_tol` and for the same reason.
+    pub rank_tol: f64,
+}
+
+impl Settings for KalmanSettings {
+    const TABLE: &'static [SettingSpec] = KALMAN;
+
+    fn from_values(v: &[f64]) -> Self {
+        build!(KalmanSettings, KALMAN, v, [process_noise, iterations, init_sigma, rank_tol])
+    }
+}
+
+/// Settings of `solve qp`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct QpSettings {
+    /// Maximum outer Gauss-Newton iterations. Default 50, as `lsq`'s
+    /// `max_iter` and for the same reason.
+    pub max_iter: usize,
+    /// Stop when every step is below this many standard deviations of its
+    /// parameter. Default 1e-10, as `lsq`'s `tol_step`.
+    pub tol_step: f64,
+    /// Stop when the relative decrease of the cost, achieved or predicted,
+    /// is below this. Default 1e-12, as `lsq`'s `tol_cost`.
+    pub tol_cost: f64,
+    /// Rank threshold on the column-scaled Jacobian (stacked with the
+    /// equality constraints). Default 1e-9, as `lsq`'s `rank_tol`.
+    pub rank_tol: f64,
+    /// Tolerance of each QP subproblem (clarabel's `tol_gap_rel` and
+    /// `tol_feas`). Default 1e-10: tighter than clarabel's own 1e-8, so
+    /// that the step is as exact as the `tol_step` the outer iteration
+    /// stops at.
+    pub qp_tol: f64,
+}
+
+impl Settings for QpSettings {
+    const TABLE: &'static [SettingSpec] = QP;
+
+    fn from_values(v: &[f64]) -> Self {
+        build!(QpSettings, QP, v, [max_iter, tol_step, tol_cost, rank_tol, qp_tol])
+    }
+}
+
+/// Settings of `solve none`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct NoneSettings {
+    /// Rank threshold of the information at the given values. Default 1e-9,
+    /// as `lsq`'s `rank_tol`, so that `none` and `lsq` agree on what the
+    /// same data determine.
+    pub rank_tol: f64,
+}
+
+impl Settings for NoneSettings {
+    const TABLE: &'static [SettingSpec] = NONE;
+
+    fn from_values(v: &[f64]) -> Self {
+        build!(NoneSettings, NONE, v, [rank_tol])
+    }
+}
+
 /// A solver with every setting resolved (declared value or default).
 #[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct SolverSpec {
-    pub kind: SolverKind,
-    /// Values in the order of `kind.settings()`.
-    pub values: Vec<f64>,
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum SolverSpec {
+    Lsq(LsqSettings),
+    Kalman(KalmanSettings),
+    Qp(QpSettings),
+    None(NoneSettings),
 }
 
 impl SolverSpec {
+    pub fn kind(&self) -> SolverKind {
+        match self {
+            SolverSpec::Lsq(_) => SolverKind::Lsq,
+            SolverSpec::Kalman(_) => SolverKind::Kalman,
+            SolverSpec::Qp(_) => SolverKind::Qp,
+            SolverSpec::None(_) => SolverKind::None,
+        }
+    }
+
+    /// The solver of `kind` from one value per row of `kind.settings()`.
+    pub fn from_values(kind: SolverKind, values: &[f64]) -> SolverSpec {
+        match kind {
+            SolverKind::Lsq => SolverSpec::Lsq(LsqSettings::from_values(values)),
+            SolverKind::Kalman => SolverSpec::Kalman(KalmanSettings::from_values(values)),
+            SolverKind::Qp => SolverSpec::Qp(QpSettings::from_values(values)),
+            SolverKind::None => SolverSpec::None(NoneSettings::from_values(values)),
+        }
+    }
+
     pub fn defaults(kind: SolverKind) -> SolverSpec {
-        SolverSpec { kind, values: kind.settings().iter().map(|s| s.default).collect() }
-    }
-
-    pub fn get(&self, name: &str) -> f64 {
-        let specs = self.kind.settings();
-        specs.iter().position(|s| s.name == name).map(|i| self.values[i]).unwrap_or(f64::NAN)
-    }
-
-    /// Checks one value against its spec; the error says what is allowed.
-    pub fn validate(spec: &SettingSpec, v: f64) -> Result<(), String> {
-        if !v.is_finite() || v < spec.min || v > spec.max {
-            return Err(format!("`{}` must be between {} and {}", spec.name, short(spec.min), short(spec.max)));
-        }
-        if spec.integer && v != v.round() {
-            return Err(format!("`{}` must be a whole number", spec.name));
-        }
-        Ok(())
+        SolverSpec::from_values(kind, &defaults(kind.settings()))
     }
 }
 
@@ -165,3 +383,142 @@ pub const DETECT: &[SettingSpec] = &[
 
 /// The default threshold multipliers of the detector (as imu_tk tries).
 pub const DETECT_THRESHOLDS: [f64; 9] = [2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0];
+
+/// Settings of the still-period detector (documented in docs/recordings.md).
+/// The defaults are imu_tk's (`MultiPosCalibration`, `staticIntervalsDetector`),
+/// so that a model written after imu_tk needs to state only what differs.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DetectSettings {
+    /// Length of the initial still period whose variance is the reference,
+    /// in s. Default 30 s, imu_tk's `init_interval_duration`.
+    pub init: f64,
+    /// Samples in the variance window (odd, so that it is centred on its
+    /// sample). Default 101, imu_tk's detector window.
+    pub window: usize,
+    /// Multiples of the reference variance tried as thresholds. Default
+    /// 2, 3, ..., 10 ([`DETECT_THRESHOLDS`]), the multipliers imu_tk tries;
+    /// a vector, so not a row of [`DETECT`].
+    pub thresholds: Vec<f64>,
+    /// Fewest intervals a threshold must give for its fit to count.
+    /// Default 12, imu_tk's `min_num_intervals`: fewer positions leave a
+    /// 9-parameter accelerometer model weakly determined.
+    pub min_intervals: usize,
+}
+
+impl Settings for DetectSettings {
+    const TABLE: &'static [SettingSpec] = DETECT;
+
+    /// The thresholds are their default; the checker sets declared ones.
+    fn from_values(v: &[f64]) -> Self {
+        build!(DetectSettings, DETECT, v, [init, window, min_intervals]; thresholds: DETECT_THRESHOLDS.to_vec())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! The settings check: every settings struct and its table name the
+    //! same settings, one to one, and the table's values reach the fields
+    //! of their own names. The fields are read back through serde, not
+    //! through `from_values`, so the check is independent of the builder.
+
+    use super::*;
+    use serde_json::{Map, Value};
+
+    /// The fields of `x` by name, as serde writes the struct.
+    fn fields<T: Serialize>(x: &T) -> Map<String, Value> {
+        match serde_json::to_value(x).expect("settings serialize") {
+            Value::Object(m) => m,
+            v => panic!("settings serialize as an object, not {v}"),
+        }
+    }
+
+    fn sorted<'a>(names: impl Iterator<Item = &'a str>) -> Vec<&'a str> {
+        let mut v: Vec<&str> = names.collect();
+        v.sort_unstable();
+        v
+    }
+
+    /// Checks `T` against its table; `extra` are the fields that are not
+    /// numbers of the table (the detector's vector of thresholds).
+    fn check<T: Settings + Serialize>(what: &str, extra: &[&str]) {
+        let table = T::TABLE;
+        let d = fields(&T::defaults());
+        assert_eq!(
+            sorted(d.keys().map(String::as_str).filter(|k| !extra.contains(k))),
+            sorted(table.iter().map(|s| s.name)),
+            "{what}: the struct's fields and the table's rows differ"
+        );
+        assert_eq!(d.len(), table.len() + extra.len(), "{what}: a declared extra field is missing");
+        for s in table {
+            let v = &d[s.name];
+            assert_eq!(v.as_f64(), Some(s.default), "{what}.{}: the default does not round-trip", s.name);
+            assert_eq!(v.is_u64(), s.integer, "{what}.{}: whole-number rows, and only they, are usize fields", s.name);
+        }
+        // Defaults may coincide (`qp`'s `tol_step` and `qp_tol` are both
+        // 1e-10), so move one value at a time to a bound of its range and
+        // see it arrive in its own field and nowhere else.
+        for (i, s) in table.iter().enumerate() {
+            let mut values = defaults(table);
+            values[i] = if s.max != s.default { s.max } else { s.min };
+            assert_ne!(values[i], s.default, "{what}.{}: a range of one value", s.name);
+            let f = fields(&T::from_values(&values));
+            for (t, want) in table.iter().zip(&values) {
+                assert_eq!(f[t.name].as_f64(), Some(*want), "{what}.{} after setting `{}`", t.name, s.name);
+            }
+        }
+    }
+
+    #[test]
+    fn every_settings_struct_matches_its_table() {
+        for (name, kind) in SolverKind::ALL {
+            assert_eq!(SolverKind::lookup(name), Some(kind));
+            assert_eq!(kind.name(), name);
+            let spec = SolverSpec::defaults(kind);
+            assert_eq!(spec.kind(), kind, "{name}: defaults build another solver");
+            // The kind's table is the table of the struct its variant holds.
+            let table = match spec {
+                SolverSpec::Lsq(_) => {
+                    check::<LsqSettings>(name, &[]);
+                    LsqSettings::TABLE
+                }
+                SolverSpec::Kalman(_) => {
+                    check::<KalmanSettings>(name, &[]);
+                    KalmanSettings::TABLE
+                }
+                SolverSpec::Qp(_) => {
+                    check::<QpSettings>(name, &[]);
+                    QpSettings::TABLE
+                }
+                SolverSpec::None(_) => {
+                    check::<NoneSettings>(name, &[]);
+                    NoneSettings::TABLE
+                }
+            };
+            assert_eq!(sorted(kind.settings().iter().map(|s| s.name)), sorted(table.iter().map(|s| s.name)));
+            let mut f = fields(&spec);
+            assert_eq!(f.remove("kind"), Some(Value::from(name)));
+            assert_eq!(sorted(f.keys().map(String::as_str)), sorted(table.iter().map(|s| s.name)));
+        }
+        check::<DetectSettings>("detect", &["thresholds"]);
+        assert_eq!(DetectSettings::defaults().thresholds, DETECT_THRESHOLDS);
+    }
+
+    #[test]
+    fn defaults_are_valid_and_ranges_ordered() {
+        let tables = SolverKind::ALL.iter().map(|(n, k)| (*n, k.settings())).chain([("detect", DETECT)]);
+        for (what, table) in tables {
+            for s in table {
+                assert!(s.min <= s.max, "{what}.{}: empty range", s.name);
+                assert_eq!(s.validate(s.default), Ok(()), "{what}.{}", s.name);
+            }
+        }
+    }
+
+    #[test]
+    fn validation_names_the_range_and_refuses_fractions() {
+        let max_iter = &LSQ[position(LSQ, "max_iter")];
+        assert_eq!(max_iter.validate(0.0), Err("`max_iter` must be between 1 and 1e6".into()));
+        assert_eq!(max_iter.validate(f64::NAN), Err("`max_iter` must be between 1 and 1e6".into()));
+        assert_eq!(max_iter.validate(2.5), Err("`max_iter` must be a whole number".into()));
+    }
+}

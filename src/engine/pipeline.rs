@@ -435,7 +435,7 @@ impl<'m> Runner<'m> {
         })?;
         if stage.sigma_auto {
             // An evaluation fits nothing: every value counts.
-            let fitted = if stage.solver.kind == crate::base::settings::SolverKind::None { 0 } else { report.rank };
+            let fitted = if stage.solver.kind() == crate::base::settings::SolverKind::None { 0 } else { report.rank };
             scale_by_residuals(&mut report, fitted);
         }
         Ok(report)

@@ -4,6 +4,7 @@
 //! simulation, solvers, analysis) reads. It holds no syntax and no spans
 //! beyond those kept for later diagnostics.
 
+pub use crate::base::settings::DetectSettings;
 use crate::base::settings::SolverSpec;
 use crate::base::source::Span;
 use crate::base::units::{Dim, Unit};
@@ -191,19 +192,6 @@ pub enum IntervalSource {
     File(std::path::PathBuf),
     /// Still periods of a channel, found by a sliding-window variance.
     Detect { channel: usize, settings: DetectSettings },
-}
-
-/// Settings of the still-period detector (documented in docs/recordings.md).
-#[derive(Debug, Clone, PartialEq)]
-pub struct DetectSettings {
-    /// Length of the initial still period whose variance is the reference, s.
-    pub init: f64,
-    /// Samples in the variance window (odd).
-    pub window: usize,
-    /// Multiples of the reference variance tried as thresholds.
-    pub thresholds: Vec<f64>,
-    /// Fewest intervals a threshold must give to be tried.
-    pub min_intervals: usize,
 }
 
 #[derive(Debug, Clone)]

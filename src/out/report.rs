@@ -325,7 +325,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         .collect();
     StageReport {
         name: st.name.clone(),
-        solver: if st.sets.is_empty() { st.solver.kind.name().to_string() } else { "closed form".into() },
+        solver: if st.sets.is_empty() { st.solver.kind().name().to_string() } else { "closed form".into() },
         status: r.status.name().to_string(),
         iterations: r.passes.iter().map(|p| p.report.iterations).sum(),
         passes: r.passes.len(),

@@ -18,12 +18,10 @@
 use super::*;
 use faer::Mat;
 
-pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
-    let SolveInput { problem, rows, x0, spec, gauge, scales: _ } = input;
-    let passes = (spec.get("iterations") as usize).max(1);
-    let q = spec.get("process_noise");
-    let init_sigma = spec.get("init_sigma");
-    let rank_tol = spec.get("rank_tol");
+pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport, Diagnostic> {
+    let SolveInput { problem, rows, x0, spec: _, gauge, scales: _ } = input;
+    let KalmanSettings { process_noise: q, iterations, init_sigma, rank_tol } = settings;
+    let passes = iterations.max(1);
     let n = problem.n_free();
 
     // The prior: its square-root-information rows, and a diffuse prior of

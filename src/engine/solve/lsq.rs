@@ -19,12 +19,9 @@ enum Lin {
     Tri(Triangular),
 }
 
-pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
-    let SolveInput { problem, rows, x0, spec, gauge, scales } = input;
-    let max_iter = spec.get("max_iter") as usize;
-    let tol_step = spec.get("tol_step");
-    let tol_cost = spec.get("tol_cost");
-    let rank_tol = spec.get("rank_tol");
+pub fn solve(input: SolveInput, settings: LsqSettings) -> Result<SolveReport, Diagnostic> {
+    let SolveInput { problem, rows, x0, spec: _, gauge, scales } = input;
+    let LsqSettings { max_iter, tol_step, tol_cost, lambda: lambda0, rank_tol } = settings;
     let n = problem.n_free();
     let mut x = x0;
     let (mut f, mut sums) = accumulate(problem, rows, &x)?;
@@ -45,7 +42,7 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
             Lin::Svd(a)
         }
     };
-    let mut lambda = spec.get("lambda");
+    let mut lambda = lambda0;
     let mut trace = Vec::new();
     let mut status = Status::MaxIterations;
     let mut iterations = 0;

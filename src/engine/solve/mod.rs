@@ -21,7 +21,7 @@ pub mod none;
 pub mod qp;
 
 use crate::base::diagnostic::Diagnostic;
-use crate::base::settings::{SolverKind, SolverSpec};
+use crate::base::settings::{KalmanSettings, LsqSettings, NoneSettings, QpSettings, SolverSpec};
 use crate::engine::data::RowSource;
 use crate::engine::problem::{GroupSums, Problem};
 use linalg::{Accumulator, Factor, svd};
@@ -104,11 +104,11 @@ pub struct SolveInput<'a> {
 
 /// Runs the stage's backend.
 pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
-    match input.spec.kind {
-        SolverKind::Lsq => lsq::solve(input),
-        SolverKind::Kalman => kalman::solve(input),
-        SolverKind::Qp => qp::solve(input),
-        SolverKind::None => none::solve(input),
+    match *input.spec {
+        SolverSpec::Lsq(s) => lsq::solve(input, s),
+        SolverSpec::Kalman(s) => kalman::solve(input, s),
+        SolverSpec::Qp(s) => qp::solve(input, s),
+        SolverSpec::None(s) => none::solve(input, s),
     }
 }
 

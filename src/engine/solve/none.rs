@@ -7,9 +7,9 @@
 
 use super::*;
 
-pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
-    let SolveInput { problem, rows, x0, spec, .. } = input;
-    let rank_tol = spec.get("rank_tol");
+pub fn solve(input: SolveInput, settings: NoneSettings) -> Result<SolveReport, Diagnostic> {
+    let SolveInput { problem, rows, x0, .. } = input;
+    let NoneSettings { rank_tol } = settings;
     let n = problem.n_free();
     let (f, sums) = accumulate(problem, rows, &x0)?;
     if !f.cost.is_finite() {

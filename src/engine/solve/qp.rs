@@ -11,13 +11,9 @@ use crate::lang::model::ConstraintKind;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 
-pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
-    let SolveInput { problem, rows, x0, spec, gauge, scales } = input;
-    let max_iter = spec.get("max_iter") as usize;
-    let tol_step = spec.get("tol_step");
-    let tol_cost = spec.get("tol_cost");
-    let rank_tol = spec.get("rank_tol");
-    let qp_tol = spec.get("qp_tol");
+pub fn solve(input: SolveInput, settings: QpSettings) -> Result<SolveReport, Diagnostic> {
+    let SolveInput { problem, rows, x0, spec: _, gauge, scales } = input;
+    let QpSettings { max_iter, tol_step, tol_cost, rank_tol, qp_tol } = settings;
     let n = problem.n_free();
     let bounds = problem.bounds.clone();
     let constraints = problem.constraints.clone();

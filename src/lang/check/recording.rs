@@ -7,7 +7,7 @@
 
 use super::types::{Shape, Ty};
 use super::*;
-use crate::base::settings::{DETECT, DETECT_THRESHOLDS, SolverSpec};
+use crate::base::settings::{self, DETECT, DETECT_THRESHOLDS, Settings};
 use crate::lang::ir::Input;
 use std::path::PathBuf;
 
@@ -228,7 +228,7 @@ impl<'a> Checker<'a> {
     }
 
     fn detect_settings(&mut self, settings: &[ast::Setting]) -> Option<DetectSettings> {
-        let mut values: Vec<f64> = DETECT.iter().map(|s| s.default).collect();
+        let mut values = settings::defaults(DETECT);
         let mut thresholds = DETECT_THRESHOLDS.to_vec();
         let mut seen: Vec<String> = Vec::new();
         let mut ok = true;
@@ -278,7 +278,7 @@ impl<'a> Checker<'a> {
                 ok = false;
                 continue;
             };
-            if let Err(msg) = SolverSpec::validate(&DETECT[i], v) {
+            if let Err(msg) = DETECT[i].validate(v) {
                 self.err(Diagnostic::error(Kind::Value, msg.clone()).at(s.value.span, msg));
                 ok = false;
                 continue;
@@ -292,12 +292,7 @@ impl<'a> Checker<'a> {
             }
             values[i] = v;
         }
-        ok.then(|| DetectSettings {
-            init: values[0],
-            window: values[1] as usize,
-            min_intervals: values[2] as usize,
-            thresholds,
-        })
+        ok.then(|| DetectSettings { thresholds, ..DetectSettings::from_values(&values) })
     }
 
     pub(super) fn correction(&mut self, c: &ast::CorrectDecl) -> Option<Correction> {

@@ -3,7 +3,7 @@
 
 use super::types::{Shape, Ty};
 use super::*;
-use crate::base::settings::{SolverKind, SolverSpec};
+use crate::base::settings::{self, SolverKind, SolverSpec};
 use crate::lang::ir::{BinOp as IBin, Input};
 use std::collections::BTreeSet;
 
@@ -481,12 +481,12 @@ impl<'a> Checker<'a> {
             }
         }
         st.estimate = estimated.iter().map(|e| e.0).collect();
-        if let (Some(c), false) = (st.constraints.first(), st.solver.kind == SolverKind::Qp) {
+        if let (Some(c), false) = (st.constraints.first(), st.solver.kind() == SolverKind::Qp) {
             let d = Diagnostic::error(Kind::Stage, "`subject to` constraints need `solve qp`")
                 .at(c.span, "a constraint")
                 .with_note(format!(
                     "this stage solves with `{}`, which does not enforce constraints",
-                    st.solver.kind.name()
+                    st.solver.kind().name()
                 ));
             self.err(d);
         }
@@ -830,8 +830,8 @@ impl<'a> Checker<'a> {
             self.err(d);
             return None;
         };
-        let mut spec = SolverSpec::defaults(kind);
         let specs = kind.settings();
+        let mut values = settings::defaults(specs);
         let mut seen: Vec<&str> = Vec::new();
         for s in settings {
             let Some(i) = specs.iter().position(|x| x.name == s.name.name) else {
@@ -854,16 +854,16 @@ impl<'a> Checker<'a> {
             }
             seen.push(specs[i].name);
             let Some(v) = self.const_scalar(&s.value, Dim::NONE, "a solver setting") else { continue };
-            if let Err(msg) = SolverSpec::validate(&specs[i], v) {
+            if let Err(msg) = specs[i].validate(v) {
                 let d = Diagnostic::error(Kind::Value, msg.clone())
                     .at(s.value.span, format!("{v}"))
                     .with_note(specs[i].doc.to_string());
                 self.err(d);
                 continue;
             }
-            spec.values[i] = v;
+            values[i] = v;
         }
-        Some(spec)
+        Some(SolverSpec::from_values(kind, &values))
     }
 
     /// `until` and `adjust` are evaluated once per pass, after the solve:
