@@ -1,0 +1,201 @@
+//! A stage's source of rows, and what its rows need: the channels its
+//! observations read and a value for every control they use.
+
+use super::*;
+use crate::lang::ir::Input;
+use std::collections::BTreeSet;
+
+impl Checker<'_> {
+    pub(super) fn stage_source(&mut self, dr: &mut Draft, source: Option<&ast::StageSource>) {
+        match source {
+            Some(ast::StageSource::Schedule { name, dwell, take }) if self.interval_names.contains_key(&name.name) => {
+                self.on_intervals(dr, name, dwell.as_ref(), take.as_ref())
+            }
+            Some(ast::StageSource::Schedule { name, dwell, take }) => {
+                self.on_schedule(dr, name, dwell.as_ref(), take.as_ref())
+            }
+            Some(ast::StageSource::Time { var, start, end, step }) => self.over_time(dr, var, start, end, step),
+            None => dr.st.source = StageSource::Estimates,
+        }
+    }
+
+    /// `on SET`: an interval set.
+    fn on_intervals(
+        &mut self,
+        dr: &mut Draft,
+        name: &ast::Ident,
+        dwell: Option<&ast::Expr>,
+        take: Option<&(i64, Span)>,
+    ) {
+        let (i, _) = self.interval_names[&name.name];
+        if let Some(d) = dwell {
+            let d = Diagnostic::error(Kind::Stage, "an interval set has no dwell time")
+                .at(d.span, "the intervals' own lengths count")
+                .with_note("`dwell` belongs to stages on a schedule");
+            self.err(d);
+        }
+        let take = match take {
+            Some((n, span)) if *n < 1 || *n > 10_000_000 => {
+                let d = Diagnostic::error(Kind::Value, "`take` must be between 1 and 10000000 samples")
+                    .at(*span, "out of range");
+                self.err(d);
+                None
+            }
+            Some((n, _)) => Some(*n as usize),
+            None => None,
+        };
+        match self.interval_sets.get(i) {
+            Some(Some(set)) => {
+                if let Some(sched) = set.schedule {
+                    match self.schedules.get(sched) {
+                        Some(Some(s)) => dr.columns = s.columns.clone(),
+                        _ => dr.source_failed = true,
+                    }
+                }
+                dr.sc.intervals = Some(i);
+                dr.st.source = StageSource::Intervals { set: i, take };
+            }
+            // The set has errors of its own: check the stage as if
+            // it were fine, so its aggregates raise nothing more.
+            _ => {
+                dr.sc.intervals = Some(i);
+                dr.source_failed = true;
+            }
+        }
+    }
+
+    /// `on SCHEDULE [dwell T]`.
+    fn on_schedule(
+        &mut self,
+        dr: &mut Draft,
+        name: &ast::Ident,
+        dwell: Option<&ast::Expr>,
+        take: Option<&(i64, Span)>,
+    ) {
+        match self.schedule_names.get(&name.name).copied() {
+            Some((i, _)) => {
+                if let Some((_, span)) = take {
+                    let d = Diagnostic::error(Kind::Stage, "`take` needs an interval set")
+                        .at(*span, "not on a schedule")
+                        .with_note("a schedule's positions give one row each");
+                    self.err(d);
+                }
+                let dwell = match dwell {
+                    Some(d) => self.positive_time(d, "a dwell time"),
+                    None => None,
+                };
+                match self.schedules.get(i) {
+                    Some(Some(sched)) => dr.columns = sched.columns.clone(),
+                    // The schedule has errors of its own: say nothing more.
+                    _ => dr.source_failed = true,
+                }
+                dr.st.source = StageSource::Schedule { schedule: i, dwell };
+            }
+            None => {
+                dr.source_failed = true;
+                let cands: Vec<&str> =
+                    self.schedule_names.keys().chain(self.interval_names.keys()).map(|s| s.as_str()).collect();
+                let mut d = Diagnostic::error(Kind::Stage, format!("unknown schedule or interval set `{}`", name.name))
+                    .at(name.span, "not declared");
+                if let Some(c) = suggest::closest(&name.name, cands) {
+                    d = d.with_help(format!("did you mean `{c}`?"));
+                }
+                self.err(d);
+            }
+        }
+    }
+
+    /// `over t in START .. END step H`: a time series.
+    fn over_time(&mut self, dr: &mut Draft, var: &ast::Ident, start: &ast::Expr, end: &ast::Expr, step: &ast::Expr) {
+        let a = self.const_scalar(start, Dim::TIME, "the start time");
+        let b = self.const_scalar(end, Dim::TIME, "the end time");
+        let h = self.positive_time(step, "the time step");
+        dr.source_failed = a.is_none() || b.is_none() || h.is_none();
+        if let (Some(a), Some(b), Some(h)) = (a, b, h) {
+            if b <= a {
+                let d = Diagnostic::error(Kind::Value, "the time span must end after it starts")
+                    .at(end.span, "not after the start");
+                self.err(d);
+            } else if (b - a) / h > 2e9 {
+                let d = Diagnostic::error(Kind::Value, "more than 2e9 samples")
+                    .at(step.span, "step too small for this span");
+                self.err(d);
+            } else {
+                dr.st.source = StageSource::Time { start: a, end: b, step: h };
+            }
+        }
+        self.local_name(&mut dr.sc, var, Local::Time);
+    }
+
+    /// Which channels the stage reads, and whether every control they (and
+    /// the observations) need has a value.
+    pub(super) fn data_needs(&mut self, s: &ast::StageDecl, st: &mut Stage, columns: &[usize], set: &[usize]) {
+        let mut inputs: BTreeSet<Input> = BTreeSet::new();
+        {
+            let env = self.env();
+            let mut add = |i: Input| {
+                inputs.insert(i);
+            };
+            for o in &st.observations {
+                o.residual.visit_inputs(env, &mut add);
+                if let Some(sg) = &o.sigma {
+                    sg.visit_inputs(env, &mut add);
+                }
+            }
+        }
+        let mut channels: Vec<usize> =
+            inputs.iter().filter_map(|i| if let Input::Channel(c, _) = i { Some(*c) } else { None }).collect();
+        channels.dedup();
+        // The data of a channel is produced by its model: its controls must
+        // have values too.
+        {
+            let env = self.env();
+            for c in &channels {
+                if let Some(Some(m)) = self.channels.get(*c).map(|ch| &ch.model) {
+                    m.visit_inputs(env, &mut |i| {
+                        inputs.insert(i);
+                    });
+                }
+            }
+            for (_, e) in &st.controls {
+                e.visit_inputs(env, &mut |i| {
+                    inputs.insert(i);
+                });
+            }
+        }
+        let estimates_only = matches!(st.source, StageSource::Estimates);
+        // A stage without data that reads a channel: say that once, not
+        // also for every control the channel's model needs.
+        let reads_data = estimates_only && inputs.iter().any(|i| matches!(i, Input::Channel(..)));
+        for i in &inputs {
+            match i {
+                Input::Control(c) if !columns.contains(c) && !set.contains(c) && !reads_data => {
+                    let name = self.controls[*c].name.clone();
+                    let mut d = Diagnostic::error(
+                        Kind::Stage,
+                        format!("control `{name}` has no value in stage `{}`", s.name.name),
+                    )
+                    .at(s.name.span, format!("`{name}` is needed here"));
+                    d = if estimates_only {
+                        d.with_note("this stage has no schedule or time span; give it `on SCHEDULE` or `over t in ...`")
+                    } else {
+                        d.with_help(format!("set it in the stage: `control {name} = ...`"))
+                    };
+                    self.err(d);
+                }
+                Input::Channel(c, _) if estimates_only => {
+                    let name = self.channels[*c].name.clone();
+                    let d = Diagnostic::error(
+                        Kind::Stage,
+                        format!("stage `{}` reads measured `{name}` but has no data", s.name.name),
+                    )
+                    .at(s.name.span, "no schedule or time span")
+                    .with_help("give it `on SCHEDULE` or `over t in ...`");
+                    self.err(d);
+                }
+                _ => {}
+            }
+        }
+        st.channels = channels;
+    }
+}
