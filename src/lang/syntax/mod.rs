@@ -3,8 +3,28 @@
 //! Parsing never panics: syntax errors become [`Diagnostic`]s and parsing
 //! resumes at the next top-level declaration, so one run reports every
 //! syntax error of a file.
+//!
+//! - `parse.rs`: the entry points and error recovery;
+//! - `expected.rs`: syntax errors in words (what was expected, what found);
+//! - `build.rs`: pest pairs to [`ast`] nodes;
+//! - `grammar.rs`: the parser pest generates, and the keywords.
+//!
+//! [`Diagnostic`]: crate::base::diagnostic::Diagnostic
 
 pub mod ast;
-mod parser;
+mod build;
+mod expected;
+mod grammar;
+mod parse;
 
-pub use parser::{MAX_NESTING, parse, parse_expr, parse_unit};
+pub use parse::{parse, parse_expr, parse_unit};
+
+/// Deepest bracket nesting accepted; deeper input is refused before parsing
+/// so that no recursive phase can exhaust the stack.
+pub const MAX_NESTING: usize = 32;
+
+/// Most operands in one chain (`a + b + ...`) and most prefix or postfix
+/// operators on one operand. With [`MAX_NESTING`] these bound the depth of
+/// any syntax tree, so no recursive phase (or drop) can exhaust the stack.
+const MAX_CHAIN: usize = 100;
+const MAX_AFFIX: usize = 8;

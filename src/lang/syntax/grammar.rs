@@ -1,0 +1,185 @@
+//! The parser pest generates from `grammar/cal.pest`, its `Rule`s and
+//! their readable names, and the keywords of the grammar.
+
+#[derive(pest_derive::Parser)]
+#[grammar = "../grammar/cal.pest"]
+pub(super) struct CalParser;
+
+/// Words that start a top-level declaration: parsing resumes at a line that
+/// starts with one of them after a syntax error.
+pub(super) const ITEM_KEYWORDS: &[&str] = &[
+    "model",
+    "import",
+    "const",
+    "param",
+    "control",
+    "measure",
+    "fn",
+    "let",
+    "schedule",
+    "stage",
+    "simulate",
+    "recording",
+    "intervals",
+    "correct",
+    "export",
+];
+
+/// Words that start an item of a stage.
+pub(super) const STAGE_KEYWORDS: &[&str] = &[
+    "control", "let", "param", "observe", "estimate", "fix", "gauge", "solve", "repeat", "subject", "prior",
+    "simulate", "set",
+];
+
+/// The reserved words of `keyword` in the grammar.
+pub(super) const RESERVED: &[&str] = &[
+    "model",
+    "import",
+    "const",
+    "param",
+    "control",
+    "measure",
+    "fn",
+    "let",
+    "schedule",
+    "stage",
+    "simulate",
+    "observe",
+    "estimate",
+    "fix",
+    "gauge",
+    "solve",
+    "repeat",
+    "adjust",
+    "subject",
+    "truth",
+    "noise",
+    "seed",
+    "for",
+    "in",
+    "and",
+    "or",
+    "not",
+    "dwell",
+    "recording",
+    "intervals",
+    "correct",
+    "export",
+    "set",
+];
+
+/// A readable name of what a rule matches ("an expression").
+pub(super) fn rule_name(r: Rule) -> &'static str {
+    use Rule::*;
+    match r {
+        EOI => "end of file",
+        expr | or_expr | and_expr | not_expr | cmp_expr | sum | product | unary | power | postfix => "an expression",
+        quantity | number | signed_number | signed_int => "a number",
+        integer => "an integer",
+        ident | path | cell_ident => "a name",
+        label | label_range => "a label",
+        string | string_inner => "a string",
+        unit | unit_term | unit_name | unit_sqrt | unit_one => "a unit",
+        unit_exp => "an exponent",
+        labels => "`[`",
+        vector_lit => "`[`",
+        index => "`[`",
+        paren | paren_cell | call_args => "`(`",
+        transpose => "`'`",
+        cmp_op => "a comparison",
+        add_op => "`+` or `-`",
+        mul_op => "`*`, `/`, `.*` or `./`",
+        neg_op => "`-`",
+        pow_op => "`^`",
+        cell | keep_mark => "a schedule value",
+        row | row_label => "a row label",
+        generator | kw_for => "`for`",
+        setting => "a setting `name = value`",
+        observe_rhs => "`~`",
+        observe_sigma => "`sigma`",
+        sigma_auto => "`auto`",
+        param_ref => "a parameter",
+        fix_item => "a parameter",
+        control_def => "`name = value`",
+        loop_var => "a loop variable",
+        int_range | int_list => "a range `a..b` or a list `[a, b]`",
+        show_opt => "`show`",
+        prior_opt | prior_stmt => "`prior`",
+        prior_for => "`for`",
+        bounds_opt | kw_in => "`in`",
+        fixed_opt => "`fixed`",
+        noise_clause | kw_noise | noise_stmt => "`noise`",
+        stage_on => "`on`",
+        stage_over => "`over`",
+        stage_from => "`from`",
+        sched_unit => "`unit`",
+        sched_dwell | row_dwell | kw_dwell => "`dwell`",
+        fn_expr => "`=`",
+        fn_block => "`{`",
+        item_entry => "a declaration",
+        truth_stmt | kw_truth => "`truth`",
+        seed_stmt | kw_seed => "`seed`",
+        samples_stmt => "`samples`",
+        stream_stmt => "`stream`",
+        kw_model | model_decl => "`model`",
+        kw_import | import_decl => "`import`",
+        kw_const | const_decl => "`const`",
+        kw_param | param_decl => "`param`",
+        kw_control | control_decl | control_set => "`control`",
+        kw_measure | measure_decl => "`measure`",
+        kw_fn | fn_decl => "`fn`",
+        kw_let | let_decl => "`let`",
+        kw_schedule | schedule_decl => "`schedule`",
+        kw_stage | stage_decl => "`stage`",
+        kw_simulate | simulate_decl => "`simulate`",
+        kw_observe | observe_stmt => "`observe`",
+        kw_estimate | estimate_stmt => "`estimate`",
+        kw_fix | fix_stmt => "`fix`",
+        kw_gauge | gauge_stmt => "`gauge`",
+        kw_solve | solve_stmt => "`solve`",
+        kw_repeat | repeat_stmt => "`repeat`",
+        kw_adjust | adjust_stmt => "`adjust`",
+        kw_subject | constraint_stmt => "`subject to`",
+        kw_recording | recording_decl => "`recording`",
+        kw_intervals | intervals_decl => "`intervals`",
+        kw_correct | correct_decl => "`correct`",
+        kw_export | export_decl => "`export`",
+        kw_set | set_stmt => "`set`",
+        rec_skip => "`skip`",
+        rec_columns => "`columns`",
+        rec_rate => "`rate`",
+        rec_time => "`time`",
+        rec_label => "`label`",
+        rec_data => "`data`",
+        col_name => "a column name",
+        iv_label => "`by label`",
+        iv_only => "`only LABEL, ...`",
+        iv_file => "`from`",
+        iv_detect => "`detect`",
+        iv_for => "`for`",
+        export_item => "`\"key\" = value`",
+        export_expr => "an expression",
+        null_lit => "`null`",
+        stage_take => "`take`",
+        agg_over => "`in`",
+        kw_and => "`and`",
+        kw_or => "`or`",
+        kw_not => "`not`",
+        _ => "a token",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn reserved_words_match_the_grammar() {
+        let grammar = include_str!("../../../grammar/cal.pest");
+        let start = grammar.find("keyword    = @{").expect("keyword rule");
+        let body = &grammar[start..start + grammar[start..].find('}').expect("end")];
+        let mut words: Vec<&str> = body.split('"').skip(1).step_by(2).collect();
+        let mut ours = super::RESERVED.to_vec();
+        words.sort();
+        ours.sort();
+        assert_eq!(words, ours);
+    }
+}
