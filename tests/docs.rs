@@ -237,7 +237,7 @@ fn solver_settings_table_matches_the_code() {
             .map(|(d, e)| format!("  documented {d:?}\n  code       {e:?}"))
             .collect();
         panic!(
-            "the settings table of docs/language.md ({} rows) differs from src/settings.rs ({} rows):\n{}\n\
+            "the settings table of docs/language.md ({} rows) differs from src/base/settings.rs ({} rows):\n{}\n\
              the table should read:\n| Solver | Setting | Default | Range | Meaning |\n|---|---|---|---|---|\n{}",
             documented.len(),
             expected.len(),

@@ -155,7 +155,7 @@ fn three_stages_reach_one_microg() {
     let rep = calc::out::report::RunReport::new(&m, &r);
     let s = rep.summary.expect("simulated");
     assert_eq!(s.stages.last().map(|x| x.as_str()), Some("corrected"));
-    assert_eq!(s.equivalent_unit, "ug");
+    assert_eq!(s.equivalent_unit.as_deref(), Some("ug"));
     let worst = *s.worst.last().unwrap();
     assert!(worst <= 1.0, "largest equivalent error after three stages: {worst} ug");
 }

@@ -394,4 +394,7 @@ pub struct Simulate {
     pub noise: Vec<(usize, Noise)>,
     pub seed: u64,
     pub samples: Samples,
+    /// `equivalent CH in S`: (channel, stage) the run summary expresses
+    /// parameter errors in. `None`: the summary shows errors only.
+    pub equivalent: Option<(usize, usize)>,
 }

@@ -23,9 +23,13 @@ pub struct Summary {
     /// The stages of the columns.
     pub stages: Vec<String>,
     pub params: Vec<SummaryRow>,
-    /// The unit equivalent errors are in.
-    pub equivalent_unit: String,
-    /// Largest equivalent error after each stage.
+    /// The unit equivalent errors are in (the `show` unit of the channel
+    /// the model's `equivalent CH in S` names); absent without one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub equivalent_unit: Option<String>,
+    /// Largest equivalent error after each stage (empty without an
+    /// `equivalent` declaration).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
     pub worst: Vec<f64>,
 }
 
@@ -37,8 +41,10 @@ pub struct SummaryRow {
     /// Error (estimate - truth, display unit) after each summary stage
     /// (`None` before the parameter is first estimated).
     pub errors: Vec<Option<f64>>,
-    /// The same errors as the largest change they cause in the measured
-    /// channel over the first schedule stage's positions.
+    /// The same errors as the largest change they cause in the channel of
+    /// the model's `equivalent CH in S` over the rows of S (empty without
+    /// one).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
     pub equivalent: Vec<Option<f64>>,
 }
 
@@ -181,7 +187,7 @@ fn summary(model: &Model, run: &RunResult) -> Option<Summary> {
         .filter(|r| r.free.iter().any(|s| model.groups[model.slots[*s].group].stage.is_none()))
         .collect();
     let truth = cols.iter().find_map(|r| r.truth.clone())?;
-    let (sens, unit) = sensitivities(model)?;
+    let sensitivity = sensitivities(model);
     let mut params = Vec::new();
     let mut worst = vec![0.0f64; cols.len()];
     for s in 0..model.slots.len() {
@@ -199,14 +205,18 @@ fn summary(model: &Model, run: &RunResult) -> Option<Summary> {
             match (seen, t) {
                 (true, Some(t)) => {
                     let e = r.values[s] - t;
-                    let eq = (e * sens[s]).abs() / unit.scale;
-                    worst[k] = worst[k].max(eq);
                     errors.push(Some(e / g.show.scale));
-                    equivalent.push(Some(eq));
+                    if let Some((sens, unit)) = &sensitivity {
+                        let eq = (e * sens[s]).abs() / unit.scale;
+                        worst[k] = worst[k].max(eq);
+                        equivalent.push(Some(eq));
+                    }
                 }
                 _ => {
                     errors.push(None);
-                    equivalent.push(None);
+                    if sensitivity.is_some() {
+                        equivalent.push(None);
+                    }
                 }
             }
         }
@@ -221,29 +231,34 @@ fn summary(model: &Model, run: &RunResult) -> Option<Summary> {
     Some(Summary {
         stages: cols.iter().map(|r| model.stages[r.stage].name.clone()).collect(),
         params,
-        equivalent_unit: unit.text.clone(),
-        worst,
+        equivalent_unit: sensitivity.as_ref().map(|(_, unit)| unit.text.clone()),
+        worst: if sensitivity.is_some() { worst } else { Vec::new() },
     })
 }
 
 fn render_summary(s: &Summary) -> String {
     let mut header = vec!["summary".to_string(), "unit".into(), "truth".into()];
     header.extend(s.stages.iter().map(|n| format!("error after {n}")));
-    header.push(format!("equivalent ({})", s.equivalent_unit));
+    if let Some(u) = &s.equivalent_unit {
+        header.push(format!("equivalent ({u})"));
+    }
     let rows: Vec<Vec<String>> = s
         .params
         .iter()
         .map(|p| {
             let mut r = vec![p.name.clone(), p.unit.clone(), g(p.truth, 6)];
             r.extend(p.errors.iter().map(|e| e.map(|v| g(v, 3)).unwrap_or_else(|| "-".into())));
-            r.push(p.equivalent.last().copied().flatten().map(|v| g(v, 3)).unwrap_or_else(|| "-".into()));
+            if s.equivalent_unit.is_some() {
+                r.push(p.equivalent.last().copied().flatten().map(|v| g(v, 3)).unwrap_or_else(|| "-".into()));
+            }
             r
         })
         .collect();
     let mut out = table(&header, &rows);
-    let worst: Vec<String> =
-        s.stages.iter().zip(&s.worst).map(|(n, w)| format!("{n} {} {}", g(*w, 3), s.equivalent_unit)).collect();
-    out.push_str(&format!("largest equivalent error after each stage: {}\n", worst.join(", ")));
+    if let Some(u) = &s.equivalent_unit {
+        let worst: Vec<String> = s.stages.iter().zip(&s.worst).map(|(n, w)| format!("{n} {} {u}", g(*w, 3))).collect();
+        out.push_str(&format!("largest equivalent error after each stage: {}\n", worst.join(", ")));
+    }
     out
 }
 

@@ -42,15 +42,13 @@ pub struct Correlation {
     pub rho: f64,
 }
 
-/// How much each parameter moves the measured channels: the largest
-/// |d channel / d parameter| over the rows of the first schedule stage, at
-/// the truth (channel units per SI).
+/// How much each parameter moves the channel the model's `equivalent CH in
+/// S` names: the largest |d CH / d parameter| over the rows of stage S, at
+/// the truth (channel units per SI), with the channel's `show` unit. `None`
+/// when the model declares no equivalent.
 pub fn sensitivities(model: &Model) -> Option<(Vec<f64>, crate::base::units::Unit)> {
     use crate::lang::ir::Input;
-    let si = model
-        .stages
-        .iter()
-        .position(|s| matches!(s.source, crate::lang::model::StageSource::Schedule { .. }) && !s.channels.is_empty())?;
+    let (channel, si) = model.simulate.equivalent?;
     let stage = &model.stages[si];
     let truth = model.truth_values();
     let rows = crate::engine::data::noise_free_rows(model, stage, &truth, None).ok()?;
@@ -61,6 +59,10 @@ pub fn sensitivities(model: &Model) -> Option<(Vec<f64>, crate::base::units::Uni
     let mut out = vec![0.0; tape.n_outputs()];
     let mut jac = vec![0.0; tape.n_outputs() * cols.len()];
     let mut sens = vec![0.0f64; cols.len()];
+    // The tape's outputs are the stage's channels in order; keep the named one's.
+    let at = stage.channels.iter().position(|c| *c == channel)?;
+    let first: usize = tape.output_lens[..at].iter().sum();
+    let outputs = first..first + tape.output_lens[at];
     for row in &rows.rows {
         let inputs: Vec<f64> = tape
             .inputs
@@ -74,12 +76,12 @@ pub fn sensitivities(model: &Model) -> Option<(Vec<f64>, crate::base::units::Uni
             .collect();
         plan.eval(&mut ws, &inputs, &mut out, &mut jac);
         for (k, s) in sens.iter_mut().enumerate() {
-            for o in 0..tape.n_outputs() {
+            for o in outputs.clone() {
                 *s = s.max(jac[o * cols.len() + k].abs());
             }
         }
     }
-    Some((sens, model.channels[stage.channels[0]].show.clone()))
+    Some((sens, model.channels[channel].show.clone()))
 }
 
 /// Correlated pairs and poorly determined estimates from a covariance.

@@ -536,6 +536,7 @@ impl<'a> Checker<'a> {
             noise: Vec::new(),
             seed: 0,
             samples: Samples::Averaged,
+            equivalent: None,
         };
         if sims.len() > 1 {
             let d = Diagnostic::error(Kind::Name, "more than one model-level `simulate` block")
@@ -637,6 +638,19 @@ impl<'a> Checker<'a> {
                         }
                     }
                 }
+                ast::SimItem::Equivalent { channel, stage, span } => {
+                    if !model_level {
+                        let d =
+                            Diagnostic::error(Kind::Stage, "`equivalent` belongs in the model-level `simulate` block")
+                                .at(*span, "inside a stage")
+                                .with_note("it says how the run summary shows the errors of every stage");
+                        self.err(d);
+                    } else if sim.equivalent.is_some() {
+                        self.err(Diagnostic::error(Kind::Value, "`equivalent` is declared twice").at(*span, "again"));
+                    } else {
+                        sim.equivalent = self.equivalent(channel, stage);
+                    }
+                }
                 ast::SimItem::Samples(mode) => match mode.name.as_str() {
                     "averaged" => samples = Some(Samples::Averaged),
                     "kept" => samples = Some(Samples::Kept),
@@ -649,6 +663,42 @@ impl<'a> Checker<'a> {
             }
         }
         (noise, samples, stream)
+    }
+
+    /// `equivalent CH in S`: a measured channel and a schedule stage that
+    /// reads it (its rows are where the changes are measured).
+    fn equivalent(&mut self, channel: &ast::Ident, stage: &ast::Ident) -> Option<(usize, usize)> {
+        let Some((Entry::Channel(c), _)) = self.names.get(&channel.name).copied() else {
+            self.unknown_name(channel, &Scope::model("an `equivalent` declaration"), "measured channel");
+            return None;
+        };
+        let Some((s, _)) = self.stage_names.get(&stage.name).copied() else {
+            let mut d = Diagnostic::error(Kind::Stage, format!("unknown stage `{}`", stage.name))
+                .at(stage.span, "not declared");
+            if let Some(k) = crate::base::suggest::closest(&stage.name, self.stage_names.keys().map(String::as_str)) {
+                d = d.with_help(format!("did you mean `{k}`?"));
+            }
+            self.err(d);
+            return None;
+        };
+        if self.failed_stages.contains(&s) {
+            return None;
+        }
+        let st = self.stages.get(s)?;
+        if !matches!(st.source, StageSource::Schedule { .. }) {
+            let d = Diagnostic::error(Kind::Stage, format!("stage `{}` does not run on a schedule", stage.name))
+                .at(stage.span, "not a schedule stage")
+                .with_note("equivalent errors are the largest changes over the rows of a schedule");
+            self.err(d);
+            return None;
+        }
+        if !st.channels.contains(&c) {
+            let d = Diagnostic::error(Kind::Stage, format!("stage `{}` does not read `{}`", stage.name, channel.name))
+                .at(channel.span, "not read by that stage");
+            self.err(d);
+            return None;
+        }
+        Some((c, s))
     }
 
     /// The slots a parameter reference names (`b`, `b[x]`, `theta0[2, 3]`).

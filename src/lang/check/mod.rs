@@ -190,6 +190,9 @@ struct Checker<'a> {
     names: HashMap<String, (Entry, Span)>,
     schedule_names: HashMap<String, (usize, Span)>,
     stage_names: HashMap<String, (usize, Span)>,
+    /// Stages that had errors (their `Stage` is a placeholder): what
+    /// refers to them reports nothing more.
+    failed_stages: Vec<usize>,
     recording_names: HashMap<String, (usize, Span)>,
     interval_names: HashMap<String, (usize, Span)>,
     correction_names: HashMap<String, Span>,
@@ -235,6 +238,7 @@ impl<'a> Checker<'a> {
             names: HashMap::new(),
             schedule_names: HashMap::new(),
             stage_names: HashMap::new(),
+            failed_stages: Vec::new(),
             recording_names: HashMap::new(),
             interval_names: HashMap::new(),
             correction_names: HashMap::new(),
@@ -335,6 +339,7 @@ impl<'a> Checker<'a> {
             if let Some(st) = self.stage(k, s, earlier) {
                 self.stages.push(st);
             } else {
+                self.failed_stages.push(k);
                 self.stages.push(placeholder_stage(&s.name));
             }
         }

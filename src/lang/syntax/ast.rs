@@ -362,6 +362,13 @@ pub enum SimItem {
     Samples(Ident),
     /// `stream S`: simulate with stage S's noise stream (the same data).
     Stream(Ident),
+    /// `equivalent CH in S`: the run summary's equivalent errors are the
+    /// largest changes they make in channel CH over stage S's rows.
+    Equivalent {
+        channel: Ident,
+        stage: Ident,
+        span: Span,
+    },
 }
 
 // ------------------------------------------------------------ expressions

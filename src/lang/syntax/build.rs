@@ -759,6 +759,12 @@ impl Builder {
                 }
                 Rule::samples_stmt => items.push(SimItem::Samples(self.ident(next(&mut g, "mode")?))),
                 Rule::stream_stmt => items.push(SimItem::Stream(self.ident(next(&mut g, "stage")?))),
+                Rule::equivalent_stmt => {
+                    let channel = self.ident(next(&mut g, "channel")?);
+                    next(&mut g, "keyword")?;
+                    let stage = self.ident(next(&mut g, "stage")?);
+                    items.push(SimItem::Equivalent { channel, stage, span: qspan });
+                }
                 _ => {}
             }
         }

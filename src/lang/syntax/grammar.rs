@@ -121,6 +121,7 @@ pub(super) fn rule_name(r: Rule) -> &'static str {
         seed_stmt | kw_seed => "`seed`",
         samples_stmt => "`samples`",
         stream_stmt => "`stream`",
+        equivalent_stmt => "`equivalent`",
         kw_model | model_decl => "`model`",
         kw_import | import_decl => "`import`",
         kw_const | const_decl => "`const`",

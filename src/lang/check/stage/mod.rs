@@ -171,8 +171,14 @@ impl<'a> Checker<'a> {
 
     /// A `simulate` block in a stage: its noise and samples.
     fn stage_simulate(&mut self, dr: &mut Draft, sim: &ast::SimulateDecl) {
-        let mut dummy =
-            Simulate { truth: vec![], declared: vec![], noise: vec![], seed: 0, samples: Samples::Averaged };
+        let mut dummy = Simulate {
+            truth: vec![],
+            declared: vec![],
+            noise: vec![],
+            seed: 0,
+            samples: Samples::Averaged,
+            equivalent: None,
+        };
         let (noise, samples, stream) = self.sim_items(sim, &mut dummy, false);
         dr.st.noise = noise;
         dr.st.samples = samples;
