@@ -345,14 +345,14 @@ stage fit on static {{
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(e.contains("interval `x_rot` (samples "), "{e}");
-    assert!(e.contains("matches no position of schedule `holds`"), "{e}");
-    assert!(e.contains("positions: x_p, x_a, y_p, y_a, z_p, z_a"), "{e}");
+    assert!(e.contains("matches no row of schedule `holds`"), "{e}");
+    assert!(e.contains("rows: x_p, x_a, y_p, y_a, z_p, z_a"), "{e}");
     // A position without an interval.
     let five = &six.replace("  z_a: 0 0 -1\n", "  z_b: 0 0 -1\n");
     std::fs::write(&path, model(five, " only x_p, x_a, y_p, y_a, z_p")).unwrap();
     let o = calc(&["run", &path]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("position `z_b` of schedule `holds` has no interval in `static`"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("row `z_b` of schedule `holds` has no interval in `static`"), "{}", stderr(&o));
     // With `only` the six holds fit.
     std::fs::write(&path, model(six, " only x_p, x_a, y_p, y_a, z_p, z_a")).unwrap();
     let o = calc(&["run", &path]);

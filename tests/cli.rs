@@ -355,7 +355,7 @@ fn bad_data_is_refused_with_exit_code_2() {
         &format!("label,N[x] (deg),N[y] (m/s^2),N[z] (m/s^2)\n{good_rows}"),
         "declared in deg but must be in m/s^2",
     );
-    bad_data(&format!("{HEADER}99,0.1,0.2,-9.8\n{good_rows}"), "has no position `99`");
+    bad_data(&format!("{HEADER}99,0.1,0.2,-9.8\n{good_rows}"), "has no row `99`");
     bad_data(&format!("{HEADER}1,abc,0,0\n{good_rows}"), "`abc` is not a number");
     // The location of the bad cell is shown.
     let f = Scratch::new("loc.csv", &format!("{HEADER}1,NaN,0,0\n"));

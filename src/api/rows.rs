@@ -159,7 +159,7 @@ impl Rows {
         }
         let base = label.split('#').next().unwrap_or("");
         let Some(pos) = self.positions.iter().find(|p| p.label == base) else {
-            let mut d = Diagnostic::error(Kind::Data, format!("the schedule has no position `{label}`"));
+            let mut d = Diagnostic::error(Kind::Data, format!("the schedule has no row `{label}`"));
             if let Some(c) = closest(base, self.positions.iter().map(|p| p.label.as_str())) {
                 d = d.with_help(format!("did you mean `{c}`?"));
             }

@@ -127,7 +127,7 @@ pub fn compare(files: &[PathBuf], point: Point, format: Format) -> i32 {
             rows.push(row);
         };
         tail("rank", &|r| format!("{}/{}", r.rank, r.unknowns));
-        tail("positions", &|r| r.rows.to_string());
+        tail("rows", &|r| r.rows.to_string());
         tail("total time (s)", &|r| g(r.total_time_s, 6));
         // Bounds in different units do not compare (ppm against ug), so
         // the worst-determined parameter is found per display unit: the

@@ -34,7 +34,7 @@ pub fn run(args: PlotArgs) -> i32 {
     if matches!(model.stages[si].source, StageSource::Estimates) {
         eprintln!(
             "error: stage `{}` reads no measurements (its observations compare earlier estimates), \
-             so it has no positions or times to plot over",
+             so it has no rows or times to plot over",
             args.stage
         );
         return exit::DATA;

@@ -290,7 +290,7 @@ pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &
         if spec.noisy && dwell.is_none() && !read.is_empty() {
             return Err(Diagnostic::error(
                 Kind::Data,
-                format!("stage `{}` needs a dwell time to simulate position `{}`", stage.name, r.label),
+                format!("stage `{}` needs a dwell time to simulate row `{}`", stage.name, r.label),
             )
             .with_help("give the stage `on SCHEDULE dwell T`, or the schedule or row a `dwell`"));
         }

@@ -255,7 +255,7 @@ fn read<R: BufRead>(
     }
     if !is_time && !has(&|c| matches!(c, Col::Label)) {
         diags.push(
-            Diagnostic::error(Kind::Data, "missing column `label` (schedule position)")
+            Diagnostic::error(Kind::Data, "missing column `label` (the schedule row)")
                 .at(origin.span(sources, header_range.clone()), "header"),
         );
     }
@@ -374,9 +374,8 @@ fn read<R: BufRead>(
                         .position(|c| matches!(c.0, Col::Label))
                         .map(|i| cell(line.at(i)))
                         .unwrap_or(cell(line.range().start..line.range().start));
-                    let mut d =
-                        Diagnostic::error(Kind::Data, format!("schedule `{}` has no position `{label}`", s.name))
-                            .at(origin.span(sources, at), "unknown position");
+                    let mut d = Diagnostic::error(Kind::Data, format!("schedule `{}` has no row `{label}`", s.name))
+                        .at(origin.span(sources, at), "unknown row");
                     if let Some(c) = crate::base::suggest::closest(&label, s.rows.iter().map(|r| r.label.as_str())) {
                         d = d.with_help(format!("did you mean `{c}`?"));
                     }

@@ -637,7 +637,7 @@ fn interval_rows(
             if !used.iter().any(|i| i.label == r.label) {
                 return Err(Diagnostic::error(
                     Kind::Data,
-                    format!("position `{}` of schedule `{}` has no interval in `{}`", r.label, sc.name, iv.name),
+                    format!("row `{}` of schedule `{}` has no interval in `{}`", r.label, sc.name, iv.name),
                 )
                 .with_note(format!(
                     "intervals: {}",
@@ -655,14 +655,11 @@ fn interval_rows(
                 let d = Diagnostic::error(
                     Kind::Data,
                     format!(
-                        "interval `{}` (samples {}..{}) of `{}` matches no position of schedule `{}`",
+                        "interval `{}` (samples {}..{}) of `{}` matches no row of schedule `{}`",
                         i.label, i.start, i.end, iv.name, sc.name
                     ),
                 )
-                .with_note(format!(
-                    "positions: {}",
-                    sc.rows.iter().map(|r| r.label.as_str()).collect::<Vec<_>>().join(", ")
-                ))
+                .with_note(format!("rows: {}", sc.rows.iter().map(|r| r.label.as_str()).collect::<Vec<_>>().join(", ")))
                 .at(iv.span, "interval set declared here");
                 return Err(d);
             };

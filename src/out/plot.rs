@@ -253,7 +253,7 @@ fn residuals_by_row(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry
         .x_labels(n.min(40))
         .x_label_formatter(&x_fmt)
         .y_label_formatter(&y_fmt)
-        .x_desc(if t.time_series { "sample" } else { "position" })
+        .x_desc(if t.time_series { "sample" } else { "row" })
         .y_desc(format!("residual [{unit}]"))
         .draw()?;
     ch.draw_series(s.iter().enumerate().filter(|(_, v)| v.is_finite()).map(|(k, v)| {

@@ -51,7 +51,10 @@ fn contributions(model: &Model, si: usize, cand: usize) -> Result<(Vec<Vec<f64>>
     let point = stage_point(stage, &truth);
     let mut rows = noise_free_rows(&m, stage, &truth, None)?;
     if rows.rows.len() != m.schedules[cand].rows.len() {
-        return Err(Diagnostic::error(Kind::Stage, "designing needs one row per position (samples averaged)"));
+        return Err(Diagnostic::error(
+            Kind::Stage,
+            "designing needs one row of data per schedule row (samples averaged)",
+        ));
     }
     let free = stage.estimate.clone();
     let n = free.len();
@@ -154,7 +157,7 @@ pub fn design(model: &Model, si: usize, cand: usize, k: usize) -> Result<Design,
     let (info, n) = contributions(model, si, cand)?;
     let nc = info.len();
     if k == 0 || k > nc {
-        return Err(Diagnostic::error(Kind::Value, format!("choose between 1 and {nc} positions")));
+        return Err(Diagnostic::error(Kind::Value, format!("choose between 1 and {nc} rows")));
     }
     let crit = Criterion::new(&info, n)?;
     let rank = crit.rank;
@@ -270,7 +273,7 @@ fn schedule_text(model: &Model, cand: usize, chosen: &[usize], stage: &str, k: u
     }
     let values: Vec<String> = groups.iter().map(|(n, h)| format!("{} {h}", n.join(", "))).collect();
     let mut out = format!(
-        "# Chosen by `calc design`: {k} of the {} positions of `{}` for stage `{stage}`,\n# maximising log det of its Fisher information ({score:.4} on the scaled,\n# determinable subspace).\n# Values: {}.\nschedule designed ({}) {{\n",
+        "# Chosen by `calc design`: {k} of the {} rows of `{}` for stage `{stage}`,\n# maximising log det of its Fisher information ({score:.4} on the scaled,\n# determinable subspace).\n# Values: {}.\nschedule designed ({}) {{\n",
         sched.rows.len(),
         sched.name,
         values.join("; "),

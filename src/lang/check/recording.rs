@@ -480,11 +480,9 @@ impl<'a> Checker<'a> {
             for l in over {
                 if !sc.rows.iter().any(|r| r.label == l.name) {
                     let cands: Vec<&str> = sc.rows.iter().map(|r| r.label.as_str()).collect();
-                    let mut d = Diagnostic::error(
-                        Kind::Name,
-                        format!("`{}` is not a position of schedule `{}`", l.name, sc.name),
-                    )
-                    .at(l.span, "no such interval");
+                    let mut d =
+                        Diagnostic::error(Kind::Name, format!("`{}` is not a row of schedule `{}`", l.name, sc.name))
+                            .at(l.span, "no such interval");
                     if let Some(c) = suggest::closest(&l.name, cands) {
                         d = d.with_help(format!("did you mean `{c}`?"));
                     }

@@ -77,7 +77,7 @@ impl Checker<'_> {
                 if let Some((_, span)) = take {
                     let d = Diagnostic::error(Kind::Stage, "`take` needs an interval set")
                         .at(*span, "not on a schedule")
-                        .with_note("a schedule's positions give one row each");
+                        .with_note("each row of a schedule is one row of data");
                     self.err(d);
                 }
                 let dwell = match dwell {
