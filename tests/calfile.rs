@@ -1,17 +1,9 @@
 //! Calibration files: `calc run --save`, `calc apply`, `calc export`.
 
 mod common;
+use common::{calc, stderr};
 use serde_json::Value;
 use std::path::PathBuf;
-use std::process::{Command, Output};
-
-fn calc(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_calc")).args(args).current_dir(common::root()).output().expect("calc runs")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 /// A scratch folder, removed when dropped.
 struct Dir(PathBuf);

@@ -1,20 +1,8 @@
 //! The command line: exit codes, output formats, data files and bad data.
 
 mod common;
+use common::{calc, stderr, stdout};
 use std::path::PathBuf;
-use std::process::{Command, Output};
-
-fn calc(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_calc")).args(args).current_dir(common::root()).output().expect("calc runs")
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 /// A scratch file that is removed when dropped.
 struct Scratch(PathBuf);

@@ -4,22 +4,11 @@
 //! locates errors in large files by line and column.
 
 mod common;
+use common::{calc, stderr, stdout};
 use serde_json::Value;
 use std::io::Write;
 use std::path::PathBuf;
-use std::process::{Command, Output};
-
-fn calc(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_calc")).args(args).current_dir(common::root()).output().expect("calc runs")
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+use std::process::Output;
 
 /// A scratch folder, removed when dropped.
 struct Dir(PathBuf);

@@ -75,7 +75,7 @@ pub fn run(
     }
     match format {
         Format::Json => super::out(&(serde_json::to_string_pretty(&report).unwrap_or_default() + "\n")),
-        Format::Table => super::out(&report.render()),
+        Format::Table => super::out(&calc::out::report::render_mc(&report)),
     }
     exit::OK
 }

@@ -4,6 +4,7 @@
 use crate::base::fmt::{g, table};
 use crate::engine::pipeline::{RunResult, StageResult};
 use crate::lang::model::Model;
+use crate::study::montecarlo::McReport;
 pub use crate::study::stats::{Correlation, POOR_INFLATION, PoorlyDetermined, Term, Unobservable};
 use crate::study::stats::{combination, determination, identifiable_basis, readable_basis, sensitivities};
 use serde::Serialize;
@@ -659,4 +660,39 @@ impl AnalysisReport {
         }
         out
     }
+}
+
+/// `calc mc`'s text: one row per parameter (bias, scatter, mean sigma,
+/// efficiency against the bound) and the trial count.
+pub fn render_mc(mc: &McReport) -> String {
+    let mut out = format!(
+        "{} trials{}\n",
+        mc.trials,
+        if mc.failed > 0 { format!(", {} failed", mc.failed) } else { String::new() }
+    );
+    let header: Vec<String> =
+        ["stage", "parameter", "unit", "bias", "RMS error", "mean sigma", "CRLB", "efficiency", "about target"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+    let d = |v: Option<f64>, s: f64| v.map(|x| g(x / s, 3)).unwrap_or_else(|| "-".into());
+    let rows: Vec<Vec<String>> = mc
+        .params
+        .iter()
+        .map(|p| {
+            vec![
+                p.stage.clone(),
+                p.name.clone(),
+                p.unit.clone(),
+                d(p.bias, p.scale),
+                d(p.rms, p.scale),
+                g(p.mean_sigma / p.scale, 3),
+                d(p.crlb, p.scale),
+                p.efficiency.map(|e| format!("{e:.3}")).unwrap_or_else(|| "-".into()),
+                p.efficiency_about_target.map(|e| format!("{e:.3}")).unwrap_or_else(|| "-".into()),
+            ]
+        })
+        .collect();
+    out.push_str(&table(&header, &rows));
+    out
 }

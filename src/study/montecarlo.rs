@@ -195,39 +195,3 @@ fn param(
         scale: g.show.scale,
     }
 }
-
-impl McReport {
-    pub fn render(&self) -> String {
-        use crate::base::fmt::{g, table};
-        let mut out = format!(
-            "{} trials{}\n",
-            self.trials,
-            if self.failed > 0 { format!(", {} failed", self.failed) } else { String::new() }
-        );
-        let header: Vec<String> =
-            ["stage", "parameter", "unit", "bias", "RMS error", "mean sigma", "CRLB", "efficiency", "about target"]
-                .iter()
-                .map(|s| s.to_string())
-                .collect();
-        let d = |v: Option<f64>, s: f64| v.map(|x| g(x / s, 3)).unwrap_or_else(|| "-".into());
-        let rows: Vec<Vec<String>> = self
-            .params
-            .iter()
-            .map(|p| {
-                vec![
-                    p.stage.clone(),
-                    p.name.clone(),
-                    p.unit.clone(),
-                    d(p.bias, p.scale),
-                    d(p.rms, p.scale),
-                    g(p.mean_sigma / p.scale, 3),
-                    d(p.crlb, p.scale),
-                    p.efficiency.map(|e| format!("{e:.3}")).unwrap_or_else(|| "-".into()),
-                    p.efficiency_about_target.map(|e| format!("{e:.3}")).unwrap_or_else(|| "-".into()),
-                ]
-            })
-            .collect();
-        out.push_str(&table(&header, &rows));
-        out
-    }
-}
