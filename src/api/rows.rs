@@ -39,8 +39,12 @@ impl Position {
     }
 }
 
-/// The measurements of one stage, by column name. See the [module
-/// docs](self) and [`crate::api`] for an example.
+/// The measurements of one stage, by column name: the columns of its data
+/// file (control names, channel components such as `f[x]`, `sigma f[x]`),
+/// values in SI. A row means what the same data-file line means: controls
+/// it leaves out come from the schedule row of its label, sigmas from the
+/// channel's declared noise averaged over the dwell. See [`crate::api`]
+/// for an example.
 #[derive(Debug, Clone)]
 pub struct Rows {
     stage: usize,

@@ -2,7 +2,7 @@
 //!
 //! Each iteration streams the whitened rows into a triangular factor
 //! (`linalg::Accumulator`). Where the factor provably has full rank
-//! ([`Triangular`]), the Gauss-Newton step, the variances and the final
+//! (`Triangular`), the Gauss-Newton step, the variances and the final
 //! covariance come from back-substitution. Otherwise, and whenever the step
 //! is damped, the SVD of the column-scaled factor decides: the step is
 //! `-(J'J + lambda I)^+ J' r` in scaled coordinates, and directions below
