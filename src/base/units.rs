@@ -11,6 +11,10 @@ use std::fmt;
 /// Names of the base dimensions, in the order of [`Dim`]'s exponents.
 pub const BASES: [&str; 4] = ["m", "s", "V", "LSB"];
 
+/// The largest exponent a unit may have on any base (`m^500`; [`Dim::pow`]
+/// refuses more).
+pub const MAX_EXPONENT: i32 = 500;
+
 /// Exponents, doubled, over [`BASES`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub struct Dim(pub [i16; 4]);
@@ -24,20 +28,30 @@ impl Dim {
         self == Dim::NONE
     }
 
+    /// The product's dimension. Exponents saturate instead of overflowing
+    /// (a hostile chain of products); [`MAX_EXPONENT`] is what units may
+    /// reach, far below saturation, so a saturated dimension never matches
+    /// a real one and is reported as a unit error.
     pub fn times(self, o: Dim) -> Dim {
         let mut r = self.0;
         for (a, b) in r.iter_mut().zip(o.0) {
-            *a += b;
+            *a = a.saturating_add(b);
         }
         Dim(r)
     }
 
+    /// The quotient's dimension (saturating, as [`Dim::times`]).
     pub fn per(self, o: Dim) -> Dim {
         let mut r = self.0;
         for (a, b) in r.iter_mut().zip(o.0) {
-            *a -= b;
+            *a = a.saturating_sub(b);
         }
         Dim(r)
+    }
+
+    /// Whether every exponent is within [`MAX_EXPONENT`].
+    pub fn in_range(self) -> bool {
+        self.0.iter().all(|e| (*e as i32).abs() <= 2 * MAX_EXPONENT)
     }
 
     pub fn inv(self) -> Dim {
@@ -49,7 +63,7 @@ impl Dim {
         let mut r = [0i16; 4];
         for (i, e) in self.0.iter().enumerate() {
             let v = *e as f64 * p;
-            if (v - v.round()).abs() > 1e-9 || v.abs() > 1000.0 {
+            if (v - v.round()).abs() > 1e-9 || v.abs() > 2.0 * MAX_EXPONENT as f64 {
                 return None;
             }
             r[i] = v.round() as i16;

@@ -57,8 +57,9 @@ fn open(calibration: &Path, model_arg: Option<&Path>) -> Result<(CalFile, Source
     Ok((cal, sources, model, values))
 }
 
+/// The first 12 characters of a hash (a hostile file's need not be ASCII).
 fn short(h: &str) -> &str {
-    &h[..h.len().min(12)]
+    h.char_indices().nth(12).map_or(h, |(i, _)| &h[..i])
 }
 
 /// Writes `text` to `out` atomically, or to stdout.

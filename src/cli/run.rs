@@ -211,13 +211,20 @@ pub fn run(args: RunArgs) -> i32 {
     if result.ok()
         && let Some(path) = &args.save
     {
+        let created = match calc::out::calfile::now_rfc3339() {
+            Ok(t) => t,
+            Err(e) => {
+                eprintln!("error: {e}; `{}` is left as it was", path.display());
+                return exit::USAGE;
+            }
+        };
         let prov = calc::out::calfile::Provenance {
             model_file: args.file.display().to_string(),
             model_sha256,
             overrides: args.inputs.set.clone(),
             inputs,
             seed: Some(args.inputs.seed.unwrap_or(model.simulate.seed)),
-            created: calc::out::calfile::now_rfc3339(),
+            created,
         };
         let file = calc::out::calfile::CalFile::new(&model, &result, prov);
         let json = serde_json::to_string_pretty(&file).unwrap_or_default() + "\n";

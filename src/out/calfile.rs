@@ -244,15 +244,27 @@ impl CalFile {
     }
 }
 
-/// Now, as RFC 3339 UTC; `SOURCE_DATE_EPOCH` (seconds) overrides the clock
-/// for reproducible files.
-pub fn now_rfc3339() -> String {
-    let t = std::env::var("SOURCE_DATE_EPOCH")
-        .ok()
-        .and_then(|s| s.trim().parse::<u64>().ok())
-        .map(|s| std::time::UNIX_EPOCH + std::time::Duration::from_secs(s))
-        .unwrap_or_else(std::time::SystemTime::now);
-    humantime::format_rfc3339_seconds(t).to_string()
+/// The last second RFC 3339 can write: 9999-12-31T23:59:59Z.
+pub const LAST_RFC3339_SECOND: u64 = 253_402_300_799;
+
+/// Now, as RFC 3339 UTC; `SOURCE_DATE_EPOCH` (seconds since 1970)
+/// overrides the clock for reproducible files. A value that is not a whole
+/// number of seconds up to [`LAST_RFC3339_SECOND`] is an error, not a
+/// silent fallback to the clock.
+pub fn now_rfc3339() -> Result<String, String> {
+    let t = match std::env::var("SOURCE_DATE_EPOCH") {
+        Ok(s) => match s.trim().parse::<u64>() {
+            Ok(secs) if secs <= LAST_RFC3339_SECOND => std::time::UNIX_EPOCH + std::time::Duration::from_secs(secs),
+            _ => {
+                return Err(format!(
+                    "SOURCE_DATE_EPOCH is `{s}`: it must be whole seconds since 1970, at most {LAST_RFC3339_SECOND} \
+                     (9999-12-31T23:59:59Z)"
+                ));
+            }
+        },
+        Err(_) => std::time::SystemTime::now(),
+    };
+    Ok(humantime::format_rfc3339_seconds(t).to_string())
 }
 
 #[cfg(test)]

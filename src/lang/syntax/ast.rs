@@ -508,7 +508,11 @@ impl UnitExpr {
                     (r.scale.sqrt(), d)
                 }
             };
-            let d = d.pow(t.power).ok_or((t.span, "unit exponents must be multiples of 1/2".to_string()))?;
+            let too_large = || (t.span, format!("a unit exponent beyond {}", units::MAX_EXPONENT));
+            let d = d.pow(t.power).ok_or_else(|| {
+                let big = d.0.iter().any(|e| (*e as f64 * t.power).abs() > 2.0 * units::MAX_EXPONENT as f64);
+                if big { too_large() } else { (t.span, "unit exponents must be multiples of 1/2".to_string()) }
+            })?;
             let s = s.powf(t.power);
             if t.divide {
                 scale /= s;
@@ -516,6 +520,15 @@ impl UnitExpr {
             } else {
                 scale *= s;
                 dim = dim.times(d);
+            }
+            if !dim.in_range() {
+                return Err(too_large());
+            }
+            if !(scale.is_finite() && scale > 0.0) {
+                return Err((
+                    t.span,
+                    "the unit's size overflows (its factor to SI is not a finite number)".to_string(),
+                ));
             }
         }
         Ok(Unit { text: u.text(), scale, dim })

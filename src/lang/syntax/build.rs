@@ -511,7 +511,8 @@ impl Builder {
         let ints: Vec<i64> = p.into_inner().map(|q| self.integer(&q)).collect::<Res<_>>()?;
         if rule == Rule::int_range {
             let (a, b) = (ints[0], ints[1]);
-            if b < a || b - a > 10_000 {
+            // `b - a` can overflow i64 (a range over most of it): checked.
+            if b < a || b.checked_sub(a).is_none_or(|d| d > 10_000) {
                 return Err(Diagnostic::error(
                     Kind::Schedule,
                     "a loop range must run upwards over at most 10001 values",
