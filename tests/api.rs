@@ -146,3 +146,15 @@ fn estimates_and_covariance_by_name_match_the_pipeline() {
     assert!(fine.estimate(held).unwrap_err().to_string().contains("does not estimate"));
     assert!(fine.value(held).is_ok());
 }
+
+/// Old Mac line ends (CR alone): a comment ends at its line, so both stages
+/// are there (issue 14: a comment ran to the end of the file, and the model
+/// checked "ok" with one stage), and errors are counted on the right line.
+#[test]
+fn lone_carriage_returns_end_lines() {
+    let text = BIAS.replace('\n', " # a comment\r") + "stage again on s { observe y  estimate b }\r";
+    let model: calc::Model = text.parse().expect("checks");
+    assert_eq!(model.stages.len(), 2);
+    let err = "param b = 0 m/s^2\r\rmeasure y : m/s^2 = 2 * bb\r".parse::<calc::Model>().unwrap_err();
+    assert!(err.to_string().contains("<string>:3:"), "{err}");
+}

@@ -345,6 +345,19 @@ fn bad_data_is_refused_with_exit_code_2() {
     );
     bad_data(&format!("{HEADER}99,0.1,0.2,-9.8\n{good_rows}"), "has no row `99`");
     bad_data(&format!("{HEADER}1,abc,0,0\n{good_rows}"), "`abc` is not a number");
+    // A column given twice (issue 14: it ran, the later column winning,
+    // b[x] came out 4e-27 ug against a truth of 300).
+    let dup: String = (1..=18).map(|k| format!("{k},0.1,0.2,-9.8,0\n")).collect();
+    bad_data(&format!("label,N[x] (m/s^2),N[y] (m/s^2),N[z] (m/s^2),N[x] (ug)\n{dup}"), "column `N[x]` is given twice");
+    let dup_label: String = (1..=18).map(|k| format!("{k},0.1,0.2,-9.8,{k}\n")).collect();
+    bad_data(
+        &format!("label,N[x] (m/s^2),N[y] (m/s^2),N[z] (m/s^2),label\n{dup_label}"),
+        "column `label` is given twice",
+    );
+    // A pass number is not an allocation size (1e15 aborted on a 6 GB
+    // allocation); the reference coarse stage repeats at most 3 times.
+    let far: String = (1..=18).map(|k| format!("1000000000000000,{k},0.1,0.2,-9.8\n")).collect();
+    bad_data(&format!("pass,{HEADER}{far}"), "pass 1e15 is beyond the 3 pass(es) of stage `coarse`");
     // The location of the bad cell is shown.
     let f = Scratch::new("loc.csv", &format!("{HEADER}1,NaN,0,0\n"));
     let o = calc(&["run", REF, "--stage", "coarse", "--data", &format!("coarse={}", f.path())]);
@@ -428,4 +441,19 @@ fn plot_writes_svgs_and_never_clobbers_a_foreign_file() {
         std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     assert_eq!(names, ["coarse_residuals.svg"]);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Command-line values that used to pass silently (issue 14): two values
+/// for one constant (the first won), and times that are not finite
+/// (`calc jacobian` printed NaN and -inf with exit 0).
+#[test]
+fn ambiguous_or_non_finite_flags_are_refused() {
+    let o = calc(&["run", REF, "--set", "coarse_dwell=30 s", "--set", "coarse_dwell=60 s"]);
+    assert_eq!(o.status.code(), Some(64), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--set coarse_dwell is given twice"), "{}", stderr(&o));
+    for t in ["nan", "inf", "1e400", "-inf h"] {
+        let o = calc(&["jacobian", REF, "--stage", "harmonics", &format!("--times={t}")]);
+        assert_eq!(o.status.code(), Some(64), "--times={t}: {}", stderr(&o));
+        assert!(stderr(&o).contains("bad time"), "{}", stderr(&o));
+    }
 }

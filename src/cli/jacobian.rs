@@ -99,8 +99,10 @@ fn parse_times(ts: &[String]) -> Result<Vec<f64>, String> {
             };
             num.trim()
                 .parse::<f64>()
+                .ok()
                 .map(|v| v * scale)
-                .map_err(|_| format!("bad time `{s}` (write e.g. 6h, 90s, 5min)"))
+                .filter(|t| t.is_finite())
+                .ok_or_else(|| format!("bad time `{s}` (a finite number: write e.g. 6h, 90s, 5min)"))
         })
         .collect()
 }

@@ -37,6 +37,13 @@ pub(super) fn load(file: &Path, set: &[String]) -> Result<(Sources, Model), i32>
             return Err(exit::USAGE);
         }
     };
+    // Two values for one constant: which one the user meant is not ours to pick.
+    for (k, (name, _)) in overrides.iter().enumerate() {
+        if overrides[..k].iter().any(|(n, _)| n == name) {
+            eprintln!("error: --set {name} is given twice");
+            return Err(exit::USAGE);
+        }
+    }
     let loaded = calc::lang::loader::load_with(file, &overrides);
     match loaded.result {
         Ok(m) => Ok((loaded.sources, m)),

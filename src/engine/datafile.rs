@@ -109,6 +109,7 @@ fn columns(model: &Model, stage: &Stage) -> Columns {
     Columns { controls, data }
 }
 
+#[derive(PartialEq)]
 enum Col {
     Pass,
     Label,
@@ -176,6 +177,7 @@ fn read<R: BufRead>(
     }
     // Header: names and units.
     let mut cols: Vec<(Col, f64)> = Vec::new();
+    let mut header_ranges: Vec<std::ops::Range<usize>> = Vec::new();
     for (name, at) in header.fields() {
         let r = cell(at);
         let (base, unit) = match name.find('(') {
@@ -242,6 +244,17 @@ fn read<R: BufRead>(
                 _ => 1.0,
             },
         };
+        // A column given twice would be read twice, the later silently
+        // winning: refuse it, pointing at both.
+        if let Some(k) = cols.iter().position(|(c, _)| *c == col) {
+            diags.push(
+                Diagnostic::error(Kind::Data, format!("column `{base}` is given twice"))
+                    .at(origin.span(sources, r.clone()), "again")
+                    .with_label(origin.span(sources, header_ranges[k].clone()), "first here"),
+            );
+            continue;
+        }
+        header_ranges.push(r.clone());
         cols.push((col, scale));
     }
     let header_range = cell(header.range());
@@ -278,6 +291,7 @@ fn read<R: BufRead>(
         _ => None,
     };
     let mut passes: Vec<Table> = Vec::new();
+    let max_passes = stage.repeat.as_ref().map_or(1, |r| r.max);
     let nc = model.controls.len();
     let mut line = table::Row::default();
     while reader.next_row(&mut line).map_err(|e| io(e, origin))? {
@@ -330,8 +344,25 @@ fn read<R: BufRead>(
                                 .at(origin.span(sources, at.clone()), "not a pass"),
                         );
                         bad = true;
+                    } else if v > max_passes as f64 {
+                        // Checked before any table is made for it: a pass
+                        // number is not an allocation size.
+                        diags.push(
+                            Diagnostic::error(
+                                Kind::Data,
+                                format!(
+                                    "pass {} is beyond the {max_passes} pass(es) of stage `{}`",
+                                    crate::base::fmt::g(v, 6),
+                                    stage.name
+                                ),
+                            )
+                            .at(origin.span(sources, at.clone()), "no such pass")
+                            .with_note("a stage has one pass, or as many as its `repeat ... max N` allows"),
+                        );
+                        bad = true;
+                    } else {
+                        pass = v as usize;
                     }
-                    pass = v as usize;
                 }
                 Col::Time => row.time = v,
                 Col::Control(c) => row.controls[*c] = v,

@@ -70,7 +70,7 @@ pub fn load_str(name: &str, text: &str, dir: &Path) -> Loaded {
     let mut files = Vec::new();
     let mut poisoned = Vec::new();
     let root_dir = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
-    let id = sources.add(root_dir.join(name), name, text);
+    let id = sources.add(root_dir.join(name), name, lone_cr_to_lf(text.to_string()));
     let mut stack = vec![root_dir.join(name)];
     let names = Names { root_dir: root_dir.clone(), shown_dir: dir.to_path_buf() };
     parse_and_follow(id, &names, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
@@ -95,6 +95,22 @@ fn finish(
             Loaded { sources, result: Err(diags) }
         }
     }
+}
+
+/// Old Mac line ends (a CR alone) become LF, byte for byte, so that a
+/// comment ends at its line and diagnostics count lines right; CRLF stays.
+fn lone_cr_to_lf(text: String) -> String {
+    if !text.contains('\r') {
+        return text;
+    }
+    let mut b = text.into_bytes();
+    for i in 0..b.len() {
+        if b[i] == b'\r' && b.get(i + 1) != Some(&b'\n') {
+            b[i] = b'\n';
+        }
+    }
+    // Only ASCII bytes changed, so the text is still UTF-8.
+    String::from_utf8(b).unwrap_or_default()
 }
 
 /// The root folder, and how to show paths inside it: relative to the folder
@@ -185,7 +201,7 @@ fn visit(
         return;
     }
     let text = match std::fs::read_to_string(&canon) {
-        Ok(t) => t,
+        Ok(t) => lone_cr_to_lf(t),
         Err(e) => {
             let mut d = Diagnostic::error(Kind::Io, format!("cannot read `{display}` ({})", e.kind()));
             if let Some(s) = from {
