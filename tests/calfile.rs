@@ -395,3 +395,43 @@ fn hostile_hashes_and_dates_get_errors_not_panics() {
     let v: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     assert_eq!(v["created"], "9999-12-31T23:59:59Z");
 }
+
+/// Nothing the user had is overwritten (issue 14): `--save` onto the model
+/// or an imported file, or onto a data file the run reads, and `apply
+/// --out` onto the recording, are refused with exit 64, the file intact. A
+/// calibration file with a BOM still reads.
+#[test]
+fn outputs_never_replace_inputs() {
+    let dir = Dir::new("inputs");
+    // A copy of the peer model and its recording, so that a broken guard
+    // could only ever damage the copies.
+    let session = dir.file("session.csv");
+    std::fs::copy(common::path(SESSION), &session).unwrap();
+    let model = dir.file("m.cal");
+    let text = std::fs::read_to_string(common::path(IMUCAL)).unwrap();
+    std::fs::write(&model, text.replace("../../tests/data/imucal_ferraris/annotated_session.csv", "session.csv"))
+        .unwrap();
+    let (model_before, session_before) = (std::fs::read(&model).unwrap(), std::fs::read(&session).unwrap());
+    for target in [&model, &session] {
+        let o = calc(&["run", &model, "--save", target]);
+        assert_eq!(o.status.code(), Some(64), "--save {target}: {}", stderr(&o));
+        assert!(stderr(&o).contains("an input of this command"), "{}", stderr(&o));
+    }
+    assert_eq!(std::fs::read(&model).unwrap(), model_before, "the model is intact");
+    assert_eq!(std::fs::read(&session).unwrap(), session_before, "the recording is intact");
+    let cal = dir.file("cal.json");
+    save(IMUCAL, &cal);
+    let raw = dir.file("raw.csv");
+    std::fs::copy(common::path(SESSION), &raw).unwrap();
+    let raw_before = std::fs::read(&raw).unwrap();
+    let o = calc(&["apply", &cal, &raw, "--out", &raw]);
+    assert_eq!(o.status.code(), Some(64), "{}", stderr(&o));
+    assert_eq!(std::fs::read(&raw).unwrap(), raw_before, "the recording is intact");
+    let o = calc(&["export", &cal, "--to", "imucal", "--out", &cal]);
+    assert_eq!(o.status.code(), Some(64), "{}", stderr(&o));
+    // A BOM before the JSON (Windows editors) is not "not JSON".
+    let bom = dir.file("bom.json");
+    std::fs::write(&bom, [b"\xef\xbb\xbf".as_slice(), &std::fs::read(&cal).unwrap()].concat()).unwrap();
+    let o = calc(&["export", &bom, "--to", "imucal"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+}

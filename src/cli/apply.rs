@@ -84,6 +84,12 @@ pub fn apply(calibration: &Path, raw: &Path, recording: Option<&str>, model: Opt
         Ok(x) => x,
         Err(c) => return c,
     };
+    if let Some(o) = out {
+        let reads = [calibration, raw].into_iter().chain(model.sources.iter().map(|f| f.path.as_path()));
+        if let Err(c) = super::refuse_overwrite(o, reads) {
+            return c;
+        }
+    }
     let Some(rec) = pick_recording(&model, recording) else { return exit::USAGE };
     let samples = match calc::engine::recording::load(&model, rec, raw, &mut sources) {
         Ok(s) => s,
@@ -142,6 +148,12 @@ pub fn export(calibration: &Path, to: &str, model: Option<&Path>, out: Option<&P
         Ok(x) => x,
         Err(c) => return c,
     };
+    if let Some(o) = out {
+        let reads = std::iter::once(calibration).chain(model.sources.iter().map(|f| f.path.as_path()));
+        if let Err(c) = super::refuse_overwrite(o, reads) {
+            return c;
+        }
+    }
     match calc::out::export::export(&model, to, &values) {
         Ok(v) => emit(&(serde_json::to_string_pretty(&v).unwrap_or_default() + "\n"), out),
         Err(d) => {

@@ -10,7 +10,7 @@ mod plot;
 mod run;
 
 use clap::{Parser, Subcommand, ValueEnum};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Exit codes (docs/cli.md).
 pub mod exit {
@@ -268,4 +268,24 @@ pub fn error_code(d: &calc::Diagnostic) -> i32 {
 pub fn summary(diags: &[calc::Diagnostic]) -> String {
     let n = diags.iter().filter(|d| d.is_error()).count();
     format!("{n} error{} found", if n == 1 { "" } else { "s" })
+}
+
+/// Refuses to write `out` over a file the command reads (the model, its
+/// imports, data, recordings, the calibration file): nothing the user had
+/// is lost to a slip such as `--save m.cal`. A file that does not exist yet
+/// is read by nobody.
+pub fn refuse_overwrite<'a>(out: &Path, reads: impl IntoIterator<Item = &'a Path>) -> Result<(), i32> {
+    let Ok(target) = out.canonicalize() else { return Ok(()) };
+    for r in reads {
+        if r.canonicalize().is_ok_and(|c| c == target) {
+            eprintln!(
+                "error: will not write `{}`: it is `{}`, an input of this command (left as it was); write the output \
+                 somewhere else",
+                out.display(),
+                r.display()
+            );
+            return Err(exit::USAGE);
+        }
+    }
+    Ok(())
 }

@@ -203,6 +203,13 @@ pub fn run(args: RunArgs) -> i32 {
             });
         }
     }
+    // Before any work: the calibration file must not replace an input.
+    if let Some(path) = &args.save {
+        let reads = model.sources.iter().map(|f| f.path.as_path()).chain(inputs.iter().map(|i| Path::new(&i.path)));
+        if let Err(c) = super::refuse_overwrite(path, reads) {
+            return c;
+        }
+    }
     let result = match pipeline::run(&model, &opts) {
         Ok(r) => r,
         Err(d) => {

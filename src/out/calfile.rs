@@ -202,6 +202,8 @@ impl CalFile {
 
     /// Parses and validates a calibration file's text.
     pub fn parse(text: &str) -> Result<CalFile, String> {
+        // A BOM (some editors write one) is not a reason to call JSON "not JSON".
+        let text = text.strip_prefix('\u{feff}').unwrap_or(text);
         let v: serde_json::Value = serde_json::from_str(text).map_err(|e| format!("not JSON: {e}"))?;
         if v.get("format").and_then(|f| f.as_str()) != Some(FORMAT) {
             return Err(format!("not a calc calibration file (its `format` is not \"{FORMAT}\")"));
