@@ -272,6 +272,9 @@ fn bad_recordings_get_located_errors() {
             "fields.csv:7:1",
         ),
         ("empty.csv", head.to_string(), "has no samples", "empty.csv:"),
+        // A header naming a column twice (issue 14: it was accepted, the
+        // first feeding the channel): the caret at the second, line 5 col 10.
+        ("twice.csv", format!("{head}ax,ay,az,ax,gy,gz\n1,2,3,4,5,6\n"), "names column `ax` twice", "twice.csv:5:10"),
         // Too few samples for the published intervals (which reach 10095):
         // the caret is on the interval file's first end index.
         (
@@ -370,6 +373,13 @@ fn hostile_hashes_and_dates_get_errors_not_panics() {
         assert_ne!(o.status.code(), Some(101), "{cmd:?} panicked: {}", stderr(&o));
         assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
     }
+    // `format_version` 1.0 is not "missing": it is the wrong kind of number.
+    let mut v1: Value = serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
+    v1["format_version"] = serde_json::json!(1.0);
+    std::fs::write(&bad, serde_json::to_string(&v1).unwrap()).unwrap();
+    let o = calc(&["export", &bad, "--to", "imucal"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("`format_version` is 1.0: it must be the whole number 1"), "{}", stderr(&o));
     // 253402300800 is 10000-01-01T00:00:00Z, one second past RFC 3339.
     for epoch in ["253402300800", "18446744073709551615", "-1", "soon"] {
         let out = dir.file("epoch.json");

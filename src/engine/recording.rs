@@ -77,6 +77,21 @@ pub fn load(model: &Model, index: usize, path: &Path, sources: &mut Sources) -> 
         Some(cols) => cols.clone(),
         None => row.fields().map(|(f, _)| f.to_string()).collect(),
     };
+    // A header naming a column twice would feed a channel from whichever
+    // came first: refuse it, at both.
+    if rec.columns.is_none() {
+        let fields: Vec<(String, std::ops::Range<usize>)> = row.fields().map(|(f, r)| (f.to_string(), r)).collect();
+        for (k, (name, at)) in fields.iter().enumerate() {
+            if let Some((_, first)) = fields[..k].iter().find(|(n, _)| n == name) {
+                return Err(Diagnostic::error(
+                    Kind::Data,
+                    format!("recording `{}` names column `{name}` twice", rec.name),
+                )
+                .at(origin.span(sources, at.clone()), "again")
+                .with_label(origin.span(sources, first.clone()), "first here"));
+            }
+        }
+    }
     let mut more = rec.columns.is_some() || reader.next_row(&mut row).map_err(io)?;
     let col = |name: &str| names.iter().position(|n| n == name);
     let need = |name: &str, what: &str| -> Result<usize, Diagnostic> {

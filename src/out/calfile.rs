@@ -213,7 +213,12 @@ impl CalFile {
             Some(n) => {
                 return Err(format!("format version {n}; this calc reads version {VERSION}"));
             }
-            None => return Err("no `format_version`".into()),
+            None => match v.get("format_version") {
+                None => return Err("no `format_version`".into()),
+                Some(other) => {
+                    return Err(format!("`format_version` is {other}: it must be the whole number {VERSION}"));
+                }
+            },
         }
         let f: CalFile = serde_json::from_value(v).map_err(|e| format!("malformed: {e}"))?;
         for p in &f.params {

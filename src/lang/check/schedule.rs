@@ -68,7 +68,7 @@ impl<'a> Checker<'a> {
         if !ok {
             return None;
         }
-        let mut ex = Expansion { rows: Vec::new(), vars: Vec::new(), failed: false };
+        let mut ex = Expansion { rows: Vec::new(), vars: Vec::new(), failed: false, steps: 0 };
         self.expand(s, &s.items, &columns, unit, &mut ex);
         if ex.failed {
             return None;
@@ -171,6 +171,17 @@ impl<'a> Checker<'a> {
             return;
         }
         for v in values {
+            ex.steps += 1;
+            if ex.steps > MAX_LOOP_STEPS {
+                let d = Diagnostic::error(
+                    Kind::Schedule,
+                    format!("the loops of a schedule may run at most {MAX_LOOP_STEPS} times in all"),
+                )
+                .at(g.span, "these loops run more often");
+                self.err(d);
+                ex.failed = true;
+                return;
+            }
             ex.vars.push((name.name.clone(), *v));
             self.generate(s, g, k + 1, columns, unit, ex);
             ex.vars.pop();
@@ -310,7 +321,13 @@ struct Expansion {
     rows: Vec<ExpandedRow>,
     vars: Vec<(String, i64)>,
     failed: bool,
+    /// Loop iterations so far, rows or not: nested loops over nothing
+    /// must not run for ever either.
+    steps: u64,
 }
+
+/// Loop iterations a schedule may take in all (rows are bounded apart).
+const MAX_LOOP_STEPS: u64 = 1_000_000;
 
 /// A cell written with numbers and loop variables only (no units, no named
 /// constants) is in schedule units; anything else is an absolute value.
