@@ -1,8 +1,14 @@
 //! Writing output files so that nothing the user had is lost: the new
 //! content goes to a temporary file beside the target, is flushed to disk,
-//! and only then renamed over the target. A failure at any point leaves
-//! the old file as it was and removes the temporary.
+//! and only then renamed over the target; the folder is flushed after the
+//! rename. A failure at any point leaves the old file as it was and
+//! removes the temporary.
+//!
+//! The temporary is created exclusively (`O_CREAT | O_EXCL`) under a name
+//! that changes with every call: a file or symbolic link planted at a
+//! temporary's name is never written through, another name is tried.
 
+use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -18,14 +24,15 @@ pub fn write_atomic_with(
     bytes: &[u8],
     before_rename: impl FnOnce(&Path) -> std::io::Result<()>,
 ) -> std::io::Result<()> {
-    let tmp = temporary_beside(path);
+    let (tmp, mut f) = create_exclusive(candidates(path))?;
     let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;
         f.sync_all()?;
         drop(f);
         before_rename(&tmp)?;
-        std::fs::rename(&tmp, path)
+        std::fs::rename(&tmp, path)?;
+        // The rename is durable once the folder's entry is on disk.
+        File::open(folder(path))?.sync_all()
     })();
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
@@ -33,15 +40,40 @@ pub fn write_atomic_with(
     result
 }
 
-/// `.NAME.PID.tmp` in the target's folder (the same file system, so the
-/// rename is atomic).
-fn temporary_beside(path: &Path) -> PathBuf {
-    let dir = match path.parent() {
+/// The target's folder (the temporaries go there: the same file system, so
+/// the rename is atomic).
+fn folder(path: &Path) -> PathBuf {
+    match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
-    };
+    }
+}
+
+/// Names to try for the temporary of `path`: `.NAME.PID.STAMP.K.tmp`, the
+/// stamp from the clock and a per-process counter, so that no two calls
+/// (and no two processes) start from the same name.
+fn candidates(path: &Path) -> impl Iterator<Item = PathBuf> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static CALLS: AtomicU64 = AtomicU64::new(0);
+    let dir = folder(path);
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    dir.join(format!(".{name}.{}.tmp", std::process::id()))
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    let stamp = nanos ^ CALLS.fetch_add(1, Ordering::Relaxed).rotate_left(40);
+    let pid = std::process::id();
+    (0..64u32).map(move |k| dir.join(format!(".{name}.{pid}.{stamp:x}.{k}.tmp")))
+}
+
+/// Creates the first candidate that does not exist yet, exclusively (a
+/// symbolic link at a name counts as existing and is not followed).
+fn create_exclusive(names: impl Iterator<Item = PathBuf>) -> std::io::Result<(PathBuf, File)> {
+    for tmp in names {
+        match OpenOptions::new().write(true).create_new(true).open(&tmp) {
+            Ok(f) => return Ok((tmp, f)),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(e),
+        }
+    }
+    Err(std::io::Error::new(std::io::ErrorKind::AlreadyExists, "every temporary name beside the target is taken"))
 }
 
 #[cfg(test)]
@@ -88,6 +120,29 @@ mod tests {
         assert_eq!(seen.as_deref(), Some("new"));
         assert_eq!(std::fs::read_to_string(&p).unwrap(), "old");
         assert_eq!(entries(&dir), ["cal.json"], "the temporary file is removed");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A symbolic link planted at a temporary's name (issue 14: the write
+    /// went through it to another file) is left alone: the next name is
+    /// used, and the link's target is untouched.
+    #[cfg(unix)]
+    #[test]
+    fn a_planted_link_is_not_written_through() {
+        let dir = scratch("link");
+        let victim = dir.join("victim.txt");
+        std::fs::write(&victim, "precious").unwrap();
+        let planted = dir.join(".cal.json.planted.tmp");
+        std::os::unix::fs::symlink(&victim, &planted).unwrap();
+        let next = dir.join(".cal.json.next.tmp");
+        let (tmp, mut f) = create_exclusive([planted.clone(), next.clone()].into_iter()).unwrap();
+        assert_eq!(tmp, next);
+        f.write_all(b"new").unwrap();
+        assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious");
+        // And the names of two calls differ, so none is predictable from the
+        // process id alone.
+        let p = dir.join("cal.json");
+        assert_ne!(candidates(&p).next(), candidates(&p).next());
         let _ = std::fs::remove_dir_all(&dir);
     }
 
