@@ -354,6 +354,16 @@ stage fit on static {{
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
 }
 
+/// `calc run IMUCAL --save OUT` with `SOURCE_DATE_EPOCH` set.
+fn save_at_epoch(out: &str, epoch: &str) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_calc"))
+        .args(["run", IMUCAL, "--save", out])
+        .env("SOURCE_DATE_EPOCH", epoch)
+        .current_dir(common::root())
+        .output()
+        .unwrap()
+}
+
 /// Hostile calibration files and environments end in an error, never a
 /// panic (exit 101): a `model.sha256` that is not ASCII (it was sliced by
 /// bytes), and a `SOURCE_DATE_EPOCH` past what RFC 3339 can write or past
@@ -383,24 +393,14 @@ fn hostile_hashes_and_dates_get_errors_not_panics() {
     // 253402300800 is 10000-01-01T00:00:00Z, one second past RFC 3339.
     for epoch in ["253402300800", "18446744073709551615", "-1", "soon"] {
         let out = dir.file("epoch.json");
-        let o = std::process::Command::new(env!("CARGO_BIN_EXE_calc"))
-            .args(["run", IMUCAL, "--save", &out])
-            .env("SOURCE_DATE_EPOCH", epoch)
-            .current_dir(common::root())
-            .output()
-            .unwrap();
+        let o = save_at_epoch(&out, epoch);
         assert_eq!(o.status.code(), Some(64), "SOURCE_DATE_EPOCH={epoch}: {}", stderr(&o));
         assert!(stderr(&o).contains("SOURCE_DATE_EPOCH"), "{}", stderr(&o));
         assert!(!std::path::Path::new(&out).exists(), "nothing is written");
     }
     // The last second RFC 3339 can write is accepted.
     let out = dir.file("last.json");
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_calc"))
-        .args(["run", IMUCAL, "--save", &out])
-        .env("SOURCE_DATE_EPOCH", "253402300799")
-        .current_dir(common::root())
-        .output()
-        .unwrap();
+    let o = save_at_epoch(&out, "253402300799");
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let v: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     assert_eq!(v["created"], "9999-12-31T23:59:59Z");

@@ -57,13 +57,18 @@ impl Error {
         Error { diagnostics, rendered }
     }
 
+    /// Diagnostics that point into no file (names, rows built in code).
+    pub(crate) fn unlocated(diagnostics: Vec<Diagnostic>) -> Error {
+        Error::new(diagnostics, &Sources::default())
+    }
+
     /// A name that is not in the model, with a did-you-mean.
     fn unknown<'a>(what: &str, name: &str, known: impl Iterator<Item = &'a str>) -> Error {
         let mut d = Diagnostic::error(Kind::Name, format!("no {what} named `{name}`"));
         if let Some(c) = closest(name, known) {
             d = d.with_help(format!("did you mean `{c}`?"));
         }
-        Error::new(vec![d], &Sources::default())
+        Error::unlocated(vec![d])
     }
 
     /// The diagnostics, in the order found.
@@ -153,13 +158,10 @@ pub fn run<'m>(model: &'m Model, opts: &Options) -> Result<Results<'m>, Error> {
     }
     for rows in &opts.data {
         if !rows.belongs_to(model) {
-            return Err(Error::new(
-                vec![Diagnostic::error(
-                    Kind::Data,
-                    format!("the rows for stage `{}` were built for another model", rows.stage_name()),
-                )],
-                &Sources::default(),
-            ));
+            return Err(Error::unlocated(vec![Diagnostic::error(
+                Kind::Data,
+                format!("the rows for stage `{}` were built for another model", rows.stage_name()),
+            )]));
         }
         let tables = rows.tables()?;
         popts.data.insert(rows.stage_index(), tables);
@@ -181,13 +183,10 @@ impl<'m> Results<'m> {
         let ran = || self.run.stages.iter().map(|r| self.model.stages[r.stage].name.as_str());
         match self.run.stages.iter().find(|r| self.model.stages[r.stage].name == name) {
             Some(r) => Ok(StageResults { model: self.model, result: r }),
-            None if self.model.stage(name).is_some() => Err(Error::new(
-                vec![
-                    Diagnostic::error(Kind::Stage, format!("stage `{name}` did not run"))
-                        .with_help(format!("the stages that ran: {}", ran().collect::<Vec<_>>().join(", "))),
-                ],
-                &Sources::default(),
-            )),
+            None if self.model.stage(name).is_some() => Err(Error::unlocated(vec![
+                Diagnostic::error(Kind::Stage, format!("stage `{name}` did not run"))
+                    .with_help(format!("the stages that ran: {}", ran().collect::<Vec<_>>().join(", "))),
+            ])),
             None => Err(Error::unknown("stage", name, ran())),
         }
     }
@@ -266,13 +265,10 @@ impl<'a> StageResults<'a> {
     pub fn estimate(&self, name: &str) -> Result<Estimate, Error> {
         let slot = self.slot(name)?;
         if !self.result.free.contains(&slot) {
-            return Err(Error::new(
-                vec![
-                    Diagnostic::error(Kind::Stage, format!("stage `{}` does not estimate `{name}`", self.name()))
-                        .with_help(format!("read its value after the stage with `value(\"{name}\")`")),
-                ],
-                &Sources::default(),
-            ));
+            return Err(Error::unlocated(vec![
+                Diagnostic::error(Kind::Stage, format!("stage `{}` does not estimate `{name}`", self.name()))
+                    .with_help(format!("read its value after the stage with `value(\"{name}\")`")),
+            ]));
         }
         Ok(self.estimate_of(slot))
     }

@@ -7,7 +7,6 @@
 
 use super::Error;
 use crate::base::diagnostic::{Diagnostic, Kind};
-use crate::base::source::Sources;
 use crate::base::suggest::closest;
 use crate::engine::data::{ChannelLayout, Row, Table, effective_noise, fmt_time};
 use crate::lang::model::{Model, StageSource};
@@ -98,13 +97,10 @@ impl Rows {
             }
             StageSource::Time { step: dt, .. } => step = Some(*dt),
             _ => {
-                return Err(Error::new(
-                    vec![Diagnostic::error(
-                        Kind::Data,
-                        format!("stage `{stage}` does not read rows of data (it runs on a recording or on estimates)"),
-                    )],
-                    &Sources::default(),
-                ));
+                return Err(Error::unlocated(vec![Diagnostic::error(
+                    Kind::Data,
+                    format!("stage `{stage}` does not read rows of data (it runs on a recording or on estimates)"),
+                )]));
             }
         }
         let mut required = Vec::new();
@@ -167,7 +163,7 @@ impl Rows {
             if let Some(c) = closest(base, self.positions.iter().map(|p| p.label.as_str())) {
                 d = d.with_help(format!("did you mean `{c}`?"));
             }
-            return Err(Error::new(vec![d], &Sources::default()));
+            return Err(Error::unlocated(vec![d]));
         };
         let dwell = if label.contains('#') { None } else { self.stage_dwell.or(pos.dwell) };
         let mut row = self.row(values)?;
@@ -246,7 +242,7 @@ impl Rows {
         if !missing.is_empty() {
             errors.push(Diagnostic::error(Kind::Data, format!("the row leaves out `{}`", missing.join("`, `"))));
         }
-        if errors.is_empty() { Ok(row) } else { Err(Error::new(errors, &Sources::default())) }
+        if errors.is_empty() { Ok(row) } else { Err(Error::unlocated(errors)) }
     }
 
     /// Declared noise for the sigmas the row left out, then the row.
@@ -295,5 +291,5 @@ impl Rows {
 }
 
 fn data_error(message: String) -> Error {
-    Error::new(vec![Diagnostic::error(Kind::Data, message)], &Sources::default())
+    Error::unlocated(vec![Diagnostic::error(Kind::Data, message)])
 }
