@@ -3,6 +3,8 @@
 //! [`recording`]), become whitened least-squares [`problem`]s, are solved
 //! ([`solve`]) and run in order ([`pipeline`]).
 
+pub mod aggregate;
+pub mod attitude;
 pub mod data;
 pub mod datafile;
 pub mod jacobian;

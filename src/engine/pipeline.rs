@@ -10,6 +10,7 @@
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::matrix::Matrix;
 use crate::base::noise::Stream;
+use crate::engine::aggregate::Aggregator;
 use crate::engine::data::{
     RowSource, SimSpec, SimulatedSeries, Table, channel_tape, simulate_schedule_with, tape_offsets,
 };
@@ -20,8 +21,7 @@ use crate::engine::solve::{self, SolveInput, SolveReport, Status};
 use crate::engine::tape::Tape;
 use crate::lang::ir::interp::{F64, Interp};
 use crate::lang::ir::{Expr, Input, Slot};
-use crate::lang::model::AggKind;
-use crate::lang::model::{Model, StageSource};
+use crate::lang::model::{IntervalRows, Model, StageSource};
 use std::collections::HashMap;
 use std::sync::Arc;
 
@@ -169,6 +169,60 @@ impl<'m> Runner<'m> {
         }
     }
 
+    /// The samples of interval set `set`'s recording, with the channels its
+    /// aggregates read from other recordings joined in: recordings sampled
+    /// together (the same number of samples at the same times), as when
+    /// two sensors of one instrument are written to two files.
+    fn set_samples(&mut self, set: usize, opts: &Options) -> Result<Arc<Samples>, Diagnostic> {
+        let model = self.model;
+        let iv = &model.intervals[set];
+        let base = self.samples(iv.recording, opts)?;
+        let mut need = Vec::new();
+        for a in model.aggregates.iter().filter(|a| a.set == set) {
+            a.arg.visit_inputs(model.env(), &mut |i| {
+                if let Input::Channel(c, _) = i
+                    && !base.feeds(c)
+                    && !need.contains(&c)
+                {
+                    need.push(c);
+                }
+            });
+        }
+        if need.is_empty() {
+            return Ok(base);
+        }
+        let mut merged = (*base).clone();
+        for c in need {
+            // A channel no recording feeds: the aggregate says so.
+            let Some(r) = model.recordings.iter().position(|r| r.data.iter().any(|(ch, _)| *ch == c)) else { continue };
+            let other = self.samples(r, opts)?;
+            let (a, b) = (&model.recordings[iv.recording], &model.recordings[r]);
+            let apart = |what: String| {
+                Diagnostic::error(
+                    Kind::Data,
+                    format!("recordings `{}` and `{}` are not sampled together: {what}", a.name, b.name),
+                )
+                .at(b.span, format!("`{}` is read from here", model.channels[c].name))
+                .with_note(format!(
+                    "the intervals of `{}` cut `{}`; a channel of another recording is read at the same sample indices",
+                    iv.name, a.name
+                ))
+            };
+            if other.len != base.len {
+                return Err(apart(format!("{} and {} samples", base.len, other.len)));
+            }
+            if let (Some(ta), Some(tb)) = (&base.time, &other.time)
+                && let Some(k) = ta.iter().zip(tb).position(|(x, y)| (x - y).abs() > 1e-6 * x.abs().max(1.0))
+            {
+                return Err(apart(format!("sample {k} is at {} s and at {} s", ta[k], tb[k])));
+            }
+            if let Some((_, cols)) = other.channels.iter().find(|(ch, _)| *ch == c) {
+                merged.channels.push((c, cols.clone()));
+            }
+        }
+        Ok(Arc::new(merged))
+    }
+
     fn interval_candidates(&mut self, set: usize, samples: &Samples) -> Result<Vec<Candidate>, Diagnostic> {
         if let Some(c) = self.candidates.get(&set) {
             return Ok(c.clone());
@@ -265,8 +319,8 @@ impl<'m> Runner<'m> {
             };
             let ctx = SolveCtx { si, free: &free, gauge: &gauge, scales: &scales, estimates: &estimates, results };
             let (report, mut rows, choice) = match (data_files, &stage.source) {
-                (None, StageSource::Intervals { set, take }) => {
-                    let (report, rows, choice) = self.on_intervals(&ctx, *set, *take, &values, opts)?;
+                (None, StageSource::Intervals { set, rows }) => {
+                    let (report, rows, choice) = self.on_intervals(&ctx, *set, *rows, &values, opts)?;
                     (report, rows, Some(choice))
                 }
                 _ => {
@@ -296,7 +350,7 @@ impl<'m> Runner<'m> {
                         }
                         (None, StageSource::Intervals { .. }) => unreachable!("handled above"),
                     };
-                    let report = self.solve_rows(&ctx, rows.as_mut(), &values, Vec::new())?;
+                    let report = self.solve_rows(&ctx, rows.as_mut(), &values, None)?;
                     (report, rows, None)
                 }
             };
@@ -400,7 +454,7 @@ impl<'m> Runner<'m> {
         ctx: &SolveCtx,
         rows: &mut dyn RowSource,
         values: &[f64],
-        aggregates: Vec<Vec<f64>>,
+        aggregator: Option<Aggregator>,
     ) -> Result<SolveReport, Diagnostic> {
         let model = self.model;
         let stage = &model.stages[ctx.si];
@@ -411,7 +465,7 @@ impl<'m> Runner<'m> {
         problem.set_point(values);
         problem.priors.clear();
         problem.estimates = ctx.estimates.to_vec();
-        problem.aggregates = aggregates;
+        problem.aggregator = aggregator;
         // Earlier estimates an observation reads are uncertain
         // measurements, weighted by their covariance; except those of
         // stages the prior comes from, whose uncertainty the prior
@@ -448,39 +502,54 @@ impl<'m> Runner<'m> {
         &mut self,
         ctx: &SolveCtx,
         set: usize,
-        take: Option<usize>,
+        rows: IntervalRows,
         values: &[f64],
         opts: &Options,
     ) -> Result<(SolveReport, Box<dyn RowSource>, IntervalChoice), Diagnostic> {
         let model = self.model;
         let iv = &model.intervals[set];
-        let samples = self.samples(iv.recording, opts)?;
+        let samples = self.set_samples(set, opts)?;
+        let take = match rows {
+            IntervalRows::Take(n) => Some(n),
+            _ => None,
+        };
         let candidates = self.interval_candidates(set, &samples)?;
         let min = match &iv.source {
             crate::lang::model::IntervalSource::Detect { settings, .. } => settings.min_intervals,
             _ => 1,
         };
-        let mut best: Option<(f64, SolveReport, Table, Option<f64>, usize)> = None;
+        let mut best: Option<(f64, SolveReport, Table, Option<f64>, usize, usize)> = None;
         let mut tried = Vec::new();
-        for cand in &candidates {
+        for (ci, cand) in candidates.iter().enumerate() {
             let used: Vec<&Interval> = cand.intervals.iter().filter(|i| take.is_none_or(|n| i.len() >= n)).collect();
             if used.len() < min {
                 tried.push((cand.threshold, used.len(), None));
                 continue;
             }
-            let mut table = interval_rows(model, ctx.si, set, &samples, &used, take)?;
-            let mut aggregates = vec![Vec::new(); model.aggregates.len()];
-            aggregate_values(model, set, &samples, &cand.intervals, values, ctx.results, &mut aggregates, |_| true)?;
-            let report = self.solve_rows(ctx, &mut table, values, aggregates)?;
+            let pairs = rows == IntervalRows::Pairs;
+            let mut table =
+                if pairs { pair_rows(model, &used) } else { interval_rows(model, ctx.si, set, &samples, &used, take)? };
+            let aggregator = Aggregator::new(
+                model,
+                ctx.si,
+                set,
+                samples.clone(),
+                &cand.intervals,
+                pairs,
+                ctx.free,
+                values,
+                ctx.estimates,
+            )?;
+            let report = self.solve_rows(ctx, &mut table, values, Some(aggregator))?;
             let cost: f64 = report.groups.iter().map(|g| g.chi2).sum();
             let ok = report.status.ok();
             tried.push((cand.threshold, used.len(), ok.then_some(cost)));
             let better = best.as_ref().is_none_or(|b| ok && (cost < b.0 || !b.1.status.ok()));
             if better {
-                best = Some((cost, report, table, cand.threshold, used.len()));
+                best = Some((cost, report, table, cand.threshold, used.len(), ci));
             }
         }
-        let Some((_, report, table, threshold, count)) = best else {
+        let Some((_, report, table, threshold, count, ci)) = best else {
             let what: Vec<String> = tried
                 .iter()
                 .map(|(t, n, _)| match t {
@@ -496,7 +565,42 @@ impl<'m> Runner<'m> {
             .with_note(format!("intervals found: {}", what.join(", ")))
             .at(iv.span, "declared here"));
         };
+        // The set is cut once: later stages on it use the cutting this
+        // stage chose.
+        if candidates.len() > 1 {
+            self.candidates.insert(set, vec![candidates[ci].clone()]);
+        }
         Ok((report, Box::new(table), IntervalChoice { threshold, count, tried }))
+    }
+
+    /// The compiled problem of stage `si` on an interval set, at `values`,
+    /// over the first cutting of its recording (or the one an earlier stage
+    /// of this runner chose), with its rows: what a derivative check or a
+    /// Jacobian table needs without solving.
+    pub fn interval_problem(
+        &mut self,
+        si: usize,
+        free: &[Slot],
+        values: &[f64],
+        opts: &Options,
+    ) -> Result<(Problem, Table), Diagnostic> {
+        let model = self.model;
+        let StageSource::Intervals { set, rows } = model.stages[si].source else {
+            return Err(Diagnostic::bug("not a stage on an interval set"));
+        };
+        let samples = self.set_samples(set, opts)?;
+        let candidates = self.interval_candidates(set, &samples)?;
+        let Some(cand) = candidates.first() else { return Err(Diagnostic::bug("no interval candidate")) };
+        let take = match rows {
+            IntervalRows::Take(n) => Some(n),
+            _ => None,
+        };
+        let used: Vec<&Interval> = cand.intervals.iter().filter(|i| take.is_none_or(|n| i.len() >= n)).collect();
+        let pairs = rows == IntervalRows::Pairs;
+        let table = if pairs { pair_rows(model, &used) } else { interval_rows(model, si, set, &samples, &used, take)? };
+        let mut problem = Problem::new(model, si, free, values)?;
+        problem.aggregator = Some(Aggregator::new(model, si, set, samples, &cand.intervals, pairs, free, values, &[])?);
+        Ok((problem, table))
     }
 
     /// A closed-form stage: its `set` lines evaluated in order, each seeing
@@ -514,17 +618,35 @@ impl<'m> Runner<'m> {
         let StageSource::Intervals { set, .. } = &stage.source else {
             return Err(Diagnostic::bug("a closed-form stage without an interval set"));
         };
-        let iv = &model.intervals[*set];
-        let samples = self.samples(iv.recording, opts)?;
+        let samples = self.set_samples(*set, opts)?;
         let candidates = self.interval_candidates(*set, &samples)?;
         let Some(cand) = candidates.first() else { return Err(Diagnostic::bug("no interval candidate")) };
         let mut free = Vec::new();
-        // Aggregates of data only are computed once; those that read
-        // parameters again before each line, with the values set so far.
+        // The parameters the aggregates read are "free" for the
+        // aggregator: those aggregates are evaluated again before each
+        // line, with the values set so far; the others once.
+        let mut read = Vec::new();
+        let used = crate::engine::aggregate::stage_aggregates(model, si);
+        for a in used.iter().map(|a| &model.aggregates[*a]) {
+            a.arg.visit_inputs(model.env(), &mut |i| {
+                if let Input::Param(s) = i
+                    && !read.contains(&s)
+                {
+                    read.push(s);
+                }
+            });
+        }
+        let estimates: Vec<(usize, Slot, f64)> =
+            results.iter().flat_map(|r| (0..model.slots.len()).map(move |s| (r.stage, s, r.values[s]))).collect();
+        let mut aggregator =
+            Aggregator::new(model, si, *set, samples.clone(), &cand.intervals, false, &read, &values, &estimates)?;
         let mut aggs = vec![Vec::new(); model.aggregates.len()];
-        aggregate_values(model, *set, &samples, &cand.intervals, &values, results, &mut aggs, |a| !a.reads_params)?;
         for (slots, expr) in &stage.sets {
-            aggregate_values(model, *set, &samples, &cand.intervals, &values, results, &mut aggs, |a| a.reads_params)?;
+            let x: Vec<f64> = read.iter().map(|s| values[*s]).collect();
+            aggregator.update(&x)?;
+            for (a, v) in aggs.iter_mut().enumerate() {
+                *v = (0..model.aggregates[a].len).map(|k| aggregator.value(a, 0, k)).collect();
+            }
             let v = eval_with(model, expr, &values, results, &aggs)?;
             let elems = v.elems().to_vec();
             if elems.len() != slots.len() {
@@ -703,95 +825,21 @@ fn interval_rows(
     Ok(table)
 }
 
-/// The values of the aggregates of interval set `set` over `intervals` at
-/// the parameter values `values` (empty for aggregates of other sets).
-#[allow(clippy::too_many_arguments)]
-fn aggregate_values(
-    model: &Model,
-    set: usize,
-    samples: &Samples,
-    intervals: &[Interval],
-    values: &[f64],
-    results: &[StageResult],
-    out: &mut [Vec<f64>],
-    which: impl Fn(&crate::lang::model::Aggregate) -> bool,
-) -> Result<(), Diagnostic> {
-    for (a, agg) in model.aggregates.iter().enumerate() {
-        if agg.set != set || !which(agg) {
-            continue;
-        }
-        let chosen: Vec<&Interval> = intervals.iter().filter(|i| agg.labels.contains(&i.label)).collect();
-        for l in &agg.labels {
-            if !chosen.iter().any(|i| i.label == *l) {
-                let labels: Vec<&str> = intervals.iter().map(|i| i.label.as_str()).collect();
-                return Err(Diagnostic::error(
-                    Kind::Data,
-                    format!(
-                        "`{}(... in {l})`: interval set `{}` has no interval `{l}`",
-                        agg.kind.name(),
-                        model.intervals[set].name
-                    ),
-                )
-                .with_note(format!("its intervals: {}", labels.join(", ")))
-                .at(agg.span, "aggregated here"));
-            }
-        }
-        let sample = std::cell::Cell::new(0usize);
-        let mut missing = None;
-        let mut sum = vec![0.0; agg.len];
-        let mut count = 0usize;
-        {
-            let inputs = |i: Input| match i {
-                Input::Param(s) => values.get(s).copied(),
-                Input::Channel(c, k) => {
-                    let v = samples.value(c, k, sample.get());
-                    if v.is_none() {
-                        missing = Some(c);
-                    }
-                    Some(v.unwrap_or(f64::NAN))
-                }
-                Input::Estimate(st, s) => results.iter().find(|r| r.stage == st).map(|r| r.values[s]),
-                _ => None,
-            };
-            let mut emit = F64 { inputs };
-            let mut it = Interp::new(&mut emit, model.env());
-            for iv in &chosen {
-                for i in iv.start..iv.end {
-                    sample.set(i);
-                    it.reset_lets();
-                    let v = it.eval(&agg.arg).map_err(|e| Diagnostic::bug(format!("aggregate: {e:?}")))?;
-                    for (s, x) in sum.iter_mut().zip(v.elems()) {
-                        *s += x;
-                    }
-                    count += 1;
-                }
-            }
-        }
-        if let Some(c) = missing {
-            return Err(Diagnostic::error(
-                Kind::Data,
-                format!(
-                    "`{}` is not in recording `{}`",
-                    model.channels[c].name, model.recordings[model.intervals[set].recording].name
-                ),
-            )
-            .at(agg.span, "aggregated here"));
-        }
-        let scale = match agg.kind {
-            AggKind::Sum => 1.0,
-            AggKind::Mean => 1.0 / count.max(1) as f64,
-            AggKind::Integral => match samples.dt {
-                Some(dt) => dt,
-                None => {
-                    return Err(Diagnostic::error(Kind::Data, "`integral` needs the recording's sample rate")
-                        .at(agg.span, "integrated here")
-                        .with_help("add `rate ... Hz` to the recording"));
-                }
-            },
-        };
-        out[a] = sum.into_iter().map(|s| s * scale).collect();
+/// The rows of a stage on pairs: one per pair of consecutive intervals,
+/// labelled `a..b`; what they read comes from the aggregates.
+fn pair_rows(model: &Model, used: &[&Interval]) -> Table {
+    let width = crate::engine::data::ChannelLayout::new(model).width;
+    let mut table = Table::default();
+    for w in used.windows(2) {
+        table.labels.push(format!("{}..{}", w[0].label, w[1].label));
+        table.rows.push(crate::engine::data::Row {
+            controls: vec![f64::NAN; model.controls.len()],
+            time: f64::NAN,
+            data: vec![f64::NAN; width],
+            sigma: vec![f64::NAN; width],
+        });
     }
-    Ok(())
+    table
 }
 
 /// Evaluates an expression of parameters, earlier estimates and aggregates.

@@ -10,6 +10,7 @@
 //! rows. Bounds and linear constraints are collected for the QP backend.
 
 use crate::base::diagnostic::{Diagnostic, Kind};
+use crate::engine::aggregate::Aggregator;
 use crate::engine::data::{ChannelLayout, Row, RowSource, stage_env, stage_expr};
 use crate::engine::tape::Tape;
 use crate::engine::tape::jac::{Plan, Workspace};
@@ -80,11 +81,14 @@ pub struct Problem {
     /// slots, row-major covariance). Observations that read estimates are
     /// weighted by them.
     pub estimate_cov: Vec<(usize, Vec<Slot>, Vec<f64>)>,
-    /// Values of the model's aggregates over the stage's intervals (by
-    /// aggregate id), set before a solve.
-    pub aggregates: Vec<Vec<f64>>,
+    /// The stage's aggregates over its intervals, set before a solve on an
+    /// interval set.
+    pub aggregator: Option<Aggregator>,
     /// Estimate inputs of the plan's columns after the data columns.
     est_cols: Vec<(usize, Slot)>,
+    /// Aggregate inputs (aggregate, component) of the plan's last columns:
+    /// their derivatives reach the free columns by the chain rule.
+    agg_cols: Vec<(usize, usize)>,
     tape: Tape,
     plan: Plan,
     /// Flattened data index of each data column of the plan.
@@ -159,6 +163,12 @@ impl Problem {
             .filter_map(|i| if let Input::Estimate(st, s) = i { Some((*st, *s)) } else { None })
             .collect();
         cols.extend(&est_inputs);
+        let agg_cols: Vec<(usize, usize)> = tape
+            .inputs
+            .iter()
+            .filter_map(|i| if let Input::Aggregate(a, k) = i { Some((*a, *k)) } else { None })
+            .collect();
+        cols.extend(agg_cols.iter().map(|(a, k)| Input::Aggregate(*a, *k)));
         let plan = Plan::new(&tape, &cols);
         let mut groups = Vec::new();
         let mut start = 0;
@@ -186,8 +196,9 @@ impl Problem {
             constraints: Vec::new(),
             estimates: Vec::new(),
             estimate_cov: Vec::new(),
-            aggregates: Vec::new(),
+            aggregator: None,
             est_cols,
+            agg_cols,
             tape,
             plan,
             data_cols,
@@ -265,7 +276,11 @@ impl Problem {
         let n = self.free.len();
         let mut sums = vec![GroupSums::default(); self.groups.len() + 1];
         let nd = self.data_cols.len();
-        let ncols = n + nd + self.est_cols.len();
+        let ne = self.est_cols.len();
+        let ncols = n + nd + ne + self.agg_cols.len();
+        if let Some(ag) = &mut self.aggregator {
+            ag.update(x)?;
+        }
         // Covariance among the estimate inputs (stages are independent).
         let est_cov = estimate_covariance(&self.est_cols, &self.estimate_cov);
         let n_out = self.tape.n_outputs();
@@ -291,8 +306,8 @@ impl Problem {
                             self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s])
                         }
                         Input::Sigma(_) => f64::NAN,
-                        Input::Aggregate(a, k) => {
-                            self.aggregates.get(a).and_then(|v| v.get(k)).copied().unwrap_or(f64::NAN)
+                        Input::Aggregate(a, j) => {
+                            self.aggregator.as_ref().map_or(f64::NAN, |ag| ag.value(a, start + k, j))
                         }
                     });
                 }
@@ -300,6 +315,9 @@ impl Problem {
             self.out.resize(m * n_out, 0.0);
             self.jac.resize(m * n_out * ncols, 0.0);
             self.plan.eval_batch(&mut self.ws, &self.inputs, m, &mut self.out, &mut self.jac);
+            if let Some(ag) = &self.aggregator {
+                chain_aggregates(ag, &self.agg_cols, start, m, n_out, ncols, n, &mut self.jac);
+            }
             for k in 0..m {
                 let r = start + k;
                 let out = &self.out[k * n_out..(k + 1) * n_out];
@@ -346,8 +364,8 @@ impl Problem {
                 for (a, ra) in joint.iter().enumerate() {
                     for (b, rb) in joint.iter().enumerate().take(a + 1) {
                         let c = induced_covariance(
-                            &jac[ra * ncols + n..(ra + 1) * ncols],
-                            &jac[rb * ncols + n..(rb + 1) * ncols],
+                            &jac[ra * ncols + n..ra * ncols + n + nd + ne],
+                            &jac[rb * ncols + n..rb * ncols + n + nd + ne],
                             &self.data_cols,
                             &row.sigma,
                             &est_cov,
@@ -408,6 +426,36 @@ impl Problem {
             sink(WhiteRows { r: &r, j: &p.sqrt_info });
         }
         Ok(sums)
+    }
+}
+
+/// Adds to the free columns of a batch's Jacobian what the observations
+/// depend on through the aggregates: `d r / d agg * d agg / d x`.
+#[allow(clippy::too_many_arguments)]
+fn chain_aggregates(
+    ag: &Aggregator,
+    agg_cols: &[(usize, usize)],
+    start: usize,
+    rows: usize,
+    n_out: usize,
+    ncols: usize,
+    n: usize,
+    jac: &mut [f64],
+) {
+    let first = ncols - agg_cols.len();
+    for row in 0..rows {
+        for (c, (a, k)) in agg_cols.iter().enumerate() {
+            let Some(d) = ag.jac(*a, start + row, *k) else { continue };
+            for o in 0..n_out {
+                let at = (row * n_out + o) * ncols;
+                let g = jac[at + first + c];
+                if g != 0.0 {
+                    for (j, dj) in d.iter().enumerate().take(n) {
+                        jac[at + j] += g * dj;
+                    }
+                }
+            }
+        }
     }
 }
 

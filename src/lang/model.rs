@@ -214,6 +214,9 @@ pub enum AggKind {
     Sum,
     /// The sum times the sample interval.
     Integral,
+    /// The rotation integrated from an angular rate (see
+    /// `engine::attitude`): a 3 x 3 matrix.
+    Rotation,
 }
 
 impl AggKind {
@@ -222,7 +225,29 @@ impl AggKind {
             AggKind::Mean => "mean",
             AggKind::Sum => "sum",
             AggKind::Integral => "integral",
+            AggKind::Rotation => "rotation",
         }
+    }
+}
+
+/// Which samples an aggregate covers.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Select {
+    /// The intervals with these labels, pooled (the same in every row).
+    Labels(Vec<String>),
+    /// In a stage on pairs: the first interval of the row's pair.
+    Prev,
+    /// In a stage on pairs: the second interval of the row's pair.
+    Next,
+    /// In a stage on pairs: the samples from the last of the first
+    /// interval to the first of the second, both included (the motion).
+    Between,
+}
+
+impl Select {
+    /// Whether the samples depend on the row (a stage on pairs).
+    pub fn per_row(&self) -> bool {
+        !matches!(self, Select::Labels(_))
     }
 }
 
@@ -232,7 +257,7 @@ impl AggKind {
 pub struct Aggregate {
     pub kind: AggKind,
     pub arg: Expr,
-    pub labels: Vec<String>,
+    pub select: Select,
     /// The interval set of the stage it appears in.
     pub set: usize,
     /// Number of scalar elements (1 for a scalar).
@@ -274,13 +299,23 @@ pub struct Export {
 pub enum StageSource {
     /// One row of data per schedule position.
     Schedule { schedule: usize, dwell: Option<f64> },
-    /// One row per interval of a recording (the mean of its samples), or
-    /// with `take`, its first `take` samples as rows.
-    Intervals { set: usize, take: Option<usize> },
+    /// Rows from the intervals of a recording.
+    Intervals { set: usize, rows: IntervalRows },
     /// A time series: samples at `start + k * step` up to `end`.
     Time { start: f64, end: f64, step: f64 },
     /// No data of its own: observations read earlier stages' estimates.
     Estimates,
+}
+
+/// What the rows of a stage on an interval set are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IntervalRows {
+    /// One row per interval: the mean of its samples.
+    Means,
+    /// `take N`: the first `N` samples of every interval long enough.
+    Take(usize),
+    /// `pairs`: one row per pair of consecutive intervals.
+    Pairs,
 }
 
 impl StageSource {

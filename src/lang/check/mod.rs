@@ -118,16 +118,17 @@ struct StageScope {
     earlier: Vec<String>,
     /// The interval set the stage is on, for aggregates.
     intervals: Option<usize>,
+    /// Whether the stage is on pairs of consecutive intervals (`prev`,
+    /// `next` and `between` select samples).
+    pairs: bool,
 }
 
 /// Whether an expression may aggregate recorded samples.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum AggMode {
     No,
-    /// Aggregates of data only (observations: constants of the stage).
-    Data,
-    /// Aggregates of data and parameters (`set` lines).
-    DataAndParams,
+    /// In a stage on an interval set: aggregates of data and parameters.
+    Samples,
 }
 
 #[derive(Debug, Clone, Copy)]

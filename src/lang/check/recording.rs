@@ -394,7 +394,8 @@ impl<'a> Checker<'a> {
     }
 
     /// Checks an aggregate: `mean(EXPR in a, b)` over the intervals of the
-    /// stage's interval set.
+    /// stage's interval set, or `rotation(RATE in between)` in a stage on
+    /// pairs.
     pub(super) fn aggregate(
         &mut self,
         e: &ast::Expr,
@@ -408,29 +409,30 @@ impl<'a> Checker<'a> {
                 "mean" => Some(AggKind::Mean),
                 "sum" => Some(AggKind::Sum),
                 "integral" => Some(AggKind::Integral),
+                "rotation" => Some(AggKind::Rotation),
                 _ => None,
             },
             _ => None,
         };
         let Some(kind) = kind else {
-            let d = Diagnostic::error(Kind::Name, "only `mean`, `sum` and `integral` aggregate over intervals")
-                .at(func.span, "not an aggregate")
-                .with_note("`f(x in a, b)` applies f to the samples of the intervals labelled a and b");
+            let d =
+                Diagnostic::error(Kind::Name, "only `mean`, `sum`, `integral` and `rotation` aggregate over intervals")
+                    .at(func.span, "not an aggregate")
+                    .with_note("`f(x in a, b)` applies f to the samples of the intervals labelled a and b");
             self.err(d);
             return None;
         };
-        let (set, mode) = match (scope.stage.and_then(|s| s.intervals), scope.agg) {
-            (Some(set), mode) if mode != AggMode::No => (set, mode),
-            _ => {
-                let d = Diagnostic::error(
-                    Kind::Stage,
-                    format!("`{}(... in ...)` needs the samples of intervals", kind.name()),
-                )
-                .at(e.span, format!("not available in {}", scope.what))
-                .with_note("aggregates work in stages `on` an interval set, in observations and `set` lines");
-                self.err(d);
-                return None;
-            }
+        let Some((set, pairs)) =
+            scope.stage.and_then(|s| s.intervals.map(|i| (i, s.pairs))).filter(|_| scope.agg != AggMode::No)
+        else {
+            let d =
+                Diagnostic::error(Kind::Stage, format!("`{}(... in ...)` needs the samples of intervals", kind.name()))
+                    .at(e.span, format!("not available in {}", scope.what))
+                    .with_note(
+                        "aggregates work in stages `on` an interval set, in observations, `let`s and `set` lines",
+                    );
+            self.err(d);
+            return None;
         };
         if args.len() != 1 {
             let d = Diagnostic::error(Kind::Arity, format!("`{}` takes one expression before `in`", kind.name()))
@@ -438,42 +440,102 @@ impl<'a> Checker<'a> {
             self.err(d);
             return None;
         }
+        let select = self.aggregate_select(kind, over, set, pairs, e.span)?;
         // The argument is evaluated on each sample: data and parameters,
         // no controls, no nested aggregates.
         let inner = Scope { agg: AggMode::No, what: "an aggregated expression", ..*scope };
         let (arg, ty) = self.expr(&args[0], &inner)?;
-        if !matches!(ty.shape, Shape::Scalar | Shape::Vector(_)) {
-            let d = Diagnostic::error(
-                Kind::Shape,
-                format!("`{}` aggregates scalars or vectors, found {}", kind.name(), ty.shape),
-            )
-            .at(args[0].span, format!("{}", ty.shape));
+        let shape_ok = match kind {
+            AggKind::Rotation => ty.shape == Shape::Vector(3),
+            _ => matches!(ty.shape, Shape::Scalar | Shape::Vector(_)),
+        };
+        if !shape_ok {
+            let want = if kind == AggKind::Rotation { "an angular rate, a 3-vector" } else { "scalars or vectors" };
+            let d = Diagnostic::error(Kind::Shape, format!("`{}` integrates {want}, found {}", kind.name(), ty.shape))
+                .at(args[0].span, format!("{}", ty.shape));
+            self.err(d);
+            return None;
+        }
+        if kind == AggKind::Rotation && ty.dim != Dim::TIME.inv() {
+            let d = Diagnostic::error(Kind::Unit, format!("`rotation` integrates an angular rate, found `{}`", ty.dim))
+                .at(args[0].span, "not a rate (rad/s)")
+                .with_note("the expression is the angular rate of the moving frame in its own axes");
             self.err(d);
             return None;
         }
         let mut reads_params = false;
-        let mut bad = false;
+        let mut bad = None;
         arg.visit_inputs(self.env(), &mut |i| match i {
             Input::Param(_) => reads_params = true,
-            Input::Control(_) | Input::Time | Input::Sigma(_) => bad = true,
+            Input::Control(_) | Input::Time | Input::Sigma(_) => bad = Some("reads a control or the time"),
+            Input::Aggregate(..) => bad = Some("reads another aggregate"),
             _ => {}
         });
-        if bad {
+        if let Some(why) = bad {
             let d =
                 Diagnostic::error(Kind::Value, "an aggregated expression may read recorded data and parameters only")
-                    .at(args[0].span, "reads a control or the time");
+                    .at(args[0].span, why);
             self.err(d);
             return None;
         }
-        if reads_params && mode != AggMode::DataAndParams {
-            let d = Diagnostic::error(Kind::Value, "in a solver stage, an aggregate may only read recorded data")
-                .at(args[0].span, "reads parameters")
-                .with_note("its aggregates are constants of the stage; in a closed-form stage (one with `set` lines) they may read parameters set above them");
+        let (shape, dim) = match kind {
+            AggKind::Integral => (ty.shape, ty.dim.times(Dim::TIME)),
+            AggKind::Rotation => (Shape::Matrix(3, 3), Dim::NONE),
+            _ => (ty.shape, ty.dim),
+        };
+        let len = shape.n_elems();
+        let id = self.aggregates.len();
+        self.aggregates.push(Aggregate { kind, arg, select, set, len, reads_params, span: e.span });
+        let scalar = shape == Shape::Scalar;
+        let rows = match shape {
+            Shape::Matrix(r, _) => Some(r),
+            _ => None,
+        };
+        Some((Expr::Aggregate { id, len, scalar, rows }, Ty::new(shape, dim, false)))
+    }
+
+    /// What `in ...` of an aggregate selects: labels of the set (which must
+    /// be positions of its schedule, when it has one) or, in a stage on
+    /// pairs, `prev`, `next` or `between`.
+    fn aggregate_select(
+        &mut self,
+        kind: AggKind,
+        over: &[ast::Ident],
+        set: usize,
+        pairs: bool,
+        span: Span,
+    ) -> Option<Select> {
+        let relative = |l: &ast::Ident| match l.name.as_str() {
+            "prev" => Some(Select::Prev),
+            "next" => Some(Select::Next),
+            "between" => Some(Select::Between),
+            _ => None,
+        };
+        if let Some(l) = over.iter().find(|l| relative(l).is_some()) {
+            if !pairs {
+                let d =
+                    Diagnostic::error(Kind::Stage, format!("`{}` selects samples only in a stage on pairs", l.name))
+                        .at(l.span, "not a stage on pairs")
+                        .with_help("write the stage as `stage NAME on SET pairs { ... }`");
+                self.err(d);
+                return None;
+            }
+            if over.len() > 1 {
+                let d = Diagnostic::error(Kind::Stage, format!("`{}` stands alone after `in`", l.name))
+                    .at(span, "pooled with other intervals")
+                    .with_note("`prev`, `next` and `between` each select the samples of one part of the row's pair");
+                self.err(d);
+                return None;
+            }
+            return relative(l);
+        }
+        if kind == AggKind::Rotation && over.len() != 1 {
+            let d = Diagnostic::error(Kind::Stage, "`rotation` integrates over one interval")
+                .at(span, format!("{} intervals", over.len()))
+                .with_note("the samples of several intervals are not one motion");
             self.err(d);
             return None;
         }
-        // Labels must be positions of the set's schedule, when it has one.
-        let labels: Vec<String> = over.iter().map(|l| l.name.clone()).collect();
         if let Some(Some(sched)) = self.interval_sets.get(set).map(|s| s.as_ref().and_then(|s| s.schedule))
             && let Some(Some(sc)) = self.schedules.get(sched)
         {
@@ -491,15 +553,7 @@ impl<'a> Checker<'a> {
                 }
             }
         }
-        let dim = match kind {
-            AggKind::Integral => ty.dim.times(Dim::TIME),
-            _ => ty.dim,
-        };
-        let len = ty.shape.n_elems();
-        let id = self.aggregates.len();
-        self.aggregates.push(Aggregate { kind, arg, labels, set, len, reads_params, span: e.span });
-        let scalar = ty.shape == Shape::Scalar;
-        Some((Expr::Aggregate { id, len, scalar }, Ty::new(ty.shape, dim, false)))
+        Some(Select::Labels(over.iter().map(|l| l.name.clone()).collect()))
     }
 }
 

@@ -66,7 +66,12 @@ impl<'a, E: Emit> Interp<'a, E> {
             Expr::Params { first, len, scalar } => self.inputs(*len, *scalar, |k| Input::Param(first + k))?,
             Expr::Input(i) => Val::Scalar(self.input(*i)?),
             Expr::Channel { id, len, scalar } => self.inputs(*len, *scalar, |k| Input::Channel(*id, k))?,
-            Expr::Aggregate { id, len, scalar } => self.inputs(*len, *scalar, |k| Input::Aggregate(*id, k))?,
+            Expr::Aggregate { id, len, scalar, rows } => {
+                match (self.inputs(*len, *scalar, |k| Input::Aggregate(*id, k))?, rows) {
+                    (Val::Vector(data), Some(r)) => Val::Matrix { rows: *r, cols: len / r, data },
+                    (v, _) => v,
+                }
+            }
             Expr::Estimates { stage, first, len, scalar } => {
                 self.inputs(*len, *scalar, |k| Input::Estimate(*stage, first + k))?
             }

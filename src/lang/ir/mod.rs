@@ -228,6 +228,8 @@ pub enum Expr {
         id: usize,
         len: usize,
         scalar: bool,
+        /// The number of rows, when the aggregate is a matrix (`rotation`).
+        rows: Option<usize>,
     },
     /// An earlier stage's estimate of a whole group.
     Estimates {

@@ -255,11 +255,13 @@ pub struct Generator {
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum StageSource {
-    /// `on NAME [dwell T] [take N]`: a schedule or an interval set.
+    /// `on NAME [dwell T] [take N | pairs]`: a schedule or an interval set.
     Schedule {
         name: Ident,
         dwell: Option<Expr>,
         take: Option<(i64, Span)>,
+        /// `pairs`: one row per pair of consecutive intervals.
+        pairs: Option<Span>,
     },
     Time {
         var: Ident,

@@ -565,8 +565,10 @@ impl Builder {
                     let name = self.ident(next(&mut o, "schedule")?);
                     let mut dwell = None;
                     let mut take = None;
+                    let mut pairs = None;
                     while let Some(x) = o.next() {
                         match x.as_rule() {
+                            Rule::stage_pairs => pairs = Some(self.span(&x)),
                             Rule::stage_take => {
                                 let xs = self.span(&x);
                                 let n = next(&mut x.into_inner(), "count")?;
@@ -575,7 +577,7 @@ impl Builder {
                             _ => dwell = Some(self.expr(next(&mut o, "dwell")?)?),
                         }
                     }
-                    s.source = Some(StageSource::Schedule { name, dwell, take });
+                    s.source = Some(StageSource::Schedule { name, dwell, take, pairs });
                 }
                 Rule::stage_over => {
                     let mut o = q.into_inner();

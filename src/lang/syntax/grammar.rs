@@ -162,6 +162,7 @@ pub(super) fn rule_name(r: Rule) -> &'static str {
         export_expr => "an expression",
         null_lit => "`null`",
         stage_take => "`take`",
+        stage_pairs => "`pairs`",
         agg_over => "`in`",
         kw_and => "`and`",
         kw_or => "`or`",

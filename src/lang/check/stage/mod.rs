@@ -36,8 +36,6 @@ struct Draft {
     sc: StageScope,
     /// The stage as checked so far.
     st: Stage,
-    /// The stage has `set` lines.
-    closed_form: bool,
     /// The first observation with `sigma auto` and the first without.
     first_auto: Option<Span>,
     first_plain: Option<Span>,
@@ -66,9 +64,8 @@ impl<'a> Checker<'a> {
         let mut dr = Draft {
             index,
             errors_before: self.sink.diags.len(),
-            sc: StageScope { names: HashMap::new(), earlier, intervals: None },
+            sc: StageScope { names: HashMap::new(), earlier, intervals: None, pairs: false },
             st: placeholder_stage(&s.name),
-            closed_form: s.items.iter().any(|i| matches!(i, ast::StageItem::Set { .. })),
             first_auto: None,
             first_plain: None,
             columns: Vec::new(),
@@ -139,12 +136,7 @@ impl<'a> Checker<'a> {
 
     /// `let NAME = EXPR` in a stage.
     fn stage_let(&mut self, dr: &mut Draft, l: &ast::LetDecl) {
-        let mut scope = self.stage_scope(&dr.sc, false, "a stage binding");
-        // In a closed-form stage lets are evaluated with the
-        // `set` lines, after the parameters they read are set.
-        if dr.closed_form && scope.agg == AggMode::Data {
-            scope.agg = AggMode::DataAndParams;
-        }
+        let scope = self.stage_scope(&dr.sc, false, "a stage binding");
         let r = self.expr(&l.value, &scope);
         let id = self.lets.len();
         let ty = r.map(|(ir, ty)| {
@@ -203,7 +195,7 @@ impl<'a> Checker<'a> {
     }
 
     fn stage_scope<'s>(&self, sc: &'s StageScope, sigma: bool, what: &'static str) -> Scope<'s> {
-        let agg = if sc.intervals.is_some() { AggMode::Data } else { AggMode::No };
+        let agg = if sc.intervals.is_some() { AggMode::Samples } else { AggMode::No };
         Scope { ctx: Ctx::Stage, stage: Some(sc), frame: None, loop_vars: &[], sigma, agg, what }
     }
 

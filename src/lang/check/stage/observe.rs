@@ -139,7 +139,14 @@ impl Checker<'_> {
             return None;
         }
         let mut reads_param = false;
-        residual.visit_inputs(self.env(), &mut |i| reads_param |= matches!(i, Input::Param(_) | Input::Estimate(..)));
+        let aggs = &self.aggregates;
+        residual.visit_inputs(self.env(), &mut |i| {
+            reads_param |= match i {
+                Input::Param(_) | Input::Estimate(..) => true,
+                Input::Aggregate(a, _) => aggs.get(a).is_some_and(|a| a.reads_params),
+                _ => false,
+            }
+        });
         if !reads_param {
             let d = Diagnostic::error(Kind::Stage, "this observation does not involve any parameter")
                 .at(lhs.span, "no parameter")

@@ -13,7 +13,7 @@ impl Checker<'_> {
             return;
         }
         let scope = Scope {
-            agg: if dr.sc.intervals.is_some() { AggMode::DataAndParams } else { AggMode::No },
+            agg: if dr.sc.intervals.is_some() { AggMode::Samples } else { AggMode::No },
             ..self.stage_scope(&dr.sc, false, "a `set` value")
         };
         let Some((ir, ty)) = self.expr(value, &scope) else { return };

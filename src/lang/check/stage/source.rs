@@ -8,10 +8,18 @@ use std::collections::BTreeSet;
 impl Checker<'_> {
     pub(super) fn stage_source(&mut self, dr: &mut Draft, source: Option<&ast::StageSource>) {
         match source {
-            Some(ast::StageSource::Schedule { name, dwell, take }) if self.interval_names.contains_key(&name.name) => {
-                self.on_intervals(dr, name, dwell.as_ref(), take.as_ref())
+            Some(ast::StageSource::Schedule { name, dwell, take, pairs })
+                if self.interval_names.contains_key(&name.name) =>
+            {
+                self.on_intervals(dr, name, dwell.as_ref(), take.as_ref(), *pairs)
             }
-            Some(ast::StageSource::Schedule { name, dwell, take }) => {
+            Some(ast::StageSource::Schedule { name, dwell, take, pairs }) => {
+                if let Some(span) = pairs {
+                    let d = Diagnostic::error(Kind::Stage, "`pairs` needs an interval set")
+                        .at(*span, "not on a schedule")
+                        .with_note("`on SET pairs` gives one row per pair of consecutive intervals of a recording");
+                    self.err(d);
+                }
                 self.on_schedule(dr, name, dwell.as_ref(), take.as_ref())
             }
             Some(ast::StageSource::Time { var, start, end, step }) => self.over_time(dr, var, start, end, step),
@@ -26,6 +34,7 @@ impl Checker<'_> {
         name: &ast::Ident,
         dwell: Option<&ast::Expr>,
         take: Option<&(i64, Span)>,
+        pairs: Option<Span>,
     ) {
         let (i, _) = self.interval_names[&name.name];
         if let Some(d) = dwell {
@@ -44,6 +53,12 @@ impl Checker<'_> {
             Some((n, _)) => Some(*n as usize),
             None => None,
         };
+        let rows = match (take, pairs) {
+            (Some(n), _) => IntervalRows::Take(n),
+            (None, Some(_)) => IntervalRows::Pairs,
+            (None, None) => IntervalRows::Means,
+        };
+        dr.sc.pairs = pairs.is_some();
         match self.interval_sets.get(i) {
             Some(Some(set)) => {
                 if let Some(sched) = set.schedule {
@@ -53,7 +68,7 @@ impl Checker<'_> {
                     }
                 }
                 dr.sc.intervals = Some(i);
-                dr.st.source = StageSource::Intervals { set: i, take };
+                dr.st.source = StageSource::Intervals { set: i, rows };
             }
             // The set has errors of its own: check the stage as if
             // it were fine, so its aggregates raise nothing more.
@@ -164,6 +179,7 @@ impl Checker<'_> {
             }
         }
         let estimates_only = matches!(st.source, StageSource::Estimates);
+        let on_pairs = matches!(st.source, StageSource::Intervals { rows: IntervalRows::Pairs, .. });
         // A stage without data that reads a channel: say that once, not
         // also for every control the channel's model needs.
         let reads_data = estimates_only && inputs.iter().any(|i| matches!(i, Input::Channel(..)));
@@ -181,6 +197,16 @@ impl Checker<'_> {
                     } else {
                         d.with_help(format!("set it in the stage: `control {name} = ...`"))
                     };
+                    self.err(d);
+                }
+                Input::Channel(c, _) if on_pairs => {
+                    let name = self.channels[*c].name.clone();
+                    let d = Diagnostic::error(
+                        Kind::Stage,
+                        format!("stage `{}` on pairs reads `{name}` outside an aggregate", s.name.name),
+                    )
+                    .at(s.name.span, "a row is a pair of intervals and the motion between them")
+                    .with_help(format!("say which samples: `mean({name} in prev)`, `mean({name} in next)`"));
                     self.err(d);
                 }
                 Input::Channel(c, _) if estimates_only => {

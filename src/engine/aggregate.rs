@@ -1,0 +1,356 @@
+//! Aggregates of recorded samples (`mean(EXPR in a)`, `rotation(w in
+//! between)`) with their exact derivatives with respect to the free
+//! parameters, for the stages on an interval set.
+//!
+//! Each aggregate's argument is compiled to one tape and evaluated over its
+//! samples in batches (the rows of a [`Plan::eval_batch`] are samples), in
+//! one pass per evaluation point; values and Jacobians are reduced as they
+//! come. An aggregate that reads no free parameter is computed once. In a
+//! stage on pairs an aggregate selecting `prev`, `next` or `between` has one
+//! value per pair (row); the others one for the whole stage.
+
+use crate::base::diagnostic::{Diagnostic, Kind};
+use crate::engine::attitude::{Integrator, Rate};
+use crate::engine::recording::{Interval, Samples};
+use crate::engine::tape::Tape;
+use crate::engine::tape::jac::{Plan, Workspace};
+use crate::lang::ir::{Input, Slot};
+use crate::lang::model::{AggKind, Model, Select};
+use std::ops::Range;
+use std::sync::Arc;
+
+/// Samples evaluated together.
+const CHUNK: usize = 256;
+
+/// The aggregates of one stage over one cutting of its recording.
+pub struct Aggregator {
+    samples: Arc<Samples>,
+    n_free: usize,
+    /// By aggregate id; `None` for aggregates of other interval sets.
+    entries: Vec<Option<Entry>>,
+    /// The free values the entries that read them were computed at.
+    at: Option<Vec<f64>>,
+    ws: Workspace,
+}
+
+struct Entry {
+    kind: AggKind,
+    len: usize,
+    reads_free: bool,
+    tape: Tape,
+    plan: Plan,
+    /// Where each tape input comes from: a free parameter (its column) or
+    /// a sample column (channel position in `Samples::channels`, component).
+    inputs: Vec<Source>,
+    /// The samples of each row (one entry when the same for every row).
+    spans: Vec<Vec<Range<usize>>>,
+    /// Row-major: rows by `len`, and rows by `len` by free parameters.
+    values: Vec<f64>,
+    jac: Vec<f64>,
+    done: bool,
+    span: crate::base::source::Span,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Source {
+    Free(usize),
+    Column(usize, usize),
+}
+
+impl Aggregator {
+    /// Prepares the aggregates of stage `si` over `intervals` of its set.
+    /// `pairs`: the stage's rows are the pairs of consecutive intervals.
+    /// Parameters that are not `free` are held at `values`, earlier
+    /// estimates at `estimates` (stage, slot, value).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        model: &Model,
+        si: usize,
+        set: usize,
+        samples: Arc<Samples>,
+        intervals: &[Interval],
+        pairs: bool,
+        free: &[Slot],
+        values: &[f64],
+        estimates: &[(usize, Slot, f64)],
+    ) -> Result<Aggregator, Diagnostic> {
+        let mut entries = Vec::with_capacity(model.aggregates.len());
+        let used = stage_aggregates(model, si);
+        for (a, agg) in model.aggregates.iter().enumerate() {
+            if agg.set != set || !used.contains(&a) {
+                entries.push(None);
+                continue;
+            }
+            let spans = spans(model, set, agg, intervals, pairs)?;
+            let known = |i: Input| match i {
+                Input::Param(s) if !free.contains(&s) => values.get(s).copied(),
+                Input::Estimate(st, s) => {
+                    estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).or(values.get(s).copied())
+                }
+                _ => None,
+            };
+            let tape = Tape::compile(model.env(), &[&agg.arg], &known)?;
+            let mut inputs = Vec::with_capacity(tape.inputs.len());
+            for i in &tape.inputs {
+                inputs.push(match *i {
+                    Input::Param(s) => Source::Free(free.iter().position(|f| *f == s).unwrap_or(0)),
+                    Input::Channel(c, k) => match samples.channels.iter().position(|(ch, _)| *ch == c) {
+                        Some(p) => Source::Column(p, k),
+                        None => {
+                            return Err(Diagnostic::error(
+                                Kind::Data,
+                                format!(
+                                    "`{}` is not in recording `{}`",
+                                    model.channels[c].name, model.recordings[model.intervals[set].recording].name
+                                ),
+                            )
+                            .at(agg.span, "aggregated here")
+                            .with_help("add a `data` line for it, or a recording sampled with this one"));
+                        }
+                    },
+                    other => return Err(Diagnostic::bug(format!("aggregate reads {other:?}"))),
+                });
+            }
+            let cols: Vec<Input> = free.iter().map(|s| Input::Param(*s)).collect();
+            let plan = Plan::new(&tape, &cols);
+            let reads_free = inputs.iter().any(|s| matches!(s, Source::Free(_)));
+            if matches!(agg.kind, AggKind::Rotation | AggKind::Integral) && samples.time.is_none() {
+                return Err(Diagnostic::error(
+                    Kind::Data,
+                    format!("`{}` needs the times of the samples", agg.kind.name()),
+                )
+                .at(agg.span, "integrated here")
+                .with_help("give the recording a `time` column or a `rate`"));
+            }
+            entries.push(Some(Entry {
+                kind: agg.kind,
+                len: agg.len,
+                reads_free,
+                tape,
+                plan,
+                inputs,
+                spans,
+                values: Vec::new(),
+                jac: Vec::new(),
+                done: false,
+                span: agg.span,
+            }));
+        }
+        Ok(Aggregator { samples, n_free: free.len(), entries, at: None, ws: Workspace::default() })
+    }
+
+    /// Brings every aggregate up to date at the free values `x`.
+    pub fn update(&mut self, x: &[f64]) -> Result<(), Diagnostic> {
+        let moved = self.at.as_deref() != Some(x);
+        for e in self.entries.iter_mut().flatten() {
+            if !e.done || (moved && e.reads_free) {
+                e.compute(&self.samples, x, self.n_free, &mut self.ws)?;
+            }
+        }
+        if moved {
+            self.at = Some(x.to_vec());
+        }
+        Ok(())
+    }
+
+    /// Component `k` of aggregate `a` in row `row`.
+    pub fn value(&self, a: usize, row: usize, k: usize) -> f64 {
+        match self.entries.get(a) {
+            Some(Some(e)) => {
+                let r = if e.spans.len() == 1 { 0 } else { row };
+                e.values.get(r * e.len + k).copied().unwrap_or(f64::NAN)
+            }
+            _ => f64::NAN,
+        }
+    }
+
+    /// The derivatives of component `k` of aggregate `a` in row `row` with
+    /// respect to the free parameters, if it depends on any.
+    pub fn jac(&self, a: usize, row: usize, k: usize) -> Option<&[f64]> {
+        let e = self.entries.get(a)?.as_ref()?;
+        if !e.reads_free {
+            return None;
+        }
+        let r = if e.spans.len() == 1 { 0 } else { row };
+        let at = (r * e.len + k) * self.n_free;
+        e.jac.get(at..at + self.n_free)
+    }
+}
+
+impl Entry {
+    fn compute(&mut self, samples: &Samples, x: &[f64], n_free: usize, ws: &mut Workspace) -> Result<(), Diagnostic> {
+        let rows = self.spans.len();
+        let (ni, no) = (self.tape.inputs.len(), self.tape.n_outputs());
+        let nf = if self.reads_free { n_free } else { 0 };
+        self.values.clear();
+        self.values.resize(rows * self.len, 0.0);
+        self.jac.clear();
+        self.jac.resize(rows * self.len * n_free, 0.0);
+        let mut inputs = Vec::with_capacity(CHUNK * ni);
+        let mut out = vec![0.0; CHUNK * no];
+        let mut jac = vec![0.0; CHUNK * no * n_free];
+        let mut rate_d = vec![[0.0; 3]; nf];
+        let time = samples.time.as_deref().unwrap_or(&[]);
+        for (r, spans) in self.spans.iter().enumerate() {
+            let val = &mut self.values[r * self.len..(r + 1) * self.len];
+            let dval = &mut self.jac[r * self.len * n_free..(r + 1) * self.len * n_free];
+            let mut count = 0usize;
+            let mut integ = (self.kind == AggKind::Rotation).then(|| Integrator::new(nf));
+            for span in spans {
+                let mut start = span.start;
+                while start < span.end {
+                    let m = CHUNK.min(span.end - start);
+                    inputs.clear();
+                    for i in start..start + m {
+                        for s in &self.inputs {
+                            inputs.push(match *s {
+                                Source::Free(j) => x[j],
+                                Source::Column(p, k) => samples.channels[p].1[k][i],
+                            });
+                        }
+                    }
+                    self.plan.eval_batch(ws, &inputs, m, &mut out[..m * no], &mut jac[..m * no * n_free]);
+                    for s in 0..m {
+                        let o = &out[s * no..(s + 1) * no];
+                        let d = &jac[s * no * n_free..(s + 1) * no * n_free];
+                        match &mut integ {
+                            Some(it) => {
+                                for (j, rd) in rate_d.iter_mut().enumerate() {
+                                    *rd = [d[j], d[n_free + j], d[2 * n_free + j]];
+                                }
+                                it.push(time[start + s], Rate { w: [o[0], o[1], o[2]], dw: &rate_d });
+                            }
+                            None => {
+                                for (v, x) in val.iter_mut().zip(o) {
+                                    *v += x;
+                                }
+                                if nf > 0 {
+                                    for (v, x) in dval.iter_mut().zip(d) {
+                                        *v += x;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    count += m;
+                    start += m;
+                }
+            }
+            let scale = match self.kind {
+                AggKind::Sum => 1.0,
+                AggKind::Mean => 1.0 / count as f64,
+                AggKind::Integral => sample_interval(samples),
+                AggKind::Rotation => {
+                    let mut dm = vec![[0.0; 9]; nf];
+                    if let Some(it) = &integ {
+                        it.matrix(val, &mut dm);
+                    }
+                    for (j, d) in dm.iter().enumerate() {
+                        for k in 0..9 {
+                            dval[k * n_free + j] = d[k];
+                        }
+                    }
+                    1.0
+                }
+            };
+            if scale != 1.0 {
+                val.iter_mut().for_each(|v| *v *= scale);
+                dval.iter_mut().for_each(|v| *v *= scale);
+            }
+            if count == 0 && self.kind == AggKind::Mean {
+                return Err(Diagnostic::error(Kind::Data, "a mean over no samples")
+                    .at(self.span, "aggregated here")
+                    .with_note(format!("row {} selects no samples", r + 1)));
+            }
+        }
+        self.done = true;
+        Ok(())
+    }
+}
+
+/// The aggregates stage `si` reads, in its observations and `set` lines.
+pub fn stage_aggregates(model: &Model, si: usize) -> Vec<usize> {
+    let stage = &model.stages[si];
+    let mut ids = Vec::new();
+    let mut add = |i: Input| {
+        if let Input::Aggregate(a, _) = i
+            && !ids.contains(&a)
+        {
+            ids.push(a);
+        }
+    };
+    for o in &stage.observations {
+        o.residual.visit_inputs(model.env(), &mut add);
+        if let Some(s) = &o.sigma {
+            s.visit_inputs(model.env(), &mut add);
+        }
+    }
+    for (_, e) in &stage.sets {
+        e.visit_inputs(model.env(), &mut add);
+    }
+    ids
+}
+
+/// The recording's sample interval: `1 / rate`, else the mean step of its
+/// times.
+fn sample_interval(samples: &Samples) -> f64 {
+    match (samples.dt, samples.time.as_deref()) {
+        (Some(dt), _) => dt,
+        (None, Some(t)) if t.len() > 1 => (t[t.len() - 1] - t[0]) / (t.len() - 1) as f64,
+        _ => f64::NAN,
+    }
+}
+
+/// The samples an aggregate covers in each row of its stage.
+fn spans(
+    model: &Model,
+    set: usize,
+    agg: &crate::lang::model::Aggregate,
+    intervals: &[Interval],
+    pairs: bool,
+) -> Result<Vec<Vec<Range<usize>>>, Diagnostic> {
+    let pair_rows = || -> Result<usize, Diagnostic> {
+        if !pairs || intervals.len() < 2 {
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!("interval set `{}` has {} interval(s): no pair", model.intervals[set].name, intervals.len()),
+            )
+            .at(agg.span, "needs a pair of intervals"));
+        }
+        Ok(intervals.len() - 1)
+    };
+    Ok(match &agg.select {
+        Select::Labels(labels) => {
+            for l in labels {
+                if !intervals.iter().any(|i| i.label == *l) {
+                    let have: Vec<&str> = intervals.iter().map(|i| i.label.as_str()).collect();
+                    return Err(Diagnostic::error(
+                        Kind::Data,
+                        format!(
+                            "`{}(... in {l})`: interval set `{}` has no interval `{l}`",
+                            agg.kind.name(),
+                            model.intervals[set].name
+                        ),
+                    )
+                    .with_note(format!("its intervals: {}", have.join(", ")))
+                    .at(agg.span, "aggregated here"));
+                }
+            }
+            let chosen = intervals.iter().filter(|i| labels.contains(&i.label)).map(|i| i.start..i.end).collect();
+            vec![chosen]
+        }
+        Select::Prev => {
+            (0..pair_rows()?).map(|k| std::iter::once(intervals[k].start..intervals[k].end).collect()).collect()
+        }
+        Select::Next => {
+            (0..pair_rows()?).map(|k| std::iter::once(intervals[k + 1].start..intervals[k + 1].end).collect()).collect()
+        }
+        Select::Between => (0..pair_rows()?)
+            .map(|k| {
+                let a = intervals[k].end.saturating_sub(1);
+                let b = (intervals[k + 1].start + 1).max(a);
+                std::iter::once(a..b).collect()
+            })
+            .collect(),
+    })
+}
