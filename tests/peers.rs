@@ -118,6 +118,55 @@ fn imu_tk_on_the_xsens_recording() {
     assert!((rms - 0.0080).abs() < 0.0005, "residual RMS {rms}");
 }
 
+/// The mean of the first `seconds` of a column of an imu_tk ASCII table
+/// (`t x y z`, gzip), read here independently of calc's reader.
+fn initial_mean(file: &str, seconds: f64) -> [f64; 3] {
+    use std::io::Read;
+    let file = std::fs::File::open(common::root().join(file)).unwrap();
+    let mut text = String::new();
+    flate2::read::GzDecoder::new(file).read_to_string(&mut text).unwrap();
+    let rows: Vec<Vec<f64>> = text
+        .lines()
+        .map(|l| l.split_whitespace().map(|x| x.parse().unwrap()).collect::<Vec<f64>>())
+        .filter(|r| r.len() == 4)
+        .collect();
+    let t0 = rows[0][0];
+    let still: Vec<&Vec<f64>> = rows.iter().filter(|r| r[0] - t0 < seconds).collect();
+    std::array::from_fn(|k| still.iter().map(|r| r[k + 1]).sum::<f64>() / still.len() as f64)
+}
+
+#[test]
+fn imu_tk_gyroscope_on_the_xsens_recording() {
+    let v = run("models/peers/imu_tk.cal");
+    // The bias: within 20 counts of the mean of the initial still period
+    // (imu_tk's init interval, 50 s), computed here from the file.
+    let bias = stage(&v, "gyro_bias");
+    let want = initial_mean("tests/data/imu_tk_xsens/xsens_gyro.mat.gz", 50.0);
+    for (got, w) in values(bias, "bg").iter().zip(want) {
+        assert!((got - w).abs() <= 20.0, "gyroscope bias {got} against the initial mean {w}");
+    }
+    let st = stage(&v, "gyro");
+    assert_eq!(st["status"], "converged");
+    // One row per pair of the 38 intervals the accelerometer stage chose.
+    assert_eq!(st["rows"], 37);
+    assert_eq!(st["intervals"]["count"], 38);
+    // Inverse scale: within 1 % of the Xsens factory values (4778, 4758,
+    // 4766 counts per rad/s, SOURCE.md 1) and inside the third-party port's
+    // regression bounds 4600..4950 (SOURCE.md 2).
+    let k = values(st, "Kg");
+    close(&k, &[4778.0, 4758.0, 4766.0], 1e-2, "gyroscope inverse scale against the datasheet");
+    assert!(k.iter().all(|x| (4600.0..4950.0).contains(x)), "{k:?}");
+    // Misalignments are small angles (the factory matrix has entries up to
+    // 0.04), each determined to a few mrad.
+    for p in st["params"].as_array().unwrap().iter().filter(|p| p["name"].as_str().unwrap().starts_with("mg[")) {
+        let (x, s) = (p["value"].as_f64().unwrap(), p["sigma"].as_f64().unwrap());
+        assert!(x.abs() < 60.0 && s < 5.0, "{}: {x} +- {s} mrad", p["name"]);
+    }
+    // The residual: unit gravity directions agree to about 0.5 % (0.3 deg).
+    let rms = st["groups"][0]["rms"].as_f64().unwrap();
+    assert!(rms > 0.0 && rms < 0.01, "residual RMS {rms}");
+}
+
 #[test]
 fn mpu6050_fit_is_at_least_as_good_as_the_published_parameters() {
     let v = run("models/peers/mpu6050_tedaldi.cal");
@@ -148,4 +197,44 @@ fn mpu6050_fit_is_at_least_as_good_as_the_published_parameters() {
     let sigma = param(fit, "m[yz]")["sigma"].as_f64().unwrap();
     assert!(sigma > 1.0, "m[yz] sigma {sigma} mrad");
     assert!(!fit["correlated"].as_array().unwrap().is_empty());
+}
+
+#[test]
+fn mpu6050_gyroscope_against_the_published_parameters() {
+    // expected_params_gyro.csv: misalignments (yz, zy, xz, zx, xy, yx) in
+    // rad, scales in rad/s per count (shown in urad/s), biases in counts.
+    let v = run("models/peers/mpu6050_tedaldi.cal");
+    // The bias is the mean of raw[:3649], the port's t_init average. The
+    // port averages in float32 (its values are float32 numbers: 24-bit
+    // mantissas), calc in f64: equal to 1e-6 relative.
+    let bias = stage(&v, "gyro_bias");
+    close(&values(bias, "bg"), &[-427.46176147460938, 147.94793701171875, -80.72266387939453], 1e-6, "bg");
+    let published = stage(&v, "gyro_published");
+    let fit = stage(&v, "gyro_fit");
+    assert_eq!(published["solver"], "none");
+    assert_eq!(fit["status"], "converged");
+    // Nine pairs of the ten published intervals, 27 residuals.
+    assert_eq!(fit["rows"], 9);
+    assert_eq!(published["rows"], 9);
+    // The cost on the same samples: calc's is not larger.
+    let chi2 = |s: &Value| s["groups"][0]["chi2"].as_f64().unwrap();
+    let (mine, theirs) = (chi2(fit), chi2(published));
+    assert!(mine <= theirs, "calc's cost {mine} above the published parameters' {theirs}");
+    // Scales within 2 % of the published.
+    close(&values(fit, "sg"), &[137.3743743438648, 132.92497436893997, 133.9443406342994], 2e-2, "gyroscope scale");
+    // The misalignments: each within 2 sigma of the published value.
+    let want = [
+        -9.967394130262499652,
+        9.183836411500549690,
+        -2.912198601931083493,
+        7.234881652289322680,
+        -9.841957371310869340,
+        5.795923574753897821,
+    ];
+    for (p, w) in
+        fit["params"].as_array().unwrap().iter().filter(|p| p["name"].as_str().unwrap().starts_with("mg[")).zip(want)
+    {
+        let (x, s) = (p["value"].as_f64().unwrap(), p["sigma"].as_f64().unwrap());
+        assert!((x - w).abs() < 2.0 * s, "{}: {x} +- {s} mrad against {w}", p["name"]);
+    }
 }

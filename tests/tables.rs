@@ -108,7 +108,8 @@ fn mpu_model(dir: &Dir, recording: &str, intervals: &str) -> String {
     let text = std::fs::read_to_string(common::root().join(MPU)).unwrap();
     let text = text
         .replace("\"../../tests/data/mpu6050_tedaldi/example_data_calibration.csv\"", &format!("{recording:?}"))
-        .replace("\"../../tests/data/mpu6050_tedaldi/expected_static_intervals.csv\"", &format!("{intervals:?}"));
+        .replace("\"../../tests/data/mpu6050_tedaldi/expected_static_intervals.csv\"", &format!("{intervals:?}"))
+        .replace("\"mpu6050_init.csv\"", &format!("{:?}", common::root().join("models/peers/mpu6050_init.csv")));
     assert!(text.contains(recording) && text.contains(intervals), "the model's paths changed");
     dir.write("mpu.cal", text.as_bytes())
 }
