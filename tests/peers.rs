@@ -208,7 +208,7 @@ fn mpu6050_gyroscope_against_the_published_parameters() {
     // port averages in float32 (its values are float32 numbers: 24-bit
     // mantissas), calc in f64: equal to 1e-6 relative.
     let bias = stage(&v, "gyro_bias");
-    close(&values(bias, "bg"), &[-427.46176147460938, 147.94793701171875, -80.72266387939453], 1e-6, "bg");
+    close(&values(bias, "bg"), &[-427.461_761_474_609_4, 147.947_937_011_718_75, -80.722_663_879_394_53], 1e-6, "bg");
     let published = stage(&v, "gyro_published");
     let fit = stage(&v, "gyro_fit");
     assert_eq!(published["solver"], "none");
@@ -224,12 +224,12 @@ fn mpu6050_gyroscope_against_the_published_parameters() {
     close(&values(fit, "sg"), &[137.3743743438648, 132.92497436893997, 133.9443406342994], 2e-2, "gyroscope scale");
     // The misalignments: each within 2 sigma of the published value.
     let want = [
-        -9.967394130262499652,
-        9.183836411500549690,
-        -2.912198601931083493,
-        7.234881652289322680,
-        -9.841957371310869340,
-        5.795923574753897821,
+        -9.967_394_130_262_5,
+        9.183_836_411_500_55,
+        -2.912_198_601_931_083,
+        7.234_881_652_289_323,
+        -9.841_957_371_310_87,
+        5.795_923_574_753_898,
     ];
     for (p, w) in
         fit["params"].as_array().unwrap().iter().filter(|p| p["name"].as_str().unwrap().starts_with("mg[")).zip(want)
