@@ -238,3 +238,13 @@ fn mpu6050_gyroscope_against_the_published_parameters() {
         assert!((x - w).abs() < 2.0 * s, "{}: {x} +- {s} mrad against {w}", p["name"]);
     }
 }
+
+#[test]
+fn plotting_a_stage_of_aggregates_says_it_cannot() {
+    let out = std::env::temp_dir().join(format!("calc-peers-plot-{}", std::process::id()));
+    let o = common::calc(&["plot", "models/peers/imu_tk.cal", "--stage", "gyro", "--out", out.to_str().unwrap()]);
+    assert_ne!(o.status.code(), Some(0));
+    assert!(common::stderr(&o).contains("cannot be drawn yet"), "{}", common::stderr(&o));
+    assert!(!out.join("gyro_residuals.svg").exists());
+    let _ = std::fs::remove_dir_all(&out);
+}

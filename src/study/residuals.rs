@@ -134,6 +134,19 @@ pub fn stage_residuals(model: &Model, run: &RunResult, stage: usize) -> Result<R
         .last()
         .and_then(|p| p.rows.as_ref())
         .ok_or_else(|| Diagnostic::bug(format!("the rows of stage `{}` were not kept", st.name)))?;
+    // Aggregates are evaluated over the recording's samples, which the
+    // kept rows do not hold: say so rather than draw nothing.
+    let mut reads_aggregate = false;
+    for o in &st.observations {
+        o.residual.visit_inputs(model.env(), &mut |i| reads_aggregate |= matches!(i, Input::Aggregate(..)));
+    }
+    if reads_aggregate {
+        return Err(Diagnostic::error(
+            Kind::Stage,
+            format!("the residuals of stage `{}` are aggregates of its recording, which cannot be drawn yet", st.name),
+        )
+        .with_help("`calc run` reports the stage's residual RMS and chi-square per observation"));
+    }
     let values = &sr.values;
     // `sigma auto`: the unit weights scaled by the scatter the fit found.
     let scale = sr.passes.last().and_then(|p| p.report.variance_factor).map_or(1.0, f64::sqrt);
