@@ -294,3 +294,22 @@ fn recovers_the_truth() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Pairs need intervals in time order: a file listing them otherwise is a
+/// data error that names the two intervals, not a silent empty motion.
+#[test]
+fn pairs_of_intervals_out_of_order_are_an_error() {
+    let dir = synthesise("order", (0.0, 0.0));
+    let holds = std::fs::read_to_string(dir.join("holds.csv")).unwrap();
+    let mut lines: Vec<&str> = holds.lines().collect();
+    lines.swap(2, 3);
+    std::fs::write(dir.join("holds.csv"), lines.join("\n") + "\n").unwrap();
+    let model = load(&dir);
+    let err = calc::run(&model, &calc::Options::default()).map(|_| ()).unwrap_err();
+    let text = err.to_string();
+    assert!(text.contains("overlap or are out of order"), "{text}");
+    // Intervals are labelled in file order: the third line (now 600..700)
+    // is `3`, the fourth (400..500) is `4`.
+    assert!(text.contains("`3` (samples 600..700) and `4` (samples 400..500)"), "{text}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

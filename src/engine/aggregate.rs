@@ -317,6 +317,19 @@ fn spans(
             )
             .at(agg.span, "needs a pair of intervals"));
         }
+        // Pairs are consecutive in time: each interval ends before the
+        // next begins.
+        if let Some(k) = (1..intervals.len()).find(|&k| intervals[k].start < intervals[k - 1].end) {
+            let (a, b) = (&intervals[k - 1], &intervals[k]);
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!(
+                    "intervals `{}` (samples {}..{}) and `{}` (samples {}..{}) of `{}` overlap or are out of order",
+                    a.label, a.start, a.end, b.label, b.start, b.end, model.intervals[set].name
+                ),
+            )
+            .at(agg.span, "pairs need intervals in time order, each ending before the next begins"));
+        }
         Ok(intervals.len() - 1)
     };
     Ok(match &agg.select {
