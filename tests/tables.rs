@@ -184,3 +184,16 @@ fn an_error_deep_in_a_large_gzip_whitespace_recording_is_located() {
     assert!(e.contains(&format!("big.txt.gz:{line}:23")), "{e}");
     assert_eq!(e.matches("error[").count(), 1, "{e}");
 }
+
+#[test]
+fn a_recording_with_a_line_over_a_mebibyte_is_refused_before_it_is_held() {
+    // What `/dev/zero` or a binary file looks like to a line reader: one
+    // line without end. 2 MiB of digits here, past the 1 MiB limit.
+    let dir = Dir::new("longline");
+    let rec = dir.write("rec.csv", &vec![b'7'; 2 << 20]);
+    let iv = dir.write("iv.csv", b"0, 1\n");
+    let model = mpu_model(&dir, &rec, &iv);
+    let o = calc(&["run", &model]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("line 1 is longer than 1 MiB: not a table"), "{}", stderr(&o));
+}

@@ -25,6 +25,15 @@ use std::path::{Path, PathBuf};
 /// The UTF-8 byte order mark some tools write first.
 const BOM: &[u8] = b"\xef\xbb\xbf";
 
+/// Longest line a table may have (a row of a few hundred numbers is a few
+/// kilobytes): past it the input is not a table (`/dev/zero`, a binary
+/// file) and reading stops before the line is held.
+pub const MAX_LINE: usize = 1 << 20;
+
+/// Most bytes a table may hold, decompressed: a bound on what a small
+/// `.gz` file can make calc read.
+pub const MAX_BYTES: usize = 4 << 30;
+
 /// How fields are separated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Sep {
@@ -158,8 +167,23 @@ impl<R: BufRead> Lines<R> {
     /// returns its offset and number.
     fn next(&mut self, buf: &mut Vec<u8>) -> io::Result<Option<(usize, usize)>> {
         let from = buf.len();
-        if self.input.read_until(b'\n', buf)? == 0 {
+        let got = (&mut self.input).take(MAX_LINE as u64 + 1).read_until(b'\n', buf)?;
+        if got == 0 {
             return Ok(None);
+        }
+        if got > MAX_LINE {
+            buf.truncate(from);
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("line {} is longer than {} MiB: not a table", self.number, MAX_LINE >> 20),
+            ));
+        }
+        if self.at + got > MAX_BYTES {
+            buf.truncate(from);
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("more than {} GiB of text (line {}): not a table calc reads", MAX_BYTES >> 30, self.number),
+            ));
         }
         if self.number == 1 && buf[from..].starts_with(BOM) {
             buf.drain(from..from + BOM.len());
