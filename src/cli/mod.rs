@@ -4,6 +4,7 @@ mod analyze;
 mod apply;
 mod check;
 mod design;
+mod fmt;
 mod jacobian;
 mod mc;
 mod plot;
@@ -184,6 +185,15 @@ enum Command {
         #[arg(long, value_enum, default_value = "text")]
         format: DiagFormat,
     },
+    /// Lay model files out canonically (folders: every `.cal` file in them).
+    Fmt {
+        /// Files or folders; `-` formats standard input to standard output.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// Rewrite nothing: list the files that are not formatted, exit 1 if any.
+        #[arg(long)]
+        check: bool,
+    },
     /// Print the derived Jacobian of a stage's residuals.
     Jacobian {
         file: PathBuf,
@@ -233,6 +243,7 @@ pub fn main() -> i32 {
         }
         Command::Plot { file, stage, out, inputs } => plot::run(plot::PlotArgs { file, stage, out, inputs }),
         Command::Check { files, format } => check::run(&files, format),
+        Command::Fmt { files, check } => fmt::run(&files, check),
         Command::Jacobian { file, stage, at, format, times } => jacobian::run(&file, &stage, at, format, &times),
     }
 }

@@ -99,7 +99,8 @@ fn finish(
 
 /// Old Mac line ends (a CR alone) become LF, byte for byte, so that a
 /// comment ends at its line and diagnostics count lines right; CRLF stays.
-fn lone_cr_to_lf(text: String) -> String {
+/// The formatter reads text the same way.
+pub fn lone_cr_to_lf(text: String) -> String {
     if !text.contains('\r') {
         return text;
     }

@@ -7,7 +7,9 @@
 //! - `parse.rs`: the entry points and error recovery;
 //! - `expected.rs`: syntax errors in words (what was expected, what found);
 //! - `build.rs`: pest pairs to [`ast`] nodes;
-//! - `grammar.rs`: the parser pest generates, and the keywords.
+//! - `grammar.rs`: the parser pest generates, and the keywords;
+//! - `tokens.rs`: a parsed file as tokens with the rules containing them
+//!   (what the formatter reads).
 //!
 //! [`Diagnostic`]: crate::base::diagnostic::Diagnostic
 
@@ -16,6 +18,9 @@ mod build;
 mod expected;
 mod grammar;
 mod parse;
+pub(crate) mod tokens;
+
+pub(crate) use grammar::Rule;
 
 pub use parse::{parse, parse_expr, parse_unit};
 
