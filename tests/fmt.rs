@@ -222,3 +222,9 @@ fn fmt_dash_formats_standard_input() {
     assert_eq!(o.status.code(), Some(0));
     assert_eq!(common::stdout(&o), "let x = [1, 2]'\n");
 }
+/// The repository's own models are formatted (what `.ci/run` checks too).
+#[test]
+fn the_models_and_examples_are_formatted() {
+    let o = common::calc(&["fmt", "--check", "models", "docs/examples"]);
+    assert_eq!(o.status.code(), Some(0), "not formatted:\n{}", common::stdout(&o));
+}
