@@ -6,6 +6,7 @@ mod check;
 mod design;
 mod fmt;
 mod jacobian;
+mod lsp;
 mod mc;
 mod plot;
 mod run;
@@ -194,6 +195,8 @@ enum Command {
         #[arg(long)]
         check: bool,
     },
+    /// A language server over stdin and stdout, for editors.
+    Lsp,
     /// Print the derived Jacobian of a stage's residuals.
     Jacobian {
         file: PathBuf,
@@ -244,6 +247,7 @@ pub fn main() -> i32 {
         Command::Plot { file, stage, out, inputs } => plot::run(plot::PlotArgs { file, stage, out, inputs }),
         Command::Check { files, format } => check::run(&files, format),
         Command::Fmt { files, check } => fmt::run(&files, check),
+        Command::Lsp => lsp::run(),
         Command::Jacobian { file, stage, at, format, times } => jacobian::run(&file, &stage, at, format, &times),
     }
 }

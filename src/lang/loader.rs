@@ -15,6 +15,9 @@ use std::path::{Path, PathBuf};
 #[derive(Debug)]
 pub struct Loaded {
     pub sources: Sources,
+    /// The syntax trees of the files that parsed (imports first): what
+    /// tools ask "what is declared where" of.
+    pub files: Vec<ast::File>,
     pub result: Result<Model, Vec<Diagnostic>>,
 }
 
@@ -41,7 +44,7 @@ pub fn load_with(path: &Path, overrides: &[(String, String)]) -> Loaded {
         Ok(p) => p.parent().map(Path::to_path_buf).unwrap_or_default(),
         Err(e) => {
             diags.push(Diagnostic::error(Kind::Io, format!("cannot read `{}` ({})", path.display(), e.kind())));
-            return Loaded { sources, result: Err(diags) };
+            return Loaded { sources, files: Vec::new(), result: Err(diags) };
         }
     };
     let mut files = Vec::new();
@@ -84,17 +87,18 @@ fn finish(
     poisoned: Vec<String>,
     overrides: &[(ast::Ident, ast::Expr)],
 ) -> Loaded {
-    match check::check_full(&sources, &files, &poisoned, overrides) {
+    let result = match check::check_full(&sources, &files, &poisoned, overrides) {
         Ok(mut model) if diags.is_empty() => {
             model.sources = sources.clone();
-            Loaded { sources, result: Ok(model) }
+            Ok(model)
         }
-        Ok(_) => Loaded { sources, result: Err(diags) },
+        Ok(_) => Err(diags),
         Err(more) => {
             diags.extend(more);
-            Loaded { sources, result: Err(diags) }
+            Err(diags)
         }
-    }
+    };
+    Loaded { sources, files, result }
 }
 
 /// Old Mac line ends (a CR alone) become LF, byte for byte, so that a

@@ -24,6 +24,8 @@ pub struct Model {
     pub channels: Vec<Channel>,
     /// Every `let` (model- and stage-level), indexed by [`Expr::Let`].
     pub lets: Vec<Expr>,
+    /// What each of `lets` is, for tools (the language server's hover).
+    pub bindings: Vec<Binding>,
     pub fns: Vec<FnDef>,
     pub schedules: Vec<Schedule>,
     pub stages: Vec<Stage>,
@@ -63,6 +65,17 @@ impl Model {
     pub fn truth_values(&self) -> Vec<f64> {
         self.simulate.truth.clone()
     }
+}
+
+/// A `let` as tools show it: its name, where it is declared, and, when it
+/// checked, the size of its value (empty for a scalar, `[n]` for a vector,
+/// `[r, c]` for a matrix) and its dimension (none for a condition).
+#[derive(Debug, Clone)]
+pub struct Binding {
+    pub name: String,
+    pub span: Span,
+    pub size: Option<Vec<usize>>,
+    pub dim: Option<Dim>,
 }
 
 #[derive(Debug, Clone)]

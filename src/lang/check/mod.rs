@@ -207,6 +207,8 @@ struct Checker<'a> {
 
     let_decls: Vec<LetSrc<'a>>,
     let_types: Vec<Lazy<Ty>>,
+    /// The name of every model- and stage-level `let`, parallel to `let_types`.
+    let_names: Vec<ast::Ident>,
     lets: Vec<Expr>,
 
     fn_decls: Vec<&'a ast::FnDecl>,
@@ -251,6 +253,7 @@ impl<'a> Checker<'a> {
             consts: Vec::new(),
             let_decls: Vec::new(),
             let_types: Vec::new(),
+            let_names: Vec::new(),
             lets: Vec::new(),
             fn_decls: Vec::new(),
             fns: Vec::new(),
@@ -389,6 +392,27 @@ impl<'a> Checker<'a> {
             controls: std::mem::take(&mut self.controls),
             channels: std::mem::take(&mut self.channels),
             lets: std::mem::take(&mut self.lets),
+            bindings: self
+                .let_names
+                .iter()
+                .zip(&self.let_types)
+                .map(|(n, t)| {
+                    let ty = match t {
+                        Lazy::Done(Some(ty)) => Some(*ty),
+                        _ => None,
+                    };
+                    Binding {
+                        name: n.name.clone(),
+                        span: n.span,
+                        size: ty.map(|t| match t.shape {
+                            types::Shape::Scalar | types::Shape::Bool => vec![],
+                            types::Shape::Vector(n) => vec![n],
+                            types::Shape::Matrix(r, c) => vec![r, c],
+                        }),
+                        dim: ty.filter(|t| t.shape.is_numeric()).map(|t| t.dim),
+                    }
+                })
+                .collect(),
             fns: std::mem::take(&mut self.fns),
             schedules: std::mem::take(&mut self.schedules).into_iter().flatten().collect(),
             stages: std::mem::take(&mut self.stages),
@@ -427,6 +451,7 @@ impl<'a> Checker<'a> {
                     let id = self.let_decls.len();
                     self.let_decls.push(LetSrc { decl: l });
                     self.let_types.push(Lazy::Pending);
+                    self.let_names.push(l.name.clone());
                     self.lets.push(Expr::Lit(Val::Scalar(0.0)));
                     self.declare(&l.name, Entry::Let(id));
                 }

@@ -155,6 +155,7 @@ impl<'a> Checker<'a> {
             self.lets.push(Expr::Lit(Val::Scalar(0.0)));
         }
         self.let_types.push(Lazy::Done(ty));
+        self.let_names.push(l.name.clone());
         self.local_name(&mut dr.sc, &l.name, Local::Let(id, ty));
     }
 
