@@ -291,3 +291,31 @@ fn bad_requests_get_errors_and_the_server_goes_on() {
     }
     assert_eq!(c.shutdown(), Some(0));
 }
+
+/// The query behind hover, definition and completion, on every prefix of
+/// every model (cut at line ends): answers, never a panic.
+#[test]
+fn symbols_of_truncated_models_never_panic() {
+    use calc::base::source::FileId;
+    let mut files = Vec::new();
+    for d in ["models", "models/lib", "models/peers", "docs/examples"] {
+        for e in std::fs::read_dir(common::path(d)).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "cal") {
+                files.push(p);
+            }
+        }
+    }
+    for p in files {
+        let text = std::fs::read_to_string(&p).unwrap();
+        let dir = p.parent().unwrap();
+        for (cut, _) in text.match_indices('\n') {
+            let loaded = calc::lang::loader::load_str("prefix.cal", &text[..cut], dir);
+            let symbols = calc::lang::symbols::Symbols::new(&loaded.files, loaded.result.as_ref().ok());
+            for at in [0, cut / 2, cut.saturating_sub(3), cut + 10] {
+                let _ = symbols.at(FileId(0), at);
+                let _ = symbols.visible(FileId(0), at);
+            }
+        }
+    }
+}
