@@ -197,3 +197,24 @@ fn a_recording_with_a_line_over_a_mebibyte_is_refused_before_it_is_held() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("line 1 is longer than 1 MiB: not a table"), "{}", stderr(&o));
 }
+
+#[test]
+fn an_error_deep_in_a_large_recording_shows_its_line_and_number() {
+    // Over the 1 MiB up to which a file is shown whole: the diagnostic reads
+    // the lines around the error again, and numbers them as in the file.
+    let dir = Dir::new("large");
+    let mut text = String::from("ax,ay,az,gx,gy,gz\n");
+    for i in 0..120_000 {
+        text.push_str(if i == 100_000 { "1,2,oops,4,5,6\n" } else { "1,2,3,4,5,6\n" });
+    }
+    assert!(text.len() > 1 << 20);
+    let rec = dir.write("rec.csv", format!("a\nb\nc\nd\n{text}").as_bytes());
+    let iv = dir.write("iv.csv", b"0, 1\n");
+    let model = mpu_model(&dir, &rec, &iv);
+    let o = calc(&["run", &model]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    // 4 skipped lines, the header, then 100,000 good rows: line 100,006.
+    assert!(e.contains("rec.csv:100006:5"), "{e}");
+    assert!(e.contains("100006 │ 1,2,oops,4,5,6"), "{e}");
+}

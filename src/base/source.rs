@@ -45,13 +45,16 @@ pub struct SourceFile {
     pub name: String,
     pub text: String,
     line_starts: Vec<usize>,
+    /// 0-based number, in the file, of the first line of `text`: an excerpt
+    /// of a large file holds only the lines around what it shows.
+    pub first_line: usize,
 }
 
 impl SourceFile {
-    fn new(path: PathBuf, name: String, text: String) -> SourceFile {
+    fn new(path: PathBuf, name: String, text: String, first_line: usize) -> SourceFile {
         let mut line_starts = vec![0];
         line_starts.extend(text.match_indices('\n').map(|(i, _)| i + 1));
-        SourceFile { path, name, text, line_starts }
+        SourceFile { path, name, text, line_starts, first_line }
     }
 
     /// 0-based line index of a byte offset.
@@ -75,7 +78,7 @@ impl SourceFile {
         let line = self.line_index(byte);
         let start = self.line_starts[line];
         let col = self.text.get(start..byte).map(|s| s.chars().count()).unwrap_or(0);
-        (line + 1, col + 1)
+        (self.first_line + line + 1, col + 1)
     }
 }
 
@@ -92,8 +95,21 @@ impl Sources {
 
     /// Adds a file. `name` is what diagnostics print.
     pub fn add(&mut self, path: impl Into<PathBuf>, name: impl Into<String>, text: impl Into<String>) -> FileId {
+        self.add_excerpt(path, name, text, 0)
+    }
+
+    /// Adds the lines of a file from its 0-based line `first_line` on: spans
+    /// into it are relative to `text`, lines are shown with their numbers
+    /// in the file.
+    pub fn add_excerpt(
+        &mut self,
+        path: impl Into<PathBuf>,
+        name: impl Into<String>,
+        text: impl Into<String>,
+        first_line: usize,
+    ) -> FileId {
         let id = FileId(self.files.len() as u32);
-        self.files.push(SourceFile::new(path.into(), name.into(), text.into()));
+        self.files.push(SourceFile::new(path.into(), name.into(), text.into(), first_line));
         id
     }
 
@@ -140,6 +156,11 @@ impl<'a> codespan_reporting::files::Files<'a> for Sources {
     fn line_index(&'a self, id: FileId, byte_index: usize) -> Result<usize, codespan_reporting::files::Error> {
         let f = self.get(id).ok_or(codespan_reporting::files::Error::FileMissing)?;
         Ok(f.line_index(byte_index.min(f.text.len())))
+    }
+
+    fn line_number(&'a self, id: FileId, line_index: usize) -> Result<usize, codespan_reporting::files::Error> {
+        let f = self.get(id).ok_or(codespan_reporting::files::Error::FileMissing)?;
+        Ok(f.first_line + line_index + 1)
     }
 
     fn line_range(&'a self, id: FileId, line_index: usize) -> Result<Range<usize>, codespan_reporting::files::Error> {

@@ -464,14 +464,28 @@ fn raw_fields(text: &str, out: &mut Vec<Range<usize>>) {
     out.push(start..text.len());
 }
 
-/// A table's file, for the spans of its diagnostics. The file is added to
-/// the [`Sources`] (read once more, decompressed, without its byte order
-/// mark) when the first span is asked for: a table that reads without
-/// error is never held whole.
+/// Files up to this many bytes are shown whole in diagnostics; of a
+/// larger one only the lines around each span are read again.
+const WHOLE: usize = 1 << 20;
+
+/// Lines shown before and after a span of a large file, and most lines of
+/// one excerpt.
+const CONTEXT: usize = 2;
+const MAX_EXCERPT_LINES: usize = 200;
+
+/// A table's file, for the spans of its diagnostics. The file is read once
+/// more when the first span is asked for (decompressed, without its byte
+/// order mark): a small file is added to the [`Sources`] whole, a large one
+/// as excerpts of the lines around each span, so that an error at the end
+/// of a 300-million-line file costs a pass over it, not its text in memory.
+/// A table that reads without error is never held.
 #[derive(Debug, Clone)]
 pub struct Origin {
     path: PathBuf,
+    /// The whole text, once in the sources.
     id: Option<FileId>,
+    /// Excerpts of a large file: the bytes of the file each holds.
+    windows: Vec<(Range<usize>, FileId)>,
     /// Bytes before the table's text in the source (a byte order mark
     /// still in a text given whole).
     shift: usize,
@@ -480,40 +494,94 @@ pub struct Origin {
 impl Origin {
     /// A file read from `path`.
     pub fn file(path: &Path) -> Origin {
-        Origin { path: path.to_path_buf(), id: None, shift: 0 }
+        Origin { path: path.to_path_buf(), id: None, windows: Vec::new(), shift: 0 }
     }
 
     /// A text already in `sources`.
     pub fn loaded(sources: &Sources, id: FileId) -> Origin {
         let f = sources.get(id);
         let shift = if f.is_some_and(|f| f.text.as_bytes().starts_with(BOM)) { BOM.len() } else { 0 };
-        Origin { path: f.map(|f| f.path.clone()).unwrap_or_default(), id: Some(id), shift }
+        Origin { path: f.map(|f| f.path.clone()).unwrap_or_default(), id: Some(id), windows: Vec::new(), shift }
     }
 
     pub fn path(&self) -> &Path {
         &self.path
     }
 
-    /// The file in `sources`, added now if it is not yet.
-    pub fn id(&mut self, sources: &mut Sources) -> FileId {
-        match self.id {
-            Some(id) => id,
-            None => {
-                // The file was read a moment ago; if it cannot be read now,
-                // the diagnostic still has its message.
-                let text = read_text(&self.path).unwrap_or_default();
-                let id = sources.add(self.path.clone(), self.path.display().to_string(), text);
+    /// The span of bytes `range` of the table (as [`Row`] gives them).
+    pub fn span(&mut self, sources: &mut Sources, range: Range<usize>) -> Span {
+        if let Some(id) = self.id {
+            return Span::new(id, range.start + self.shift, range.end + self.shift);
+        }
+        let inside = |w: &Range<usize>| w.start <= range.start && range.start <= w.end;
+        if let Some((w, id)) = self.windows.iter().find(|(w, _)| inside(w)) {
+            return Span::new(*id, range.start - w.start, range.end.min(w.end) - w.start);
+        }
+        let name = self.path.display().to_string();
+        // The file was read a moment ago; if it cannot be read now, the
+        // diagnostic still has its message.
+        match excerpt(&self.path, &range) {
+            Ok(Excerpt::Whole(text)) => {
+                let id = sources.add(self.path.clone(), name, text);
                 self.id = Some(id);
-                id
+                Span::new(id, range.start, range.end)
+            }
+            Ok(Excerpt::Lines { text, at, first_line }) => {
+                let w = at..at + text.len();
+                let id = sources.add_excerpt(self.path.clone(), name, text, first_line);
+                let span = Span::new(id, range.start.saturating_sub(at), range.end.clamp(range.start, w.end) - at);
+                self.windows.push((w, id));
+                span
+            }
+            Err(_) => {
+                let id = sources.add(self.path.clone(), name, String::new());
+                self.id = Some(id);
+                Span::new(id, 0, 0)
             }
         }
     }
+}
 
-    /// The span of bytes `range` of the table (as [`Row`] gives them).
-    pub fn span(&mut self, sources: &mut Sources, range: Range<usize>) -> Span {
-        let id = self.id(sources);
-        Span::new(id, range.start + self.shift, range.end + self.shift)
+enum Excerpt {
+    Whole(String),
+    /// Whole lines from the 0-based line `first_line`, which starts at byte
+    /// `at` of the table.
+    Lines {
+        text: String,
+        at: usize,
+        first_line: usize,
+    },
+}
+
+/// The text to show for bytes `range` of a table file.
+fn excerpt(path: &Path, range: &Range<usize>) -> io::Result<Excerpt> {
+    let mut head = Vec::new();
+    open(path)?.take(WHOLE as u64 + 1).read_to_end(&mut head)?;
+    if head.len() <= WHOLE {
+        let bytes = head.strip_prefix(BOM).unwrap_or(&head);
+        return Ok(Excerpt::Whole(String::from_utf8_lossy(bytes).into_owned()));
     }
+    let mut lines = Lines { input: open(path)?, at: 0, number: 1 };
+    let mut kept: std::collections::VecDeque<(usize, usize, Vec<u8>)> = std::collections::VecDeque::new();
+    let mut after = 0;
+    loop {
+        let mut buf = Vec::new();
+        let Some((at, number)) = lines.next(&mut buf)? else { break };
+        let before = at + buf.len() <= range.start;
+        if !before && at >= range.end.max(range.start + 1) {
+            after += 1;
+        }
+        kept.push_back((at, number, buf));
+        if before && kept.len() > CONTEXT {
+            kept.pop_front();
+        }
+        if after > CONTEXT || kept.len() >= MAX_EXCERPT_LINES {
+            break;
+        }
+    }
+    let (at, number) = kept.front().map_or((0, 1), |(a, n, _)| (*a, *n));
+    let bytes: Vec<u8> = kept.into_iter().flat_map(|(_, _, b)| b).collect();
+    Ok(Excerpt::Lines { text: String::from_utf8_lossy(&bytes).into_owned(), at, first_line: number - 1 })
 }
 
 /// The whole text of a table file as the reader sees it: decompressed,
