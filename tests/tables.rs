@@ -202,7 +202,7 @@ fn a_recording_with_a_line_over_a_mebibyte_is_refused_before_it_is_held() {
 fn an_error_deep_in_a_large_recording_shows_its_line_and_number() {
     // Over the 1 MiB up to which a file is shown whole: the diagnostic reads
     // the lines around the error again, and numbers them as in the file.
-    let dir = Dir::new("large");
+    let dir = Dir::new("deep");
     let mut text = String::from("ax,ay,az,gx,gy,gz\n");
     for i in 0..120_000 {
         text.push_str(if i == 100_000 { "1,2,oops,4,5,6\n" } else { "1,2,3,4,5,6\n" });
