@@ -240,11 +240,25 @@ fn mpu6050_gyroscope_against_the_published_parameters() {
 }
 
 #[test]
-fn plotting_a_stage_of_aggregates_says_it_cannot() {
+fn the_residuals_of_a_stage_on_pairs_are_read_back_for_plots() {
+    // The residuals `calc plot` draws are those the solver minimised: their
+    // RMS over the 37 pairs is the reported one.
+    let model = common::model("models/peers/imu_tk.cal");
+    let mut runner = calc::engine::pipeline::Runner::new(&model);
+    let opts = calc::engine::pipeline::Options { keep_rows: true, ..Default::default() };
+    let result = runner.run(&opts).unwrap_or_else(|e| panic!("{e:?}"));
+    let si = model.stage("gyro").unwrap();
+    let table = calc::study::residuals::stage_residuals(&model, &result, si).unwrap_or_else(|e| panic!("{e:?}"));
+    assert_eq!(table.n_rows(), 37);
+    assert_eq!(table.labels[0], "1..2");
+    assert!(table.residuals.iter().all(|r| r.is_finite()));
+    let rms = (table.residuals.iter().map(|r| r * r).sum::<f64>() / table.residuals.len() as f64).sqrt();
+    let v = run("models/peers/imu_tk.cal");
+    let want = stage(&v, "gyro")["groups"][0]["rms"].as_f64().unwrap();
+    assert!((rms - want).abs() <= 1e-9 * want, "residual RMS {rms} against the run's {want}");
     let out = std::env::temp_dir().join(format!("calc-peers-plot-{}", std::process::id()));
     let o = common::calc(&["plot", "models/peers/imu_tk.cal", "--stage", "gyro", "--out", out.to_str().unwrap()]);
-    assert_ne!(o.status.code(), Some(0));
-    assert!(common::stderr(&o).contains("cannot be drawn yet"), "{}", common::stderr(&o));
-    assert!(!out.join("gyro_residuals.svg").exists());
+    assert_eq!(o.status.code(), Some(0), "{}", common::stderr(&o));
+    assert!(out.join("gyro_residuals.svg").exists());
     let _ = std::fs::remove_dir_all(&out);
 }

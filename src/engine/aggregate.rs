@@ -177,6 +177,40 @@ impl Aggregator {
     }
 }
 
+/// The values of a stage's aggregates in each of its rows, kept with the
+/// rows of a pass (for residuals read back after the solve).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct AggregateValues {
+    /// By aggregate id: whether it has a value per row, its length, and its
+    /// values (rows by length, or one row).
+    entries: Vec<Option<(bool, usize, Vec<f64>)>>,
+}
+
+impl AggregateValues {
+    /// Component `k` of aggregate `a` in row `row` (NaN if absent).
+    pub fn get(&self, a: usize, row: usize, k: usize) -> f64 {
+        match self.entries.get(a) {
+            Some(Some((per_row, len, v))) => {
+                v.get(if *per_row { row * len + k } else { k }).copied().unwrap_or(f64::NAN)
+            }
+            _ => f64::NAN,
+        }
+    }
+}
+
+impl Aggregator {
+    /// The current values, for [`AggregateValues`].
+    pub fn snapshot(&self) -> AggregateValues {
+        AggregateValues {
+            entries: self
+                .entries
+                .iter()
+                .map(|e| e.as_ref().map(|e| (e.spans.len() != 1, e.len, e.values.clone())))
+                .collect(),
+        }
+    }
+}
+
 impl Entry {
     fn compute(&mut self, samples: &Samples, x: &[f64], n_free: usize, ws: &mut Workspace) -> Result<(), Diagnostic> {
         let rows = self.spans.len();

@@ -10,7 +10,7 @@
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::matrix::Matrix;
 use crate::base::noise::Stream;
-use crate::engine::aggregate::Aggregator;
+use crate::engine::aggregate::{AggregateValues, Aggregator};
 use crate::engine::data::{
     RowSource, SimSpec, SimulatedSeries, Table, channel_tape, simulate_schedule_with, tape_offsets,
 };
@@ -69,6 +69,9 @@ pub struct Pass {
     pub adjust: Vec<(usize, f64)>,
     /// The rows of this pass, when kept.
     pub rows: Option<Table>,
+    /// The values of the stage's aggregates in those rows, at the final
+    /// estimates (stages on interval sets).
+    pub aggregates: Option<crate::engine::aggregate::AggregateValues>,
 }
 
 #[derive(Debug, Clone)]
@@ -318,9 +321,11 @@ impl<'m> Runner<'m> {
                 noisy: !opts.noise_free,
             };
             let ctx = SolveCtx { si, free: &free, gauge: &gauge, scales: &scales, estimates: &estimates, results };
+            let mut choice_aggregates = None;
             let (report, mut rows, choice) = match (data_files, &stage.source) {
                 (None, StageSource::Intervals { set, rows }) => {
-                    let (report, rows, choice) = self.on_intervals(&ctx, *set, *rows, &values, opts)?;
+                    let (report, rows, choice, aggs) = self.on_intervals(&ctx, *set, *rows, &values, opts)?;
+                    choice_aggregates = Some(aggs);
                     (report, rows, Some(choice))
                 }
                 _ => {
@@ -362,7 +367,11 @@ impl<'m> Runner<'m> {
             status = report.status;
             covariance = report.covariance.clone().and_then(Matrix::square);
             let kept = if opts.keep_rows { Some(collect_rows(rows.as_mut())) } else { None };
-            let mut pass_rec = Pass { report, adjust: Vec::new(), rows: kept };
+            let aggregates = match (opts.keep_rows, &choice_aggregates) {
+                (true, Some(a)) => Some(a.clone()),
+                _ => None,
+            };
+            let mut pass_rec = Pass { report, adjust: Vec::new(), rows: kept, aggregates };
             if !status.ok() {
                 passes.push(pass_rec);
                 break;
@@ -505,7 +514,7 @@ impl<'m> Runner<'m> {
         rows: IntervalRows,
         values: &[f64],
         opts: &Options,
-    ) -> Result<(SolveReport, Box<dyn RowSource>, IntervalChoice), Diagnostic> {
+    ) -> Result<(SolveReport, Box<dyn RowSource>, IntervalChoice, AggregateValues), Diagnostic> {
         let model = self.model;
         let iv = &model.intervals[set];
         let samples = self.set_samples(set, opts)?;
@@ -518,7 +527,18 @@ impl<'m> Runner<'m> {
             crate::lang::model::IntervalSource::Detect { settings, .. } => settings.min_intervals,
             _ => 1,
         };
-        let mut best: Option<(f64, SolveReport, Table, Option<f64>, usize, usize)> = None;
+        // The best fit so far: cost, report, rows, threshold, interval
+        // count, candidate, aggregates.
+        struct Best {
+            cost: f64,
+            report: SolveReport,
+            table: Table,
+            threshold: Option<f64>,
+            count: usize,
+            candidate: usize,
+            aggs: AggregateValues,
+        }
+        let mut best: Option<Best> = None;
         let mut tried = Vec::new();
         for (ci, cand) in candidates.iter().enumerate() {
             let used: Vec<&Interval> = cand.intervals.iter().filter(|i| take.is_none_or(|n| i.len() >= n)).collect();
@@ -541,15 +561,31 @@ impl<'m> Runner<'m> {
                 ctx.estimates,
             )?;
             let report = self.solve_rows(ctx, &mut table, values, Some(aggregator))?;
+            // The aggregates at the estimates, for the residuals of the rows.
+            let mut aggs = AggregateValues::default();
+            if let Some(ag) = self.problems.get_mut(&ctx.si).and_then(|p| p.aggregator.as_mut())
+                && report.x.iter().all(|x| x.is_finite())
+            {
+                ag.update(&report.x)?;
+                aggs = ag.snapshot();
+            }
             let cost: f64 = report.groups.iter().map(|g| g.chi2).sum();
             let ok = report.status.ok();
             tried.push((cand.threshold, used.len(), ok.then_some(cost)));
-            let better = best.as_ref().is_none_or(|b| ok && (cost < b.0 || !b.1.status.ok()));
+            let better = best.as_ref().is_none_or(|b| ok && (cost < b.cost || !b.report.status.ok()));
             if better {
-                best = Some((cost, report, table, cand.threshold, used.len(), ci));
+                best = Some(Best {
+                    cost,
+                    report,
+                    table,
+                    threshold: cand.threshold,
+                    count: used.len(),
+                    candidate: ci,
+                    aggs,
+                });
             }
         }
-        let Some((_, report, table, threshold, count, ci)) = best else {
+        let Some(Best { report, table, threshold, count, candidate: ci, aggs, .. }) = best else {
             let what: Vec<String> = tried
                 .iter()
                 .map(|(t, n, _)| match t {
@@ -570,7 +606,7 @@ impl<'m> Runner<'m> {
         if candidates.len() > 1 {
             self.candidates.insert(set, vec![candidates[ci].clone()]);
         }
-        Ok((report, Box::new(table), IntervalChoice { threshold, count, tried }))
+        Ok((report, Box::new(table), IntervalChoice { threshold, count, tried }, aggs))
     }
 
     /// The compiled problem of stage `si` on an interval set, at `values`,
@@ -686,7 +722,7 @@ impl<'m> Runner<'m> {
             free,
             values,
             covariance: None,
-            passes: vec![Pass { report, adjust: Vec::new(), rows: None }],
+            passes: vec![Pass { report, adjust: Vec::new(), rows: None, aggregates: None }],
             truth: None,
             offsets: offsets.to_vec(),
             simulated: false,

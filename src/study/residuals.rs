@@ -134,19 +134,7 @@ pub fn stage_residuals(model: &Model, run: &RunResult, stage: usize) -> Result<R
         .last()
         .and_then(|p| p.rows.as_ref())
         .ok_or_else(|| Diagnostic::bug(format!("the rows of stage `{}` were not kept", st.name)))?;
-    // Aggregates are evaluated over the recording's samples, which the
-    // kept rows do not hold: say so rather than draw nothing.
-    let mut reads_aggregate = false;
-    for o in &st.observations {
-        o.residual.visit_inputs(model.env(), &mut |i| reads_aggregate |= matches!(i, Input::Aggregate(..)));
-    }
-    if reads_aggregate {
-        return Err(Diagnostic::error(
-            Kind::Stage,
-            format!("the residuals of stage `{}` are aggregates of its recording, which cannot be drawn yet", st.name),
-        )
-        .with_help("`calc run` reports the stage's residual RMS and chi-square per observation"));
-    }
+    let aggs = sr.passes.last().and_then(|p| p.aggregates.as_ref());
     let values = &sr.values;
     // `sigma auto`: the unit weights scaled by the scatter the fit found.
     let scale = sr.passes.last().and_then(|p| p.report.variance_factor).map_or(1.0, f64::sqrt);
@@ -264,8 +252,9 @@ pub fn stage_residuals(model: &Model, run: &RunResult, stage: usize) -> Result<R
         let m = BATCH.min(n - first);
         let batch = &rows.rows[first..first + m];
         inputs.clear();
-        for row in batch {
-            fill_inputs(&tape, &layout, row, &estimate, &mut inputs);
+        for (k, row) in batch.iter().enumerate() {
+            let aggregate = |a: usize, j: usize| aggs.map_or(f64::NAN, |v| v.get(a, first + k, j));
+            fill_inputs(&tape, &layout, row, &estimate, &aggregate, &mut inputs);
         }
         out.resize(m * n_out, 0.0);
         jac.resize(m * n_out * ncols, 0.0);
@@ -325,11 +314,13 @@ fn fill_inputs(
     layout: &ChannelLayout,
     row: &Row,
     estimate: &dyn Fn(usize, Slot) -> f64,
+    aggregate: &dyn Fn(usize, usize) -> f64,
     buf: &mut Vec<f64>,
 ) {
     for i in &tape.inputs {
         buf.push(match *i {
-            Input::Param(_) | Input::Sigma(_) | Input::Aggregate(..) => f64::NAN,
+            Input::Param(_) | Input::Sigma(_) => f64::NAN,
+            Input::Aggregate(a, k) => aggregate(a, k),
             Input::Control(c) => row.controls.get(c).copied().unwrap_or(f64::NAN),
             Input::Channel(c, k) => row.data.get(layout.offsets[c] + k).copied().unwrap_or(f64::NAN),
             Input::Time => row.time,
