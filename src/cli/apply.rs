@@ -10,7 +10,7 @@ use std::path::Path;
 
 /// The calibration file, its model (checked against the recorded hash)
 /// and the parameter values in the model's slot order.
-fn open(calibration: &Path, model_arg: Option<&Path>) -> Result<(CalFile, Sources, Model, Vec<f64>), i32> {
+pub(super) fn open(calibration: &Path, model_arg: Option<&Path>) -> Result<(CalFile, Sources, Model, Vec<f64>), i32> {
     let text = std::fs::read_to_string(calibration).map_err(|e| {
         eprintln!("error: cannot read the calibration file `{}`: {e}", calibration.display());
         exit::DATA

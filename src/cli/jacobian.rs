@@ -84,7 +84,7 @@ pub fn render(t: &calc::engine::jacobian::JacobianTable, at: Point) -> String {
     )
 }
 
-fn parse_times(ts: &[String]) -> Result<Vec<f64>, String> {
+pub(super) fn parse_times(ts: &[String]) -> Result<Vec<f64>, String> {
     ts.iter()
         .map(|s| {
             let s = s.trim();

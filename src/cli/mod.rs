@@ -6,6 +6,7 @@ mod check;
 mod design;
 mod jacobian;
 mod mc;
+mod noise;
 mod plot;
 mod run;
 
@@ -177,6 +178,32 @@ enum Command {
         #[command(flatten)]
         inputs: Inputs,
     },
+    /// Allan deviation of a still stretch of recordings, fitted noise terms and `noise` lines.
+    Noise {
+        file: PathBuf,
+        /// A recording of the model, optionally read from another file
+        /// (NAME or NAME=FILE; default: every recording). Repeatable.
+        #[arg(long = "recording", value_name = "NAME[=FILE]")]
+        recording: Vec<String>,
+        /// A channel or `correct` declaration, or one component (`acc[x]`);
+        /// default: every channel the recordings feed. Repeatable.
+        #[arg(long = "channel", value_name = "NAME[COMPONENT]")]
+        channel: Vec<String>,
+        /// Start of the stretch, from the recording's first sample (`10`, `10s`, `1min`).
+        #[arg(long, allow_hyphen_values = true)]
+        from: Option<String>,
+        /// End of the stretch (exclusive), from the recording's first sample.
+        #[arg(long, allow_hyphen_values = true)]
+        to: Option<String>,
+        /// Parameter values for `correct` declarations (a file of `calc run --save`).
+        #[arg(long, value_name = "CAL.json")]
+        calibration: Option<PathBuf>,
+        /// Also draw the deviations and fitted lines as SVG (atomically).
+        #[arg(long, value_name = "FILE.svg")]
+        svg: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "text")]
+        format: DiagFormat,
+    },
     /// Parse and check models; report every error.
     Check {
         #[arg(required = true)]
@@ -233,6 +260,9 @@ pub fn main() -> i32 {
         }
         Command::Plot { file, stage, out, inputs } => plot::run(plot::PlotArgs { file, stage, out, inputs }),
         Command::Check { files, format } => check::run(&files, format),
+        Command::Noise { file, recording, channel, from, to, calibration, svg, format } => {
+            noise::run(noise::NoiseArgs { file, recording, channel, from, to, calibration, svg, format })
+        }
         Command::Jacobian { file, stage, at, format, times } => jacobian::run(&file, &stage, at, format, &times),
     }
 }

@@ -97,7 +97,7 @@ pub fn run(args: PlotArgs) -> i32 {
 
 /// A file calc plot may write: one that does not exist, or an SVG it wrote
 /// before (it carries [`calc::out::plot::MARKER`] near its start).
-fn may_replace(path: &Path) -> Result<(), String> {
+pub(super) fn may_replace(path: &Path) -> Result<(), String> {
     let meta = match std::fs::symlink_metadata(path) {
         Ok(m) => m,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
@@ -110,6 +110,6 @@ fn may_replace(path: &Path) -> Result<(), String> {
     if ours {
         Ok(())
     } else {
-        Err(format!("`{}` exists and was not written by calc plot; not overwriting it", path.display()))
+        Err(format!("`{}` exists and was not written by calc; not overwriting it", path.display()))
     }
 }

@@ -15,6 +15,7 @@ use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::fmt::g;
 use crate::base::units::Unit;
 use crate::lang::model::Model;
+use crate::out::noise::{NoiseReport, RecordingReport, SeriesReport};
 use crate::study::residuals::{ResidualTable, Sides};
 use plotters::coord::Shift;
 use plotters::coord::types::RangedCoordf64;
@@ -488,4 +489,122 @@ mod tests {
         assert_eq!(display_unit(&ug, 3e-5).1, "ug");
         assert_eq!(display_unit(&Unit::si(acc), 3e-5), (1e-6, "1e-6 m/s^2".to_string()));
     }
+}
+
+/// Colours of the components of one panel of an Allan plot.
+const COMPONENT: [RGBColor; 6] = [
+    RGBColor(200, 40, 30),
+    RGBColor(30, 130, 50),
+    RGBColor(25, 80, 160),
+    RGBColor(150, 60, 170),
+    RGBColor(200, 130, 0),
+    RGBColor(0, 140, 150),
+];
+
+/// `calc noise --svg`: the Allan deviations of a [`NoiseReport`] on
+/// log-log axes, one panel per channel or correction of each recording,
+/// a colour per component, each point with its 1-sigma confidence bar,
+/// and the fitted white-noise (slope -1/2), bias-instability (flat) and
+/// random-walk (slope +1/2) lines dashed in the component's colour, each
+/// over the cluster times it was fitted on and a factor of 4 beyond.
+pub fn allan(report: &NoiseReport) -> Result<String, Diagnostic> {
+    let mut panels: Vec<(&RecordingReport, Vec<&SeriesReport>)> = Vec::new();
+    for r in &report.recordings {
+        let mut groups: Vec<&str> = Vec::new();
+        for s in &r.series {
+            if !groups.contains(&s.group.as_str()) {
+                groups.push(&s.group);
+            }
+        }
+        for grp in groups {
+            panels.push((r, r.series.iter().filter(|s| s.group == grp).collect()));
+        }
+    }
+    if panels.is_empty() || panels.iter().all(|(_, s)| s.iter().all(|s| s.points.is_empty())) {
+        return Err(Diagnostic::error(Kind::Data, "there is no Allan deviation to plot"));
+    }
+    let title = "overlapping Allan deviation and fitted noise terms";
+    let sub = format!("{}; dashed: white noise (-1/2), bias instability (flat), random walk (+1/2)", report.model);
+    draw(panels.len(), title, &sub, |area, k| {
+        let (r, series) = &panels[k];
+        allan_panel(area, r, series)
+    })
+}
+
+fn allan_panel(area: &Area, r: &RecordingReport, series: &[&SeriesReport]) -> Drawn<Vec<Entry>> {
+    let unit = series.first().map_or("1", |s| s.unit.as_str());
+    let taus = bounds(series.iter().flat_map(|s| s.points.iter().map(|p| p.tau)).filter(|t| *t > 0.0));
+    let vals = bounds(
+        series
+            .iter()
+            .flat_map(|s| {
+                s.points.iter().flat_map(|p| [p.adev * (1.0 - p.rel_sigma.min(0.9)), p.adev * (1.0 + p.rel_sigma)])
+            })
+            .filter(|v| *v > 0.0),
+    );
+    let (x0, x1) = if taus.0.is_finite() && taus.1 > taus.0 { (taus.0 / 1.5, taus.1 * 1.5) } else { (0.1, 10.0) };
+    let (y0, y1) = if vals.0.is_finite() && vals.1 > vals.0 { (vals.0 / 1.5, vals.1 * 1.5) } else { (0.1, 10.0) };
+    let caption =
+        format!("{} in {} ({unit}), {} samples at {} Hz", series[0].group, r.name, r.samples, g(r.rate_hz, 5));
+    let mut ch = ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 15))
+        .margin(8)
+        .x_label_area_size(36)
+        .y_label_area_size(64)
+        .build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())?;
+    ch.configure_mesh()
+        .x_desc("tau (s)")
+        .y_desc(format!("ADEV ({unit})"))
+        .x_label_formatter(&|x| g(*x, 3))
+        .y_label_formatter(&|y| g(*y, 3))
+        .label_style(("sans-serif", 12))
+        .draw()?;
+    let mut entries = Vec::new();
+    for (k, s) in series.iter().enumerate() {
+        let c = COMPONENT[k % COMPONENT.len()];
+        let pts: Vec<(f64, f64)> = s.points.iter().filter(|p| p.adev > 0.0).map(|p| (p.tau, p.adev)).collect();
+        ch.draw_series(std::iter::once(PathElement::new(pts.clone(), c.stroke_width(2))))?;
+        ch.draw_series(pts.iter().map(|p| Circle::new(*p, 3, c.filled())))?;
+        ch.draw_series(s.points.iter().filter(|p| p.adev > 0.0 && p.rel_sigma.is_finite()).map(|p| {
+            let lo = (p.adev * (1.0 - p.rel_sigma)).max(y0);
+            PathElement::new(vec![(p.tau, lo), (p.tau, p.adev * (1.0 + p.rel_sigma))], c.stroke_width(1))
+        }))?;
+        let clip = |a: f64, b: f64| (a.max(x0), b.min(x1));
+        // A straight line on the log-log axes, in dashes of a twentieth of
+        // a decade.
+        let dashed = |ch: &mut ChartContext<_, _>, line: Vec<(f64, f64)>| -> Drawn {
+            let (a, b) = (line[0], line[1]);
+            let (la, lb) = (a.0.ln(), b.0.ln());
+            let slope = (b.1.ln() - a.1.ln()) / (lb - la);
+            let at = |l: f64| (l.exp(), (a.1.ln() + slope * (l - la)).exp());
+            let step = std::f64::consts::LN_10 / 20.0;
+            let n = ((lb - la) / step).ceil().max(1.0) as usize;
+            let dashes = (0..n).step_by(2).map(|i| {
+                let l0 = la + i as f64 * step;
+                PathElement::new(vec![at(l0), at((l0 + step).min(lb))], c.stroke_width(1))
+            });
+            ch.draw_series(dashes)?;
+            Ok(())
+        };
+        let mut lines = Vec::new();
+        if let Some(w) = &s.white {
+            let (a, b) = clip(w.tau_from / 4.0, w.tau_to * 4.0);
+            dashed(&mut ch, vec![(a, w.value / a.sqrt()), (b, w.value / b.sqrt())])?;
+            lines.push(format!("N {}", g(w.value, 3)));
+        }
+        if let Some(bi) = &s.instability {
+            let (a, b) = clip(bi.tau_from / 4.0, bi.tau_to * 4.0);
+            let y = bi.value * crate::study::allan::FLICKER_FLOOR;
+            dashed(&mut ch, vec![(a, y), (b, y)])?;
+            lines.push(format!("B {}", g(bi.value, 3)));
+        }
+        if let Some(kw) = &s.walk {
+            let (a, b) = clip(kw.tau_from / 4.0, kw.tau_to * 4.0);
+            dashed(&mut ch, vec![(a, kw.value * (a / 3.0).sqrt()), (b, kw.value * (b / 3.0).sqrt())])?;
+            lines.push(format!("K {}", g(kw.value, 3)));
+        }
+        let more = if lines.is_empty() { None } else { Some(lines.join(", ")) };
+        entries.push(Entry(Swatch::Line(c, 2), s.name.clone(), more));
+    }
+    Ok(entries)
 }

@@ -3,6 +3,7 @@
 //! ([`montecarlo`]), and the statistics of a finished run ([`stats`],
 //! [`residuals`]).
 
+pub mod allan;
 pub mod analysis;
 pub mod design;
 pub mod montecarlo;
