@@ -142,9 +142,13 @@ fn export_to_imucal_matches_imucal_own_file() {
             assert_eq!(g, w, "{k}");
         }
     }
+    let o = calc(&["export", &cal, "--to", "nope"]);
+    assert_eq!(o.status.code(), Some(64));
+    assert!(stderr(&o).contains("formats: imucal, imu_tk, kalibr"), "{}", stderr(&o));
+    // A built-in format needs its mapping (tests/export_builtin.rs).
     let o = calc(&["export", &cal, "--to", "kalibr"]);
     assert_eq!(o.status.code(), Some(64));
-    assert!(stderr(&o).contains("it declares: imucal"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("needs --map"), "{}", stderr(&o));
 }
 
 /// Columns of a CSV with a header, by header name.

@@ -99,7 +99,7 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// Rewrite a calibration file in another tool's format (the model's `export` declarations).
+    /// Rewrite a calibration file in another tool's format: the model's `export` declarations, or a built-in one (imu_tk, kalibr).
     Export {
         calibration: PathBuf,
         #[arg(long)]
@@ -108,6 +108,16 @@ enum Command {
         model: Option<PathBuf>,
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Built-in formats: what fills them, KEY=VALUE (imu_tk: expressions;
+        /// kalibr: channels or corrections). Repeatable, or comma-separated.
+        #[arg(long = "map", value_name = "KEY=VALUE")]
+        map: Vec<String>,
+        /// A `calc noise --format json` result to take noise terms from. Repeatable.
+        #[arg(long = "noise", value_name = "NOISE.json")]
+        noise: Vec<PathBuf>,
+        /// A text field of a built-in format (kalibr: rostopic). Repeatable.
+        #[arg(long = "value", value_name = "NAME=TEXT")]
+        value: Vec<String>,
     },
     /// What each stage can and cannot determine, and how well (Cramer-Rao).
     Analyze {
@@ -246,8 +256,8 @@ pub fn main() -> i32 {
         Command::Apply { calibration, raw, recording, model, out } => {
             apply::apply(&calibration, &raw, recording.as_deref(), model.as_deref(), out.as_deref())
         }
-        Command::Export { calibration, to, model, out } => {
-            apply::export(&calibration, &to, model.as_deref(), out.as_deref())
+        Command::Export { calibration, to, model, out, map, noise, value } => {
+            apply::export(apply::ExportArgs { calibration, to, model, out, map, noise, value })
         }
         Command::Simulate { file, stage, seed, set } => run::simulate(&file, &stage, seed, &set),
         Command::Analyze { file, stage, at, format } => analyze::analyze(&file, stage.as_deref(), at, format),

@@ -35,6 +35,14 @@ pub fn load(path: &Path) -> Loaded {
 /// [`load`] with constants overridden: `(name, value text)` pairs, the
 /// value written as in a model (`45 deg`).
 pub fn load_with(path: &Path, overrides: &[(String, String)]) -> Loaded {
+    load_with_extra(path, overrides, &[])
+}
+
+/// [`load_with`], and more statements checked with the model as if they
+/// were part of it: `(name, text)` pairs, each parsed as a file of its own
+/// that its diagnostics name (`calc export --map` writes its mapping as an
+/// `export` declaration).
+pub fn load_with_extra(path: &Path, overrides: &[(String, String)], extra: &[(String, String)]) -> Loaded {
     let mut sources = Sources::new();
     let mut diags = Vec::new();
     let root_dir = match path.canonicalize() {
@@ -59,6 +67,12 @@ pub fn load_with(path: &Path, overrides: &[(String, String)]) -> Loaded {
             Ok(e) => parsed.push((ast::Ident { name: name.clone(), span }, e)),
             Err(d) => diags.push(d),
         }
+    }
+    for (name, text) in extra {
+        let id = sources.add(PathBuf::from(name), name.clone(), text.clone());
+        let (file, errors) = syntax::parse(id, text);
+        diags.extend(errors);
+        files.push(file);
     }
     finish(sources, files, diags, poisoned, &parsed)
 }
