@@ -390,7 +390,7 @@ fn template(
         let found = reports.iter().find_map(|(p, r)| {
             r.recordings.iter().find_map(|rec| {
                 let series: Vec<_> = rec.series.iter().filter(|s| s.group == *name).collect();
-                (!series.is_empty()).then(|| (p, rec, series))
+                (!series.is_empty()).then_some((p, rec, series))
             })
         });
         let rn = match found {

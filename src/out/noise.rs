@@ -229,7 +229,7 @@ impl NoiseReport {
                 .collect();
             out.push_str(&table(&head, &rows));
             out.push_str(
-                "  N in unit/sqrt(Hz) (the -1/2 line at tau = 1 s), B in unit (the minimum / 0.664), K in \
+                "  N in unit/sqrt(Hz) (the -1/2 line at tau = 1 s), B in unit (the lowest flat point / 0.664), K in \
                  unit/s/sqrt(Hz) (the +1/2 line at tau = 3 s); sample sigma = N * sqrt(rate)\n\n",
             );
             // The curves, one column per series.

@@ -448,49 +448,6 @@ fn fit_averaged(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry>> {
     Ok(vec![Entry(Swatch::Dot(MEAN), "data".into(), what), Entry(Swatch::Line(FIT, 2), "fitted model".into(), None)])
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn decimation_keeps_extremes_in_order() {
-        let n = 10 * BUCKETS;
-        let x: Vec<f64> = (0..n).map(|k| k as f64).collect();
-        let mut v: Vec<f64> = (0..n).map(|k| (k as f64 * 0.1).sin()).collect();
-        v[1234] = 50.0;
-        v[777] = -50.0;
-        let d = decimate(&x, &v);
-        assert!(d.len() <= 2 * BUCKETS);
-        assert!(d.contains(&(1234.0, 50.0)) && d.contains(&(777.0, -50.0)));
-        assert!(d.windows(2).all(|w| w[0].0 < w[1].0));
-        // Deterministic, and every point is a real sample.
-        assert_eq!(d, decimate(&x, &v));
-        assert!(d.iter().all(|(x, y)| v[*x as usize] == *y));
-    }
-
-    #[test]
-    fn buckets_cover_every_row_once() {
-        for (n, max) in [(10, 3), (3, 10), (1_000_001, 1500)] {
-            let bs: Vec<_> = buckets(n, max).collect();
-            assert!(bs.len() <= max);
-            assert_eq!(bs.first().unwrap().start, 0);
-            assert_eq!(bs.last().unwrap().end, n);
-            assert!(bs.windows(2).all(|w| w[0].end == w[1].start));
-        }
-    }
-
-    #[test]
-    fn display_units() {
-        let one = Unit::si(crate::base::units::Dim::NONE);
-        assert_eq!(display_unit(&one, 5e-6), (1e-6, "ppm".to_string()));
-        assert_eq!(display_unit(&one, 0.5), (1.0, "1".to_string()));
-        let acc = crate::base::units::Dim([2, -4, 0, 0]);
-        let ug = Unit { text: "ug".into(), scale: 9.80665e-6, dim: acc };
-        assert_eq!(display_unit(&ug, 3e-5).1, "ug");
-        assert_eq!(display_unit(&Unit::si(acc), 3e-5), (1e-6, "1e-6 m/s^2".to_string()));
-    }
-}
-
 /// Colours of the components of one panel of an Allan plot.
 const COMPONENT: [RGBColor; 6] = [
     RGBColor(200, 40, 30),
@@ -607,4 +564,47 @@ fn allan_panel(area: &Area, r: &RecordingReport, series: &[&SeriesReport]) -> Dr
         entries.push(Entry(Swatch::Line(c, 2), s.name.clone(), more));
     }
     Ok(entries)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn decimation_keeps_extremes_in_order() {
+        let n = 10 * BUCKETS;
+        let x: Vec<f64> = (0..n).map(|k| k as f64).collect();
+        let mut v: Vec<f64> = (0..n).map(|k| (k as f64 * 0.1).sin()).collect();
+        v[1234] = 50.0;
+        v[777] = -50.0;
+        let d = decimate(&x, &v);
+        assert!(d.len() <= 2 * BUCKETS);
+        assert!(d.contains(&(1234.0, 50.0)) && d.contains(&(777.0, -50.0)));
+        assert!(d.windows(2).all(|w| w[0].0 < w[1].0));
+        // Deterministic, and every point is a real sample.
+        assert_eq!(d, decimate(&x, &v));
+        assert!(d.iter().all(|(x, y)| v[*x as usize] == *y));
+    }
+
+    #[test]
+    fn buckets_cover_every_row_once() {
+        for (n, max) in [(10, 3), (3, 10), (1_000_001, 1500)] {
+            let bs: Vec<_> = buckets(n, max).collect();
+            assert!(bs.len() <= max);
+            assert_eq!(bs.first().unwrap().start, 0);
+            assert_eq!(bs.last().unwrap().end, n);
+            assert!(bs.windows(2).all(|w| w[0].end == w[1].start));
+        }
+    }
+
+    #[test]
+    fn display_units() {
+        let one = Unit::si(crate::base::units::Dim::NONE);
+        assert_eq!(display_unit(&one, 5e-6), (1e-6, "ppm".to_string()));
+        assert_eq!(display_unit(&one, 0.5), (1.0, "1".to_string()));
+        let acc = crate::base::units::Dim([2, -4, 0, 0]);
+        let ug = Unit { text: "ug".into(), scale: 9.80665e-6, dim: acc };
+        assert_eq!(display_unit(&ug, 3e-5).1, "ug");
+        assert_eq!(display_unit(&Unit::si(acc), 3e-5), (1e-6, "1e-6 m/s^2".to_string()));
+    }
 }
