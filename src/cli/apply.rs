@@ -395,17 +395,32 @@ fn template(
         });
         let rn = match found {
             Some((p, rec, series)) => {
-                let largest = |f: &dyn Fn(&calc::out::noise::SeriesReport) -> Option<f64>| -> Option<f64> {
-                    series.iter().map(|s| f(s)).collect::<Option<Vec<f64>>>().map(|v| v.into_iter().fold(0.0, f64::max))
+                // The largest of the components that determine it, and
+                // which do not.
+                let mut gaps = Vec::new();
+                let mut largest = |what: &str, f: &dyn Fn(&calc::out::noise::SeriesReport) -> Option<f64>| {
+                    let got: Vec<f64> = series.iter().filter_map(|s| f(s)).collect();
+                    let without: Vec<&str> =
+                        series.iter().filter(|s| f(s).is_none()).map(|s| s.name.as_str()).collect();
+                    if !got.is_empty() && !without.is_empty() {
+                        gaps.push(format!("no {what} for {}", without.join(", ")));
+                    }
+                    (!got.is_empty()).then(|| got.into_iter().fold(0.0, f64::max))
                 };
+                let white = largest("white noise", &|s| s.white.as_ref().map(|w| w.value_si));
+                let walk = largest("random walk", &|s| s.walk.as_ref().map(|w| w.value_si));
+                let gaps = if gaps.is_empty() { String::new() } else { format!(", {}", gaps.join(", ")) };
                 RoleNoise {
                     role: role.clone(),
                     name: name.clone(),
                     dim,
-                    white: largest(&|s| s.white.as_ref().map(|w| w.value_si)),
-                    walk: largest(&|s| s.walk.as_ref().map(|w| w.value_si)),
+                    white,
+                    walk,
                     rate: rec.rate_hz,
-                    from: format!("{p} (calc noise of recording {}, samples {}..{})", rec.name, rec.start, rec.end),
+                    from: format!(
+                        "{p} (calc noise of recording {}, samples {}..{}{gaps})",
+                        rec.name, rec.start, rec.end
+                    ),
                 }
             }
             None => match model.channels.iter().find(|c| c.name == *name).and_then(|c| c.noise.as_ref()) {
