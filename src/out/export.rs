@@ -212,7 +212,7 @@ fn number(x: f64) -> String {
 /// The noise of one role of a template format, in SI.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RoleNoise {
-    /// The role (`accelerometer`) and what it is mapped to (`acc_cal`).
+    /// The role (as the template names it) and what it is mapped to (`acc_cal`).
     pub role: String,
     pub name: String,
     /// The dimension of the mapped channel or correction.
