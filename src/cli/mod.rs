@@ -8,6 +8,7 @@ mod fmt;
 mod jacobian;
 mod lsp;
 mod mc;
+mod noise;
 mod plot;
 mod run;
 
@@ -100,7 +101,7 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// Rewrite a calibration file in another tool's format (the model's `export` declarations).
+    /// Rewrite a calibration file in another tool's format: the model's `export` declarations, or a built-in one (imu_tk, kalibr).
     Export {
         calibration: PathBuf,
         #[arg(long)]
@@ -109,6 +110,16 @@ enum Command {
         model: Option<PathBuf>,
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Built-in formats: what fills them, KEY=VALUE (imu_tk: expressions;
+        /// kalibr: channels or corrections). Repeatable, or comma-separated.
+        #[arg(long = "map", value_name = "KEY=VALUE")]
+        map: Vec<String>,
+        /// A `calc noise --format json` result to take noise terms from. Repeatable.
+        #[arg(long = "noise", value_name = "NOISE.json")]
+        noise: Vec<PathBuf>,
+        /// A text field of a built-in format (kalibr: rostopic). Repeatable.
+        #[arg(long = "value", value_name = "NAME=TEXT")]
+        value: Vec<String>,
     },
     /// What each stage can and cannot determine, and how well (Cramer-Rao).
     Analyze {
@@ -179,6 +190,32 @@ enum Command {
         #[command(flatten)]
         inputs: Inputs,
     },
+    /// Allan deviation of a still stretch of recordings, fitted noise terms and `noise` lines.
+    Noise {
+        file: PathBuf,
+        /// A recording of the model, optionally read from another file
+        /// (NAME or NAME=FILE; default: every recording). Repeatable.
+        #[arg(long = "recording", value_name = "NAME[=FILE]")]
+        recording: Vec<String>,
+        /// A channel or `correct` declaration, or one component (`acc[x]`);
+        /// default: every channel the recordings feed. Repeatable.
+        #[arg(long = "channel", value_name = "NAME[COMPONENT]")]
+        channel: Vec<String>,
+        /// Start of the stretch, from the recording's first sample (`10`, `10s`, `1min`).
+        #[arg(long, allow_hyphen_values = true)]
+        from: Option<String>,
+        /// End of the stretch (exclusive), from the recording's first sample.
+        #[arg(long, allow_hyphen_values = true)]
+        to: Option<String>,
+        /// Parameter values for `correct` declarations (a file of `calc run --save`).
+        #[arg(long, value_name = "CAL.json")]
+        calibration: Option<PathBuf>,
+        /// Also draw the deviations and fitted lines as SVG (atomically).
+        #[arg(long, value_name = "FILE.svg")]
+        svg: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "text")]
+        format: DiagFormat,
+    },
     /// Parse and check models; report every error.
     Check {
         #[arg(required = true)]
@@ -232,8 +269,8 @@ pub fn main() -> i32 {
         Command::Apply { calibration, raw, recording, model, out } => {
             apply::apply(&calibration, &raw, recording.as_deref(), model.as_deref(), out.as_deref())
         }
-        Command::Export { calibration, to, model, out } => {
-            apply::export(&calibration, &to, model.as_deref(), out.as_deref())
+        Command::Export { calibration, to, model, out, map, noise, value } => {
+            apply::export(apply::ExportArgs { calibration, to, model, out, map, noise, value })
         }
         Command::Simulate { file, stage, seed, set } => run::simulate(&file, &stage, seed, &set),
         Command::Analyze { file, stage, at, format } => analyze::analyze(&file, stage.as_deref(), at, format),
@@ -248,6 +285,9 @@ pub fn main() -> i32 {
         Command::Check { files, format } => check::run(&files, format),
         Command::Fmt { files, check } => fmt::run(&files, check),
         Command::Lsp => lsp::run(),
+        Command::Noise { file, recording, channel, from, to, calibration, svg, format } => {
+            noise::run(noise::NoiseArgs { file, recording, channel, from, to, calibration, svg, format })
+        }
         Command::Jacobian { file, stage, at, format, times } => jacobian::run(&file, &stage, at, format, &times),
     }
 }
