@@ -291,10 +291,13 @@ print(json.dumps(data))
 "#;
 
 fn kalibr_read(path: &str) -> serde_json::Value {
-    let o = std::process::Command::new("python3")
+    // `.ci/run` sets CALC_PYTHON to a virtual environment with PyYAML from
+    // PyPI; elsewhere the machine's python3 (which needs PyYAML).
+    let python = std::env::var("CALC_PYTHON").unwrap_or_else(|_| "python3".to_string());
+    let o = std::process::Command::new(&python)
         .args(["-c", KALIBR_READER, path])
         .output()
-        .expect("python3 runs (the Kalibr read-back test needs python3 with PyYAML)");
+        .unwrap_or_else(|e| panic!("{python} runs (the Kalibr read-back test needs python3 with PyYAML): {e}"));
     assert!(o.status.success(), "Kalibr's reader refused the file: {}", String::from_utf8_lossy(&o.stderr));
     serde_json::from_slice(&o.stdout).unwrap()
 }
