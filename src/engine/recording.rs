@@ -47,6 +47,32 @@ impl Samples {
     }
 }
 
+/// Checks that every channel `correct` equation `c` reads is in `samples`.
+pub fn correction_inputs(model: &Model, c: usize, samples: &Samples) -> Result<(), Diagnostic> {
+    let corr = &model.corrections[c];
+    let mut missing = None;
+    corr.expr.visit_inputs(model.env(), &mut |i| {
+        if let crate::lang::ir::Input::Channel(ch, _) = i
+            && !samples.feeds(ch)
+        {
+            missing = Some(ch);
+        }
+    });
+    match missing {
+        Some(ch) => Err(Diagnostic::error(
+            Kind::Data,
+            format!(
+                "`correct {}` reads `{}`, which {} does not provide",
+                corr.name,
+                model.channels[ch].name,
+                samples.path.display()
+            ),
+        )
+        .at(corr.span, "declared here")),
+        None => Ok(()),
+    }
+}
+
 /// The recordings of a model, loaded once and shared (Monte Carlo threads,
 /// repeated stages).
 pub type Loaded = HashMap<usize, Arc<Samples>>;

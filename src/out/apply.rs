@@ -16,27 +16,8 @@ pub fn apply(model: &Model, values: &[f64], samples: &Samples) -> Result<String,
             .with_help("add `correct NAME : UNIT = EXPR` for what calc apply should write"));
     }
     // Every channel a correction reads must come from the recording.
-    for c in &model.corrections {
-        let mut missing = None;
-        c.expr.visit_inputs(model.env(), &mut |i| {
-            if let Input::Channel(ch, _) = i
-                && !samples.feeds(ch)
-            {
-                missing = Some(ch);
-            }
-        });
-        if let Some(ch) = missing {
-            return Err(Diagnostic::error(
-                Kind::Data,
-                format!(
-                    "`correct {}` reads `{}`, which {} does not provide",
-                    c.name,
-                    model.channels[ch].name,
-                    samples.path.display()
-                ),
-            )
-            .at(c.span, "declared here"));
-        }
+    for c in 0..model.corrections.len() {
+        crate::engine::recording::correction_inputs(model, c, samples)?;
     }
     let mut header = vec!["sample".to_string()];
     if samples.time.is_some() {

@@ -470,26 +470,7 @@ fn corrected(
     range: Range<usize>,
 ) -> Result<Vec<f64>, Diagnostic> {
     let corr = &model.corrections[c];
-    let mut missing = None;
-    corr.expr.visit_inputs(model.env(), &mut |i| {
-        if let Input::Channel(ch, _) = i
-            && !samples.feeds(ch)
-        {
-            missing = Some(ch);
-        }
-    });
-    if let Some(ch) = missing {
-        return Err(Diagnostic::error(
-            Kind::Data,
-            format!(
-                "`correct {}` reads `{}`, which {} does not provide",
-                corr.name,
-                model.channels[ch].name,
-                samples.path.display()
-            ),
-        )
-        .at(corr.span, "declared here"));
-    }
+    crate::engine::recording::correction_inputs(model, c, samples)?;
     let sample = std::cell::Cell::new(0usize);
     let inputs = |i: Input| match i {
         Input::Param(s) => values.get(s).copied(),
