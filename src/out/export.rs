@@ -9,7 +9,7 @@
 //!   the widest entry, one space apart), at full precision. The three come
 //!   from expressions of the parameters the user maps (`--map`), checked
 //!   with the model as an `export` declaration.
-//! - template formats (`kalibr`, `formats/kalibr.yaml` beside this file):
+//! - template formats (`kalibr`, `formats/kalibr.yaml` at the top of the repository: the external tool's key names stay out of `src/`):
 //!   text with placeholders for noise terms of named *roles*, which the
 //!   user maps to channels or corrections of the model. The template, not
 //!   this code, knows what the roles are.
@@ -28,7 +28,7 @@ pub const BUILTIN: [&str; 2] = ["imu_tk", "kalibr"];
 /// The template of each built-in template format.
 pub fn template(format: &str) -> Option<&'static str> {
     match format {
-        "kalibr" => Some(include_str!("formats/kalibr.yaml")),
+        "kalibr" => Some(include_str!("../../formats/kalibr.yaml")),
         _ => None,
     }
 }
