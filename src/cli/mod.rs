@@ -169,11 +169,15 @@ enum Command {
         #[arg(long, value_enum, default_value = "table")]
         format: Format,
     },
-    /// Write the data a stage would see as CSV (the format `--data` reads).
+    /// Write the data a stage would see as CSV (the format `--data` reads),
+    /// or a simulated recording (the format `--recording NAME=FILE` reads).
     Simulate {
         file: PathBuf,
         #[arg(long)]
-        stage: String,
+        stage: Option<String>,
+        /// A simulated recording (`recording NAME on SCHEDULE`) instead of a stage's rows.
+        #[arg(long)]
+        recording: Option<String>,
         #[arg(long)]
         seed: Option<u64>,
         #[arg(long = "set", value_name = "NAME=VALUE")]
@@ -272,7 +276,9 @@ pub fn main() -> i32 {
         Command::Export { calibration, to, model, out, map, noise, value } => {
             apply::export(apply::ExportArgs { calibration, to, model, out, map, noise, value })
         }
-        Command::Simulate { file, stage, seed, set } => run::simulate(&file, &stage, seed, &set),
+        Command::Simulate { file, stage, recording, seed, set } => {
+            run::simulate(&file, stage.as_deref(), recording.as_deref(), seed, &set)
+        }
         Command::Analyze { file, stage, at, format } => analyze::analyze(&file, stage.as_deref(), at, format),
         Command::Compare { files, at, format } => analyze::compare(&files, at, format),
         Command::Design { file, stage, candidates, choose, format } => {

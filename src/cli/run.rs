@@ -143,6 +143,10 @@ pub(super) fn read_recordings(
     let mut inputs = Vec::new();
     for i in used {
         let r = &model.recordings[i];
+        // A simulated recording is made by the run, unless a file is given.
+        if r.motion.is_some() && !overrides.contains_key(&r.name) {
+            continue;
+        }
         let path = overrides.get(&r.name).cloned().unwrap_or_else(|| r.path.clone());
         match calc::engine::recording::load(model, i, &path, sources) {
             Ok(s) => {
@@ -279,10 +283,18 @@ pub(super) fn run_to(model: &Model, sources: &Sources, opts: &Options, si: usize
     Ok(result)
 }
 
-pub fn simulate(file: &Path, stage: &str, seed: Option<u64>, set: &[String]) -> i32 {
+pub fn simulate(file: &Path, stage: Option<&str>, recording: Option<&str>, seed: Option<u64>, set: &[String]) -> i32 {
     let (sources, model) = match load(file, set) {
         Ok(x) => x,
         Err(c) => return c,
+    };
+    let stage = match (stage, recording) {
+        (Some(s), None) => s,
+        (None, Some(name)) => return simulate_recording(&model, &sources, name, seed),
+        _ => {
+            eprintln!("error: give one of `--stage STAGE` (its rows) and `--recording NAME` (a simulated recording)");
+            return exit::USAGE;
+        }
     };
     let si = match stage_index(&model, stage, file) {
         Ok(i) => i,
@@ -303,4 +315,30 @@ pub fn simulate(file: &Path, stage: &str, seed: Option<u64>, set: &[String]) -> 
     let passes: Vec<calc::engine::data::Table> = sr.passes.iter().filter_map(|p| p.rows.clone()).collect();
     super::out(&calc::engine::datafile::write_csv(&model, &model.stages[si], &passes));
     exit::OK
+}
+
+/// `calc simulate FILE --recording NAME`: a simulated recording's samples as
+/// CSV, in the format `--recording NAME=FILE` reads back.
+fn simulate_recording(model: &Model, sources: &Sources, name: &str, seed: Option<u64>) -> i32 {
+    let Some(r) = model.recordings.iter().position(|r| r.name == name) else {
+        let names: Vec<&str> = model.recordings.iter().map(|r| r.name.as_str()).collect();
+        let have = if names.is_empty() { "none".to_string() } else { names.join(", ") };
+        eprintln!("error: --recording {name}: the model has no recording `{name}` (recordings: {have})");
+        return exit::USAGE;
+    };
+    if model.recordings[r].motion.is_none() {
+        eprintln!("error: recording `{name}` is read from a file, not simulated (`recording {name} on SCHEDULE`)");
+        return exit::USAGE;
+    }
+    let stream = calc::engine::motion::stream(seed.unwrap_or(model.simulate.seed), r, 0);
+    match calc::engine::motion::simulate(model, r, &model.simulate.truth, Some(stream)) {
+        Ok(s) => {
+            super::out(&calc::engine::motion::to_csv(model, r, &s));
+            exit::OK
+        }
+        Err(d) => {
+            eprint!("{}", d.render(sources));
+            super::error_code(&d)
+        }
+    }
 }

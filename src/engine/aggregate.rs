@@ -47,6 +47,12 @@ struct Entry {
     /// Row-major: rows by `len`, and rows by `len` by free parameters.
     values: Vec<f64>,
     jac: Vec<f64>,
+    /// The variance of one sample of each tape input that is a sample
+    /// column (NaN: no noise declared), by input.
+    noise: Vec<f64>,
+    /// Per row, the covariance (`len` by `len`) the samples' noise induces
+    /// in the aggregate; empty when some input has no declared noise.
+    cov: Vec<f64>,
     done: bool,
     span: crate::base::source::Span,
 }
@@ -111,8 +117,22 @@ impl Aggregator {
                     other => return Err(Diagnostic::bug(format!("aggregate reads {other:?}"))),
                 });
             }
-            let cols: Vec<Input> = free.iter().map(|s| Input::Param(*s)).collect();
+            // Columns: the free parameters, then the sample inputs (whose
+            // derivatives carry the samples' noise into the aggregate).
+            let mut cols: Vec<Input> = free.iter().map(|s| Input::Param(*s)).collect();
+            cols.extend(tape.inputs.iter().copied().filter(|i| matches!(i, Input::Channel(..))));
             let plan = Plan::new(&tape, &cols);
+            let noise = tape
+                .inputs
+                .iter()
+                .filter_map(|i| match *i {
+                    Input::Channel(c, _) => Some(
+                        crate::engine::data::effective_noise(model, &model.stages[si], c)
+                            .map_or(f64::NAN, |nz| samples.sample_sigma(nz).powi(2)),
+                    ),
+                    _ => None,
+                })
+                .collect();
             let reads_free = inputs.iter().any(|s| matches!(s, Source::Free(_)));
             if matches!(agg.kind, AggKind::Rotation | AggKind::Integral) && samples.time.is_none() {
                 return Err(Diagnostic::error(
@@ -132,6 +152,8 @@ impl Aggregator {
                 spans,
                 values: Vec::new(),
                 jac: Vec::new(),
+                noise,
+                cov: Vec::new(),
                 done: false,
                 span: agg.span,
             }));
@@ -162,6 +184,19 @@ impl Aggregator {
             }
             _ => f64::NAN,
         }
+    }
+
+    /// The covariance (row-major, `len` by `len`) that the noise of the
+    /// samples induces in aggregate `a` in row `row`, if every sample input
+    /// has a declared noise.
+    pub fn cov(&self, a: usize, row: usize) -> Option<&[f64]> {
+        let e = self.entries.get(a)?.as_ref()?;
+        if e.cov.is_empty() {
+            return None;
+        }
+        let r = if e.spans.len() == 1 { 0 } else { row };
+        let l = e.len * e.len;
+        e.cov.get(r * l..(r + 1) * l)
     }
 
     /// The derivatives of component `k` of aggregate `a` in row `row` with
@@ -216,18 +251,32 @@ impl Entry {
         let rows = self.spans.len();
         let (ni, no) = (self.tape.inputs.len(), self.tape.n_outputs());
         let nf = if self.reads_free { n_free } else { 0 };
+        let nd = self.noise.len();
+        let ncol = n_free + nd;
+        let noisy = nd > 0 && self.noise.iter().all(|v| v.is_finite());
+        let len = self.len;
         self.values.clear();
-        self.values.resize(rows * self.len, 0.0);
+        self.values.resize(rows * len, 0.0);
         self.jac.clear();
-        self.jac.resize(rows * self.len * n_free, 0.0);
+        self.jac.resize(rows * len * n_free, 0.0);
+        self.cov.clear();
+        if noisy {
+            self.cov.resize(rows * len * len, 0.0);
+        }
         let mut inputs = Vec::with_capacity(CHUNK * ni);
         let mut out = vec![0.0; CHUNK * no];
-        let mut jac = vec![0.0; CHUNK * no * n_free];
+        let mut jac = vec![0.0; CHUNK * no * ncol];
         let mut rate_d = vec![[0.0; 3]; nf];
         let time = samples.time.as_deref().unwrap_or(&[]);
+        let dt = sample_interval(samples);
         for (r, spans) in self.spans.iter().enumerate() {
-            let val = &mut self.values[r * self.len..(r + 1) * self.len];
-            let dval = &mut self.jac[r * self.len * n_free..(r + 1) * self.len * n_free];
+            let val = &mut self.values[r * len..(r + 1) * len];
+            let dval = &mut self.jac[r * len * n_free..(r + 1) * len * n_free];
+            let mut cov = vec![0.0; if noisy { len * len } else { 0 }];
+            // Rotation: the noise of the rotation vector at the end is
+            // sum_i h_i^2 C_i A_i C_i' (C_i from sample i to the end), kept
+            // as sum_i h_i^2 P_i' A_i P_i with P_i from the start to i.
+            let mut turn = [0.0; 9];
             let mut count = 0usize;
             let mut integ = (self.kind == AggKind::Rotation).then(|| Integrator::new(nf));
             for span in spans {
@@ -243,24 +292,56 @@ impl Entry {
                             });
                         }
                     }
-                    self.plan.eval_batch(ws, &inputs, m, &mut out[..m * no], &mut jac[..m * no * n_free]);
+                    self.plan.eval_batch(ws, &inputs, m, &mut out[..m * no], &mut jac[..m * no * ncol]);
                     for s in 0..m {
                         let o = &out[s * no..(s + 1) * no];
-                        let d = &jac[s * no * n_free..(s + 1) * no * n_free];
+                        let d = &jac[s * no * ncol..(s + 1) * no * ncol];
+                        // d(output a)/d(sample input k), and the covariance
+                        // the sample's noise gives outputs a and b.
+                        let dd = |a: usize, k: usize| d[a * ncol + n_free + k];
+                        let induced =
+                            |a: usize, b: usize| (0..nd).map(|k| dd(a, k) * dd(b, k) * self.noise[k]).sum::<f64>();
                         match &mut integ {
                             Some(it) => {
                                 for (j, rd) in rate_d.iter_mut().enumerate() {
-                                    *rd = [d[j], d[n_free + j], d[2 * n_free + j]];
+                                    *rd = [d[j], d[ncol + j], d[2 * ncol + j]];
                                 }
-                                it.push(time[start + s], Rate { w: [o[0], o[1], o[2]], dw: &rate_d });
+                                let i = start + s;
+                                it.push(time[i], Rate { w: [o[0], o[1], o[2]], dw: &rate_d });
+                                if noisy {
+                                    let h = if i == span.start || i + 1 == span.end { 0.5 * dt } else { dt };
+                                    let p = it.current();
+                                    let a: [f64; 9] = std::array::from_fn(|k| induced(k / 3, k % 3));
+                                    // turn += h^2 P' A P
+                                    for u in 0..3 {
+                                        for v in 0..3 {
+                                            let mut acc = 0.0;
+                                            for k in 0..3 {
+                                                for l in 0..3 {
+                                                    acc += p[k * 3 + u] * a[k * 3 + l] * p[l * 3 + v];
+                                                }
+                                            }
+                                            turn[u * 3 + v] += h * h * acc;
+                                        }
+                                    }
+                                }
                             }
                             None => {
                                 for (v, x) in val.iter_mut().zip(o) {
                                     *v += x;
                                 }
                                 if nf > 0 {
-                                    for (v, x) in dval.iter_mut().zip(d) {
-                                        *v += x;
+                                    for a in 0..len {
+                                        for j in 0..n_free {
+                                            dval[a * n_free + j] += d[a * ncol + j];
+                                        }
+                                    }
+                                }
+                                if noisy {
+                                    for a in 0..len {
+                                        for b in 0..len {
+                                            cov[a * len + b] += induced(a, b);
+                                        }
                                     }
                                 }
                             }
@@ -273,7 +354,7 @@ impl Entry {
             let scale = match self.kind {
                 AggKind::Sum => 1.0,
                 AggKind::Mean => 1.0 / count as f64,
-                AggKind::Integral => sample_interval(samples),
+                AggKind::Integral => dt,
                 AggKind::Rotation => {
                     let mut dm = vec![[0.0; 9]; nf];
                     if let Some(it) = &integ {
@@ -284,12 +365,19 @@ impl Entry {
                             dval[k * n_free + j] = d[k];
                         }
                     }
+                    if noisy {
+                        rotation_cov(val, &turn, &mut cov);
+                    }
                     1.0
                 }
             };
             if scale != 1.0 {
                 val.iter_mut().for_each(|v| *v *= scale);
                 dval.iter_mut().for_each(|v| *v *= scale);
+                cov.iter_mut().for_each(|v| *v *= scale * scale);
+            }
+            if noisy {
+                self.cov[r * len * len..(r + 1) * len * len].copy_from_slice(&cov);
             }
             if count == 0 && self.kind == AggKind::Mean {
                 return Err(Diagnostic::error(Kind::Data, "a mean over no samples")
@@ -299,6 +387,50 @@ impl Entry {
         }
         self.done = true;
         Ok(())
+    }
+}
+
+/// The covariance of the nine elements of a passive rotation `p` whose
+/// small error is a rotation vector `e` at the end, `p + dp = (I - [e]x) p`,
+/// with covariance `P_end turn P_end'`.
+fn rotation_cov(p: &[f64], turn: &[f64; 9], cov: &mut [f64]) {
+    // The rotation vector's covariance in the end frame.
+    let mut st = [0.0; 9];
+    for u in 0..3 {
+        for v in 0..3 {
+            let mut acc = 0.0;
+            for k in 0..3 {
+                for l in 0..3 {
+                    acc += p[u * 3 + k] * turn[k * 3 + l] * p[v * 3 + l];
+                }
+            }
+            st[u * 3 + v] = acc;
+        }
+    }
+    // g[k][j]: element k of -[e_j]x p.
+    let mut g = [[0.0; 3]; 9];
+    for (j, e) in [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]].iter().enumerate() {
+        let sk = [0.0, -e[2], e[1], e[2], 0.0, -e[0], -e[1], e[0], 0.0];
+        for r in 0..3 {
+            for c in 0..3 {
+                let mut acc = 0.0;
+                for k in 0..3 {
+                    acc += sk[r * 3 + k] * p[k * 3 + c];
+                }
+                g[r * 3 + c][j] = -acc;
+            }
+        }
+    }
+    for a in 0..9 {
+        for b in 0..9 {
+            let mut acc = 0.0;
+            for j in 0..3 {
+                for l in 0..3 {
+                    acc += g[a][j] * st[j * 3 + l] * g[b][l];
+                }
+            }
+            cov[a * 9 + b] = acc;
+        }
     }
 }
 
@@ -325,14 +457,9 @@ pub fn stage_aggregates(model: &Model, si: usize) -> Vec<usize> {
     ids
 }
 
-/// The recording's sample interval: `1 / rate`, else the mean step of its
-/// times.
+/// The recording's sample interval (NaN without times).
 fn sample_interval(samples: &Samples) -> f64 {
-    match (samples.dt, samples.time.as_deref()) {
-        (Some(dt), _) => dt,
-        (None, Some(t)) if t.len() > 1 => (t[t.len() - 1] - t[0]) / (t.len() - 1) as f64,
-        _ => f64::NAN,
-    }
+    samples.interval().unwrap_or(f64::NAN)
 }
 
 /// The samples an aggregate covers in each row of its stage.

@@ -127,6 +127,11 @@ impl Integrator {
         }
     }
 
+    /// The passive rotation so far, without derivatives.
+    pub fn current(&self) -> [f64; 9] {
+        passive(&self.q)
+    }
+
     /// The passive rotation so far (row-major, 9 entries) and its
     /// derivatives (`out_d[j]` is `d C / d p_j`).
     pub fn matrix(&self, out: &mut [f64], out_d: &mut [[f64; 9]]) {

@@ -8,6 +8,7 @@ pub mod attitude;
 pub mod data;
 pub mod datafile;
 pub mod jacobian;
+pub mod motion;
 pub mod pipeline;
 pub mod problem;
 pub mod recording;

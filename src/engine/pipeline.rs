@@ -137,6 +137,9 @@ pub struct Runner<'m> {
     samples: crate::engine::recording::Loaded,
     /// Interval candidates by interval set.
     candidates: HashMap<usize, Vec<Candidate>>,
+    /// What the simulated recordings among `samples` were simulated for:
+    /// (seed, trial, noise-free).
+    simulated: HashMap<usize, (u64, u64, bool)>,
 }
 
 impl<'m> Runner<'m> {
@@ -147,12 +150,20 @@ impl<'m> Runner<'m> {
             tapes: Vec::new(),
             samples: HashMap::new(),
             candidates: HashMap::new(),
+            simulated: HashMap::new(),
         }
     }
 
     /// The samples of recording `r`: from `opts`, else read once.
     fn samples(&mut self, r: usize, opts: &Options) -> Result<Arc<Samples>, Diagnostic> {
-        if let Some(s) = opts.recordings.get(&r).or(self.samples.get(&r)) {
+        if let Some(s) = opts.recordings.get(&r) {
+            return Ok(s.clone());
+        }
+        let model = self.model;
+        if model.recordings[r].motion.is_some() {
+            return self.simulated_samples(r, opts);
+        }
+        if let Some(s) = self.samples.get(&r) {
             return Ok(s.clone());
         }
         let mut sources = crate::base::source::Sources::new();
@@ -170,6 +181,34 @@ impl<'m> Runner<'m> {
                 crate::base::diagnostic::render_all(&[d], &sources).trim_end().to_string(),
             )),
         }
+    }
+
+    /// A simulated recording's samples for this run's seed and trial: made
+    /// once per trial, and the interval cuttings of its sets with them.
+    fn simulated_samples(&mut self, r: usize, opts: &Options) -> Result<Arc<Samples>, Diagnostic> {
+        let model = self.model;
+        let seed = opts.seed.unwrap_or(model.simulate.seed);
+        let key = (seed, opts.trial, opts.noise_free);
+        if self.simulated.get(&r) == Some(&key)
+            && let Some(s) = self.samples.get(&r)
+        {
+            return Ok(s.clone());
+        }
+        let stream = crate::engine::motion::stream(seed, r, opts.trial);
+        let s = Arc::new(crate::engine::motion::simulate(
+            model,
+            r,
+            &model.simulate.truth,
+            (!opts.noise_free).then_some(stream),
+        )?);
+        self.samples.insert(r, s.clone());
+        self.simulated.insert(r, key);
+        for (k, iv) in model.intervals.iter().enumerate() {
+            if iv.recording == r {
+                self.candidates.remove(&k);
+            }
+        }
+        Ok(s)
     }
 
     /// The samples of interval set `set`'s recording, with the channels its
@@ -304,7 +343,10 @@ impl<'m> Runner<'m> {
         // A stage without data of its own is "simulated" when what it reads was.
         let simulated = match stage.source {
             StageSource::Estimates => results.iter().any(|r| r.simulated),
-            StageSource::Intervals { .. } => false,
+            StageSource::Intervals { set, .. } => {
+                let r = model.intervals[set].recording;
+                model.recordings[r].motion.is_some() && !opts.recordings.contains_key(&r)
+            }
             _ => data_files.is_none(),
         };
         let max_passes = stage.repeat.as_ref().map(|r| r.max as usize).unwrap_or(1);
@@ -839,7 +881,7 @@ fn interval_rows(
                     let idx = layout.offsets[*c] + k;
                     row.data[idx] = col[a..b].iter().sum::<f64>() / n;
                     if let Some(nz) = noise {
-                        row.sigma[idx] = nz.sigma / n.sqrt();
+                        row.sigma[idx] = samples.sample_sigma(nz) / n.sqrt();
                     }
                 }
             }

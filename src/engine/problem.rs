@@ -113,6 +113,10 @@ struct Scratch {
     comps: Vec<usize>,
     /// Residual components weighted jointly (groups without a sigma).
     joint: Vec<usize>,
+    /// Which of them have noise of their own (see [`cholesky_semidefinite`]).
+    keep: Vec<bool>,
+    /// The largest variance in each one's observation.
+    scale: Vec<f64>,
 }
 
 impl Problem {
@@ -361,20 +365,43 @@ impl Problem {
                 let cov = &mut sc.cov;
                 cov.clear();
                 cov.resize(l * l, 0.0);
+                let first_agg = n + nd + ne;
                 for (a, ra) in joint.iter().enumerate() {
                     for (b, rb) in joint.iter().enumerate().take(a + 1) {
-                        let c = induced_covariance(
+                        let mut c = induced_covariance(
                             &jac[ra * ncols + n..ra * ncols + n + nd + ne],
                             &jac[rb * ncols + n..rb * ncols + n + nd + ne],
                             &self.data_cols,
                             &row.sigma,
                             &est_cov,
                         );
+                        if let Some(ag) = &self.aggregator {
+                            c += aggregate_covariance(
+                                ag,
+                                &self.agg_cols,
+                                start + k,
+                                &jac[ra * ncols + first_agg..(ra + 1) * ncols],
+                                &jac[rb * ncols + first_agg..(rb + 1) * ncols],
+                            );
+                        }
                         cov[a * l + b] = c;
                         cov[b * l + a] = c;
                     }
                 }
-                if !cholesky(cov, l, &mut sc.chol) {
+                // Each component's yardstick: the largest variance in its
+                // observation (one unit).
+                sc.scale.clear();
+                for (a, ra) in joint.iter().enumerate() {
+                    let g = self.groups.iter().find(|g| (g.start..g.start + g.len).contains(ra));
+                    let mut m: f64 = 0.0;
+                    for (b, rb) in joint.iter().enumerate() {
+                        if g.is_some_and(|g| (g.start..g.start + g.len).contains(rb)) {
+                            m = m.max(cov[b * l + b]);
+                        }
+                    }
+                    sc.scale.push(if m > 0.0 { m } else { cov[a * l + a] });
+                }
+                if !cholesky_semidefinite(cov, l, &sc.scale, &mut sc.chol, &mut sc.keep) {
                     let name =
                         self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
                     return Err(no_noise(&name, &rows.label(r)));
@@ -390,8 +417,23 @@ impl Problem {
                     &mut self.wj,
                     &mut GroupSums::default(),
                 );
+                // Components the others determine carry no noise of their
+                // own: they are left out (and not counted).
+                if sc.keep.iter().any(|k| !k) {
+                    let mut w = 0;
+                    for (k, keep) in sc.keep.iter().enumerate() {
+                        if *keep {
+                            self.wr[w] = self.wr[k];
+                            self.wj.copy_within(k * n..(k + 1) * n, w * n);
+                            w += 1;
+                        }
+                    }
+                    self.wr.truncate(w);
+                    self.wj.truncate(w * n);
+                }
                 // Per-group sums: each whitened component to the group it comes from.
-                for (k, comp) in joint.iter().enumerate() {
+                let kept = joint.iter().zip(&sc.keep).filter(|(_, k)| **k).map(|(c, _)| c);
+                for (k, comp) in kept.enumerate() {
                     if let Some(gi) = self.groups.iter().position(|g| (g.start..g.start + g.len).contains(comp)) {
                         let raw = out[*comp];
                         sums[gi].raw2 += raw * raw;
@@ -512,6 +554,30 @@ pub fn induced_covariance(ja: &[f64], jb: &[f64], data_cols: &[usize], sigma: &[
     c
 }
 
+/// The covariance of two residual components through the aggregates they
+/// read (`ja`, `jb`: their derivatives by the aggregate columns `cols`):
+/// the noise of each aggregate's samples, aggregates taken as independent
+/// of each other (they cover other samples or other channels). NaN when a
+/// component depends on an aggregate whose samples declare no noise.
+fn aggregate_covariance(ag: &Aggregator, cols: &[(usize, usize)], row: usize, ja: &[f64], jb: &[f64]) -> f64 {
+    let mut c = 0.0;
+    for (x, (a, k)) in cols.iter().enumerate() {
+        if ja[x] == 0.0 {
+            continue;
+        }
+        let Some(cov) = ag.cov(*a, row) else {
+            return f64::NAN;
+        };
+        let len = (cov.len() as f64).sqrt() as usize;
+        for (y, (b, l)) in cols.iter().enumerate() {
+            if b == a && jb[y] != 0.0 {
+                c += ja[x] * cov[k * len + l] * jb[y];
+            }
+        }
+    }
+    c
+}
+
 fn no_noise(group: &str, row: &str) -> Diagnostic {
     Diagnostic::error(Kind::Data, format!("observation `{group}` has no noise to weight it by (row `{row}`)"))
         .with_help("declare `noise SIGMA at RATE` on the measured channel, or `sigma EXPR` on the observation")
@@ -579,6 +645,48 @@ pub fn cholesky(a: &[f64], n: usize, l: &mut Vec<f64>) -> bool {
         }
     }
     true
+}
+
+/// A component whose variance, given the components before it, is below
+/// this fraction of the largest variance in its observation counts as
+/// determined (its sigma under 1/100 of the observation's largest): the
+/// residual of two unit vectors has no noise along them, only the
+/// second-order difference of their lengths, which no Gaussian weight fits.
+const DETERMINED: f64 = 1e-4;
+
+/// [`cholesky`] of a covariance that may be singular: a component whose
+/// conditional variance is below [`DETERMINED`] times `scale` of it gets a
+/// unit pivot and no influence on the later ones, and `keep[i]` false, so
+/// that its whitened value is dropped. False when the matrix is not
+/// positive semidefinite or nothing is left.
+pub fn cholesky_semidefinite(a: &[f64], n: usize, scale: &[f64], l: &mut Vec<f64>, keep: &mut Vec<bool>) -> bool {
+    l.clear();
+    l.resize(n * n, 0.0);
+    keep.clear();
+    keep.resize(n, true);
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = a[i * n + j];
+            for k in 0..j {
+                s -= l[i * n + k] * l[j * n + k];
+            }
+            if i == j {
+                let tol = DETERMINED * scale[i];
+                if !s.is_finite() || !(tol > 0.0) || s < -tol {
+                    return false;
+                }
+                if s <= tol {
+                    keep[i] = false;
+                    l[i * n + i] = 1.0;
+                } else {
+                    l[i * n + i] = s.sqrt();
+                }
+            } else if keep[j] {
+                l[i * n + j] = s / l[j * n + j];
+            }
+        }
+    }
+    keep.iter().any(|k| *k)
 }
 
 fn finite(wr: &[f64], wj: &[f64]) -> bool {

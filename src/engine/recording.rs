@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// Most samples a recording may hold.
-const MAX_SAMPLES: usize = 50_000_000;
+pub(crate) const MAX_SAMPLES: usize = 50_000_000;
 
 /// One recording's samples, in SI.
 #[derive(Debug, Clone, PartialEq)]
@@ -40,6 +40,25 @@ impl Samples {
     pub fn value(&self, channel: usize, k: usize, i: usize) -> Option<f64> {
         let (_, cols) = self.channels.iter().find(|(c, _)| *c == channel)?;
         cols.get(k)?.get(i).copied()
+    }
+
+    /// The sample interval: `1 / rate`, else the mean step of the times.
+    pub fn interval(&self) -> Option<f64> {
+        match (self.dt, self.time.as_deref()) {
+            (Some(dt), _) => Some(dt),
+            (None, Some(t)) if t.len() > 1 => Some((t[t.len() - 1] - t[0]) / (t.len() - 1) as f64),
+            _ => None,
+        }
+    }
+
+    /// The standard deviation of one of these samples of white noise
+    /// declared as `noise` (`SIGMA` for one sample at `RATE`); `SIGMA`
+    /// itself when the recording has no times.
+    pub fn sample_sigma(&self, noise: &crate::lang::model::Noise) -> f64 {
+        match self.interval() {
+            Some(dt) => crate::engine::motion::sample_sigma(noise, 1.0 / dt),
+            None => noise.sigma,
+        }
     }
 
     pub fn feeds(&self, channel: usize) -> bool {
@@ -241,6 +260,9 @@ pub fn candidates(
                     _ => out.push(Interval { label: l.clone(), start: i, end: i + 1 }),
                 }
             }
+            // An empty label marks samples outside every interval (the
+            // moves of a simulated recording).
+            out.retain(|i| !i.label.is_empty());
             if let Some(only) = only {
                 for l in only {
                     if !out.iter().any(|i| i.label == *l) {

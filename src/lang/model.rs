@@ -118,6 +118,9 @@ pub struct Control {
     pub dim: Dim,
     pub unit: Unit,
     pub span: Span,
+    /// `der(c)`: this control is the time derivative of control `c`
+    /// (declared by its first use; zero wherever `c` holds still).
+    pub rate_of: Option<usize>,
 }
 
 #[derive(Debug, Clone)]
@@ -195,8 +198,25 @@ pub struct Recording {
     pub label: Option<String>,
     /// Measured channels and the columns of their components.
     pub data: Vec<(usize, Vec<String>)>,
+    /// `on SCHEDULE`: the samples are simulated (see `engine::motion`);
+    /// `path` is empty, and a file given for it on the command line has
+    /// the columns `calc simulate` writes.
+    pub motion: Option<Motion>,
     pub span: Span,
 }
+
+/// A simulated recording's motion: the positions of a schedule visited in
+/// order, each held for its dwell time, with a smooth move of `move_time`
+/// seconds from one to the next.
+#[derive(Debug, Clone)]
+pub struct Motion {
+    pub schedule: usize,
+    pub move_time: f64,
+}
+
+/// The time and label columns of a simulated recording's file.
+pub const MOTION_TIME: &str = "t";
+pub const MOTION_LABEL: &str = "label";
 
 /// Where an interval set's intervals come from.
 #[derive(Debug, Clone)]

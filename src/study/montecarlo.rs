@@ -98,7 +98,11 @@ pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnost
     }
     let last = opts.last.unwrap_or(model.stages.len().saturating_sub(1));
     // Every trial would see the same recorded samples: nothing to repeat.
-    if let Some(st) = model.stages.iter().take(last + 1).find(|s| matches!(s.source, StageSource::Intervals { .. })) {
+    let recorded = |s: &&crate::lang::model::Stage| match s.source {
+        StageSource::Intervals { set, .. } => model.recordings[model.intervals[set].recording].motion.is_none(),
+        _ => false,
+    };
+    if let Some(st) = model.stages.iter().take(last + 1).find(recorded) {
         return Err(Diagnostic::error(
             Kind::Data,
             format!("stage `{}` reads a recording: Monte Carlo needs stages on simulated data", st.name),

@@ -634,6 +634,9 @@ impl<'a> Checker<'a> {
         if b == Builtin::Sigma {
             return self.sigma(e, &args[0], scope);
         }
+        if b == Builtin::Der {
+            return self.der(e, &args[0], scope);
+        }
         let mut parts = Vec::new();
         for a in args {
             parts.push(self.expr(a, scope).map(|(i, t)| (i, t, a.span)));
@@ -802,10 +805,51 @@ impl<'a> Checker<'a> {
                 Shape::Vector(3) => (Shape::Matrix(3, 3), t0.dim),
                 _ => return argerr(self, 0, "a 3-vector"),
             },
-            Builtin::Sigma => return None,
+            Builtin::Sigma | Builtin::Der => return None,
         };
         let irs = parts.into_iter().map(|p| p.0).collect();
         Some((Expr::Builtin(b, irs), Ty::new(shape, dim, constant)))
+    }
+
+    /// `der(c)`: the rate of control `c`, itself a control (created on first
+    /// use, named `der(c)`, in the unit of `c` per second). It is zero in
+    /// every stage (the stages see their controls hold still, or define
+    /// them); a simulated recording moves the controls and gives it values.
+    fn der(&mut self, e: &ast::Expr, arg: &ast::Expr, scope: &Scope) -> Typed {
+        let (ir, _) = self.expr(arg, scope)?;
+        let Expr::Input(Input::Control(c)) = ir else {
+            let d = Diagnostic::error(Kind::Value, "`der(...)` takes a control").at(arg.span, "not a control");
+            self.err(d);
+            return None;
+        };
+        if self.controls[c].rate_of.is_some() {
+            let d = Diagnostic::error(Kind::Value, "`der(der(...))`: only first derivatives of controls are known")
+                .at(e.span, "a rate of a rate");
+            self.err(d);
+            return None;
+        }
+        let id = match self.controls.iter().position(|k| k.rate_of == Some(c)) {
+            Some(id) => id,
+            None => {
+                let base = &self.controls[c];
+                let unit = crate::base::units::Unit {
+                    text: format!("{}/s", base.unit.text),
+                    scale: base.unit.scale,
+                    dim: base.dim.per(Dim::TIME),
+                };
+                let k = Control {
+                    name: format!("der({})", base.name),
+                    dim: unit.dim,
+                    unit,
+                    span: e.span,
+                    rate_of: Some(c),
+                };
+                self.controls.push(k);
+                self.controls.len() - 1
+            }
+        };
+        let dim = self.controls[id].dim;
+        Some((Expr::Input(Input::Control(id)), Ty::new(Shape::Scalar, dim, false)))
     }
 
     /// `sigma(p)`: the standard deviation of the current estimate of `p`.

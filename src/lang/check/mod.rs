@@ -466,7 +466,13 @@ impl<'a> Checker<'a> {
                         let id = self.controls.len();
                         let unit = self.resolve_unit(&c.unit);
                         let unit = unit.unwrap_or_else(|| crate::base::units::Unit::si(Dim::NONE));
-                        self.controls.push(Control { name: n.name.clone(), dim: unit.dim, unit, span: n.span });
+                        self.controls.push(Control {
+                            name: n.name.clone(),
+                            dim: unit.dim,
+                            unit,
+                            span: n.span,
+                            rate_of: None,
+                        });
                         self.declare(n, Entry::Control(id));
                     }
                 }

@@ -20,11 +20,12 @@ impl<'a> Checker<'a> {
 
     pub(super) fn recording(&mut self, r: &ast::RecordingDecl) -> Option<Recording> {
         let errors = self.sink.diags.len();
-        if r.path.trim().is_empty() {
+        if r.on.is_none() && r.path.trim().is_empty() {
             let d = Diagnostic::error(Kind::Data, "a recording needs a file").at(r.path_span, "empty path");
             self.err(d);
         }
-        let path = self.folder_of(r.path_span).join(&r.path);
+        let path = if r.on.is_some() { PathBuf::new() } else { self.folder_of(r.path_span).join(&r.path) };
+        let motion = self.motion(r);
         let skip = match r.skip {
             Some((n, span)) if !(0..=1_000_000).contains(&n) => {
                 let d = Diagnostic::error(Kind::Value, "`skip` must be between 0 and 1000000 lines")
@@ -120,9 +121,19 @@ impl<'a> Checker<'a> {
                 .with_help("add `data CHANNEL = column, column, ...`");
             self.err(d);
         }
+        if r.on.is_some() {
+            self.motion_data(r, &data);
+        }
         if fatal {
             return None;
         }
+        // A simulated recording read from a file (`--recording NAME=FILE`)
+        // has the columns `calc simulate` writes: a header, the time in s
+        // and the labels, then the declared data columns.
+        let (time, label) = match &motion {
+            Some(_) => (Some((MOTION_TIME.to_string(), 1.0)), Some(MOTION_LABEL.to_string())),
+            None => (time, r.label.as_ref().map(|l| l.name.clone())),
+        };
         Some(Recording {
             name: r.name.name.clone(),
             path,
@@ -130,10 +141,115 @@ impl<'a> Checker<'a> {
             columns,
             rate,
             time,
-            label: r.label.as_ref().map(|l| l.name.clone()),
+            label,
             data,
+            motion,
             span: r.name.span,
         })
+    }
+
+    /// `recording NAME on SCHEDULE { rate R  move T ... }`: the schedule,
+    /// the move time, and the file-format lines a simulation does not take.
+    fn motion(&mut self, r: &ast::RecordingDecl) -> Option<Motion> {
+        let on = r.on.as_ref()?;
+        let misplaced = |this: &mut Self, what: &str, span: Span| {
+            let d = Diagnostic::error(Kind::Data, format!("`{what}` describes a file; recording `{}` is simulated", r.name.name))
+                .at(span, "not for a simulated recording")
+                .with_note(format!(
+                    "a file given with `--recording {}=FILE` has the columns `calc simulate` writes: `{MOTION_TIME}` (s), `{MOTION_LABEL}`, then the `data` columns",
+                    r.name.name
+                ));
+            this.err(d);
+        };
+        if let Some((_, span)) = r.skip {
+            misplaced(self, "skip", span);
+        }
+        if let Some((_, span)) = &r.columns {
+            misplaced(self, "columns", *span);
+        }
+        if let Some((col, _)) = &r.time {
+            misplaced(self, "time", col.span);
+        }
+        if let Some(l) = &r.label {
+            misplaced(self, "label", l.span);
+        }
+        let schedule = match self.schedule_names.get(&on.name).copied() {
+            Some((i, _)) => Some(i),
+            None => {
+                let cands: Vec<&str> = self.schedule_names.keys().map(|s| s.as_str()).collect();
+                let mut d = Diagnostic::error(Kind::Name, format!("unknown schedule `{}`", on.name))
+                    .at(on.span, "not declared");
+                if let Some(s) = suggest::closest(&on.name, cands) {
+                    d = d.with_help(format!("did you mean `{s}`?"));
+                }
+                self.err(d);
+                None
+            }
+        };
+        if r.rate.is_none() {
+            let d = Diagnostic::error(Kind::Data, format!("simulated recording `{}` needs a sample rate", r.name.name))
+                .at(r.name.span, "no `rate`")
+                .with_help("add `rate 100 Hz`");
+            self.err(d);
+        }
+        let move_time = match &r.move_time {
+            Some(e) => {
+                let v = self.const_scalar(e, Dim::TIME, "a move time")?;
+                if !(v > 0.0 && v <= 1e9) {
+                    self.err(
+                        Diagnostic::error(Kind::Value, "a move must take a positive time").at(e.span, "not positive"),
+                    );
+                    return None;
+                }
+                v
+            }
+            None => {
+                let d =
+                    Diagnostic::error(Kind::Data, format!("simulated recording `{}` needs a move time", r.name.name))
+                        .at(r.name.span, "no `move`")
+                        .with_help("add `move 2 s`: the time each move from one position to the next takes");
+                self.err(d);
+                return None;
+            }
+        };
+        let schedule = schedule?;
+        if let Some(Some(sc)) = self.schedules.get(schedule) {
+            if sc.rows.is_empty() {
+                return None;
+            }
+            if let Some(row) = sc.rows.iter().find(|row| row.dwell.is_none()) {
+                let d = Diagnostic::error(
+                    Kind::Data,
+                    format!("row `{}` of schedule `{}` has no dwell time", row.label, sc.name),
+                )
+                .at(on.span, "each position is held for its dwell time")
+                .with_help("give the schedule or the row a `dwell`");
+                self.err(d);
+                return None;
+            }
+        }
+        Some(Motion { schedule, move_time })
+    }
+
+    /// The channels a simulated recording feeds need models, and their
+    /// columns must not be the time or label column.
+    fn motion_data(&mut self, r: &ast::RecordingDecl, data: &[(usize, Vec<String>)]) {
+        for ((c, cols), (ch, _, span)) in data.iter().zip(&r.data) {
+            if self.channels[*c].model.is_none() {
+                let d = Diagnostic::error(Kind::Data, format!("`{}` has no model, so it cannot be simulated", ch.name))
+                    .at(*span, "fed by a simulated recording")
+                    .with_label(self.channels[*c].span, "declared without `= MODEL`");
+                self.err(d);
+            }
+            if let Some(bad) = cols.iter().find(|n| *n == MOTION_TIME || *n == MOTION_LABEL) {
+                let d = Diagnostic::error(
+                    Kind::Data,
+                    format!("column `{bad}` is the time or label column of a simulated recording"),
+                )
+                .at(*span, "name it otherwise");
+                self.err(d);
+            }
+        }
     }
 
     pub(super) fn interval_set(&mut self, iv: &ast::IntervalsDecl) -> Option<IntervalSet> {

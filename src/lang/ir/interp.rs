@@ -432,7 +432,7 @@ impl<'a, E: Emit> Interp<'a, E> {
                 let data = (0..n * n).map(|k| if k / n == k % n { v[k / n] } else { z }).collect();
                 Val::Matrix { rows: n, cols: n, data }
             }
-            Builtin::Sigma => return bug("sigma() is resolved during checking"),
+            Builtin::Sigma | Builtin::Der => return bug("sigma() and der() are resolved during checking"),
             _ => return bug(format!("unhandled builtin {f:?}")),
         })
     }

@@ -110,6 +110,9 @@ pub enum Builtin {
     /// `mat(v, r)`: a vector as a matrix of `r` rows, row by row.
     Reshape,
     Sigma,
+    /// `der(c)`: the time derivative of a control, resolved during checking
+    /// to the control's rate.
+    Der,
 }
 
 impl Builtin {
@@ -145,6 +148,7 @@ impl Builtin {
         ("vec", Builtin::Flatten),
         ("mat", Builtin::Reshape),
         ("sigma", Builtin::Sigma),
+        ("der", Builtin::Der),
     ];
 
     pub fn lookup(name: &str) -> Option<Builtin> {

@@ -118,8 +118,13 @@ pub struct MeasureDecl {
 #[derive(Debug, Clone, PartialEq)]
 pub struct RecordingDecl {
     pub name: Ident,
+    /// The file, or empty for a simulated recording (`on`).
     pub path: String,
     pub path_span: Span,
+    /// `on SCHEDULE`: simulated, visiting the schedule's positions.
+    pub on: Option<Ident>,
+    /// `move TIME`: the time each move between two positions takes.
+    pub move_time: Option<Expr>,
     /// Lines to skip before the header or the first sample.
     pub skip: Option<(i64, Span)>,
     /// Column names for a file without a header line.

@@ -259,11 +259,16 @@ impl Builder {
         let name = self.ident(next(&mut it, "name")?);
         let path_pair = next(&mut it, "path")?;
         let path_span = self.span(&path_pair);
-        let path = self.string(path_pair)?;
+        let (path, on) = match path_pair.as_rule() {
+            Rule::rec_on => (String::new(), Some(self.ident(next(&mut path_pair.into_inner(), "schedule")?))),
+            _ => (self.string(path_pair)?, None),
+        };
         let mut r = RecordingDecl {
             name,
             path,
             path_span,
+            on,
+            move_time: None,
             skip: None,
             columns: None,
             rate: None,
@@ -283,6 +288,7 @@ impl Builder {
                 }
                 Rule::rec_columns => r.columns = Some((g.map(|c| self.col_name(c)).collect::<Res<_>>()?, qspan)),
                 Rule::rec_rate => r.rate = Some(self.expr(next(&mut g, "rate")?)?),
+                Rule::rec_move => r.move_time = Some(self.expr(next(&mut g, "move")?)?),
                 Rule::rec_time => {
                     let col = self.col_name(next(&mut g, "column")?)?;
                     let unit = self.unit(next(&mut g, "unit")?)?;

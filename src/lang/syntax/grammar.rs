@@ -149,6 +149,8 @@ pub(super) fn rule_name(r: Rule) -> &'static str {
         rec_skip => "`skip`",
         rec_columns => "`columns`",
         rec_rate => "`rate`",
+        rec_on => "`on SCHEDULE`",
+        rec_move => "`move`",
         rec_time => "`time`",
         rec_label => "`label`",
         rec_data => "`data`",

@@ -162,10 +162,12 @@ impl Checker<'_> {
             inputs.iter().filter_map(|i| if let Input::Channel(c, _) = i { Some(*c) } else { None }).collect();
         channels.dedup();
         // The data of a channel is produced by its model: its controls must
-        // have values too.
+        // have values too (not on intervals: their data are recorded, or
+        // simulated with the recording).
+        let recorded = matches!(st.source, StageSource::Intervals { .. });
         {
             let env = self.env();
-            for c in &channels {
+            for c in channels.iter().filter(|_| !recorded) {
                 if let Some(Some(m)) = self.channels.get(*c).map(|ch| &ch.model) {
                     m.visit_inputs(env, &mut |i| {
                         inputs.insert(i);
@@ -183,8 +185,39 @@ impl Checker<'_> {
         // A stage without data that reads a channel: say that once, not
         // also for every control the channel's model needs.
         let reads_data = estimates_only && inputs.iter().any(|i| matches!(i, Input::Channel(..)));
+        // A control's rate is zero in a stage: the stage's controls hold
+        // still, or (time series) are functions of time whose derivative
+        // calc does not take.
+        let mut rates = Vec::new();
+        for i in &inputs {
+            if let Input::Control(r) = i
+                && let Some(c) = self.controls[*r].rate_of
+            {
+                if let Some((_, def)) = st.controls.iter().find(|(k, _)| *k == c) {
+                    let mut timed = false;
+                    def.visit_inputs(self.env(), &mut |i| timed |= i == Input::Time);
+                    if timed {
+                        let name = self.controls[c].name.clone();
+                        let d = Diagnostic::error(
+                            Kind::Stage,
+                            format!("`der({name})` in stage `{}`, where `{name}` changes with time", s.name.name),
+                        )
+                        .at(s.name.span, format!("`{name}` is set to a function of the time here"))
+                        .with_note("calc takes the rates of controls that hold still (zero) or move in a simulated recording (`recording NAME on SCHEDULE`), not derivatives of expressions")
+                        .with_help(format!("declare the rate as a control of its own and set it in the stage: `control {name}_rate = ...`"));
+                        self.err(d);
+                    }
+                }
+                rates.push(*r);
+            }
+        }
+        for r in rates {
+            let zero = Expr::Lit(crate::lang::ir::Val::Scalar(0.0));
+            st.controls.push((r, zero));
+        }
         for i in &inputs {
             match i {
+                Input::Control(c) if self.controls[*c].rate_of.is_some() => {}
                 Input::Control(c) if !columns.contains(c) && !set.contains(c) && !reads_data => {
                     let name = self.controls[*c].name.clone();
                     let mut d = Diagnostic::error(
