@@ -103,6 +103,12 @@ fn check_model(name: &str, m: &Model, noise: &[f64], tfrac: f64) -> Result<(), T
     let all: Vec<usize> = (0..m.slots.len()).collect();
     let pt = point(m, noise);
     for (si, st) in m.stages.iter().enumerate() {
+        // Stages on the intervals of a recording (here a simulated one)
+        // take their rows from its samples through aggregates: their
+        // derivatives are checked in tests/motion.rs.
+        if matches!(st.source, calc::lang::model::StageSource::Intervals { .. }) {
+            continue;
+        }
         let times: Option<Vec<f64>> = match st.source {
             calc::lang::model::StageSource::Time { start, end, .. } => {
                 Some(vec![start, start + tfrac * (end - start), start + (1.0 - tfrac) * (end - start)])

@@ -14,17 +14,11 @@
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::noise::Stream;
 use crate::engine::data::ChannelLayout;
-use crate::engine::recording::{MAX_SAMPLES, Samples};
+use crate::engine::recording::{MAX_SAMPLES, Samples, sample_sigma};
 use crate::engine::tape::Tape;
 use crate::lang::ir::Input;
 use crate::lang::model::{MOTION_LABEL, MOTION_TIME, Model, Noise};
 use std::f64::consts::TAU;
-
-/// The standard deviation of one sample taken at `rate` of white noise
-/// declared as `noise.sigma` for one sample at `noise.rate`.
-pub fn sample_sigma(noise: &Noise, rate: f64) -> f64 {
-    noise.sigma * (rate / noise.rate).sqrt()
-}
 
 /// The noise of channel `c` in a simulated recording: the model's
 /// `simulate` block, else the channel's declaration.

@@ -56,7 +56,7 @@ impl Samples {
     /// itself when the recording has no times.
     pub fn sample_sigma(&self, noise: &crate::lang::model::Noise) -> f64 {
         match self.interval() {
-            Some(dt) => crate::engine::motion::sample_sigma(noise, 1.0 / dt),
+            Some(dt) => sample_sigma(noise, 1.0 / dt),
             None => noise.sigma,
         }
     }
@@ -64,6 +64,12 @@ impl Samples {
     pub fn feeds(&self, channel: usize) -> bool {
         self.channels.iter().any(|(c, _)| *c == channel)
     }
+}
+
+/// The standard deviation of one sample taken at `rate` of white noise
+/// declared as `noise.sigma` for one sample at `noise.rate`.
+pub fn sample_sigma(noise: &crate::lang::model::Noise, rate: f64) -> f64 {
+    noise.sigma * (rate / noise.rate).sqrt()
 }
 
 /// Checks that every channel `correct` equation `c` reads is in `samples`.
