@@ -672,7 +672,7 @@ pub fn cholesky_semidefinite(a: &[f64], n: usize, scale: &[f64], l: &mut Vec<f64
             }
             if i == j {
                 let tol = DETERMINED * scale[i];
-                if !s.is_finite() || !(tol > 0.0) || s < -tol {
+                if !s.is_finite() || tol.is_nan() || tol <= 0.0 || s < -tol {
                     return false;
                 }
                 if s <= tol {
