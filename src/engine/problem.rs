@@ -655,7 +655,7 @@ pub fn cholesky(a: &[f64], n: usize, l: &mut Vec<f64>) -> bool {
 const DETERMINED: f64 = 1e-4;
 
 /// [`cholesky`] of a covariance that may be singular: a component whose
-/// conditional variance is below [`DETERMINED`] times `scale` of it gets a
+/// conditional variance is below `DETERMINED` (1e-4) times `scale` of it gets a
 /// unit pivot and no influence on the later ones, and `keep[i]` false, so
 /// that its whitened value is dropped. False when the matrix is not
 /// positive semidefinite or nothing is left.
