@@ -1,6 +1,7 @@
 //! Layer 0: what every other layer uses and that knows no `.cal` construct:
 //! source files and spans, the one diagnostic type, physical units, solver
-//! settings tables, counter-based noise, number formatting, atomic writes.
+//! settings tables, counter-based noise, number formatting, atomic writes,
+//! the special functions of fit tests.
 
 pub mod diagnostic;
 pub mod fmt;
@@ -8,6 +9,7 @@ pub mod matrix;
 pub mod noise;
 pub mod output;
 pub mod settings;
+pub mod special;
 pub mod source;
 pub mod suggest;
 pub mod table;
