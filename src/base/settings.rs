@@ -74,6 +74,16 @@ const RANK_TOL: SettingSpec = s(
     "singular values below this times the largest count as zero (column-scaled)",
 );
 
+/// The fit test of every solver (docs/cli.md, "Fit verdict").
+const P_MIN: SettingSpec = s(
+    "p_min",
+    1e-6,
+    0.0,
+    0.5,
+    false,
+    "a fit whose chi2 is this improbable under the noise model ends poor_fit (0: any misfit is accepted)",
+);
+
 const LSQ: &[SettingSpec] = &[
     s("max_iter", 50.0, 1.0, 1e6, true, "maximum Gauss-Newton iterations"),
     s("tol_step", 1e-10, 0.0, 1.0, false, "stop when every step is below this many sigmas of its parameter"),
@@ -87,9 +97,10 @@ const LSQ: &[SettingSpec] = &[
     ),
     s("lambda", 0.0, 0.0, 1e12, false, "initial Levenberg-Marquardt damping (0: pure Gauss-Newton first)"),
     RANK_TOL,
+    P_MIN,
 ];
 
-const NONE: &[SettingSpec] = &[RANK_TOL];
+const NONE: &[SettingSpec] = &[RANK_TOL, P_MIN];
 
 const KALMAN: &[SettingSpec] = &[
     s(
@@ -103,6 +114,7 @@ const KALMAN: &[SettingSpec] = &[
     s("iterations", 1.0, 1.0, 100.0, true, "passes over the data (re-linearising about the previous pass)"),
     s("init_sigma", 1e3, 0.0, 1e30, false, "initial standard deviation (SI) for parameters with no prior"),
     s("rank_tol", 1e-9, 1e-16, 1e-2, false, "relative information below which a direction counts as unobserved"),
+    P_MIN,
 ];
 
 const QP: &[SettingSpec] = &[
@@ -118,6 +130,7 @@ const QP: &[SettingSpec] = &[
     ),
     RANK_TOL,
     s("qp_tol", 1e-10, 1e-16, 1e-2, false, "tolerance of each QP subproblem (clarabel tol_gap_rel and tol_feas)"),
+    P_MIN,
 ];
 
 impl SettingSpec {
@@ -242,13 +255,20 @@ pub struct LsqSettings {
     /// SVD (about 1e-16 relative), where unobservable combinations lie, and
     /// far below the weakest combination a calibration determines.
     pub rank_tol: f64,
+    /// The fit test: a stage whose data chi2 has a probability below this
+    /// under its noise model (chi2 on observations minus the rank the data
+    /// alone give) ends `poor_fit`. Default 1e-6: a correct noise model
+    /// fails it once in a million runs, while the unit slips it is there to
+    /// catch give probabilities below 1e-100; 0 declares that the stage
+    /// knowingly leaves part of the signal out (any misfit is accepted).
+    pub p_min: f64,
 }
 
 impl Settings for LsqSettings {
     const TABLE: &'static [SettingSpec] = LSQ;
 
     fn from_values(v: &[f64]) -> Self {
-        build!(LsqSettings, LSQ, v, [max_iter, tol_step, tol_cost, lambda, rank_tol])
+        build!(LsqSettings, LSQ, v, [max_iter, tol_step, tol_cost, lambda, rank_tol, p_min])
     }
 }
 
@@ -273,13 +293,15 @@ pub struct KalmanSettings {
     /// Relative information below which a direction counts as unobserved.
     /// Default 1e-9, as `lsq`'s `rank_tol` and for the same reason.
     pub rank_tol: f64,
+    /// The fit test, as `lsq`'s `p_min`.
+    pub p_min: f64,
 }
 
 impl Settings for KalmanSettings {
     const TABLE: &'static [SettingSpec] = KALMAN;
 
     fn from_values(v: &[f64]) -> Self {
-        build!(KalmanSettings, KALMAN, v, [process_noise, iterations, init_sigma, rank_tol])
+        build!(KalmanSettings, KALMAN, v, [process_noise, iterations, init_sigma, rank_tol, p_min])
     }
 }
 
@@ -303,13 +325,15 @@ pub struct QpSettings {
     /// that the step is as exact as the `tol_step` the outer iteration
     /// stops at.
     pub qp_tol: f64,
+    /// The fit test, as `lsq`'s `p_min`.
+    pub p_min: f64,
 }
 
 impl Settings for QpSettings {
     const TABLE: &'static [SettingSpec] = QP;
 
     fn from_values(v: &[f64]) -> Self {
-        build!(QpSettings, QP, v, [max_iter, tol_step, tol_cost, rank_tol, qp_tol])
+        build!(QpSettings, QP, v, [max_iter, tol_step, tol_cost, rank_tol, qp_tol, p_min])
     }
 }
 
@@ -320,13 +344,15 @@ pub struct NoneSettings {
     /// as `lsq`'s `rank_tol`, so that `none` and `lsq` agree on what the
     /// same data determine.
     pub rank_tol: f64,
+    /// The fit test, as `lsq`'s `p_min`.
+    pub p_min: f64,
 }
 
 impl Settings for NoneSettings {
     const TABLE: &'static [SettingSpec] = NONE;
 
     fn from_values(v: &[f64]) -> Self {
-        build!(NoneSettings, NONE, v, [rank_tol])
+        build!(NoneSettings, NONE, v, [rank_tol, p_min])
     }
 }
 
@@ -362,6 +388,26 @@ impl SolverSpec {
 
     pub fn defaults(kind: SolverKind) -> SolverSpec {
         SolverSpec::from_values(kind, &defaults(kind.settings()))
+    }
+
+    /// The rank threshold of the solver.
+    pub fn rank_tol(&self) -> f64 {
+        match self {
+            SolverSpec::Lsq(s) => s.rank_tol,
+            SolverSpec::Kalman(s) => s.rank_tol,
+            SolverSpec::Qp(s) => s.rank_tol,
+            SolverSpec::None(s) => s.rank_tol,
+        }
+    }
+
+    /// The probability below which the fit test rejects a fit.
+    pub fn p_min(&self) -> f64 {
+        match self {
+            SolverSpec::Lsq(s) => s.p_min,
+            SolverSpec::Kalman(s) => s.p_min,
+            SolverSpec::Qp(s) => s.p_min,
+            SolverSpec::None(s) => s.p_min,
+        }
     }
 }
 

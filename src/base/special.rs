@@ -55,6 +55,21 @@ pub fn gamma_q(a: f64, x: f64) -> f64 {
     if x < a + 1.0 { 1.0 - gamma_p_series(a, x) } else { gamma_q_fraction(a, x) }
 }
 
+/// The regularised lower incomplete gamma function `P(a, x) = 1 - Q(a, x)`,
+/// accurate where it is tiny (NaN outside `a > 0`, `x >= 0`).
+pub fn gamma_p(a: f64, x: f64) -> f64 {
+    if !(a > 0.0) || !(x >= 0.0) || !a.is_finite() {
+        return f64::NAN;
+    }
+    if x == 0.0 {
+        return 0.0;
+    }
+    if x.is_infinite() {
+        return 1.0;
+    }
+    if x < a + 1.0 { gamma_p_series(a, x) } else { 1.0 - gamma_q_fraction(a, x) }
+}
+
 /// `exp(-x + a ln x - ln Gamma(a))`, the factor both expansions share.
 fn prefactor(a: f64, x: f64) -> f64 {
     (-x + a * x.ln() - ln_gamma(a)).exp()
@@ -114,6 +129,15 @@ pub fn chi2_sf(chi2: f64, dof: usize) -> f64 {
     gamma_q(dof as f64 / 2.0, chi2.max(0.0) / 2.0)
 }
 
+/// The probability that a chi-square variable with `dof` degrees of freedom
+/// is at most `chi2`: `P(dof / 2, chi2 / 2)`. NaN for `dof == 0`.
+pub fn chi2_cdf(chi2: f64, dof: usize) -> f64 {
+    if dof == 0 {
+        return f64::NAN;
+    }
+    gamma_p(dof as f64 / 2.0, chi2.max(0.0) / 2.0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -167,6 +191,19 @@ mod tests {
             (2.0, 1, 0.15729920705028105),
             (8.0, 1, 0.004677734981047276),
         ];
+        // scipy.stats.chi2.cdf(x, k), the lower tail, tiny values included.
+        let lower: &[(f64, usize, f64)] = &[
+            (6.36, 40, 2.2493902866098243e-10),
+            (0.00065, 40, 7.102449889049058e-89),
+            (20.0, 40, 0.0034543419758568334),
+            (3.0, 5, 0.3000141641213724),
+            (100.0, 3, 1.0),
+            (0.01, 2, 0.004987520807317688),
+        ];
+        for &(x, k, want) in lower {
+            let got = chi2_cdf(x, k);
+            assert!(close(got, want, 1e-10), "chi2_cdf({x}, {k}) = {got}, scipy {want}");
+        }
         for &(x, k, want) in cases {
             let got = chi2_sf(x, k);
             if want == 0.0 {

@@ -137,6 +137,49 @@ pub const UNITS: &[(&str, f64, Dim)] = &[
     ("LSB", 1.0, LSB),
 ];
 
+/// The built-in units of plane angle (all dimensionless in SI).
+pub const ANGLE_UNITS: &[&str] = &["rad", "mrad", "urad", "deg", "arcmin", "arcsec", "rev"];
+
+/// Whether a written unit is one of the angle units.
+pub fn is_angle(text: &str) -> bool {
+    ANGLE_UNITS.contains(&text.trim())
+}
+
+/// A unit mix-up: values written in one unit where another is expected,
+/// so that they come out `factor` times what they should be.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Slip {
+    pub factor: f64,
+    /// "degrees given where radians are expected".
+    pub what: &'static str,
+}
+
+const DEG_PER_RAD: f64 = 180.0 / PI;
+
+/// The unit mix-ups that can make values of dimension `dim` come out
+/// wrong by a constant factor: degrees and radians (in quantities without
+/// a length, where an angle may hide in a dimensionless factor), g0 and
+/// m/s^2 (accelerations), and a milli prefix (any dimension).
+pub fn slips(dim: Dim) -> Vec<Slip> {
+    let mut v = Vec::new();
+    if dim.0[0] == 0 {
+        v.push(Slip { factor: DEG_PER_RAD, what: "degrees given where radians are expected" });
+        v.push(Slip { factor: 1.0 / DEG_PER_RAD, what: "radians given where degrees are expected" });
+    }
+    if dim == ACC {
+        v.push(Slip { factor: 1.0 / STANDARD_GRAVITY, what: "values in g0 given where m/s^2 are expected" });
+        v.push(Slip { factor: STANDARD_GRAVITY, what: "values in m/s^2 given where g0 are expected" });
+    }
+    v.push(Slip { factor: 1e3, what: "values in a milli unit given where the unit itself is expected" });
+    v.push(Slip { factor: 1e-3, what: "values in a unit given where its milli unit is expected" });
+    v
+}
+
+/// The slip whose factor `ratio` is within 2 % of, if any.
+pub fn slip_of(dim: Dim, ratio: f64) -> Option<Slip> {
+    slips(dim).into_iter().find(|s| (ratio / s.factor - 1.0).abs() < 0.02)
+}
+
 pub fn lookup(name: &str) -> Option<(f64, Dim)> {
     UNITS.iter().find(|(n, _, _)| *n == name).map(|(_, s, d)| (*s, *d))
 }

@@ -6,13 +6,16 @@ use std::io::IsTerminal;
 use std::path::Path;
 
 /// The exit code of a Monte Carlo error: a noise-free run that does not
-/// converge is a stage that did not converge (3); the errors of the runs
+/// converge is a stage that did not converge (3), one that fits poorly a
+/// poor fit (4); the errors of the runs
 /// themselves map as for `calc run`.
 fn code(d: &calc::Diagnostic) -> i32 {
     // `monte_carlo` reports the noise-free run's failure with this message
     // (src/montecarlo.rs); tests/cli.rs checks the code.
     if d.kind == calc::base::diagnostic::Kind::Solver && d.message.starts_with("the noise-free run does not converge") {
         exit::NOT_CONVERGED
+    } else if d.kind == calc::base::diagnostic::Kind::Solver && d.message.starts_with("the noise-free run fits poorly") {
+        exit::POOR_FIT
     } else {
         super::error_code(d)
     }

@@ -24,6 +24,8 @@ pub mod exit {
     pub const DATA: i32 = 2;
     /// A stage did not converge.
     pub const NOT_CONVERGED: i32 = 3;
+    /// A stage converged, but its noise model rejects the fit (`poor_fit`).
+    pub const POOR_FIT: i32 = 4;
     /// The command line itself is wrong.
     pub const USAGE: i32 = 64;
 }

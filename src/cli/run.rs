@@ -251,18 +251,39 @@ pub fn run(args: RunArgs) -> i32 {
     if result.ok() {
         exit::OK
     } else {
+        let poor = result.stages.iter().any(|s| s.status == calc::engine::solve::Status::PoorFit);
         if let Some(path) = &args.save {
-            eprintln!("error: not saving `{}`: a stage did not converge (the file is left as it was)", path.display());
+            let why = if poor { "a stage fits poorly" } else { "a stage did not converge" };
+            eprintln!("error: not saving `{}`: {why} (the file is left as it was)", path.display());
         }
         for s in result.stages.iter().filter(|s| !s.status.ok()) {
-            eprintln!(
-                "error: stage `{}` did not converge: {}",
-                model.stages[s.stage].name,
-                s.status.name().replace('_', " ")
-            );
+            eprintln!("{}", failure(&model, s));
         }
-        exit::NOT_CONVERGED
+        if poor { exit::POOR_FIT } else { exit::NOT_CONVERGED }
     }
+}
+
+/// Why a stage stopped the run, in one line (with the fit's hint).
+pub(super) fn failure(model: &Model, s: &pipeline::StageResult) -> String {
+    let name = &model.stages[s.stage].name;
+    if s.status != calc::engine::solve::Status::PoorFit {
+        return format!("error: stage `{name}` did not converge: {}", s.status.name().replace('_', " "));
+    }
+    let v = s.verdict();
+    let mut msg = format!(
+        "error: stage `{name}` fits poorly: chi2 {} on {} degrees of freedom has probability {} under its noise model (p_min {})",
+        calc::base::fmt::g(v.chi2, 4),
+        v.dof,
+        calc::base::fmt::g(v.p.unwrap_or(0.0), 3),
+        calc::base::fmt::g(v.p_min, 3)
+    );
+    match &v.hint {
+        Some(h) => msg.push_str(&format!("\n  hint: {h}")),
+        None => msg.push_str(
+            "\n  help: a model that knowingly leaves part of the signal out says so with `solve ... { p_min = 0 }`",
+        ),
+    }
+    msg
 }
 
 /// Runs the stages up to `si` (`opts.last`), printing what stops it:
@@ -273,8 +294,13 @@ pub(super) fn run_to(model: &Model, sources: &Sources, opts: &Options, si: usize
         super::error_code(&d)
     })?;
     if result.stages.last().map(|s| s.stage) != Some(si) {
-        eprintln!("error: an earlier stage did not converge, so `{}` was not reached", model.stages[si].name);
-        return Err(exit::NOT_CONVERGED);
+        let poor = result.stages.last().is_some_and(|s| s.status == calc::engine::solve::Status::PoorFit);
+        if let Some(s) = result.stages.last().filter(|_| poor) {
+            eprintln!("{}", failure(model, s));
+        }
+        let what = if poor { "fits poorly" } else { "did not converge" };
+        eprintln!("error: an earlier stage {what}, so `{}` was not reached", model.stages[si].name);
+        return Err(if poor { exit::POOR_FIT } else { exit::NOT_CONVERGED });
     }
     Ok(result)
 }

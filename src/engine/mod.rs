@@ -1,7 +1,8 @@
 //! Layer 2: a checked model made numerical. Expressions become [`tape`]s
 //! with exact Jacobians, stages get their rows ([`data`], [`datafile`],
 //! [`recording`]), become whitened least-squares [`problem`]s, are solved
-//! ([`solve`]) and run in order ([`pipeline`]).
+//! ([`solve`]), their fits tested ([`verdict`]) and run in order
+//! ([`pipeline`]).
 
 pub mod aggregate;
 pub mod attitude;
@@ -13,3 +14,4 @@ pub mod problem;
 pub mod recording;
 pub mod solve;
 pub mod tape;
+pub mod verdict;

@@ -19,6 +19,7 @@ use crate::engine::problem::{Prior, Problem};
 use crate::engine::recording::{Candidate, Interval, Samples};
 use crate::engine::solve::{self, SolveInput, SolveReport, Status};
 use crate::engine::tape::Tape;
+use crate::engine::verdict::{self, Fit, Unslipped, Verdict};
 use crate::lang::ir::interp::{F64, Interp};
 use crate::lang::ir::{Expr, Input, Slot};
 use crate::lang::model::{IntervalRows, Model, StageSource};
@@ -72,6 +73,8 @@ pub struct Pass {
     /// The values of the stage's aggregates in those rows, at the final
     /// estimates (stages on interval sets).
     pub aggregates: Option<crate::engine::aggregate::AggregateValues>,
+    /// The fit test of this pass.
+    pub verdict: Verdict,
 }
 
 #[derive(Debug, Clone)]
@@ -101,6 +104,11 @@ pub struct StageResult {
 impl StageResult {
     pub fn report(&self) -> &SolveReport {
         &self.passes.last().expect("a stage has at least one pass").report
+    }
+
+    /// The fit test of the last pass.
+    pub fn verdict(&self) -> &Verdict {
+        &self.passes.last().expect("a stage has at least one pass").verdict
     }
 
     /// Standard deviation of an estimated slot.
@@ -322,11 +330,12 @@ impl<'m> Runner<'m> {
             };
             let ctx = SolveCtx { si, free: &free, gauge: &gauge, scales: &scales, estimates: &estimates, results };
             let mut choice_aggregates = None;
-            let (report, mut rows, choice) = match (data_files, &stage.source) {
+            let (mut report, verdict, mut rows, choice) = match (data_files, &stage.source) {
                 (None, StageSource::Intervals { set, rows }) => {
-                    let (report, rows, choice, aggs) = self.on_intervals(&ctx, *set, *rows, &values, opts)?;
+                    let (report, verdict, rows, choice, aggs) =
+                        self.on_intervals(&ctx, *set, *rows, &values, opts)?;
                     choice_aggregates = Some(aggs);
-                    (report, rows, Some(choice))
+                    (report, verdict, rows, Some(choice))
                 }
                 _ => {
                     let mut rows: Box<dyn RowSource> = match (data_files, &stage.source) {
@@ -355,10 +364,17 @@ impl<'m> Runner<'m> {
                         }
                         (None, StageSource::Intervals { .. }) => unreachable!("handled above"),
                     };
-                    let report = self.solve_rows(&ctx, rows.as_mut(), &values, None)?;
-                    (report, rows, None)
+                    let (report, mut verdict) = self.solve_rows(&ctx, rows.as_mut(), &values, None)?;
+                    if verdict.fit == Fit::Poor {
+                        verdict.hint = self.slip_hint(&ctx, rows.as_mut(), &values, &verdict);
+                    }
+                    (report, verdict, rows, None)
                 }
             };
+            // A converged solve whose fit the noise model rejects.
+            if verdict.fit == Fit::Poor && report.status == Status::Converged {
+                report.status = Status::PoorFit;
+            }
             n_rows = rows.len();
             intervals = choice;
             for (k, s) in free.iter().enumerate() {
@@ -371,7 +387,7 @@ impl<'m> Runner<'m> {
                 (true, Some(a)) => Some(a.clone()),
                 _ => None,
             };
-            let mut pass_rec = Pass { report, adjust: Vec::new(), rows: kept, aggregates };
+            let mut pass_rec = Pass { report, adjust: Vec::new(), rows: kept, aggregates, verdict };
             if !status.ok() {
                 passes.push(pass_rec);
                 break;
@@ -464,7 +480,7 @@ impl<'m> Runner<'m> {
         rows: &mut dyn RowSource,
         values: &[f64],
         aggregator: Option<Aggregator>,
-    ) -> Result<SolveReport, Diagnostic> {
+    ) -> Result<(SolveReport, Verdict), Diagnostic> {
         let model = self.model;
         let stage = &model.stages[ctx.si];
         if let std::collections::hash_map::Entry::Vacant(e) = self.problems.entry(ctx.si) {
@@ -501,7 +517,50 @@ impl<'m> Runner<'m> {
             let fitted = if stage.solver.kind() == crate::base::settings::SolverKind::None { 0 } else { report.rank };
             scale_by_residuals(&mut report, fitted);
         }
-        Ok(report)
+        // The rank the data alone give: the solver's, unless priors (or
+        // the equality constraints of `qp`) take part in it.
+        let data_rank = if problem.priors.is_empty() && stage.solver.kind() != crate::base::settings::SolverKind::Qp {
+            report.rank
+        } else if report.x.iter().all(|x| x.is_finite()) {
+            solve::data_rank(problem, rows, &report.x, stage.solver.rank_tol())?
+        } else {
+            0
+        };
+        let verdict = verdict::judge(stage, &report, data_rank);
+        Ok((report, verdict))
+    }
+
+    /// A poor fit's recognisable cause: the unit slip whose undoing (one
+    /// channel's data or one angle control divided by a unit factor) makes
+    /// the stage fit, or fit at least a thousand times better, solved again
+    /// from the same start, without leaving residuals implausibly far below
+    /// the noise (the lower tail of chi2 at `p_min`). The best such slip.
+    fn slip_hint(
+        &mut self,
+        ctx: &SolveCtx,
+        rows: &mut dyn RowSource,
+        values: &[f64],
+        poor: &Verdict,
+    ) -> Option<String> {
+        let model = self.model;
+        let stage = &model.stages[ctx.si];
+        let mut best: Option<(f64, verdict::Candidate)> = None;
+        for cand in verdict::candidates(model, stage) {
+            let mut fixed = Unslipped::new(model, rows, cand);
+            // A slip whose undoing the model cannot even evaluate is not it.
+            let Ok((report, v)) = self.solve_rows(ctx, &mut fixed, values, None) else { continue };
+            if !report.status.ok() {
+                continue;
+            }
+            // Shrinking the data shrinks chi2 whatever they are: a slip
+            // undone leaves residuals the size of the noise, not far below.
+            let plausible = v.dof > 0 && crate::base::special::chi2_cdf(v.chi2, v.dof) >= poor.p_min.max(1e-12);
+            let fits = plausible && (v.p.is_some_and(|p| p >= poor.p_min) || v.chi2 * 1e3 <= poor.chi2);
+            if fits && best.as_ref().is_none_or(|(c, _)| v.chi2 < *c) {
+                best = Some((v.chi2, cand));
+            }
+        }
+        best.map(|(_, c)| verdict::hint(model, &c))
     }
 
     /// A stage on an interval set: one solve per candidate cutting of the
@@ -514,7 +573,7 @@ impl<'m> Runner<'m> {
         rows: IntervalRows,
         values: &[f64],
         opts: &Options,
-    ) -> Result<(SolveReport, Box<dyn RowSource>, IntervalChoice, AggregateValues), Diagnostic> {
+    ) -> Result<(SolveReport, Verdict, Box<dyn RowSource>, IntervalChoice, AggregateValues), Diagnostic> {
         let model = self.model;
         let iv = &model.intervals[set];
         let samples = self.set_samples(set, opts)?;
@@ -532,6 +591,7 @@ impl<'m> Runner<'m> {
         struct Best {
             cost: f64,
             report: SolveReport,
+            verdict: Verdict,
             table: Table,
             threshold: Option<f64>,
             count: usize,
@@ -560,7 +620,7 @@ impl<'m> Runner<'m> {
                 values,
                 ctx.estimates,
             )?;
-            let report = self.solve_rows(ctx, &mut table, values, Some(aggregator))?;
+            let (report, verdict) = self.solve_rows(ctx, &mut table, values, Some(aggregator))?;
             // The aggregates at the estimates, for the residuals of the rows.
             let mut aggs = AggregateValues::default();
             if let Some(ag) = self.problems.get_mut(&ctx.si).and_then(|p| p.aggregator.as_mut())
@@ -577,6 +637,7 @@ impl<'m> Runner<'m> {
                 best = Some(Best {
                     cost,
                     report,
+                    verdict,
                     table,
                     threshold: cand.threshold,
                     count: used.len(),
@@ -585,7 +646,7 @@ impl<'m> Runner<'m> {
                 });
             }
         }
-        let Some(Best { report, table, threshold, count, candidate: ci, aggs, .. }) = best else {
+        let Some(Best { report, verdict, table, threshold, count, candidate: ci, aggs, .. }) = best else {
             let what: Vec<String> = tried
                 .iter()
                 .map(|(t, n, _)| match t {
@@ -606,7 +667,7 @@ impl<'m> Runner<'m> {
         if candidates.len() > 1 {
             self.candidates.insert(set, vec![candidates[ci].clone()]);
         }
-        Ok((report, Box::new(table), IntervalChoice { threshold, count, tried }, aggs))
+        Ok((report, verdict, Box::new(table), IntervalChoice { threshold, count, tried }, aggs))
     }
 
     /// The compiled problem of stage `si` on an interval set, at `values`,
@@ -722,7 +783,13 @@ impl<'m> Runner<'m> {
             free,
             values,
             covariance: None,
-            passes: vec![Pass { report, adjust: Vec::new(), rows: None, aggregates: None }],
+            passes: vec![Pass {
+                report,
+                adjust: Vec::new(),
+                rows: None,
+                aggregates: None,
+                verdict: Verdict::untested("a closed form: nothing is fitted"),
+            }],
             truth: None,
             offsets: offsets.to_vec(),
             simulated: false,

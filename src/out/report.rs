@@ -57,6 +57,9 @@ pub struct StageReport {
     pub iterations: usize,
     pub passes: usize,
     pub rank: usize,
+    /// The rank the data alone give (priors left out): below `rank` when
+    /// priors fill the rest.
+    pub data_rank: usize,
     /// Number of estimated parameters.
     pub unknowns: usize,
     /// RMS of the whitened residuals (1 when the noise model is right).
@@ -91,6 +94,38 @@ pub struct StageReport {
     /// For a stage on an interval set: which intervals it used.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub intervals: Option<IntervalsReport>,
+    /// The fit test of the last pass.
+    pub fit: FitReport,
+}
+
+/// The chi-square test of a stage's data residuals (docs/cli.md).
+#[derive(Debug, Clone, Serialize)]
+pub struct FitReport {
+    /// `good`, `poor`, `accepted` or `not_tested`.
+    pub result: String,
+    pub chi2: f64,
+    pub dof: usize,
+    /// Null when not tested.
+    pub p: Option<f64>,
+    pub p_min: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub hint: Option<String>,
+}
+
+impl FitReport {
+    fn new(v: &crate::engine::verdict::Verdict) -> FitReport {
+        FitReport {
+            result: v.fit.name().to_string(),
+            chi2: v.chi2,
+            dof: v.dof,
+            p: v.p,
+            p_min: v.p_min,
+            note: v.note.clone(),
+            hint: v.hint.clone(),
+        }
+    }
 }
 
 /// The intervals a stage on an interval set used, and for a detector the
@@ -346,6 +381,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         iterations: r.passes.iter().map(|p| p.report.iterations).sum(),
         passes: r.passes.len(),
         rank: rep.rank,
+        data_rank: r.verdict().data_rank.min(rep.rank),
         unknowns: r.free.len(),
         residual_rms: if count > 0 { (chi2 / count as f64).sqrt() } else { 0.0 },
         rows: r.n_rows,
@@ -361,6 +397,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         correlated,
         poorly_determined,
         intervals: intervals_report(model, r),
+        fit: FitReport::new(r.verdict()),
     }
 }
 
@@ -410,6 +447,23 @@ fn intervals_line(iv: &IntervalsReport) -> String {
     out
 }
 
+/// The fit verdict in words: `fit: chi2 36.3 on 36 degrees of freedom,
+/// p = 0.45`, the poor and accepted cases, or why there is no test.
+fn fit_line(f: &FitReport) -> String {
+    let Some(p) = f.p else {
+        return format!("  fit not tested: {}\n", f.note.as_deref().unwrap_or(""));
+    };
+    let body = format!("chi2 {} on {} degrees of freedom, p = {}", g(f.chi2, 4), f.dof, g(p, 3));
+    let mut out = match f.result.as_str() {
+        "poor" => format!("  poor fit: {body}, below p_min = {}: the noise model rejects the fit\n", g(f.p_min, 3)),
+        _ => format!("  fit: {body}{}\n", f.note.as_ref().map(|n| format!(" ({n})")).unwrap_or_default()),
+    };
+    if let Some(h) = &f.hint {
+        out.push_str(&format!("  hint: {h}\n"));
+    }
+    out
+}
+
 fn render_stage(s: &StageReport) -> String {
     let mut out = format!("stage {} ({})\n", s.name, s.solver);
     let with_truth = s.params.iter().any(|p| p.truth_si.is_some());
@@ -451,16 +505,22 @@ fn render_stage(s: &StageReport) -> String {
         return out;
     }
     out.push_str(&format!(
-        "status {}, {} iteration{}{}, rank {} of {}, residual RMS {} (whitened), {} rows\n",
+        "status {}, {} iteration{}{}, rank {} of {}{}, residual RMS {} (whitened), {} rows\n",
         s.status,
         s.iterations,
         if s.iterations == 1 { "" } else { "s" },
         if s.passes > 1 { format!(" in {} passes", s.passes) } else { String::new() },
         s.rank,
         s.unknowns,
+        if s.data_rank < s.rank {
+            format!(" (the data alone determine {} of {}; priors fill the rest)", s.data_rank, s.unknowns)
+        } else {
+            String::new()
+        },
         g(s.residual_rms, 4),
         s.rows
     ));
+    out.push_str(&fit_line(&s.fit));
     if !s.poorly_determined.is_empty() {
         out.push_str(&format!(
             "  poorly determined (sigma over {}x what the data would give it alone):\n",
@@ -670,6 +730,13 @@ pub fn render_mc(mc: &McReport) -> String {
         mc.trials,
         if mc.failed > 0 { format!(", {} failed", mc.failed) } else { String::new() }
     );
+    if mc.poor_fit > 0 {
+        out = format!(
+            "{}, {} stopped at a poor fit (left out)\n",
+            out.trim_end(),
+            mc.poor_fit
+        );
+    }
     let header: Vec<String> =
         ["stage", "parameter", "unit", "bias", "RMS error", "mean sigma", "CRLB", "efficiency", "about target"]
             .iter()

@@ -61,6 +61,10 @@ pub struct McReport {
     /// Trials in which some stage did not converge (left out of the
     /// statistics).
     pub failed: usize,
+    /// Trials that stopped at a stage whose fit the noise model rejects
+    /// (`poor_fit`; left out of the statistics, not counted in `failed`).
+    /// With a right noise model, about `p_min` per stage and trial.
+    pub poor_fit: usize,
     pub params: Vec<McParam>,
 }
 
@@ -69,6 +73,7 @@ pub struct McReport {
 /// turned a control by an estimated amount).
 struct Trial {
     ok: bool,
+    poor: bool,
     stages: Vec<StageTrial>,
 }
 
@@ -80,6 +85,7 @@ struct StageTrial {
 
 fn summarise(r: &RunResult, n_stages: usize) -> Trial {
     let ok = r.ok() && r.stages.len() == n_stages;
+    let poor = r.stages.iter().any(|s| s.status == crate::engine::solve::Status::PoorFit);
     let stages = r
         .stages
         .iter()
@@ -89,7 +95,7 @@ fn summarise(r: &RunResult, n_stages: usize) -> Trial {
             truth: s.free.iter().map(|f| s.truth.as_ref().and_then(|t| t[*f])).collect(),
         })
         .collect();
-    Trial { ok, stages }
+    Trial { ok, poor, stages }
 }
 
 pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnostic> {
@@ -108,6 +114,18 @@ pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnost
     let n_stages = last + 1;
     let base = Options { seed: opts.seed, last: Some(last), ..Options::default() };
     let ideal = Runner::new(model).run(&Options { noise_free: true, ..base.clone() })?;
+    if let Some(s) = ideal.stages.iter().find(|s| s.status == crate::engine::solve::Status::PoorFit) {
+        return Err(Diagnostic::error(
+            Kind::Solver,
+            format!(
+                "the noise-free run fits poorly at stage `{}` (chi2 {} on {} degrees of freedom without any noise), so there is no bound to compare with",
+                model.stages[s.stage].name,
+                crate::base::fmt::g(s.verdict().chi2, 4),
+                s.verdict().dof
+            ),
+        )
+        .with_help("a stage that knowingly leaves part of the signal out says so with `solve ... { p_min = 0 }`"));
+    }
     if !ideal.ok() {
         return Err(Diagnostic::error(
             Kind::Solver,
@@ -139,14 +157,15 @@ pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnost
         None => work()?,
     };
     let good: Vec<&Trial> = trials.iter().filter(|t| t.ok).collect();
-    let failed = trials.len() - good.len();
+    let poor_fit = trials.iter().filter(|t| t.poor).count();
+    let failed = trials.len() - good.len() - poor_fit;
     let mut params = Vec::new();
     for (k, st) in ideal.stages.iter().enumerate() {
         for (j, s) in st.free.iter().enumerate() {
             params.push(param(model, st, k, j, *s, &good));
         }
     }
-    Ok(McReport { model: model.name.clone(), trials: opts.trials, failed, params })
+    Ok(McReport { model: model.name.clone(), trials: opts.trials, failed, poor_fit, params })
 }
 
 fn param(

@@ -19,7 +19,7 @@ use super::*;
 
 pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport, Diagnostic> {
     let SolveInput { problem, rows, x0, spec: _, gauge, scales: _ } = input;
-    let KalmanSettings { process_noise: q, iterations, init_sigma, rank_tol } = settings;
+    let KalmanSettings { process_noise: q, iterations, init_sigma, rank_tol, p_min: _ } = settings;
     let passes = iterations.max(1);
     let n = problem.n_free();
 

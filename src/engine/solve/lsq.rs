@@ -21,7 +21,7 @@ enum Lin {
 
 pub fn solve(input: SolveInput, settings: LsqSettings) -> Result<SolveReport, Diagnostic> {
     let SolveInput { problem, rows, x0, spec: _, gauge, scales } = input;
-    let LsqSettings { max_iter, tol_step, tol_cost, lambda: lambda0, rank_tol } = settings;
+    let LsqSettings { max_iter, tol_step, tol_cost, lambda: lambda0, rank_tol, p_min: _ } = settings;
     let n = problem.n_free();
     let mut x = x0;
     let (mut f, mut sums) = accumulate(problem, rows, &x)?;

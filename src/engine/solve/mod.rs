@@ -39,6 +39,9 @@ pub enum Status {
     /// Bounds or constraints admit no solution.
     Infeasible,
     NumericalError,
+    /// The solve converged, but the noise model rejects the fit
+    /// ([`crate::engine::verdict`]); set by the pipeline, not by solvers.
+    PoorFit,
 }
 
 impl Status {
@@ -53,6 +56,7 @@ impl Status {
             Status::RankDeficient => "rank_deficient",
             Status::Infeasible => "infeasible",
             Status::NumericalError => "numerical_error",
+            Status::PoorFit => "poor_fit",
         }
     }
 }
@@ -126,6 +130,18 @@ pub(crate) fn accumulate(
         }
     })?;
     Ok((acc.finish(), sums))
+}
+
+/// The rank of the whitened Jacobian at `x` of the data alone: the
+/// problem's priors left out (they are put back), as the fit test and
+/// "the data alone determine N of M" count it.
+pub fn data_rank(p: &mut Problem, rows: &mut dyn RowSource, x: &[f64], rank_tol: f64) -> Result<usize, Diagnostic> {
+    let n = p.n_free();
+    let priors = std::mem::take(&mut p.priors);
+    let r = accumulate(p, rows, x);
+    p.priors = priors;
+    let (f, _) = r?;
+    Ok(Analysis::new(&f.r, n, n, rank_tol).map(|a| a.rank).unwrap_or(0))
 }
 
 /// Rank analysis of an upper-triangular factor (or any square root of the

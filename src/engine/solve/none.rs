@@ -9,7 +9,7 @@ use super::*;
 
 pub fn solve(input: SolveInput, settings: NoneSettings) -> Result<SolveReport, Diagnostic> {
     let SolveInput { problem, rows, x0, .. } = input;
-    let NoneSettings { rank_tol } = settings;
+    let NoneSettings { rank_tol, p_min: _ } = settings;
     let n = problem.n_free();
     let (f, sums) = accumulate(problem, rows, &x0)?;
     if !f.cost.is_finite() {

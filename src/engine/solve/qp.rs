@@ -13,7 +13,7 @@ use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverSt
 
 pub fn solve(input: SolveInput, settings: QpSettings) -> Result<SolveReport, Diagnostic> {
     let SolveInput { problem, rows, x0, spec: _, gauge, scales } = input;
-    let QpSettings { max_iter, tol_step, tol_cost, rank_tol, qp_tol } = settings;
+    let QpSettings { max_iter, tol_step, tol_cost, rank_tol, qp_tol, p_min: _ } = settings;
     let n = problem.n_free();
     let bounds = problem.bounds.clone();
     let constraints = problem.constraints.clone();
