@@ -164,7 +164,12 @@ mod tests {
     #[test]
     fn chi2_closed_forms() {
         for x in [0.01, 0.5, 1.0, 2.0, 3.0, 10.0, 50.0, 200.0, 1000.0] {
-            assert!(close(chi2_sf(x, 2), (-x / 2.0).exp(), 1e-13), "x = {x}: {} vs {}", chi2_sf(x, 2), (-x / 2.0).exp());
+            assert!(
+                close(chi2_sf(x, 2), (-x / 2.0).exp(), 1e-13),
+                "x = {x}: {} vs {}",
+                chi2_sf(x, 2),
+                (-x / 2.0).exp()
+            );
         }
         assert!(close(chi2_sf(2.0, 1), 0.157_299_207_050_285, 1e-12));
         assert!(close(chi2_sf(8.0, 1), 0.004_677_734_981_047, 1e-11));

@@ -14,7 +14,8 @@ fn code(d: &calc::Diagnostic) -> i32 {
     // (src/montecarlo.rs); tests/cli.rs checks the code.
     if d.kind == calc::base::diagnostic::Kind::Solver && d.message.starts_with("the noise-free run does not converge") {
         exit::NOT_CONVERGED
-    } else if d.kind == calc::base::diagnostic::Kind::Solver && d.message.starts_with("the noise-free run fits poorly") {
+    } else if d.kind == calc::base::diagnostic::Kind::Solver && d.message.starts_with("the noise-free run fits poorly")
+    {
         exit::POOR_FIT
     } else {
         super::error_code(d)

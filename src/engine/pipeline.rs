@@ -332,8 +332,7 @@ impl<'m> Runner<'m> {
             let mut choice_aggregates = None;
             let (mut report, verdict, mut rows, choice) = match (data_files, &stage.source) {
                 (None, StageSource::Intervals { set, rows }) => {
-                    let (report, verdict, rows, choice, aggs) =
-                        self.on_intervals(&ctx, *set, *rows, &values, opts)?;
+                    let (report, verdict, rows, choice, aggs) = self.on_intervals(&ctx, *set, *rows, &values, opts)?;
                     choice_aggregates = Some(aggs);
                     (report, verdict, rows, Some(choice))
                 }

@@ -731,11 +731,7 @@ pub fn render_mc(mc: &McReport) -> String {
         if mc.failed > 0 { format!(", {} failed", mc.failed) } else { String::new() }
     );
     if mc.poor_fit > 0 {
-        out = format!(
-            "{}, {} stopped at a poor fit (left out)\n",
-            out.trim_end(),
-            mc.poor_fit
-        );
+        out = format!("{}, {} stopped at a poor fit (left out)\n", out.trim_end(), mc.poor_fit);
     }
     let header: Vec<String> =
         ["stage", "parameter", "unit", "bias", "RMS error", "mean sigma", "CRLB", "efficiency", "about target"]
