@@ -10,7 +10,8 @@
 //! smaller `p_min` than the default (0 for any misfit) has declared the
 //! misfit it leaves, and a fit between the two is `accepted`. Stages with
 //! `sigma auto` estimate their noise from these very residuals and are not
-//! tested, nor are stages without redundancy or without observations.
+//! tested, nor are stages without redundancy or without observations, nor
+//! solves that did not converge (their residuals are not a fit's).
 //!
 //! A poor fit gets a hint when a unit slip explains it: the stage solved
 //! again with one channel's data, or one angle control, divided by a unit
@@ -21,7 +22,7 @@ use crate::base::settings::{SolverKind, SolverSpec};
 use crate::base::special::chi2_sf;
 use crate::base::units::{self, Slip};
 use crate::engine::data::{ChannelLayout, Row, RowSource};
-use crate::engine::solve::SolveReport;
+use crate::engine::solve::{SolveReport, Status};
 use crate::lang::model::{Model, Stage, StageSource};
 use serde::Serialize;
 
@@ -104,7 +105,10 @@ pub fn judge(stage: &Stage, report: &SolveReport, data_rank: usize) -> Verdict {
     let p_min = stage.solver.p_min();
     let mut v =
         Verdict { fit: Fit::NotTested, chi2, observations, data_rank, dof, p: None, p_min, note: None, hint: None };
-    let why = if stage.sigma_auto {
+    let stopped = format!("the solve ended {}, so its residuals are not those of a fit", report.status.name());
+    let why = if report.status != Status::Converged {
+        Some(stopped.as_str())
+    } else if stage.sigma_auto {
         Some("`sigma auto` estimates the noise from these residuals, so they cannot test it")
     } else if observations == 0 {
         Some("no observations")

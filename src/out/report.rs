@@ -453,7 +453,8 @@ fn fit_line(f: &FitReport) -> String {
     let Some(p) = f.p else {
         return format!("  fit not tested: {}\n", f.note.as_deref().unwrap_or(""));
     };
-    let body = format!("chi2 {} on {} degrees of freedom, p = {}", g(f.chi2, 4), f.dof, g(p, 3));
+    let dof = if f.dof == 1 { "1 degree".to_string() } else { format!("{} degrees", f.dof) };
+    let body = format!("chi2 {} on {dof} of freedom, p = {}", g(f.chi2, 4), g(p, 3));
     let mut out = match f.result.as_str() {
         "poor" => format!("  poor fit: {body}, below p_min = {}: the noise model rejects the fit\n", g(f.p_min, 3)),
         _ => format!("  fit: {body}{}\n", f.note.as_ref().map(|n| format!(" ({n})")).unwrap_or_default()),
