@@ -106,29 +106,46 @@ pub fn compare(files: &[PathBuf], point: Point, format: Format) -> i32 {
                 std::path::Path::new(f).file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default()
             })
             .collect();
+        // Bounds from the data alone; a second column per file where its
+        // declared priors change them.
+        let priors: Vec<bool> = per.iter().map(|r| r.has_priors()).collect();
         let mut header = vec![format!("stage {st}"), "unit".to_string()];
-        header.extend(short.iter().cloned());
+        for (s, p) in short.iter().zip(&priors) {
+            if *p {
+                header.push(format!("{s} (data alone)"));
+                header.push(format!("{s} (with priors)"));
+            } else {
+                header.push(s.clone());
+            }
+        }
+        let cell = |c: Option<f64>| c.map(|v| g(v, 3)).unwrap_or_else(|| "unobs.".into());
         let mut rows: Vec<Vec<String>> = params
             .iter()
             .map(|(n, u)| {
                 let mut row = vec![n.clone(), u.clone()];
-                for r in &per {
-                    row.push(match r.params.iter().find(|p| &p.name == n) {
-                        Some(p) => p.crlb.map(|v| g(v, 3)).unwrap_or_else(|| "unobs.".into()),
-                        None => "-".into(),
-                    });
+                for (r, pr) in per.iter().zip(&priors) {
+                    let p = r.params.iter().find(|p| &p.name == n);
+                    row.push(p.map(|p| cell(p.crlb)).unwrap_or_else(|| "-".into()));
+                    if *pr {
+                        row.push(p.map(|p| cell(p.crlb_with_priors)).unwrap_or_else(|| "-".into()));
+                    }
                 }
                 row
             })
             .collect();
-        let mut tail = |label: &str, f: &dyn Fn(&AnalysisReport) -> String| {
+        let mut tail = |label: &str, f: &dyn Fn(&AnalysisReport, bool) -> String| {
             let mut row = vec![label.to_string(), String::new()];
-            row.extend(per.iter().map(|r| f(r)));
+            for (r, pr) in per.iter().zip(&priors) {
+                row.push(f(r, false));
+                if *pr {
+                    row.push(f(r, true));
+                }
+            }
             rows.push(row);
         };
-        tail("rank", &|r| format!("{}/{}", r.rank, r.unknowns));
-        tail("rows", &|r| r.rows.to_string());
-        tail("total time (s)", &|r| g(r.total_time_s, 6));
+        tail("rank", &|r, with| format!("{}/{}", if with { r.rank_with_priors } else { r.rank }, r.unknowns));
+        tail("rows", &|r, _| r.rows.to_string());
+        tail("total time (s)", &|r, _| g(r.total_time_s, 6));
         // Bounds in different units do not compare (ppm against ug), so
         // the worst-determined parameter is found per display unit: the
         // largest bound among the parameters shown in it.
@@ -139,17 +156,22 @@ pub fn compare(files: &[PathBuf], point: Point, format: Format) -> i32 {
             }
         }
         for u in units {
-            let worst = |r: &AnalysisReport| {
+            let worst = |r: &AnalysisReport, with: bool| {
                 r.params
                     .iter()
                     .filter(|p| p.unit == u)
-                    .filter_map(|p| p.crlb.map(|c| (p, c)))
+                    .filter_map(|p| if with { p.crlb_with_priors } else { p.crlb }.map(|c| (p, c)))
                     .max_by(|a, b| a.1.total_cmp(&b.1))
                     .map(|(p, _)| p.name.clone())
             };
-            if per.iter().any(|r| worst(r).is_some()) {
+            if per.iter().zip(&priors).any(|(r, pr)| worst(r, false).is_some() || (*pr && worst(r, true).is_some())) {
                 let mut row = vec!["worst determined".to_string(), u.to_string()];
-                row.extend(per.iter().map(|r| worst(r).unwrap_or_else(|| "-".into())));
+                for (r, pr) in per.iter().zip(&priors) {
+                    row.push(worst(r, false).unwrap_or_else(|| "-".into()));
+                    if *pr {
+                        row.push(worst(r, true).unwrap_or_else(|| "-".into()));
+                    }
+                }
                 rows.push(row);
             }
         }

@@ -96,6 +96,9 @@ pub struct StageReport {
     pub intervals: Option<IntervalsReport>,
     /// The fit test of the last pass.
     pub fit: FitReport,
+    /// Priors (declared, or `prior from` a stage) are in the covariance
+    /// and so in every `sigma`.
+    pub sigma_with_priors: bool,
 }
 
 /// The chi-square test of a stage's data residuals (docs/cli.md).
@@ -398,6 +401,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         poorly_determined,
         intervals: intervals_report(model, r),
         fit: FitReport::new(r.verdict()),
+        sigma_with_priors: r.free.iter().any(|s| model.slots[*s].prior_sigma.is_some()) || !st.prior_from.is_empty(),
     }
 }
 
@@ -468,7 +472,8 @@ fn fit_line(f: &FitReport) -> String {
 fn render_stage(s: &StageReport) -> String {
     let mut out = format!("stage {} ({})\n", s.name, s.solver);
     let with_truth = s.params.iter().any(|p| p.truth_si.is_some());
-    let mut header = vec!["parameter".to_string(), "estimate".into(), "1-sigma".into(), "unit".into()];
+    let sigma = if s.sigma_with_priors { "1-sigma with priors" } else { "1-sigma" };
+    let mut header = vec!["parameter".to_string(), "estimate".into(), sigma.into(), "unit".into()];
     if with_truth {
         header.extend(["truth".to_string(), "error/sigma".into()]);
     }
@@ -609,6 +614,10 @@ pub struct AnalysisReport {
     pub held_unobservable: Vec<Unobservable>,
     /// Parameters the data depend on that the stage cannot see.
     pub blind: Vec<String>,
+    /// The rank with the stage's declared priors (`rank` is the data's).
+    pub rank_with_priors: usize,
+    /// Stages whose `prior from` is in no bound here.
+    pub priors_not_included: Vec<String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -618,6 +627,10 @@ pub struct BoundReport {
     pub crlb: Option<f64>,
     pub crlb_si: Option<f64>,
     pub unit: String,
+    /// The bound with the stage's declared priors (equal to `crlb` for a
+    /// stage without any).
+    pub crlb_with_priors: Option<f64>,
+    pub crlb_with_priors_si: Option<f64>,
 }
 
 impl AnalysisReport {
@@ -650,12 +663,14 @@ impl AnalysisReport {
             params: a
                 .free
                 .iter()
-                .zip(&a.crlb)
-                .map(|(s, c)| BoundReport {
+                .zip(a.crlb.iter().zip(&a.crlb_with_priors))
+                .map(|(s, (c, cp))| BoundReport {
                     name: name(*s),
                     crlb: c.map(|v| v / show(*s).scale),
                     crlb_si: *c,
                     unit: show(*s).text.clone(),
+                    crlb_with_priors: cp.map(|v| v / show(*s).scale),
+                    crlb_with_priors_si: *cp,
                 })
                 .collect(),
             unobservable: readable_basis(&a.unobservable, &scales)
@@ -670,12 +685,28 @@ impl AnalysisReport {
             estimable_if_freed: a.held.iter().filter(|h| h.estimable).map(|h| name(h.slot)).collect(),
             held_unobservable,
             blind: a.blind.iter().map(|s| name(*s)).collect(),
+            rank_with_priors: a.rank_with_priors,
+            priors_not_included: a.priors_from.clone(),
         }
     }
 
+    /// Whether declared priors change anything: then both columns show.
+    pub fn has_priors(&self) -> bool {
+        self.rank_with_priors != self.rank || self.params.iter().any(|p| p.crlb != p.crlb_with_priors)
+    }
+
     pub fn render(&self) -> String {
+        let priors = self.has_priors();
+        let with = if priors {
+            format!(
+                " from the data alone ({} of {} with priors: the data alone determine {} of {})",
+                self.rank_with_priors, self.unknowns, self.rank, self.unknowns
+            )
+        } else {
+            String::new()
+        };
         let mut out = format!(
-            "stage {}: rank {} of {}, condition {} (column-scaled), {} observations in {} rows, {} s of data\n",
+            "stage {}: rank {} of {}{with}, condition {} (column-scaled), {} observations in {} rows, {} s of data\n",
             self.stage,
             self.rank,
             self.unknowns,
@@ -684,15 +715,31 @@ impl AnalysisReport {
             self.rows,
             g(self.total_time_s, 6)
         );
-        let header = vec!["parameter".to_string(), "CRLB".into(), "unit".into()];
+        let bound = |c: Option<f64>| c.map(|v| g(v, 3)).unwrap_or_else(|| "unobservable".into());
+        let mut header = vec!["parameter".to_string(), "CRLB".into()];
+        if priors {
+            header = vec!["parameter".to_string(), "CRLB data alone".into(), "with priors".into()];
+        }
+        header.push("unit".into());
         let rows: Vec<Vec<String>> = self
             .params
             .iter()
             .map(|p| {
-                vec![p.name.clone(), p.crlb.map(|v| g(v, 3)).unwrap_or_else(|| "unobservable".into()), p.unit.clone()]
+                let mut r = vec![p.name.clone(), bound(p.crlb)];
+                if priors {
+                    r.push(bound(p.crlb_with_priors));
+                }
+                r.push(p.unit.clone());
+                r
             })
             .collect();
         out.push_str(&table(&header, &rows));
+        if !self.priors_not_included.is_empty() {
+            out.push_str(&format!(
+                "  the prior from {} is in no bound here (it needs that run: `calc run` and `calc mc` include it)\n",
+                self.priors_not_included.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", ")
+            ));
+        }
         let sv: Vec<String> = self.singular_values.iter().map(|s| g(*s, 3)).collect();
         out.push_str(&format!("  singular values: {}\n", sv.join(" ")));
         if !self.unobservable.is_empty() {

@@ -7,8 +7,12 @@
 //!
 //! Scaling: singular values and the condition number are those of the
 //! whitened Jacobian with every column scaled to unit norm (Jacobi
-//! equilibration), so they do not depend on units. Data-only: declared and
-//! stage priors are left out, since the question is what the data see.
+//! equilibration), so they do not depend on units. The rank, singular
+//! values and bounds are those of the data alone (priors left out, since
+//! the question is what the data see); the stage's declared priors (`param
+//! ... prior SIGMA`) give a second rank and second bounds, `with priors`.
+//! Priors `from` earlier stages need those stages' runs and are in
+//! neither (`calc run` and `calc mc` include them).
 
 use crate::base::diagnostic::Diagnostic;
 use crate::base::noise::Stream;
@@ -54,6 +58,14 @@ pub struct StageAnalysis {
     pub blind: Vec<Slot>,
     /// Total measuring time: dwell times summed, or the time span (s).
     pub total_time: f64,
+    /// The stage has declared priors on its unknowns: `rank_with_priors`
+    /// and `crlb_with_priors` include them (otherwise they equal the
+    /// data-alone ones).
+    pub has_priors: bool,
+    pub rank_with_priors: usize,
+    pub crlb_with_priors: Vec<Option<f64>>,
+    /// Stages the stage takes a prior from (`prior from`), in no bound here.
+    pub priors_from: Vec<String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -120,8 +132,12 @@ fn factor(
     free: &[Slot],
     point: &[f64],
     rows: &mut dyn RowSource,
+    with_priors: bool,
 ) -> Result<(Vec<f64>, usize), Diagnostic> {
     let mut p = Problem::new(model, si, free, point)?;
+    if with_priors {
+        p.add_declared_priors(model);
+    }
     let n = free.len();
     let mut acc = Accumulator::new(n);
     let x: Vec<f64> = free.iter().map(|s| point[*s]).collect();
@@ -158,17 +174,30 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
     };
     let free = stage.estimate.clone();
     let n = free.len();
-    let (r, m) = factor(model, si, &free, &point, rows.as_mut())?;
+    let (r, m) = factor(model, si, &free, &point, rows.as_mut(), false)?;
     let info = Info::new(&r, n).ok_or_else(|| Diagnostic::bug("the SVD of the information failed"))?;
     let null = info.null();
     let cov = info.covariance();
     // An unknown is determined when no unobservable direction moves it.
-    let crlb = (0..n)
-        .map(|k| {
-            let moved = (info.rank..n).any(|j| info.v[k * n + j].abs() > 1e-2);
-            (!moved).then(|| cov[k * n + k].max(0.0).sqrt())
-        })
-        .collect::<Vec<_>>();
+    let bounds = |info: &Info, cov: &[f64]| {
+        (0..n)
+            .map(|k| {
+                let moved = (info.rank..n).any(|j| info.v[k * n + j].abs() > 1e-2);
+                (!moved).then(|| cov[k * n + k].max(0.0).sqrt())
+            })
+            .collect::<Vec<_>>()
+    };
+    let crlb = bounds(&info, &cov);
+    let has_priors = free.iter().any(|s| model.slots[*s].prior_sigma.is_some());
+    let (rank_with_priors, crlb_with_priors) = if has_priors {
+        let (rp, _) = factor(model, si, &free, &point, rows.as_mut(), true)?;
+        let ip = Info::new(&rp, n).ok_or_else(|| Diagnostic::bug("the SVD of the information failed"))?;
+        let cp = ip.covariance();
+        (ip.rank, bounds(&ip, &cp))
+    } else {
+        (info.rank, crlb.clone())
+    };
+    let priors_from = stage.prior_from.iter().map(|s| model.stages[*s].name.clone()).collect();
     let mut correlated = Vec::new();
     for i in 0..n {
         for j in i + 1..n {
@@ -187,7 +216,7 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
     for s in read.iter().copied().filter(|s| !free.contains(s)) {
         let mut f2 = free.clone();
         f2.push(s);
-        let (r2, _) = factor(model, si, &f2, &point, rows.as_mut())?;
+        let (r2, _) = factor(model, si, &f2, &point, rows.as_mut(), false)?;
         let Some(i2) = Info::new(&r2, n + 1) else { continue };
         let estimable = i2.rank == info.rank + 1;
         let trades_with = (!estimable).then(|| {
@@ -233,5 +262,9 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
         held,
         blind,
         total_time,
+        has_priors,
+        rank_with_priors,
+        crlb_with_priors,
+        priors_from,
     })
 }
