@@ -517,11 +517,21 @@ impl<'m> Runner<'m> {
             scale_by_residuals(&mut report, fitted);
         }
         // The rank the data alone give: the solver's, unless priors (or
-        // the equality constraints of `qp`) take part in it.
-        let data_rank = if problem.priors.is_empty() && stage.solver.kind() != crate::base::settings::SolverKind::Qp {
+        // the equality constraints of `qp`) take part in it. The filter's
+        // sums are those of its linearisation point, before its last
+        // update: the fit is tested at the estimate, so they are taken
+        // again there.
+        use crate::base::settings::SolverKind;
+        let kind = stage.solver.kind();
+        let data_rank = if problem.priors.is_empty() && kind != SolverKind::Qp && kind != SolverKind::Kalman {
             report.rank
         } else if report.x.iter().all(|x| x.is_finite()) {
-            solve::data_rank(problem, rows, &report.x, stage.solver.rank_tol())?
+            let (rank, sums) = solve::data_alone(problem, rows, &report.x, stage.solver.rank_tol())?;
+            if kind == SolverKind::Kalman && sums.len() == report.groups.len() {
+                let k = sums.len() - 1;
+                report.groups[..k].clone_from_slice(&sums[..k]);
+            }
+            if problem.priors.is_empty() && kind == SolverKind::Kalman { report.rank } else { rank }
         } else {
             0
         };

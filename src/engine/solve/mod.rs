@@ -132,16 +132,21 @@ pub(crate) fn accumulate(
     Ok((acc.finish(), sums))
 }
 
-/// The rank of the whitened Jacobian at `x` of the data alone: the
-/// problem's priors left out (they are put back), as the fit test and
-/// "the data alone determine N of M" count it.
-pub fn data_rank(p: &mut Problem, rows: &mut dyn RowSource, x: &[f64], rank_tol: f64) -> Result<usize, Diagnostic> {
+/// The data alone at `x`: the rank of their whitened Jacobian and their
+/// group sums, the problem's priors left out (they are put back), as the
+/// fit test and "the data alone determine N of M" count them.
+pub fn data_alone(
+    p: &mut Problem,
+    rows: &mut dyn RowSource,
+    x: &[f64],
+    rank_tol: f64,
+) -> Result<(usize, Vec<GroupSums>), Diagnostic> {
     let n = p.n_free();
     let priors = std::mem::take(&mut p.priors);
     let r = accumulate(p, rows, x);
     p.priors = priors;
-    let (f, _) = r?;
-    Ok(Analysis::new(&f.r, n, n, rank_tol).map(|a| a.rank).unwrap_or(0))
+    let (f, sums) = r?;
+    Ok((Analysis::new(&f.r, n, n, rank_tol).map(|a| a.rank).unwrap_or(0), sums))
 }
 
 /// Rank analysis of an upper-triangular factor (or any square root of the
