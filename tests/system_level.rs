@@ -55,13 +55,6 @@ fn value(m: &Model, r: &RunResult, name: &str) -> f64 {
 fn physics_model_reproduces_table_4_where_physics_allows() {
     let mut m = common::reference();
     table2_3(&mut m);
-    // Uncompensated, the instrument's second-order terms are far above the
-    // noise and stage 3a's first-order relation leaves them out, as in
-    // models/space_stable_18pos_paper_eq.cal: the misfit is accepted.
-    let h = m.stage("harmonics").unwrap();
-    if let calc::base::settings::SolverSpec::Kalman(k) = &mut m.stages[h].solver {
-        k.p_min = 0.0;
-    }
     let opts =
         Options { first: m.stage("harmonics"), last: m.stage("attitude"), noise_free: true, ..Options::default() };
     let r = run(&m, &opts).unwrap();
