@@ -13,6 +13,8 @@
 /// of Numerical Recipes (3rd ed., `gammln`, g = 671/128, 14 terms), relative
 /// error below 1e-15.
 pub fn ln_gamma(x: f64) -> f64 {
+    // The coefficients as published, digits beyond f64's included.
+    #[allow(clippy::excessive_precision)]
     const COF: [f64; 14] = [
         57.156_235_665_862_923_5,
         -59.597_960_355_475_491_2,
@@ -32,6 +34,7 @@ pub fn ln_gamma(x: f64) -> f64 {
     let mut y = x;
     let tmp = x + 5.242_187_5; // 671/128
     let tmp = (x + 0.5) * tmp.ln() - tmp;
+    #[allow(clippy::excessive_precision)]
     let mut ser = 0.999_999_999_999_997_092;
     for c in COF {
         y += 1.0;
@@ -43,7 +46,7 @@ pub fn ln_gamma(x: f64) -> f64 {
 /// The regularised upper incomplete gamma function `Q(a, x) = 1 - P(a, x)`
 /// for `a > 0`, `x >= 0` (NaN outside).
 pub fn gamma_q(a: f64, x: f64) -> f64 {
-    if !(a > 0.0) || !(x >= 0.0) || !a.is_finite() {
+    if a.is_nan() || x.is_nan() || a <= 0.0 || x < 0.0 || !a.is_finite() {
         return f64::NAN;
     }
     if x == 0.0 {
@@ -58,7 +61,7 @@ pub fn gamma_q(a: f64, x: f64) -> f64 {
 /// The regularised lower incomplete gamma function `P(a, x) = 1 - Q(a, x)`,
 /// accurate where it is tiny (NaN outside `a > 0`, `x >= 0`).
 pub fn gamma_p(a: f64, x: f64) -> f64 {
-    if !(a > 0.0) || !(x >= 0.0) || !a.is_finite() {
+    if a.is_nan() || x.is_nan() || a <= 0.0 || x < 0.0 || !a.is_finite() {
         return f64::NAN;
     }
     if x == 0.0 {

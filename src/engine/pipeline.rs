@@ -582,7 +582,7 @@ impl<'m> Runner<'m> {
         rows: IntervalRows,
         values: &[f64],
         opts: &Options,
-    ) -> Result<(SolveReport, Verdict, Box<dyn RowSource>, IntervalChoice, AggregateValues), Diagnostic> {
+    ) -> Result<IntervalSolve, Diagnostic> {
         let model = self.model;
         let iv = &model.intervals[set];
         let samples = self.set_samples(set, opts)?;
@@ -829,6 +829,10 @@ fn scale_by_residuals(report: &mut SolveReport, fitted: usize) {
     }
     report.variance_factor = Some(factor);
 }
+
+/// A stage solved on an interval set: the report and verdict of the chosen
+/// cutting, its rows, the choice, and the aggregates at the estimates.
+type IntervalSolve = (SolveReport, Verdict, Box<dyn RowSource>, IntervalChoice, AggregateValues);
 
 /// What [`Runner::solve_rows`] needs besides the rows.
 struct SolveCtx<'a> {
