@@ -57,6 +57,9 @@ pub struct StageReport {
     pub iterations: usize,
     pub passes: usize,
     pub rank: usize,
+    /// The rank the data alone give (priors left out): below `rank` when
+    /// priors fill the rest.
+    pub data_rank: usize,
     /// Number of estimated parameters.
     pub unknowns: usize,
     /// RMS of the whitened residuals (1 when the noise model is right).
@@ -91,6 +94,41 @@ pub struct StageReport {
     /// For a stage on an interval set: which intervals it used.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub intervals: Option<IntervalsReport>,
+    /// The fit test of the last pass.
+    pub fit: FitReport,
+    /// Priors (declared, or `prior from` a stage) are in the covariance
+    /// and so in every `sigma`.
+    pub sigma_with_priors: bool,
+}
+
+/// The chi-square test of a stage's data residuals (docs/cli.md).
+#[derive(Debug, Clone, Serialize)]
+pub struct FitReport {
+    /// `good`, `poor`, `accepted` or `not_tested`.
+    pub result: String,
+    pub chi2: f64,
+    pub dof: usize,
+    /// Null when not tested.
+    pub p: Option<f64>,
+    pub p_min: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub hint: Option<String>,
+}
+
+impl FitReport {
+    fn new(v: &crate::engine::verdict::Verdict) -> FitReport {
+        FitReport {
+            result: v.fit.name().to_string(),
+            chi2: v.chi2,
+            dof: v.dof,
+            p: v.p,
+            p_min: v.p_min,
+            note: v.note.clone(),
+            hint: v.hint.clone(),
+        }
+    }
 }
 
 /// The intervals a stage on an interval set used, and for a detector the
@@ -346,6 +384,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         iterations: r.passes.iter().map(|p| p.report.iterations).sum(),
         passes: r.passes.len(),
         rank: rep.rank,
+        data_rank: r.verdict().data_rank.min(rep.rank),
         unknowns: r.free.len(),
         residual_rms: if count > 0 { (chi2 / count as f64).sqrt() } else { 0.0 },
         rows: r.n_rows,
@@ -361,6 +400,8 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         correlated,
         poorly_determined,
         intervals: intervals_report(model, r),
+        fit: FitReport::new(r.verdict()),
+        sigma_with_priors: r.free.iter().any(|s| model.slots[*s].prior_sigma.is_some()) || !st.prior_from.is_empty(),
     }
 }
 
@@ -410,10 +451,29 @@ fn intervals_line(iv: &IntervalsReport) -> String {
     out
 }
 
+/// The fit verdict in words: `fit: chi2 36.3 on 36 degrees of freedom,
+/// p = 0.45`, the poor and accepted cases, or why there is no test.
+fn fit_line(f: &FitReport) -> String {
+    let Some(p) = f.p else {
+        return format!("  fit not tested: {}\n", f.note.as_deref().unwrap_or(""));
+    };
+    let dof = if f.dof == 1 { "1 degree".to_string() } else { format!("{} degrees", f.dof) };
+    let body = format!("chi2 {} on {dof} of freedom, p = {}", g(f.chi2, 4), g(p, 3));
+    let mut out = match f.result.as_str() {
+        "poor" => format!("  poor fit: {body}, below p_min = {}: the noise model rejects the fit\n", g(f.p_min, 3)),
+        _ => format!("  fit: {body}{}\n", f.note.as_ref().map(|n| format!(" ({n})")).unwrap_or_default()),
+    };
+    if let Some(h) = &f.hint {
+        out.push_str(&format!("  hint: {h}\n"));
+    }
+    out
+}
+
 fn render_stage(s: &StageReport) -> String {
     let mut out = format!("stage {} ({})\n", s.name, s.solver);
     let with_truth = s.params.iter().any(|p| p.truth_si.is_some());
-    let mut header = vec!["parameter".to_string(), "estimate".into(), "1-sigma".into(), "unit".into()];
+    let sigma = if s.sigma_with_priors { "1-sigma with priors" } else { "1-sigma" };
+    let mut header = vec!["parameter".to_string(), "estimate".into(), sigma.into(), "unit".into()];
     if with_truth {
         header.extend(["truth".to_string(), "error/sigma".into()]);
     }
@@ -451,16 +511,22 @@ fn render_stage(s: &StageReport) -> String {
         return out;
     }
     out.push_str(&format!(
-        "status {}, {} iteration{}{}, rank {} of {}, residual RMS {} (whitened), {} rows\n",
+        "status {}, {} iteration{}{}, rank {} of {}{}, residual RMS {} (whitened), {} rows\n",
         s.status,
         s.iterations,
         if s.iterations == 1 { "" } else { "s" },
         if s.passes > 1 { format!(" in {} passes", s.passes) } else { String::new() },
         s.rank,
         s.unknowns,
+        if s.data_rank < s.rank {
+            format!(" (the data alone determine {} of {}; priors fill the rest)", s.data_rank, s.unknowns)
+        } else {
+            String::new()
+        },
         g(s.residual_rms, 4),
         s.rows
     ));
+    out.push_str(&fit_line(&s.fit));
     if !s.poorly_determined.is_empty() {
         out.push_str(&format!(
             "  poorly determined (sigma over {}x what the data would give it alone):\n",
@@ -548,6 +614,10 @@ pub struct AnalysisReport {
     pub held_unobservable: Vec<Unobservable>,
     /// Parameters the data depend on that the stage cannot see.
     pub blind: Vec<String>,
+    /// The rank with the stage's declared priors (`rank` is the data's).
+    pub rank_with_priors: usize,
+    /// Stages whose `prior from` is in no bound here.
+    pub priors_not_included: Vec<String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -557,6 +627,10 @@ pub struct BoundReport {
     pub crlb: Option<f64>,
     pub crlb_si: Option<f64>,
     pub unit: String,
+    /// The bound with the stage's declared priors (equal to `crlb` for a
+    /// stage without any).
+    pub crlb_with_priors: Option<f64>,
+    pub crlb_with_priors_si: Option<f64>,
 }
 
 impl AnalysisReport {
@@ -589,12 +663,14 @@ impl AnalysisReport {
             params: a
                 .free
                 .iter()
-                .zip(&a.crlb)
-                .map(|(s, c)| BoundReport {
+                .zip(a.crlb.iter().zip(&a.crlb_with_priors))
+                .map(|(s, (c, cp))| BoundReport {
                     name: name(*s),
                     crlb: c.map(|v| v / show(*s).scale),
                     crlb_si: *c,
                     unit: show(*s).text.clone(),
+                    crlb_with_priors: cp.map(|v| v / show(*s).scale),
+                    crlb_with_priors_si: *cp,
                 })
                 .collect(),
             unobservable: readable_basis(&a.unobservable, &scales)
@@ -609,12 +685,28 @@ impl AnalysisReport {
             estimable_if_freed: a.held.iter().filter(|h| h.estimable).map(|h| name(h.slot)).collect(),
             held_unobservable,
             blind: a.blind.iter().map(|s| name(*s)).collect(),
+            rank_with_priors: a.rank_with_priors,
+            priors_not_included: a.priors_from.clone(),
         }
     }
 
+    /// Whether declared priors change anything: then both columns show.
+    pub fn has_priors(&self) -> bool {
+        self.rank_with_priors != self.rank || self.params.iter().any(|p| p.crlb != p.crlb_with_priors)
+    }
+
     pub fn render(&self) -> String {
+        let priors = self.has_priors();
+        let with = if priors {
+            format!(
+                " from the data alone ({} of {} with priors: the data alone determine {} of {})",
+                self.rank_with_priors, self.unknowns, self.rank, self.unknowns
+            )
+        } else {
+            String::new()
+        };
         let mut out = format!(
-            "stage {}: rank {} of {}, condition {} (column-scaled), {} observations in {} rows, {} s of data\n",
+            "stage {}: rank {} of {}{with}, condition {} (column-scaled), {} observations in {} rows, {} s of data\n",
             self.stage,
             self.rank,
             self.unknowns,
@@ -623,15 +715,31 @@ impl AnalysisReport {
             self.rows,
             g(self.total_time_s, 6)
         );
-        let header = vec!["parameter".to_string(), "CRLB".into(), "unit".into()];
+        let bound = |c: Option<f64>| c.map(|v| g(v, 3)).unwrap_or_else(|| "unobservable".into());
+        let mut header = vec!["parameter".to_string(), "CRLB".into()];
+        if priors {
+            header = vec!["parameter".to_string(), "CRLB data alone".into(), "with priors".into()];
+        }
+        header.push("unit".into());
         let rows: Vec<Vec<String>> = self
             .params
             .iter()
             .map(|p| {
-                vec![p.name.clone(), p.crlb.map(|v| g(v, 3)).unwrap_or_else(|| "unobservable".into()), p.unit.clone()]
+                let mut r = vec![p.name.clone(), bound(p.crlb)];
+                if priors {
+                    r.push(bound(p.crlb_with_priors));
+                }
+                r.push(p.unit.clone());
+                r
             })
             .collect();
         out.push_str(&table(&header, &rows));
+        if !self.priors_not_included.is_empty() {
+            out.push_str(&format!(
+                "  the prior from {} is in no bound here (it needs that run: `calc run` and `calc mc` include it)\n",
+                self.priors_not_included.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", ")
+            ));
+        }
         let sv: Vec<String> = self.singular_values.iter().map(|s| g(*s, 3)).collect();
         out.push_str(&format!("  singular values: {}\n", sv.join(" ")));
         if !self.unobservable.is_empty() {
@@ -670,6 +778,9 @@ pub fn render_mc(mc: &McReport) -> String {
         mc.trials,
         if mc.failed > 0 { format!(", {} failed", mc.failed) } else { String::new() }
     );
+    if mc.poor_fit > 0 {
+        out = format!("{}, {} stopped at a poor fit (left out)\n", out.trim_end(), mc.poor_fit);
+    }
     let header: Vec<String> =
         ["stage", "parameter", "unit", "bias", "RMS error", "mean sigma", "CRLB", "efficiency", "about target"]
             .iter()
