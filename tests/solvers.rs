@@ -288,3 +288,60 @@ stage fit on pts dwell 1 s {
     let rep = calc::out::report::RunReport::new(&m, &r);
     assert_eq!(rep.stages[0].unobservable[0].text, "a - c");
 }
+
+/// `y = a * a` with every sample 9 (issue 13): least squares gives
+/// a = sqrt(9) = 3 with zero residual, and sigma(a) = sigma_y / (|dy/da|
+/// sqrt(rows)) = 1e-6 / (2 * 3 * sqrt(3)) (first principles). One pass
+/// linearised at the start a = 1 lands at (1 + 9) / 2 = 5; the filter
+/// iterates until a pass no longer moves the estimate.
+const SQUARE: &str = "
+control u : 1
+param a = START
+measure y : 1 = a * a noise 1e-6 at 1 Hz
+schedule pts (u) { 1: 0  2: 1  3: 2 }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate a
+  solve SOLVER
+}
+";
+
+#[test]
+fn kalman_iterates_a_nonlinear_observation_to_the_least_squares_answer() {
+    let m = model(&SQUARE.replace("START", "1").replace("SOLVER", "kalman"));
+    let r = run_with(&m, "fit", "label,u,y\n1,0,9\n2,1,9\n3,2,9\n");
+    let s = &r.stages[0];
+    assert_eq!(s.status, Status::Converged);
+    let ia = m.slot("a").unwrap();
+    assert!((s.values[ia] - 3.0).abs() < 1e-12, "a = {}", s.values[ia]);
+    let sigma = 1e-6 / (6.0 * 3f64.sqrt());
+    assert!((s.sigma(ia).unwrap() / sigma - 1.0).abs() < 1e-6, "sigma {} vs {sigma}", s.sigma(ia).unwrap());
+}
+
+/// From a = 0.5 against samples of 10000 (a = 100), each pass is one
+/// Newton step for a^2 = 10000: a' = (a^2 + 10000) / (2 a) (first
+/// principles; the diffuse `init_sigma` start weighs 1e-18 of the data),
+/// 10000.25, 5000.6, 2501.3, ..., so 1 to 10 passes all end still moving,
+/// `max_iterations` at the Newton iterate, and the default converges to 100.
+#[test]
+fn kalman_passes_that_still_move_end_max_iterations() {
+    let csv = "label,u,y\n1,0,10000\n2,1,10000\n3,2,10000\n";
+    for passes in [1usize, 2, 3, 5, 10] {
+        let text =
+            SQUARE.replace("START", "0.5").replace("SOLVER", &format!("kalman {{ iterations = {passes} }}"));
+        let m = model(&text);
+        let r = run_with(&m, "fit", csv);
+        let s = &r.stages[0];
+        assert_eq!(s.status, Status::MaxIterations, "{passes} passes");
+        let mut newton = 0.5f64;
+        for _ in 0..passes {
+            newton = (newton * newton + 1e4) / (2.0 * newton);
+        }
+        let a = s.values[m.slot("a").unwrap()];
+        assert!((a / newton - 1.0).abs() < 1e-12, "{passes} passes: a = {a}, Newton {newton}");
+    }
+    let m = model(&SQUARE.replace("START", "0.5").replace("SOLVER", "kalman"));
+    let r = run_with(&m, "fit", csv);
+    assert_eq!(r.stages[0].status, Status::Converged);
+    assert!((r.stages[0].values[m.slot("a").unwrap()] - 100.0).abs() < 1e-10);
+}

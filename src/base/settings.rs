@@ -100,7 +100,15 @@ const KALMAN: &[SettingSpec] = &[
         false,
         "white process noise added to the state covariance per step, as a fraction of the initial variance",
     ),
-    s("iterations", 1.0, 1.0, 100.0, true, "passes over the data (re-linearising about the previous pass)"),
+    s(
+        "iterations",
+        20.0,
+        1.0,
+        100.0,
+        true,
+        "maximum passes over the data, each re-linearising about the previous pass",
+    ),
+    s("tol_step", 1e-6, 0.0, 1.0, false, "stop after a pass that moves every estimate by at most this many sigmas"),
     s("init_sigma", 1e3, 0.0, 1e30, false, "initial standard deviation (SI) for parameters with no prior"),
     s("rank_tol", 1e-9, 1e-16, 1e-2, false, "relative information below which a direction counts as unobserved"),
 ];
@@ -260,10 +268,21 @@ pub struct KalmanSettings {
     /// constants (F = I), and then one pass over a linear model is batch
     /// least squares with the same prior.
     pub process_noise: f64,
-    /// Passes over the data, each re-linearising about the previous pass's
-    /// estimate. Default 1, the classical extended filter; more passes make
-    /// it an iterated filter for strongly non-linear models.
+    /// Maximum passes over the data, each re-linearising about the previous
+    /// pass's estimate (an iterated extended filter). Default 20: a linear
+    /// model takes two passes (the second confirms the first), a nonlinear
+    /// calibration model a few more, and undamped Gauss-Newton converges
+    /// quadratically once close, so a solve that still moves after 20 has
+    /// a start too far away or a model the filter cannot linearise; 20
+    /// full passes also bound the time a long series takes.
     pub iterations: usize,
+    /// Stop after a pass that moves every estimate by at most this many of
+    /// its standard deviations. Default 1e-6: such a change shows in no
+    /// digit a report prints, and it stays well above the rounding of a
+    /// pass, which filters for the step rather than the estimate (the
+    /// confirming pass of the Kalman stages in `models/` and `docs/examples/`
+    /// moves them by 1e-13 to 5e-11 sigma).
+    pub tol_step: f64,
     /// Initial standard deviation (SI) of parameters with no prior. Default
     /// 1e3: diffuse next to the calibration parameters (biases, scale
     /// factors and misalignments are all far smaller in SI) while keeping
@@ -279,7 +298,7 @@ impl Settings for KalmanSettings {
     const TABLE: &'static [SettingSpec] = KALMAN;
 
     fn from_values(v: &[f64]) -> Self {
-        build!(KalmanSettings, KALMAN, v, [process_noise, iterations, init_sigma, rank_tol])
+        build!(KalmanSettings, KALMAN, v, [process_noise, iterations, tol_step, init_sigma, rank_tol])
     }
 }
 

@@ -8,10 +8,15 @@
 //! filter whose prior is diffuse and whose measurements are precise (the
 //! covariance form loses positive definiteness there). With process noise,
 //! Bierman's time update follows every row. Each pass linearises all rows
-//! about the previous pass's estimate (the first about the start): an
-//! iterated extended filter. With one pass, no process noise and a linear
-//! model the result is batch least squares with the same prior, which a
-//! test checks to 1e-9. References: Bierman, *Factorization Methods for
+//! (and the prior) about the previous pass's estimate (the first about the
+//! start) and filters for the step from there: an iterated extended filter,
+//! which without process noise is a Gauss-Newton iteration on the prior and
+//! the data. The passes have converged when one moves the estimate by no
+//! more than `tol_step` of its sigmas; a linear model takes two (the second
+//! confirms the first), and with no process noise its result is batch least
+//! squares with the same prior, which a test checks to 1e-9. When
+//! `iterations` passes end still moving, the solve ends `max_iterations`.
+//! References: Bierman, *Factorization Methods for
 //! Discrete Sequential Estimation*, 1977, ch. V-VI; Simon, *Optimal State
 //! Estimation*, 2006, ch. 6.
 
@@ -19,23 +24,23 @@ use super::*;
 
 pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport, Diagnostic> {
     let SolveInput { problem, rows, x0, spec: _, gauge, scales: _ } = input;
-    let KalmanSettings { process_noise: q, iterations, init_sigma, rank_tol } = settings;
+    let KalmanSettings { process_noise: q, iterations, tol_step, init_sigma, rank_tol } = settings;
     let passes = iterations.max(1);
     let n = problem.n_free();
 
-    // The prior: its square-root-information rows, and a diffuse prior of
-    // `init_sigma` for unknowns no prior row touches.
+    // The prior: its square-root-information rows `a x ~ a m`, each kept
+    // with its mean `m`, and a diffuse prior of `init_sigma` about the
+    // start for unknowns no prior row touches.
     let priors = std::mem::take(&mut problem.priors);
-    let mut prior_rows: Vec<(Vec<f64>, f64)> = Vec::new();
+    let mut prior_rows: Vec<(Vec<f64>, Vec<f64>)> = Vec::new();
     let mut touched = vec![false; n];
     for p in &priors {
         for i in 0..p.rows {
             let a = p.sqrt_info[i * n..(i + 1) * n].to_vec();
-            let ax: f64 = (0..n).filter(|k| a[*k] != 0.0).map(|k| a[k] * p.x0[k]).sum();
             for (k, t) in touched.iter_mut().enumerate() {
                 *t |= a[k] != 0.0;
             }
-            prior_rows.push((a, ax));
+            prior_rows.push((a, p.x0.clone()));
         }
     }
     for k in 0..n {
@@ -49,16 +54,22 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
             }
             let mut a = vec![0.0; n];
             a[k] = 1.0 / init_sigma;
-            prior_rows.push((a, x0[k] / init_sigma));
+            prior_rows.push((a, x0.clone()));
         }
     }
-    // Diagonal of the prior covariance (scales the process noise).
-    let mut prior_acc = Accumulator::new(n);
-    for (a, y) in &prior_rows {
-        prior_acc.push(a, -y);
-    }
-    let prior = prior_acc.finish();
-    let pdiag = match Analysis::new(&prior.r, n, n, 1e-15) {
+    // The prior as a factor in the step `dx` from `x_lin`:
+    // `|a dx + a (x_lin - m)|^2` per row.
+    let prior_at = |x_lin: &[f64]| {
+        let mut acc = Accumulator::new(n);
+        for (a, m) in &prior_rows {
+            let r: f64 = (0..n).filter(|k| a[*k] != 0.0).map(|k| a[k] * (x_lin[k] - m[k])).sum();
+            acc.push(a, r);
+        }
+        acc.finish()
+    };
+    // Diagonal of the prior covariance (scales the process noise); the
+    // information does not depend on the linearisation point.
+    let pdiag = match Analysis::new(&prior_at(&x0).r, n, n, 1e-15) {
         Some(a) => {
             let c = a.covariance();
             (0..n).map(|k| c[k * n + k]).collect::<Vec<_>>()
@@ -66,13 +77,19 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
         None => vec![init_sigma * init_sigma; n],
     };
 
+    // Each pass filters the rows linearised about `x_lin` for the step
+    // `dx` (so that the step, not the estimate, carries the rounding) and
+    // moves to `x_lin + dx`. A pass whose step is within `tol_step` sigmas
+    // linearised about its own result: the passes have converged.
     let mut x_lin = x0.clone();
     let mut trace = Vec::new();
     let mut sums = Vec::new();
     let mut data_factor = None;
     let mut factor = None;
+    let mut status = Status::MaxIterations;
+    let mut last_sigmas = f64::NAN;
     for _ in 0..passes {
-        let mut filt = Filter::new(&prior, q, &pdiag);
+        let mut filt = Filter::new(&prior_at(&x_lin), q, &pdiag);
         let mut data = Accumulator::new(n);
         let mut cost = 0.0;
         sums = problem.evaluate(rows, &x_lin, &mut |w| {
@@ -80,13 +97,12 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
                 let h = &w.j[i * n..(i + 1) * n];
                 data.push(h, *r);
                 cost += r * r;
-                // The linearised row: h x = h x_lin - r.
-                let y: f64 = h.iter().zip(&x_lin).map(|(a, b)| a * b).sum::<f64>() - r;
-                filt.update(h, y);
+                // The linearised row: h dx = -r.
+                filt.update(h, -r);
             }
         })?;
         let f = filt.finish();
-        let Some(x) = solve_upper(&f.r, &f.z, n) else {
+        let Some(step) = solve_upper(&f.r, &f.z, n) else {
             problem.priors = priors;
             return Ok(stopped(
                 Status::NumericalError,
@@ -96,23 +112,31 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
                 "the filter's information is singular".into(),
             ));
         };
-        let step: Vec<f64> = x.iter().zip(&x_lin).map(|(a, b)| a - b).collect();
-        let cov = Analysis::new(&f.r, n, n, 1e-15).map(|a| a.covariance());
-        let sig = cov
-            .as_ref()
-            .map(|c| {
-                (0..n).filter(|k| c[k * n + k] > 0.0).map(|k| step[k].abs() / c[k * n + k].sqrt()).fold(0.0, f64::max)
-            })
-            .unwrap_or(f64::NAN);
+        let variances = Analysis::new(&f.r, n, n, 1e-15).map(|a| a.variances());
+        let sig = variances.as_ref().map(|v| sigmas_of(&step, v)).unwrap_or(f64::NAN);
         trace.push(Iteration { cost, step_sigmas: sig, lambda: 0.0 });
-        x_lin = x;
+        x_lin = x_lin.iter().zip(&step).map(|(a, b)| a + b).collect();
         data_factor = Some(data.finish());
         factor = Some(f);
+        last_sigmas = sig;
+        if sig <= tol_step {
+            status = Status::Converged;
+            break;
+        }
     }
     problem.priors = priors;
     let x = x_lin;
     if x.iter().any(|v| !v.is_finite()) {
         return Ok(stopped(Status::NumericalError, x, None, sums, "the estimate is not finite".into()));
+    }
+    // The residuals a report shows are those at the estimate: after passes
+    // that converged, within `tol_step` of where the last pass evaluated
+    // them; otherwise evaluated once more (where the model is not finite
+    // there, those of the last pass).
+    if status != Status::Converged {
+        if let Ok(s) = problem.evaluate(rows, &x, &mut |_| {}) {
+            sums = s;
+        }
     }
     // What the data and the declared priors determine: the diffuse
     // `init_sigma` start is not information, so a direction only it holds
@@ -136,8 +160,20 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
     }
     let covariance = factor.and_then(|f| Analysis::new(&f.r, n, n, 1e-15).map(|a| a.covariance()));
     let gauge_used = a.rank < n;
+    let message = if status == Status::MaxIterations {
+        let g = crate::base::fmt::g;
+        Some(format!(
+            "pass {0} of {0} still moved an estimate by {1} sigma (more than `tol_step` = {2}): the passes have not \
+             converged; raise `iterations` or start closer",
+            trace.len(),
+            g(last_sigmas, 3),
+            g(tol_step, 3)
+        ))
+    } else {
+        gauge_used.then(|| "directions the data do not see keep their prior".to_string())
+    };
     Ok(SolveReport {
-        status: Status::Converged,
+        status,
         x,
         covariance,
         iterations: trace.len(),
@@ -146,7 +182,7 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
         null_space: a.null_space(),
         gauge_used,
         groups: sums,
-        message: gauge_used.then(|| "directions the data do not see keep their prior".to_string()),
+        message,
         variance_factor: None,
     })
 }
