@@ -345,3 +345,52 @@ fn kalman_passes_that_still_move_end_max_iterations() {
     assert_eq!(r.stages[0].status, Status::Converged);
     assert!((r.stages[0].values[m.slot("a").unwrap()] - 100.0).abs() < 1e-10);
 }
+
+/// `y = sqrt(a)` with every sample 0.1 from a = 1 (issue 13): the
+/// Gauss-Newton step a - 2 sqrt(a) (sqrt(a) - 0.1) = 1 - 1.8 lands at
+/// a = -0.8, where the model is not finite; that trial is rejected and
+/// damped, and the solve reaches a = 0.1^2 = 0.01 with sigma(a) =
+/// sigma_y / (|dy/da| sqrt(rows)) = 1e-3 / (5 sqrt(3)) (first principles),
+/// for both Gauss-Newton solvers.
+#[test]
+fn a_trial_step_where_the_model_is_not_finite_is_damped() {
+    let text = "
+control u : 1
+param a = 1
+measure y : 1 = sqrt(a) noise 1e-3 at 1 Hz
+schedule pts (u) { 1: 0  2: 1  3: 2 }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate a
+  solve SOLVER
+}";
+    for solver in ["lsq", "qp"] {
+        let m = model(&text.replace("SOLVER", solver));
+        let r = run_with(&m, "fit", "label,u,y\n1,0,0.1\n2,1,0.1\n3,2,0.1\n");
+        let s = &r.stages[0];
+        assert_eq!(s.status, Status::Converged, "{solver}: {:?}", s.report().message);
+        let ia = m.slot("a").unwrap();
+        assert!((s.values[ia] - 0.01).abs() < 1e-12, "{solver}: a = {}", s.values[ia]);
+        let sigma = 1e-3 / (5.0 * 3f64.sqrt());
+        assert!((s.sigma(ia).unwrap() / sigma - 1.0).abs() < 1e-6, "{solver}: sigma {}", s.sigma(ia).unwrap());
+    }
+}
+
+/// Only the start being where the model is not finite is an error.
+#[test]
+fn a_start_where_the_model_is_not_finite_is_an_error() {
+    let text = "
+control u : 1
+param a = -1
+measure y : 1 = sqrt(a) noise 1e-3 at 1 Hz
+schedule pts (u) { 1: 0  2: 1  3: 2 }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate a
+}";
+    let m = model(text);
+    let mut opts = Options::default();
+    opts.data.insert(m.stage("fit").unwrap(), data(&m, "fit", "label,u,y\n1,0,0.1\n2,1,0.1\n3,2,0.1\n"));
+    let err = run(&m, &opts).err().expect("a start where sqrt is not finite");
+    assert!(err.message.contains("is not finite"), "{}", err.message);
+}

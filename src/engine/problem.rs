@@ -251,6 +251,18 @@ impl Problem {
         x: &[f64],
         sink: &mut dyn FnMut(WhiteRows),
     ) -> Result<Vec<GroupSums>, Diagnostic> {
+        self.try_evaluate(rows, x, sink).map_err(EvalError::into_diagnostic)
+    }
+
+    /// [`Problem::evaluate`], telling a model that is not finite at `x`
+    /// (which a solver's trial step may reach and step back from) apart
+    /// from every other failure.
+    pub fn try_evaluate(
+        &mut self,
+        rows: &mut dyn RowSource,
+        x: &[f64],
+        sink: &mut dyn FnMut(WhiteRows),
+    ) -> Result<Vec<GroupSums>, EvalError> {
         let mut point = std::mem::take(&mut self.point);
         for (k, s) in self.free.iter().enumerate() {
             point[*s] = x[k];
@@ -272,7 +284,7 @@ impl Problem {
         x: &[f64],
         point: &[f64],
         sink: &mut dyn FnMut(WhiteRows),
-    ) -> Result<Vec<GroupSums>, Diagnostic> {
+    ) -> Result<Vec<GroupSums>, EvalError> {
         let n = self.free.len();
         let mut sums = vec![GroupSums::default(); self.groups.len() + 1];
         let nd = self.data_cols.len();
@@ -340,11 +352,11 @@ impl Problem {
                     sc.comps.clear();
                     sc.comps.extend(g.start..g.start + l);
                     if !cholesky(&sc.cov, l, &mut sc.chol) {
-                        return Err(no_noise(&g.name, &rows.label(r)));
+                        return Err(EvalError::Other(no_noise(&g.name, &rows.label(r))));
                     }
                     Self::whiten(&sc.comps, &sc.chol, out, jac, ncols, n, &mut self.wr, &mut self.wj, &mut sums[gi]);
                     if !finite(&self.wr, &self.wj) {
-                        return Err(not_finite(&g.name, &rows.label(r)));
+                        return Err(EvalError::NotFinite(not_finite(&g.name, &rows.label(r))));
                     }
                     sink(WhiteRows { r: &self.wr, j: &self.wj });
                 }
@@ -377,7 +389,7 @@ impl Problem {
                 if !cholesky(cov, l, &mut sc.chol) {
                     let name =
                         self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
-                    return Err(no_noise(&name, &rows.label(r)));
+                    return Err(EvalError::Other(no_noise(&name, &rows.label(r))));
                 }
                 Self::whiten(
                     joint,
@@ -402,7 +414,7 @@ impl Problem {
                 if !finite(&self.wr, &self.wj) {
                     let first =
                         self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
-                    return Err(not_finite(&first, &rows.label(r)));
+                    return Err(EvalError::NotFinite(not_finite(&first, &rows.label(r))));
                 }
                 sink(WhiteRows { r: &self.wr, j: &self.wj });
             }
@@ -546,6 +558,30 @@ impl Problem {
         for v in wr.iter() {
             sums.chi2 += v * v;
         }
+    }
+}
+
+/// Why an evaluation of the problem failed.
+#[derive(Debug)]
+pub enum EvalError {
+    /// A residual or its derivative is NaN or infinite at the values given:
+    /// elsewhere the model may be defined.
+    NotFinite(Diagnostic),
+    /// Anything else (the data, the noise model), whatever the values.
+    Other(Diagnostic),
+}
+
+impl EvalError {
+    pub fn into_diagnostic(self) -> Diagnostic {
+        match self {
+            EvalError::NotFinite(d) | EvalError::Other(d) => d,
+        }
+    }
+}
+
+impl From<Diagnostic> for EvalError {
+    fn from(d: Diagnostic) -> EvalError {
+        EvalError::Other(d)
     }
 }
 

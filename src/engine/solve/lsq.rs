@@ -7,7 +7,10 @@
 //! is damped, the SVD of the column-scaled factor decides: the step is
 //! `-(J'J + lambda I)^+ J' r` in scaled coordinates, and directions below
 //! `rank_tol` are either resolved by the stage's gauge (minimum-norm step in
-//! the gauge parameters) or stop the solve as rank deficient.
+//! the gauge parameters) or stop the solve as rank deficient. A trial
+//! point where the model is not finite (a square root stepped below zero)
+//! is a rejected step, damped like one that raises the cost; only a start
+//! where it is not finite is an error.
 //! Reference: Nocedal and Wright, *Numerical Optimization*, 2nd ed., 10.3.
 
 use super::*;
@@ -68,8 +71,12 @@ pub fn solve(input: SolveInput, settings: LsqSettings) -> Result<SolveReport, Di
             break;
         }
         let xn: Vec<f64> = x.iter().zip(&step).map(|(a, b)| a + b).collect();
-        let (fnew, snew) = accumulate(problem, rows, &xn)?;
-        if fnew.cost.is_finite() && fnew.cost <= f.cost {
+        // A trial point where the model is not finite is rejected like one
+        // that raises the cost: the damping shortens the step towards the
+        // current point, where the model is finite.
+        let trial = accumulate_trial(problem, rows, &xn)?.filter(|(fnew, _)| fnew.cost.is_finite());
+        let not_finite = trial.is_none();
+        if let Some((fnew, snew)) = trial.filter(|(fnew, _)| fnew.cost <= f.cost) {
             iterations += 1;
             let rel = (f.cost - fnew.cost) / f.cost.max(f64::MIN_POSITIVE);
             trace.push(Iteration { cost: fnew.cost, step_sigmas: sig, lambda });
@@ -110,9 +117,10 @@ pub fn solve(input: SolveInput, settings: LsqSettings) -> Result<SolveReport, Di
             let s0 = a.s.first().copied().unwrap_or(1.0);
             lambda = if lambda == 0.0 { 1e-6 * s0 * s0 } else { lambda * 10.0 };
             // No step lowers the cost even when tiny: we are at the minimum
-            // to machine precision.
+            // to machine precision; unless the steps keep leaving the
+            // region where the model is finite, which says nothing of it.
             if rejected > 12 || sig < tol_step {
-                status = Status::Converged;
+                status = if not_finite { Status::NumericalError } else { Status::Converged };
                 break;
             }
         }
@@ -132,7 +140,14 @@ pub fn solve(input: SolveInput, settings: LsqSettings) -> Result<SolveReport, Di
         null_space,
         gauge_used,
         groups: sums,
-        message: gauge_used.then(|| "unobservable directions resolved by the gauge (minimum norm)".to_string()),
+        message: if status == Status::NumericalError {
+            Some(format!(
+                "the trial steps from here leave the region where the model is finite, however damped ({rejected} \
+                 rejected): the estimate is at its edge"
+            ))
+        } else {
+            gauge_used.then(|| "unobservable directions resolved by the gauge (minimum norm)".to_string())
+        },
         variance_factor: None,
     })
 }

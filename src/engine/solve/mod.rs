@@ -23,7 +23,7 @@ pub mod qp;
 use crate::base::diagnostic::Diagnostic;
 use crate::base::settings::{KalmanSettings, LsqSettings, NoneSettings, QpSettings, SolverSpec};
 use crate::engine::data::RowSource;
-use crate::engine::problem::{GroupSums, Problem};
+use crate::engine::problem::{EvalError, GroupSums, Problem};
 use linalg::{Accumulator, Factor, qr_r, svd};
 use serde::Serialize;
 
@@ -126,6 +126,27 @@ pub(crate) fn accumulate(
         }
     })?;
     Ok((acc.finish(), sums))
+}
+
+/// [`accumulate`] at a trial point: `None` where the model is not finite
+/// there (a step to reject, not an error), the factor otherwise.
+pub(crate) fn accumulate_trial(
+    p: &mut Problem,
+    rows: &mut dyn RowSource,
+    x: &[f64],
+) -> Result<Option<(Factor, Vec<GroupSums>)>, Diagnostic> {
+    let n = p.n_free();
+    let mut acc = Accumulator::new(n);
+    let sums = p.try_evaluate(rows, x, &mut |w| {
+        for (i, r) in w.r.iter().enumerate() {
+            acc.push(&w.j[i * n..(i + 1) * n], *r);
+        }
+    });
+    match sums {
+        Ok(sums) => Ok(Some((acc.finish(), sums))),
+        Err(EvalError::NotFinite(_)) => Ok(None),
+        Err(EvalError::Other(d)) => Err(d),
+    }
 }
 
 /// Rank analysis of an upper-triangular factor (or any square root of the

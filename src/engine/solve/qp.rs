@@ -73,8 +73,11 @@ pub fn solve(input: SolveInput, settings: QpSettings) -> Result<SolveReport, Dia
             break;
         }
         let xn: Vec<f64> = x.iter().zip(&step).map(|(a, b)| a + b).collect();
-        let (fnew, snew) = accumulate(problem, rows, &xn)?;
-        if fnew.cost.is_finite() && fnew.cost <= f.cost {
+        // A trial point where the model is not finite is rejected like one
+        // that raises the cost (as in `lsq`).
+        let trial = accumulate_trial(problem, rows, &xn)?.filter(|(fnew, _)| fnew.cost.is_finite());
+        let not_finite = trial.is_none();
+        if let Some((fnew, snew)) = trial.filter(|(fnew, _)| fnew.cost <= f.cost) {
             iterations += 1;
             let rel = (f.cost - fnew.cost) / f.cost.max(f64::MIN_POSITIVE);
             let sig = a.step_sigmas(&step);
@@ -99,7 +102,7 @@ pub fn solve(input: SolveInput, settings: QpSettings) -> Result<SolveReport, Dia
             let s0 = a.s.first().copied().unwrap_or(1.0);
             lambda = if lambda == 0.0 { 1e-6 * s0 * s0 } else { lambda * 10.0 };
             if rejected > 12 || a.step_sigmas(&step) < tol_step {
-                status = Status::Converged;
+                status = if not_finite { Status::NumericalError } else { Status::Converged };
                 break;
             }
         }
@@ -116,7 +119,12 @@ pub fn solve(input: SolveInput, settings: QpSettings) -> Result<SolveReport, Dia
         null_space: full.null_space(),
         gauge_used,
         groups: sums,
-        message: None,
+        message: (status == Status::NumericalError).then(|| {
+            format!(
+                "the trial steps from here leave the region where the model is finite, however damped ({rejected} \
+                 rejected): the estimate is at its edge"
+            )
+        }),
         variance_factor: None,
     })
 }
