@@ -394,3 +394,53 @@ stage fit on pts dwell 1 s {
     let err = run(&m, &opts).err().expect("a start where sqrt is not finite");
     assert!(err.message.contains("is not finite"), "{}", err.message);
 }
+
+/// `solve qp` on precise data with a one-sided bound far from the start
+/// (issue 13: `in [0, 100]` ended `numerical_error` where `in [-1000,
+/// 1000]` converged). The data lie on y = 3 + 2 u exactly, so the
+/// unconstrained least squares is a = 3, b = 2 with sigma(a) = sigma
+/// sqrt(sum u^2 / det) and sigma(b) = sigma sqrt(5 / det), det = 5 * 30 -
+/// 10^2 = 50 (normal equations). With `a in [0, 2]` the bound is active:
+/// a = 2 and b = sum u (y - 2) / sum u^2 = 70 / 30, sigma(b) = sigma /
+/// sqrt(30) (first principles).
+#[test]
+fn qp_converges_with_far_one_sided_bounds_on_precise_data() {
+    let text = "
+control u : 1
+param a = A0 in BOUND
+param b = 1
+measure y : 1 = a + b * u noise NOISE at 1 Hz
+schedule pts (u) { 1: 0  2: 1  3: 2  4: 3  5: 4 }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate a, b
+  solve qp
+}";
+    let csv = "label,u,y\n1,0,3\n2,1,5\n3,2,7\n4,3,9\n5,4,11\n";
+    for noise in [1e-3, 1e-6, 1e-9, 1e-12] {
+        for a0 in ["0", "1", "1.5"] {
+            for bound in ["[0, 100]", "[-1000, 1000]", "[0, 1e6]", "[-1e12, 1e12]", "[0, 2]"] {
+                let t = text.replace("A0", a0).replace("BOUND", bound).replace("NOISE", &format!("{noise:e}"));
+                let m = model(&t);
+                let r = run_with(&m, "fit", csv);
+                let s = &r.stages[0];
+                let case = format!("noise {noise:e}, a0 {a0}, a in {bound}");
+                assert_eq!(s.status, Status::Converged, "{case}: {:?}", s.report().message);
+                let (ia, ib) = (m.slot("a").unwrap(), m.slot("b").unwrap());
+                let (a, b) = (s.values[ia], s.values[ib]);
+                let (sa, sb) = (s.sigma(ia).unwrap(), s.sigma(ib).unwrap());
+                if bound == "[0, 2]" {
+                    assert!((a - 2.0).abs() < 1e-9, "{case}: a = {a}");
+                    assert!((b - 70.0 / 30.0).abs() < 1e-9, "{case}: b = {b}");
+                    assert_eq!(sa, 0.0, "{case}: a is held by its bound");
+                    assert!((sb / (noise / 30f64.sqrt()) - 1.0).abs() < 1e-6, "{case}: sigma(b) = {sb}");
+                } else {
+                    assert!((a - 3.0).abs() < 1e-9, "{case}: a = {a}");
+                    assert!((b - 2.0).abs() < 1e-9, "{case}: b = {b}");
+                    assert!((sa / (noise * (30.0f64 / 50.0).sqrt()) - 1.0).abs() < 1e-6, "{case}: sigma(a) = {sa}");
+                    assert!((sb / (noise * (5.0f64 / 50.0).sqrt()) - 1.0).abs() < 1e-6, "{case}: sigma(b) = {sb}");
+                }
+            }
+        }
+    }
+}

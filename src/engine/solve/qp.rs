@@ -5,6 +5,16 @@
 //! and the stage's linear constraints, in column-scaled coordinates. The
 //! covariance is that of the problem restricted to the constraints active
 //! at the solution.
+//!
+//! Whitened data make the QP's numbers large: precise data put the gradient
+//! at 1e7 from a poor start, and a bound 100 (SI) away at 1e9 to 1e14 in
+//! scaled coordinates. clarabel's Ruiz equilibration scales by at most 1e4
+//! (`equilibrate_max_scaling`), and its dual-infeasibility test accepts a
+//! certificate whose residual is below `tol_infeas_rel` times `q'x` (info.rs,
+//! `is_dual_infeasible`), which a gradient of 1e7 makes large: such a
+//! bounded QP ended `DualInfeasible` after one iteration, or
+//! `NumericalError`. Each QP is therefore solved for the step divided by
+//! the gradient's size, and inequalities no step can reach are left out.
 
 use super::*;
 use crate::lang::model::ConstraintKind;
@@ -190,6 +200,27 @@ fn qp_step(
             arows.push((e, -d[k] * (lo - x[k])));
         }
     }
+    // Rows no step can reach: with the current point feasible (y = 0), the
+    // solution has 1/2 y'Hy + g'y <= 0, so |y| <= 2 |g| / l_min(H), with
+    // l_min(H) = s_min^2 + lambda from the scaled factor's SVD. An
+    // inequality farther away than ten times that cannot be active and is
+    // left out (the margin covers a current point off a constraint by up to
+    // a thousandth of the radius, as a previous QP step leaves it): the far
+    // side of a bound puts numbers of 1e12 next to steps of 1 into the
+    // interior-point iteration, which then fails.
+    let l_min = a.s.last().map_or(0.0, |s| s * s) + lambda;
+    let radius = 2.0 * g.iter().map(|v| v * v).sum::<f64>().sqrt() / l_min;
+    let norm = |row: &[f64]| row.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let slack = 1e-3 * radius;
+    let feasible = arows[..n_eq].iter().all(|(row, b)| b.abs() <= slack * norm(row))
+        && arows[n_eq..].iter().all(|(row, b)| *b >= -slack * norm(row));
+    if feasible && radius.is_finite() {
+        let mut k = 0;
+        arows.retain(|(row, b)| {
+            k += 1;
+            k <= n_eq || *b <= 10.0 * radius * norm(row)
+        });
+    }
     let m = arows.len();
     let mut colptr = vec![0usize];
     let mut rowval = Vec::new();
@@ -204,7 +235,13 @@ fn qp_step(
         colptr.push(rowval.len());
     }
     let amat = CscMatrix::new(m, n, colptr, rowval, nzval);
-    let b: Vec<f64> = arows.iter().map(|r| r.1).collect();
+    // The step's own scale: with unit columns H is of order 1, so the step
+    // is of the order of the gradient, |g| (the whitened residual, 1e7 from
+    // a poor start with precise data). Solving for w = y / c, c = max(|g|, 1),
+    // divides g and b by c and leaves H: the same QP with data of order 1.
+    let c = g.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+    let g: Vec<f64> = g.iter().map(|v| v / c).collect();
+    let b: Vec<f64> = arows.iter().map(|r| r.1 / c).collect();
     let mut cones: Vec<SupportedConeT<f64>> = Vec::new();
     if n_eq > 0 {
         cones.push(SupportedConeT::ZeroConeT(n_eq));
@@ -227,7 +264,7 @@ fn qp_step(
         SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => return Err(Status::Infeasible),
         _ => return Err(Status::NumericalError),
     }
-    Ok(solver.solution.x.iter().zip(d).map(|(y, dk)| y / dk).collect())
+    Ok(solver.solution.x.iter().zip(d).map(|(w, dk)| c * w / dk).collect())
 }
 
 /// Covariance of the estimate with the active constraints held: the
