@@ -288,3 +288,159 @@ stage fit on pts dwell 1 s {
     let rep = calc::out::report::RunReport::new(&m, &r);
     assert_eq!(rep.stages[0].unobservable[0].text, "a - c");
 }
+
+/// `y = a * a` with every sample 9 (issue 13): least squares gives
+/// a = sqrt(9) = 3 with zero residual, and sigma(a) = sigma_y / (|dy/da|
+/// sqrt(rows)) = 1e-6 / (2 * 3 * sqrt(3)) (first principles). One pass
+/// linearised at the start a = 1 lands at (1 + 9) / 2 = 5; the filter
+/// iterates until a pass no longer moves the estimate.
+const SQUARE: &str = "
+control u : 1
+param a = START
+measure y : 1 = a * a noise 1e-6 at 1 Hz
+schedule pts (u) { 1: 0  2: 1  3: 2 }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate a
+  solve SOLVER
+}
+";
+
+#[test]
+fn kalman_iterates_a_nonlinear_observation_to_the_least_squares_answer() {
+    let m = model(&SQUARE.replace("START", "1").replace("SOLVER", "kalman"));
+    let r = run_with(&m, "fit", "label,u,y\n1,0,9\n2,1,9\n3,2,9\n");
+    let s = &r.stages[0];
+    assert_eq!(s.status, Status::Converged);
+    let ia = m.slot("a").unwrap();
+    assert!((s.values[ia] - 3.0).abs() < 1e-12, "a = {}", s.values[ia]);
+    let sigma = 1e-6 / (6.0 * 3f64.sqrt());
+    assert!((s.sigma(ia).unwrap() / sigma - 1.0).abs() < 1e-6, "sigma {} vs {sigma}", s.sigma(ia).unwrap());
+}
+
+/// From a = 0.5 against samples of 10000 (a = 100), each pass is one
+/// Newton step for a^2 = 10000: a' = (a^2 + 10000) / (2 a) (first
+/// principles; the diffuse `init_sigma` start weighs 1e-18 of the data),
+/// 10000.25, 5000.6, 2501.3, ..., so 1 to 10 passes all end still moving,
+/// `max_iterations` at the Newton iterate, and the default converges to 100.
+#[test]
+fn kalman_passes_that_still_move_end_max_iterations() {
+    let csv = "label,u,y\n1,0,10000\n2,1,10000\n3,2,10000\n";
+    for passes in [1usize, 2, 3, 5, 10] {
+        let text =
+            SQUARE.replace("START", "0.5").replace("SOLVER", &format!("kalman {{ iterations = {passes} }}"));
+        let m = model(&text);
+        let r = run_with(&m, "fit", csv);
+        let s = &r.stages[0];
+        assert_eq!(s.status, Status::MaxIterations, "{passes} passes");
+        let mut newton = 0.5f64;
+        for _ in 0..passes {
+            newton = (newton * newton + 1e4) / (2.0 * newton);
+        }
+        let a = s.values[m.slot("a").unwrap()];
+        assert!((a / newton - 1.0).abs() < 1e-12, "{passes} passes: a = {a}, Newton {newton}");
+    }
+    let m = model(&SQUARE.replace("START", "0.5").replace("SOLVER", "kalman"));
+    let r = run_with(&m, "fit", csv);
+    assert_eq!(r.stages[0].status, Status::Converged);
+    assert!((r.stages[0].values[m.slot("a").unwrap()] - 100.0).abs() < 1e-10);
+}
+
+/// `y = sqrt(a)` with every sample 0.1 from a = 1 (issue 13): the
+/// Gauss-Newton step a - 2 sqrt(a) (sqrt(a) - 0.1) = 1 - 1.8 lands at
+/// a = -0.8, where the model is not finite; that trial is rejected and
+/// damped, and the solve reaches a = 0.1^2 = 0.01 with sigma(a) =
+/// sigma_y / (|dy/da| sqrt(rows)) = 1e-3 / (5 sqrt(3)) (first principles),
+/// for both Gauss-Newton solvers.
+#[test]
+fn a_trial_step_where_the_model_is_not_finite_is_damped() {
+    let text = "
+control u : 1
+param a = 1
+measure y : 1 = sqrt(a) noise 1e-3 at 1 Hz
+schedule pts (u) { 1: 0  2: 1  3: 2 }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate a
+  solve SOLVER
+}";
+    for solver in ["lsq", "qp"] {
+        let m = model(&text.replace("SOLVER", solver));
+        let r = run_with(&m, "fit", "label,u,y\n1,0,0.1\n2,1,0.1\n3,2,0.1\n");
+        let s = &r.stages[0];
+        assert_eq!(s.status, Status::Converged, "{solver}: {:?}", s.report().message);
+        let ia = m.slot("a").unwrap();
+        assert!((s.values[ia] - 0.01).abs() < 1e-12, "{solver}: a = {}", s.values[ia]);
+        let sigma = 1e-3 / (5.0 * 3f64.sqrt());
+        assert!((s.sigma(ia).unwrap() / sigma - 1.0).abs() < 1e-6, "{solver}: sigma {}", s.sigma(ia).unwrap());
+    }
+}
+
+/// Only the start being where the model is not finite is an error.
+#[test]
+fn a_start_where_the_model_is_not_finite_is_an_error() {
+    let text = "
+control u : 1
+param a = -1
+measure y : 1 = sqrt(a) noise 1e-3 at 1 Hz
+schedule pts (u) { 1: 0  2: 1  3: 2 }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate a
+}";
+    let m = model(text);
+    let mut opts = Options::default();
+    opts.data.insert(m.stage("fit").unwrap(), data(&m, "fit", "label,u,y\n1,0,0.1\n2,1,0.1\n3,2,0.1\n"));
+    let err = run(&m, &opts).err().expect("a start where sqrt is not finite");
+    assert!(err.message.contains("is not finite"), "{}", err.message);
+}
+
+/// `solve qp` on precise data with a one-sided bound far from the start
+/// (issue 13: `in [0, 100]` ended `numerical_error` where `in [-1000,
+/// 1000]` converged). The data lie on y = 3 + 2 u exactly, so the
+/// unconstrained least squares is a = 3, b = 2 with sigma(a) = sigma
+/// sqrt(sum u^2 / det) and sigma(b) = sigma sqrt(5 / det), det = 5 * 30 -
+/// 10^2 = 50 (normal equations). With `a in [0, 2]` the bound is active:
+/// a = 2 and b = sum u (y - 2) / sum u^2 = 70 / 30, sigma(b) = sigma /
+/// sqrt(30) (first principles).
+#[test]
+fn qp_converges_with_far_one_sided_bounds_on_precise_data() {
+    let text = "
+control u : 1
+param a = A0 in BOUND
+param b = 1
+measure y : 1 = a + b * u noise NOISE at 1 Hz
+schedule pts (u) { 1: 0  2: 1  3: 2  4: 3  5: 4 }
+stage fit on pts dwell 1 s {
+  observe y
+  estimate a, b
+  solve qp
+}";
+    let csv = "label,u,y\n1,0,3\n2,1,5\n3,2,7\n4,3,9\n5,4,11\n";
+    for noise in [1e-3, 1e-6, 1e-9, 1e-12] {
+        for a0 in ["0", "1", "1.5"] {
+            for bound in ["[0, 100]", "[-1000, 1000]", "[0, 1e6]", "[-1e12, 1e12]", "[0, 2]"] {
+                let t = text.replace("A0", a0).replace("BOUND", bound).replace("NOISE", &format!("{noise:e}"));
+                let m = model(&t);
+                let r = run_with(&m, "fit", csv);
+                let s = &r.stages[0];
+                let case = format!("noise {noise:e}, a0 {a0}, a in {bound}");
+                assert_eq!(s.status, Status::Converged, "{case}: {:?}", s.report().message);
+                let (ia, ib) = (m.slot("a").unwrap(), m.slot("b").unwrap());
+                let (a, b) = (s.values[ia], s.values[ib]);
+                let (sa, sb) = (s.sigma(ia).unwrap(), s.sigma(ib).unwrap());
+                if bound == "[0, 2]" {
+                    assert!((a - 2.0).abs() < 1e-9, "{case}: a = {a}");
+                    assert!((b - 70.0 / 30.0).abs() < 1e-9, "{case}: b = {b}");
+                    assert_eq!(sa, 0.0, "{case}: a is held by its bound");
+                    assert!((sb / (noise / 30f64.sqrt()) - 1.0).abs() < 1e-6, "{case}: sigma(b) = {sb}");
+                } else {
+                    assert!((a - 3.0).abs() < 1e-9, "{case}: a = {a}");
+                    assert!((b - 2.0).abs() < 1e-9, "{case}: b = {b}");
+                    assert!((sa / (noise * (30.0f64 / 50.0).sqrt()) - 1.0).abs() < 1e-6, "{case}: sigma(a) = {sa}");
+                    assert!((sb / (noise * (5.0f64 / 50.0).sqrt()) - 1.0).abs() < 1e-6, "{case}: sigma(b) = {sb}");
+                }
+            }
+        }
+    }
+}
