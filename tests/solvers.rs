@@ -327,8 +327,7 @@ fn kalman_iterates_a_nonlinear_observation_to_the_least_squares_answer() {
 fn kalman_passes_that_still_move_end_max_iterations() {
     let csv = "label,u,y\n1,0,10000\n2,1,10000\n3,2,10000\n";
     for passes in [1usize, 2, 3, 5, 10] {
-        let text =
-            SQUARE.replace("START", "0.5").replace("SOLVER", &format!("kalman {{ iterations = {passes} }}"));
+        let text = SQUARE.replace("START", "0.5").replace("SOLVER", &format!("kalman {{ iterations = {passes} }}"));
         let m = model(&text);
         let r = run_with(&m, "fit", csv);
         let s = &r.stages[0];

@@ -172,8 +172,29 @@ impl<'a> Checker<'a> {
         let show = match &decl.show {
             Some(u) => {
                 let unit = self.resolve_unit(u)?;
-                // A bare zero takes the unit the parameter is shown in.
+                // A bare zero takes the unit the parameter is shown in; a
+                // prior or bound with a unit of its own then contradicts
+                // the `show`, which is what sets the parameter's unit.
                 if init_ty.zero {
+                    let hint =
+                        decl.prior.as_ref().map(|p| (p, "prior")).or(decl.bounds.as_ref().map(|b| (&b.1, "bound")));
+                    if let Some((e, what)) = hint
+                        && let Some((_, d, t)) = self.const_expr(e, &Scope::constant("a prior standard deviation"))
+                        && !t.zero
+                        && d != unit.dim
+                    {
+                        let name = &decl.name.name;
+                        let d = Diagnostic::error(
+                            Kind::Unit,
+                            format!("`show {}` does not fit `{name}`, whose {what} is in {d}", unit.text),
+                        )
+                        .at(u.span, format!("this unit is {}", unit.dim))
+                        .with_label(e.span, format!("the {what} is in {d}"))
+                        .with_note(format!("a bare `0` takes its unit from `show`, so `{name}` is in {}", unit.dim))
+                        .with_help(format!("for `{name}` in {d}, show it in a unit of {d}, as its {what} is"));
+                        self.err(d);
+                        return None;
+                    }
                     dim = unit.dim;
                 }
                 if unit.dim != dim {

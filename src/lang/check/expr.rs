@@ -84,7 +84,7 @@ impl<'a> Checker<'a> {
                 let l = self.expr(lhs, scope);
                 let r = self.expr(rhs, scope);
                 let ((li, lt), (ri, rt)) = (l?, r?);
-                self.binary(*op, *op_span, e.span, (li, lt, lhs.span), (ri, rt, rhs.span))
+                self.binary(*op, *op_span, e.span, (li, lt, lhs), (ri, rt, rhs), scope)
             }
             ExprKind::Call { func, args } => self.call(e, func, args, scope),
             ExprKind::Index { base, indices } => self.index(e, base, indices, scope),
@@ -103,6 +103,81 @@ impl<'a> Checker<'a> {
                     }
                 }
             }
+        }
+    }
+
+    /// A unit error between a dimensionless side and one with a unit: the
+    /// constants the dimensionless side reads that have no unit themselves
+    /// are where a unit may have been left out (`const g = 9.80665`), so
+    /// each gets a label at its declaration, and a lone one that multiplies
+    /// the side the unit it would need.
+    fn blame_unitless_consts(
+        &self,
+        mut d: Diagnostic,
+        (lhs, ld): (&ast::Expr, Dim),
+        (rhs, rd): (&ast::Expr, Dim),
+        scope: &Scope,
+    ) -> Diagnostic {
+        let (side, want) = match (ld.is_none(), rd.is_none()) {
+            (true, false) => (lhs, rd),
+            (false, true) => (rhs, ld),
+            _ => return d,
+        };
+        let mut found = Vec::new();
+        self.unitless_consts(side, scope, &mut found);
+        for i in &found {
+            let decl = self.const_decls[*i];
+            d = d
+                .with_label(decl.value.span, format!("`{}` is declared without a unit: dimensionless", decl.name.name));
+        }
+        if let [i] = found[..]
+            && is_factor(side, &self.const_decls[i].name.name)
+        {
+            let decl = self.const_decls[i];
+            let value = self.sources.snippet(decl.value.span);
+            d = d.with_help(format!(
+                "if `{}` is in {want}, write the unit on its value: `const {} = {value} {want}`",
+                decl.name.name, decl.name.name
+            ));
+        }
+        d
+    }
+
+    /// The dimensionless constants `e` reads by name, as `name` resolves
+    /// names in `scope` (loop variables, function arguments and lets, stage
+    /// names shadow them), each once.
+    fn unitless_consts(&self, e: &ast::Expr, scope: &Scope, out: &mut Vec<usize>) {
+        match &e.kind {
+            ExprKind::Name { qualifier: None, name } => {
+                let n = name.name.as_str();
+                let shadowed = scope.loop_vars.iter().any(|(l, _)| l == n)
+                    || scope
+                        .frame
+                        .is_some_and(|f| f.lets.iter().any(|(l, _)| l == n) || f.args.iter().any(|(a, _)| a == n))
+                    || scope.stage.is_some_and(|s| s.names.contains_key(n));
+                if shadowed {
+                    return;
+                }
+                if let Some((Entry::Const(i), _)) = self.names.get(n).copied()
+                    && let Lazy::Done(Some((_, dim))) = &self.consts[i]
+                    && dim.is_none()
+                    && !out.contains(&i)
+                {
+                    out.push(i);
+                }
+            }
+            ExprKind::Name { qualifier: Some(_), .. } | ExprKind::Number { .. } => {}
+            ExprKind::Vector { elems, .. } => elems.iter().for_each(|x| self.unitless_consts(x, scope, out)),
+            ExprKind::Unary { expr, .. } | ExprKind::Transpose(expr) | ExprKind::Paren(expr) => {
+                self.unitless_consts(expr, scope, out)
+            }
+            ExprKind::Binary { lhs, rhs, .. } => {
+                self.unitless_consts(lhs, scope, out);
+                self.unitless_consts(rhs, scope, out);
+            }
+            // A function's unit need not follow its arguments' (`sin(x)`).
+            ExprKind::Call { .. } | ExprKind::Aggregate { .. } => {}
+            ExprKind::Index { base, .. } => self.unitless_consts(base, scope, out),
         }
     }
 
@@ -334,9 +409,11 @@ impl<'a> Checker<'a> {
         op: BinOp,
         op_span: Span,
         span: Span,
-        (li, lt, ls): (Expr, Ty, Span),
-        (ri, rt, rs): (Expr, Ty, Span),
+        (li, lt, lhs): (Expr, Ty, &ast::Expr),
+        (ri, rt, rhs): (Expr, Ty, &ast::Expr),
+        scope: &Scope,
     ) -> Typed {
+        let (ls, rs) = (lhs.span, rhs.span);
         let constant = lt.constant && rt.constant;
         let sym = op.symbol();
         let bools = matches!(op, BinOp::And | BinOp::Or);
@@ -381,6 +458,7 @@ impl<'a> Checker<'a> {
                     .at(span, "units differ")
                     .with_label(ls, format!("in {}", lt.dim))
                     .with_label(rs, format!("in {}", rt.dim));
+                    let d = self.blame_unitless_consts(d, (lhs, lt.dim), (rhs, rt.dim), scope);
                     self.err(d);
                     return None;
                 }
@@ -504,6 +582,7 @@ impl<'a> Checker<'a> {
                     .at(span, "units differ")
                     .with_label(ls, format!("in {}", lt.dim))
                     .with_label(rs, format!("in {}", rt.dim));
+                    let d = self.blame_unitless_consts(d, (lhs, lt.dim), (rhs, rt.dim), scope);
                     self.err(d);
                     return None;
                 }
@@ -1032,4 +1111,19 @@ pub(super) fn shape_of(v: &Val<f64>) -> Shape {
 
 fn plural(n: usize) -> &'static str {
     if n == 1 { "" } else { "s" }
+}
+
+/// Whether `name` multiplies `e`: `e` is `name`, or a product (or the
+/// numerator of a quotient) with `name` as a factor, so that a unit on
+/// `name` is a unit on `e`.
+fn is_factor(e: &ast::Expr, name: &str) -> bool {
+    match &e.kind {
+        ExprKind::Name { qualifier: None, name: n } => n.name == name,
+        ExprKind::Paren(x) | ExprKind::Unary { op: UnOp::Neg, expr: x } => is_factor(x, name),
+        ExprKind::Binary { op: BinOp::Mul | BinOp::ElemMul, lhs, rhs, .. } => {
+            is_factor(lhs, name) || is_factor(rhs, name)
+        }
+        ExprKind::Binary { op: BinOp::Div | BinOp::ElemDiv, lhs, .. } => is_factor(lhs, name),
+        _ => false,
+    }
 }

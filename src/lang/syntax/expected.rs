@@ -136,6 +136,14 @@ pub(super) fn syntax_error(
             .at(Span::new(file, open, open + 1), "this string has no closing `\"` on its line");
         return (d, open);
     }
+    // Resume after the noise, not after the line the parser stopped on,
+    // so that the next item is checked too.
+    if let Some((d, end)) = missing_rate(file, text, offset, at, &tokens) {
+        return (d, end);
+    }
+    if let Some(d) = spaced_units(file, text, offset, at, &tokens) {
+        return (d, at);
+    }
     let found = describe_found(text, at);
     let mut expected = describe_expected(&rules, &tokens);
     if expected.is_empty() {
@@ -173,6 +181,102 @@ pub(super) fn syntax_error(
         }
     }
     (d, at)
+}
+
+/// The end of the last code before `at` (from `from` on): trailing
+/// whitespace and comments left out.
+fn code_end_before(text: &str, from: usize, at: usize) -> usize {
+    let mut end = at;
+    loop {
+        let trimmed = text[from..end].trim_end();
+        end = from + trimmed.len();
+        // A comment on the last line: cut at its `#` (outside strings).
+        let line_start = text[..end].rfind('\n').map_or(0, |i| i + 1).max(from);
+        let mut in_string = false;
+        let hash = text[line_start..end].char_indices().find(|(_, c)| {
+            if *c == '"' {
+                in_string = !in_string;
+            }
+            *c == '#' && !in_string
+        });
+        match hash {
+            Some((i, _)) => end = line_start + i,
+            None => return end,
+        }
+    }
+}
+
+/// `noise SIGMA` with no `at RATE` after it: the parser only finds out
+/// on the next line, at whatever comes there. Report at the noise itself.
+fn missing_rate(file: FileId, text: &str, offset: usize, at: usize, tokens: &[String]) -> Option<(Diagnostic, usize)> {
+    if !tokens.iter().any(|t| t == "`at`") {
+        return None;
+    }
+    let end = code_end_before(text, offset, at);
+    let before = &text[offset..end];
+    // `repeat` wants `at most`; otherwise only a noise wants `at`, and the
+    // last `noise` word before the error starts it.
+    if before.ends_with("repeat") {
+        let start = end - "repeat".len();
+        let d = Diagnostic::error(Kind::Syntax, "expected `at most N` after `repeat`")
+            .at(
+                Span::new(file, at, (at + text[at..].chars().next().map_or(0, char::len_utf8)).min(text.len())),
+                "expected `at most N`",
+            )
+            .with_label(Span::new(file, start, end), "a repeat says how often at most")
+            .with_help("`repeat at most 3 until COND { ... }`");
+        return Some((d, at));
+    }
+    let start = offset
+        + before.rmatch_indices("noise").map(|(i, _)| i).find(|i| {
+            let pre = before[..*i].chars().next_back();
+            let post = before[i + 5..].chars().next();
+            !pre.is_some_and(is_word_char) && post.is_some_and(|c| c.is_whitespace())
+        })?;
+    let clause = &text[start..end];
+    let clause = clause.split_whitespace().collect::<Vec<_>>().join(" ");
+    let d = Diagnostic::error(Kind::Syntax, format!("expected `at RATE` after `{clause}`"))
+        .at(Span::new(file, end, end), "expected `at RATE` here")
+        .with_label(Span::new(file, start, end), "a noise needs its sample rate")
+        .with_help(format!("write the rate the noise is sampled at: `{clause} at 100 Hz`"));
+    Some((d, end))
+}
+
+/// Two units side by side (`16384 LSB s^2/m`): a unit is one word, its
+/// terms joined by `*` or `/`.
+fn spaced_units(file: FileId, text: &str, offset: usize, at: usize, tokens: &[String]) -> Option<Diagnostic> {
+    if !tokens.iter().any(|t| t == "`*`") {
+        return None;
+    }
+    let is_unit = |w: &str| crate::base::units::lookup(w).is_some() || w == "sqrt";
+    let rest = &text[at..];
+    let word: String = rest.chars().take_while(|c| is_word_char(*c)).collect();
+    if !is_unit(&word) {
+        return None;
+    }
+    // The token before, on the same line, must end in a unit term
+    // (`LSB`, `s^2`, `sqrt(Hz)`).
+    let gap = &text[offset..at];
+    let prev_end = offset + gap.trim_end_matches([' ', '\t']).len();
+    if prev_end == at || prev_end == offset {
+        return None;
+    }
+    let line_start = text[..prev_end].rfind('\n').map_or(0, |i| i + 1).max(offset);
+    let prev_start = text[line_start..prev_end].rfind(char::is_whitespace).map_or(line_start, |i| line_start + i + 1);
+    let prev = &text[prev_start..prev_end];
+    let last_term = prev.rsplit(['*', '/']).next().unwrap_or(prev);
+    let last_name = last_term.split('^').next().unwrap_or(last_term).trim_end_matches(')');
+    let last_name = last_name.rsplit('(').next().unwrap_or(last_name);
+    if !is_unit(last_name) {
+        return None;
+    }
+    let next: String = rest.chars().take_while(|c| !c.is_whitespace() && *c != ',' && *c != ']' && *c != '#').collect();
+    Some(
+        Diagnostic::error(Kind::Syntax, format!("expected `*` or `/` between the units `{prev}` and `{next}`"))
+            .at(Span::new(file, at, at + word.len()), "a unit after a unit, with a space between")
+            .with_label(Span::new(file, prev_start, prev_end), "the unit before")
+            .with_help(format!("a unit is one word, its terms joined by `*` or `/`: `{prev}*{next}`")),
+    )
 }
 
 fn describe_found(text: &str, at: usize) -> String {
