@@ -390,7 +390,7 @@ stage fit on pts dwell 1 s {
     let m = model(text);
     let mut opts = Options::default();
     opts.data.insert(m.stage("fit").unwrap(), data(&m, "fit", "label,u,y\n1,0,0.1\n2,1,0.1\n3,2,0.1\n"));
-    let err = run(&m, &opts).err().expect("a start where sqrt is not finite");
+    let err = run(&m, &opts).expect_err("a start where sqrt is not finite");
     assert!(err.message.contains("is not finite"), "{}", err.message);
 }
 

@@ -133,10 +133,10 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
     // that converged, within `tol_step` of where the last pass evaluated
     // them; otherwise evaluated once more (where the model is not finite
     // there, those of the last pass).
-    if status != Status::Converged {
-        if let Ok(s) = problem.evaluate(rows, &x, &mut |_| {}) {
-            sums = s;
-        }
+    if status != Status::Converged
+        && let Ok(s) = problem.evaluate(rows, &x, &mut |_| {})
+    {
+        sums = s;
     }
     // What the data and the declared priors determine: the diffuse
     // `init_sigma` start is not information, so a direction only it holds
