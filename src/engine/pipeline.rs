@@ -416,6 +416,16 @@ impl<'m> Runner<'m> {
             if verdict.fit == Fit::Poor && report.status == Status::Converged {
                 report.status = Status::PoorFit;
             }
+            if !stage.consider.is_empty() && report.covariance.is_some() {
+                let x_values: Vec<f64> = {
+                    let mut v = values.clone();
+                    for (k, s) in free.iter().enumerate() {
+                        v[*s] = report.x[k];
+                    }
+                    v
+                };
+                self.consider(&ctx, rows.as_mut(), &x_values, opts, &mut report)?;
+            }
             n_rows = rows.len();
             intervals = choice;
             for (k, s) in free.iter().enumerate() {
@@ -612,6 +622,118 @@ impl<'m> Runner<'m> {
             }
         }
         best.map(|(_, c)| verdict::hint(model, &c))
+    }
+
+    /// `consider`: adds to the covariance of the estimates what the
+    /// uncertainty of the considered slots (held at `values`) does to them,
+    /// `S P S'` with `S = C J_x' J_c` the estimates' sensitivity to them
+    /// (`C` the covariance, `J` the whitened Jacobian of the data at the
+    /// estimate) and `P` their covariance: that of the latest earlier stage
+    /// that estimated them (stages independent of each other), else their
+    /// declared prior.
+    fn consider(
+        &mut self,
+        ctx: &SolveCtx,
+        rows: &mut dyn RowSource,
+        values: &[f64],
+        opts: &Options,
+        report: &mut SolveReport,
+    ) -> Result<(), Diagnostic> {
+        let model = self.model;
+        let stage = &model.stages[ctx.si];
+        let (n, m) = (ctx.free.len(), stage.consider.len());
+        let Some(cov) = report.covariance.as_mut() else { return Ok(()) };
+        // P: by the stage that estimated each slot last.
+        let mut p = vec![0.0; m * m];
+        for (a, sa) in stage.consider.iter().enumerate() {
+            let from = ctx.results.iter().rev().find(|r| r.free.contains(sa) && r.covariance.is_some());
+            match from {
+                Some(r) => {
+                    let c = r.covariance.as_ref().expect("checked");
+                    let ia = r.free.iter().position(|f| f == sa).expect("checked");
+                    for (b, sb) in stage.consider.iter().enumerate() {
+                        let later = ctx.results.iter().rev().find(|x| x.free.contains(sb) && x.covariance.is_some());
+                        if later.is_some_and(|x| x.stage == r.stage)
+                            && let Some(ib) = r.free.iter().position(|f| f == sb)
+                        {
+                            p[a * m + b] = c[(ia, ib)];
+                        }
+                    }
+                }
+                None => match model.slots[*sa].prior_sigma {
+                    Some(sg) => p[a * m + a] = sg * sg,
+                    None => {
+                        return Err(Diagnostic::error(
+                            Kind::Stage,
+                            format!(
+                                "stage `{}` considers `{}`, which no earlier stage estimated and which has no prior",
+                                stage.name, model.slots[*sa].name
+                            ),
+                        )
+                        .at(stage.span, "its uncertainty is not known")
+                        .with_help("estimate it in an earlier stage, or give it a `prior`"));
+                    }
+                },
+            }
+        }
+        // J' J_c over the data at the estimate.
+        let mut ext: Vec<Slot> = ctx.free.to_vec();
+        ext.extend(&stage.consider);
+        let mut problem = Problem::new(model, ctx.si, &ext, values)?;
+        problem.estimates = ctx.estimates.to_vec();
+        problem.estimate_cov = self.problems.get(&ctx.si).map(|q| q.estimate_cov.clone()).unwrap_or_default();
+        if let StageSource::Intervals { set, rows: kind } = stage.source {
+            let samples = self.set_samples(set, opts)?;
+            let cands = self.interval_candidates(set, &samples)?;
+            let Some(cand) = cands.first() else { return Err(Diagnostic::bug("no interval candidate")) };
+            problem.aggregator = Some(Aggregator::new(
+                model,
+                ctx.si,
+                set,
+                samples.clone(),
+                &cand.intervals,
+                kind == IntervalRows::Pairs,
+                &ext,
+                values,
+                ctx.estimates,
+            )?);
+        }
+        let x: Vec<f64> = ext.iter().map(|s| values[*s]).collect();
+        let w = n + m;
+        let mut b = vec![0.0; n * m];
+        problem.evaluate(rows, &x, &mut |wr| {
+            for i in 0..wr.r.len() {
+                let row = &wr.j[i * w..(i + 1) * w];
+                for j in 0..n {
+                    if row[j] != 0.0 {
+                        for k in 0..m {
+                            b[j * m + k] += row[j] * row[n + k];
+                        }
+                    }
+                }
+            }
+        })?;
+        // S = C B (n by m), then C += S P S'. With `sigma auto` C carries
+        // the variance factor, which the unit-weight B does not.
+        let unscale = report.variance_factor.map_or(1.0, |f| if f > 0.0 { 1.0 / f } else { 1.0 });
+        let mut sens = vec![0.0; n * m];
+        for i in 0..n {
+            for k in 0..m {
+                sens[i * m + k] = -unscale * (0..n).map(|j| cov[i * n + j] * b[j * m + k]).sum::<f64>();
+            }
+        }
+        for i in 0..n {
+            for j in 0..n {
+                let mut add = 0.0;
+                for a in 0..m {
+                    for c in 0..m {
+                        add += sens[i * m + a] * p[a * m + c] * sens[j * m + c];
+                    }
+                }
+                cov[i * n + j] += add;
+            }
+        }
+        Ok(())
     }
 
     /// A stage on an interval set: one solve per candidate cutting of the

@@ -426,6 +426,10 @@ pub struct Stage {
     /// and the slots the prior is for (empty: every slot they share).
     pub prior_from: Vec<usize>,
     pub prior_slots: Vec<Slot>,
+    /// `consider`: slots held at their values whose covariance (from the
+    /// stage that estimated them last, else their declared prior) is
+    /// carried into this stage's covariance.
+    pub consider: Vec<Slot>,
     /// Controls the stage defines (for time series, functions of time).
     pub controls: Vec<(usize, Expr)>,
     pub observations: Vec<Observation>,

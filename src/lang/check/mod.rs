@@ -632,6 +632,7 @@ fn placeholder_stage(name: &ast::Ident) -> Stage {
         from: Vec::new(),
         prior_from: Vec::new(),
         prior_slots: Vec::new(),
+        consider: Vec::new(),
         controls: Vec::new(),
         observations: Vec::new(),
         estimate: Vec::new(),

@@ -341,6 +341,8 @@ pub enum StageItem {
         params: Vec<ParamRef>,
         span: Span,
     },
+    /// `consider p, q`: held parameters whose uncertainty is carried.
+    Consider(Vec<ParamRef>, Span),
     Simulate(SimulateDecl),
     /// `set p = EXPR`: a closed-form estimate.
     Set {

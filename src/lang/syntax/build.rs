@@ -634,6 +634,14 @@ impl Builder {
                     let lhs = lhs.ok_or_else(|| Diagnostic::bug("observe without expression"))?;
                     s.items.push(StageItem::Observe { name, lhs, rhs, sigma, sigma_auto, span: qspan });
                 }
+                Rule::consider_stmt => {
+                    let refs = q
+                        .into_inner()
+                        .filter(|r| r.as_rule() == Rule::param_ref)
+                        .map(|r| self.param_ref(r))
+                        .collect::<Res<_>>()?;
+                    s.items.push(StageItem::Consider(refs, qspan));
+                }
                 Rule::estimate_stmt => {
                     let refs = q
                         .into_inner()

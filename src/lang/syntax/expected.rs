@@ -418,6 +418,7 @@ fn is_stage_kw(r: Rule) -> bool {
             | Rule::kw_subject
             | Rule::kw_simulate
             | Rule::prior_stmt
+            | Rule::consider_stmt
             | Rule::kw_observe
     )
 }

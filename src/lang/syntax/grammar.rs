@@ -28,7 +28,7 @@ pub(super) const ITEM_KEYWORDS: &[&str] = &[
 /// Words that start an item of a stage.
 pub(super) const STAGE_KEYWORDS: &[&str] = &[
     "control", "let", "param", "observe", "estimate", "fix", "gauge", "solve", "repeat", "subject", "prior",
-    "simulate", "set",
+    "simulate", "set", "consider",
 ];
 
 /// The reserved words of `keyword` in the grammar.
@@ -105,6 +105,7 @@ pub(super) fn rule_name(r: Rule) -> &'static str {
         int_range | int_list => "a range `a..b` or a list `[a, b]`",
         show_opt => "`show`",
         prior_opt | prior_stmt => "`prior`",
+        consider_stmt => "`consider`",
         prior_for => "`for`",
         bounds_opt | kw_in => "`in`",
         fixed_opt => "`fixed`",

@@ -52,6 +52,8 @@ struct Draft {
     fixed: Vec<(usize, Span)>,
     /// Controls the stage sets with `control c = ...`.
     controls_set: Vec<usize>,
+    /// The first `consider` line.
+    consider_span: Option<Span>,
 }
 
 impl<'a> Checker<'a> {
@@ -75,6 +77,7 @@ impl<'a> Checker<'a> {
             estimated: Vec::new(),
             fixed: Vec::new(),
             controls_set: Vec::new(),
+            consider_span: None,
         };
         dr.st.span = s.span;
 
@@ -121,6 +124,7 @@ impl<'a> Checker<'a> {
                 self.stage_observe(dr, name, lhs, rhs, sigma, sigma_auto, span)
             }
             ast::StageItem::Estimate(refs, _) => self.stage_estimate(dr, refs),
+            ast::StageItem::Consider(refs, span) => self.stage_consider(dr, refs, *span),
             ast::StageItem::Fix(items, _) => self.stage_fix(dr, items),
             ast::StageItem::Gauge { kind, params, .. } => self.stage_gauge(dr, kind, params),
             ast::StageItem::Solve { solver, settings, span } => self.stage_solve(dr, solver, settings, span),

@@ -89,6 +89,20 @@ impl Checker<'_> {
         }
     }
 
+    /// `consider p, ...`: the slots, each once.
+    pub(super) fn stage_consider(&mut self, dr: &mut Draft, refs: &[ast::ParamRef], span: Span) {
+        for r in refs {
+            if let Some(sl) = self.param_ref_slots(r, Some(&dr.sc)) {
+                for s in sl {
+                    if !dr.st.consider.contains(&s) {
+                        dr.st.consider.push(s);
+                    }
+                }
+            }
+        }
+        dr.consider_span = Some(span);
+    }
+
     /// A parameter is estimated or fixed, not both; the estimated ones in
     /// declaration order become the stage's unknowns.
     pub(super) fn settle_estimates(&mut self, dr: &mut Draft) {
@@ -102,6 +116,15 @@ impl Checker<'_> {
             }
         }
         dr.st.estimate = dr.estimated.iter().map(|e| e.0).collect();
+        if let Some(span) = dr.consider_span
+            && let Some(s) = dr.st.consider.iter().find(|s| dr.st.estimate.contains(s))
+        {
+            let d =
+                Diagnostic::error(Kind::Stage, format!("`{}` is both estimated and considered", self.slots[*s].name))
+                    .at(span, "considered here: held at its value, its uncertainty carried")
+                    .with_help("estimate it, or consider it, not both");
+            self.err(d);
+        }
     }
 
     /// A gauge covers estimated parameters only.
