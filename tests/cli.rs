@@ -2,29 +2,9 @@
 
 mod common;
 use common::{calc, stderr, stdout};
-use std::path::PathBuf;
 
 /// A scratch file that is removed when dropped.
-struct Scratch(PathBuf);
-
-impl Scratch {
-    fn new(name: &str, text: &str) -> Scratch {
-        let dir = std::env::temp_dir().join(format!("calc-cli-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join(name);
-        std::fs::write(&p, text).unwrap();
-        Scratch(p)
-    }
-    fn path(&self) -> &str {
-        self.0.to_str().unwrap()
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.0);
-    }
-}
+use common::Scratch;
 
 const REF: &str = "models/space_stable_18pos.cal";
 

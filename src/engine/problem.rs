@@ -662,25 +662,7 @@ const BATCH: usize = 32;
 /// Lower Cholesky factor of a small symmetric matrix into `l`; false when
 /// it is not positive definite.
 pub fn cholesky(a: &[f64], n: usize, l: &mut Vec<f64>) -> bool {
-    l.clear();
-    l.resize(n * n, 0.0);
-    for i in 0..n {
-        for j in 0..=i {
-            let mut s = a[i * n + j];
-            for k in 0..j {
-                s -= l[i * n + k] * l[j * n + k];
-            }
-            if i == j {
-                if s.is_nan() || s <= 0.0 || !s.is_finite() {
-                    return false;
-                }
-                l[i * n + i] = s.sqrt();
-            } else {
-                l[i * n + j] = s / l[j * n + j];
-            }
-        }
-    }
-    true
+    factor(a, n, None, l, &mut Vec::new())
 }
 
 /// A component whose variance, given the components before it, is below
@@ -696,6 +678,13 @@ const DETERMINED: f64 = 1e-4;
 /// that its whitened value is dropped. False when the matrix is not
 /// positive semidefinite or nothing is left.
 pub fn cholesky_semidefinite(a: &[f64], n: usize, scale: &[f64], l: &mut Vec<f64>, keep: &mut Vec<bool>) -> bool {
+    factor(a, n, Some(scale), l, keep)
+}
+
+/// The Cholesky factorisation of both: without `scale` every pivot must be
+/// positive; with it, small ones are dropped as [`cholesky_semidefinite`]
+/// says.
+fn factor(a: &[f64], n: usize, scale: Option<&[f64]>, l: &mut Vec<f64>, keep: &mut Vec<bool>) -> bool {
     l.clear();
     l.resize(n * n, 0.0);
     keep.clear();
@@ -707,8 +696,9 @@ pub fn cholesky_semidefinite(a: &[f64], n: usize, scale: &[f64], l: &mut Vec<f64
                 s -= l[i * n + k] * l[j * n + k];
             }
             if i == j {
-                let tol = DETERMINED * scale[i];
-                if !s.is_finite() || tol.is_nan() || tol <= 0.0 || s < -tol {
+                let tol = scale.map_or(0.0, |sc| DETERMINED * sc[i]);
+                let bad_tol = scale.is_some() && (tol.is_nan() || tol <= 0.0);
+                if !s.is_finite() || bad_tol || s < -tol || (scale.is_none() && s <= 0.0) {
                     return false;
                 }
                 if s <= tol {
@@ -722,7 +712,7 @@ pub fn cholesky_semidefinite(a: &[f64], n: usize, scale: &[f64], l: &mut Vec<f64
             }
         }
     }
-    keep.iter().any(|k| *k)
+    keep.iter().any(|k| *k) || n == 0
 }
 
 fn finite(wr: &[f64], wj: &[f64]) -> bool {
