@@ -90,7 +90,7 @@ fn rows_equal_the_data_file_they_mirror() {
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("coarse.csv");
     std::fs::write(&path, &csv).unwrap();
-    let from_file = read_csv(&model, coarse, &mut Sources::new(), &path).expect("reads").remove(0);
+    let from_file = read_csv(&model, coarse, &mut Sources::new(), &path, &mut Vec::new()).expect("reads").remove(0);
 
     let mut rows = calc::Rows::new(&model, "coarse").unwrap();
     let mut lines = csv.lines();

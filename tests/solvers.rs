@@ -21,7 +21,7 @@ fn data(m: &Model, stage: &str, csv: &str) -> Vec<Table> {
     let mut sources = Sources::new();
     let id = sources.add("d.csv", "d.csv", csv);
     let si = m.stage(stage).unwrap();
-    match calc::engine::datafile::parse_csv(m, si, &mut sources, id, csv) {
+    match calc::engine::datafile::parse_csv(m, si, &mut sources, id, csv, &mut Vec::new()) {
         Ok(t) => t,
         Err(d) => panic!("{}", calc::base::diagnostic::render_all(&d, &sources)),
     }

@@ -89,7 +89,11 @@ fn a_bom_does_not_shift_the_columns_of_the_first_line() {
     let o = calc(&["run", REF, "--stage", "coarse", "--data", &format!("coarse={f}")]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     let e = stderr(&o);
-    assert!(e.contains("unknown column `N[q]`"), "{e}");
+    // `N[q]` is ignored with a warning (and a did-you-mean); the missing
+    // `N[x]` is the error.
+    assert!(e.contains("warning[data]: column `N[q]` is ignored"), "{e}");
+    assert!(e.contains("did you mean `N[x]`?"), "{e}");
+    assert!(e.contains("missing column `N[x]`"), "{e}");
     // `label,` is 6 characters: `N[q]` starts in column 7, the BOM is not
     // counted, and the line is shown without it.
     assert!(e.contains("bom.csv:1:7"), "{e}");

@@ -26,6 +26,8 @@ pub mod exit {
     pub const NOT_CONVERGED: i32 = 3;
     /// A stage converged, but its noise model rejects the fit (`poor_fit`).
     pub const POOR_FIT: i32 = 4;
+    /// Plausibility warnings under `--deny-warnings`.
+    pub const WARNINGS: i32 = 5;
     /// The command line itself is wrong.
     pub const USAGE: i32 = 64;
 }
@@ -70,6 +72,9 @@ pub struct Inputs {
     /// Read a recording of the model from another file.
     #[arg(long = "recording", value_name = "NAME=FILE")]
     pub recording: Vec<String>,
+    /// Treat plausibility warnings as errors (exit code 5).
+    #[arg(long)]
+    pub deny_warnings: bool,
 }
 
 #[derive(Subcommand)]
@@ -311,6 +316,29 @@ pub fn load_or_report(file: &std::path::Path) -> Result<(calc::base::source::Sou
             Err(exit::MODEL)
         }
     }
+}
+
+/// Prints plausibility warnings on standard error, rendered, then their
+/// count. With `deny` (`--deny-warnings`) they are errors: rendered as
+/// such, and the exit code [`exit::WARNINGS`] to return.
+pub fn warnings(ws: &[calc::Diagnostic], sources: &calc::base::source::Sources, deny: bool) -> Result<(), i32> {
+    if ws.is_empty() {
+        return Ok(());
+    }
+    let n = ws.len();
+    let s = if n == 1 { "" } else { "s" };
+    if deny {
+        let errs: Vec<calc::Diagnostic> = ws
+            .iter()
+            .map(|w| calc::Diagnostic { severity: calc::base::diagnostic::Severity::Error, ..w.clone() })
+            .collect();
+        eprint!("{}", calc::base::diagnostic::render_all(&errs, sources));
+        eprintln!("error: {n} warning{s} denied (--deny-warnings)");
+        return Err(exit::WARNINGS);
+    }
+    eprint!("{}", calc::base::diagnostic::render_all(ws, sources));
+    eprintln!("{n} warning{s}");
+    Ok(())
 }
 
 /// Writes to stdout; a closed pipe (`calc ... | head`) is not an error.

@@ -39,7 +39,8 @@ pub fn run(args: PlotArgs) -> i32 {
         );
         return exit::DATA;
     }
-    let data = match read_data(&model, &mut sources, &args.inputs.data, &args.file) {
+    let mut warnings = Vec::new();
+    let data = match read_data(&model, &mut sources, &args.inputs.data, &args.file, &mut warnings) {
         Ok(d) => d,
         Err(c) => return c,
     };
@@ -53,6 +54,10 @@ pub fn run(args: PlotArgs) -> i32 {
         Ok(r) => r,
         Err(c) => return c,
     };
+    warnings.extend(result.warnings.iter().cloned());
+    if let Err(c) = super::warnings(&warnings, &sources, args.inputs.deny_warnings) {
+        return c;
+    }
     let sr = result.stages.last().expect("run_to ends at the stage");
     let svgs = match calc::study::residuals::stage_residuals(&model, &result, si)
         .and_then(|t| calc::out::plot::render(&model, &t))

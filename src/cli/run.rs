@@ -74,6 +74,7 @@ pub(super) fn read_data(
     sources: &mut Sources,
     items: &[String],
     file: &Path,
+    warnings: &mut Vec<calc::Diagnostic>,
 ) -> Result<HashMap<usize, Vec<calc::engine::data::Table>>, i32> {
     let data = match parse_pairs(items, "STAGE=FILE.csv") {
         Ok(d) => d,
@@ -86,7 +87,7 @@ pub(super) fn read_data(
     let mut bad = Vec::new();
     for (stage, path) in &data {
         let si = stage_index(model, stage, file)?;
-        match calc::engine::datafile::read_csv(model, si, sources, Path::new(path)) {
+        match calc::engine::datafile::read_csv(model, si, sources, Path::new(path), warnings) {
             Ok(t) => {
                 tables.insert(si, t);
             }
@@ -94,6 +95,8 @@ pub(super) fn read_data(
         }
     }
     if !bad.is_empty() {
+        // What was ignored may explain what is missing (`N[q]` for `N[x]`).
+        eprint!("{}", calc::base::diagnostic::render_all(warnings, sources));
         eprint!("{}", calc::base::diagnostic::render_all(&bad, sources));
         eprintln!("{}", super::summary(&bad));
         return Err(exit::DATA);
@@ -186,7 +189,8 @@ pub fn run(args: RunArgs) -> i32 {
             Err(c) => return c,
         }
     }
-    match read_data(&model, &mut sources, &args.inputs.data, &args.file) {
+    let mut warnings = Vec::new();
+    match read_data(&model, &mut sources, &args.inputs.data, &args.file, &mut warnings) {
         Ok(d) => opts.data = d,
         Err(c) => return c,
     }
@@ -221,10 +225,14 @@ pub fn run(args: RunArgs) -> i32 {
             return super::error_code(&d);
         }
     };
+    warnings.extend(result.warnings.iter().cloned());
+    if let Err(c) = super::warnings(&warnings, &sources, args.inputs.deny_warnings) {
+        return c;
+    }
     let report = RunReport::new(&model, &result);
     let text = match args.format {
         Format::Table => report.render(),
-        Format::Json => serde_json::to_string_pretty(&report).unwrap_or_default() + "\n",
+        Format::Json => with_warnings(&report, &warnings, &sources),
     };
     if result.ok()
         && let Some(path) = &args.save
@@ -265,6 +273,16 @@ pub fn run(args: RunArgs) -> i32 {
         }
         if poor { exit::POOR_FIT } else { exit::NOT_CONVERGED }
     }
+}
+
+/// The JSON form of a run report with its `warnings` (diagnostics as
+/// `calc check --format json` gives them) after the report's own fields.
+fn with_warnings(report: &RunReport, warnings: &[calc::Diagnostic], sources: &Sources) -> String {
+    let mut v = serde_json::to_value(report).unwrap_or_default();
+    if let Some(o) = v.as_object_mut() {
+        o.insert("warnings".into(), warnings.iter().map(|w| w.to_json(sources)).collect());
+    }
+    serde_json::to_string_pretty(&v).unwrap_or_default() + "\n"
 }
 
 /// Why a stage stopped the run, in one line (with the fit's hint).

@@ -10,6 +10,9 @@
 //! standard deviation of each value (otherwise derived from the declared
 //! noise and the dwell time; `calc simulate` leaves it out for a channel
 //! without noise). Units are written as declared, `1` for dimensionless.
+//! A column the stage does not read (another stage's channel, a control
+//! outside the schedule, an unknown name) is ignored with a warning, and
+//! so is an angle control whose values go beyond a turn (2 pi rad).
 //! Lines starting with `#` are comments. Fields may be quoted (RFC 4180),
 //! lines may end in CRLF, and a leading UTF-8 byte order mark is ignored
 //! (the reader is `base::table`).
@@ -17,7 +20,7 @@
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::source::{FileId, Sources};
 use crate::base::table::{self, Format, Origin, Sep};
-use crate::base::units::Dim;
+use crate::base::units::{self, Dim};
 use crate::engine::data::{ChannelLayout, Row, Table};
 use crate::lang::model::{Model, Stage, StageSource};
 use std::io::BufRead;
@@ -117,19 +120,23 @@ enum Col {
     Control(usize),
     Value(usize, usize),
     Sigma(usize, usize),
+    /// A column the stage does not read: warned about, its values skipped.
+    Ignored,
 }
 
 /// Reads a stage's data file. Every problem in the file is reported, each
-/// at its line and column. The file is read as a stream; it is added to
+/// at its line and column; what is read but looks wrong (see the module
+/// docs) goes to `warnings`. The file is read as a stream; it is added to
 /// `sources` only if there is a problem to show in it.
 pub fn read_csv(
     model: &Model,
     stage_idx: usize,
     sources: &mut Sources,
     path: &Path,
+    warnings: &mut Vec<Diagnostic>,
 ) -> Result<Vec<Table>, Vec<Diagnostic>> {
     let input = table::open(path).map_err(|e| vec![io_error(path, &e)])?;
-    read(model, stage_idx, sources, input, &mut Origin::file(path))
+    read(model, stage_idx, sources, input, &mut Origin::file(path), warnings)
 }
 
 /// Reads a data file whose text is already in `sources` as `file`.
@@ -139,9 +146,10 @@ pub fn parse_csv(
     sources: &mut Sources,
     file: FileId,
     text: &str,
+    warnings: &mut Vec<Diagnostic>,
 ) -> Result<Vec<Table>, Vec<Diagnostic>> {
     let mut origin = Origin::loaded(sources, file);
-    read(model, stage_idx, sources, text.as_bytes(), &mut origin)
+    read(model, stage_idx, sources, text.as_bytes(), &mut origin, warnings)
 }
 
 fn io_error(path: &Path, e: &std::io::Error) -> Diagnostic {
@@ -162,6 +170,7 @@ fn read<R: BufRead>(
     sources: &mut Sources,
     input: R,
     origin: &mut Origin,
+    warnings: &mut Vec<Diagnostic>,
 ) -> Result<Vec<Table>, Vec<Diagnostic>> {
     let stage = &model.stages[stage_idx];
     let layout = ChannelLayout::new(model);
@@ -206,12 +215,9 @@ fn read<R: BufRead>(
                 .map(|(c, k)| (Col::Value(*c, *k), model.channels[*c].unit.dim))
         };
         let Some((col, dim)) = col else {
-            let mut names: Vec<String> = want.data.iter().map(|(c, k)| model.channels[*c].component_name(*k)).collect();
-            names.extend(want.controls.iter().map(|c| model.controls[*c].name.clone()));
-            let d = Diagnostic::error(Kind::Data, format!("unknown column `{base}` for stage `{}`", stage.name))
-                .at(origin.span(sources, r), "not a column of this stage")
-                .with_note(format!("columns: pass, label or t, {}", names.join(", ")));
-            diags.push(d);
+            warnings.push(unused_column(model, stage, &want, &base).at(origin.span(sources, r.clone()), "ignored"));
+            header_ranges.push(r.clone());
+            cols.push((Col::Ignored, 1.0));
             continue;
         };
         // Default unit: the model's declared unit for the column.
@@ -246,7 +252,7 @@ fn read<R: BufRead>(
         };
         // A column given twice would be read twice, the later silently
         // winning: refuse it, pointing at both.
-        if let Some(k) = cols.iter().position(|(c, _)| *c == col) {
+        if let Some(k) = cols.iter().position(|(c, _)| *c == col && col != Col::Ignored) {
             diags.push(
                 Diagnostic::error(Kind::Data, format!("column `{base}` is given twice"))
                     .at(origin.span(sources, r.clone()), "again")
@@ -294,6 +300,10 @@ fn read<R: BufRead>(
     let max_passes = stage.repeat.as_ref().map_or(1, |r| r.max);
     let nc = model.controls.len();
     let mut line = table::Row::default();
+    // The first value beyond a turn of each angle control column.
+    let angle: Vec<bool> =
+        cols.iter().map(|(col, _)| matches!(col, Col::Control(c) if is_angle(&model.controls[*c]))).collect();
+    let mut turns: Vec<Option<(f64, crate::base::source::Span)>> = vec![None; cols.len()];
     while reader.next_row(&mut line).map_err(|e| io(e, origin))? {
         if line.len() != cols.len() {
             diags.push(
@@ -311,11 +321,15 @@ fn read<R: BufRead>(
         let mut pass = 1usize;
         let mut label = String::new();
         let mut bad = false;
-        for ((col, scale), (t, at)) in cols.iter().zip(line.fields()) {
+        for (i, ((col, scale), (t, at))) in cols.iter().zip(line.fields()).enumerate() {
             let at = cell(at);
-            if let Col::Label = col {
-                label = t.to_string();
-                continue;
+            match col {
+                Col::Label => {
+                    label = t.to_string();
+                    continue;
+                }
+                Col::Ignored => continue,
+                _ => {}
             }
             let v = match t.parse::<f64>() {
                 Ok(v) if v.is_finite() => v * scale,
@@ -365,7 +379,12 @@ fn read<R: BufRead>(
                     }
                 }
                 Col::Time => row.time = v,
-                Col::Control(c) => row.controls[*c] = v,
+                Col::Control(c) => {
+                    row.controls[*c] = v;
+                    if angle[i] && v.abs() > std::f64::consts::TAU && turns[i].is_none() {
+                        turns[i] = Some((v, origin.span(sources, at.clone())));
+                    }
+                }
                 Col::Value(c, k) => row.data[layout.offsets[*c] + k] = v,
                 Col::Sigma(c, k) => {
                     if v <= 0.0 {
@@ -377,7 +396,7 @@ fn read<R: BufRead>(
                     }
                     row.sigma[layout.offsets[*c] + k] = v;
                 }
-                Col::Label => {}
+                Col::Label | Col::Ignored => {}
             }
         }
         if bad {
@@ -437,6 +456,11 @@ fn read<R: BufRead>(
     if !diags.is_empty() {
         return Err(diags);
     }
+    for ((col, scale), turn) in cols.iter().zip(&turns) {
+        if let (Col::Control(c), Some((v, span))) = (col, turn) {
+            warnings.push(beyond_turn(&model.controls[*c].name, *v, *scale == 1.0, Some(*span)));
+        }
+    }
     let free = stage.estimate.len();
     for (p, t) in passes.iter().enumerate() {
         let n_values = t.rows.len() * want.data.len();
@@ -458,4 +482,52 @@ fn read<R: BufRead>(
         ]);
     }
     Ok(passes)
+}
+
+/// The warning for a column the stage does not read, by what the name is.
+fn unused_column(model: &Model, stage: &Stage, want: &Columns, base: &str) -> Diagnostic {
+    let name = base.strip_prefix("sigma ").map_or(base, str::trim);
+    let channel = model
+        .channels
+        .iter()
+        .find(|ch| (0..ch.len()).any(|k| ch.component_name(k) == name))
+        .map(|ch| ch.name.clone());
+    let known = channel.is_some() || model.controls.iter().any(|c| c.name == name);
+    let msg = if let Some(ch) = channel {
+        format!("column `{base}` is ignored: stage `{}` does not read channel `{ch}`", stage.name)
+    } else if model.controls.iter().any(|c| c.name == name) {
+        format!("column `{base}` is ignored: control `{name}` is not a column of the schedule of stage `{}`", stage.name)
+    } else {
+        format!("column `{base}` is ignored: it is not a column of stage `{}`", stage.name)
+    };
+    let mut names: Vec<String> = want.data.iter().map(|(c, k)| model.channels[*c].component_name(*k)).collect();
+    names.extend(want.controls.iter().map(|c| model.controls[*c].name.clone()));
+    let mut d = Diagnostic::warning(Kind::Data, msg).with_note(format!("columns: pass, label or t, {}", names.join(", ")));
+    if !known && let Some(c) = crate::base::suggest::closest(name, names.iter().map(String::as_str)) {
+        d = d.with_help(format!("did you mean `{c}`?"));
+    }
+    d
+}
+
+/// The warning for an angle beyond a turn (`v` in rad); `as_rad` when the
+/// value was read in radians, where degrees are the likely slip.
+pub fn beyond_turn(name: &str, v: f64, as_rad: bool, span: Option<crate::base::source::Span>) -> Diagnostic {
+    let d = Diagnostic::warning(
+        Kind::Data,
+        format!("angle `{name}` is {} rad, beyond a turn (2 pi)", crate::base::fmt::g(v, 6)),
+    );
+    let d = match span {
+        Some(s) => d.at(s, "beyond 2 pi rad"),
+        None => d,
+    };
+    if as_rad {
+        d.with_help("this looks like degrees given as radians? give the unit, such as `(deg)` in a data-file header or `90deg` in a model")
+    } else {
+        d.with_note("an angle beyond a turn is unusual")
+    }
+}
+
+/// Whether a control is an angle: dimensionless, declared in an angle unit.
+pub fn is_angle(c: &crate::lang::model::Control) -> bool {
+    c.dim.is_none() && units::is_angle(&c.unit.text)
 }

@@ -121,6 +121,9 @@ impl StageResult {
 #[derive(Debug, Clone)]
 pub struct RunResult {
     pub stages: Vec<StageResult>,
+    /// What ran but looks implausible (`engine::plausible`): diagnostics of
+    /// warning severity, in the order found.
+    pub warnings: Vec<Diagnostic>,
 }
 
 impl RunResult {
@@ -300,6 +303,7 @@ impl<'m> Runner<'m> {
             return Err(Diagnostic::error(Kind::Stage, "the model declares no stage to run"));
         }
         let mut results: Vec<StageResult> = Vec::new();
+        let mut warnings: Vec<Diagnostic> = Vec::new();
         let mut offsets = vec![0.0; model.controls.len()];
         let mut truth_shift = vec![0.0; model.slots.len()];
         let last = opts.last.unwrap_or(model.stages.len() - 1);
@@ -311,7 +315,7 @@ impl<'m> Runner<'m> {
                 break;
             }
         }
-        Ok(RunResult { stages: results })
+        Ok(RunResult { stages: results, warnings })
     }
 
     fn tape(&mut self, si: usize, offsets: &[f64]) -> Result<Tape, Diagnostic> {
