@@ -458,7 +458,9 @@ fn read<R: BufRead>(
     }
     for ((col, scale), turn) in cols.iter().zip(&turns) {
         if let (Col::Control(c), Some((v, span))) = (col, turn) {
-            warnings.push(beyond_turn(&model.controls[*c].name, *v, *scale == 1.0, Some(*span)));
+            let ctl = &model.controls[*c];
+            let fix = format!("give the unit in the header: `{} (deg)`", ctl.name);
+            warnings.push(beyond_turn(&ctl.name, *v, (*scale == 1.0).then_some(fix.as_str()), Some(*span)));
         }
     }
     let free = stage.estimate.len();
@@ -509,9 +511,10 @@ fn unused_column(model: &Model, stage: &Stage, want: &Columns, base: &str) -> Di
     d
 }
 
-/// The warning for an angle beyond a turn (`v` in rad); `as_rad` when the
-/// value was read in radians, where degrees are the likely slip.
-pub fn beyond_turn(name: &str, v: f64, as_rad: bool, span: Option<crate::base::source::Span>) -> Diagnostic {
+/// The warning for an angle beyond a turn (`v` in rad); `fix`, when the
+/// value was read in radians (where degrees are the likely slip), says how
+/// to give the unit.
+pub fn beyond_turn(name: &str, v: f64, fix: Option<&str>, span: Option<crate::base::source::Span>) -> Diagnostic {
     let d = Diagnostic::warning(
         Kind::Data,
         format!("angle `{name}` is {} rad, beyond a turn (2 pi)", crate::base::fmt::g(v, 6)),
@@ -520,10 +523,9 @@ pub fn beyond_turn(name: &str, v: f64, as_rad: bool, span: Option<crate::base::s
         Some(s) => d.at(s, "beyond 2 pi rad"),
         None => d,
     };
-    if as_rad {
-        d.with_help("this looks like degrees given as radians? give the unit, such as `(deg)` in a data-file header or `90deg` in a model")
-    } else {
-        d.with_note("an angle beyond a turn is unusual")
+    match fix {
+        Some(f) => d.with_help(format!("this looks like degrees given as radians? {f}")),
+        None => d.with_note("an angle beyond a turn is unusual"),
     }
 }
 

@@ -2,7 +2,7 @@
 //! with exact Jacobians, stages get their rows ([`data`], [`datafile`],
 //! [`recording`]), become whitened least-squares [`problem`]s, are solved
 //! ([`solve`]), their fits tested ([`verdict`]) and run in order
-//! ([`pipeline`]).
+//! ([`pipeline`]), with the warnings of [`plausible`].
 
 pub mod aggregate;
 pub mod attitude;
@@ -11,6 +11,7 @@ pub mod datafile;
 pub mod jacobian;
 pub mod motion;
 pub mod pipeline;
+pub mod plausible;
 pub mod problem;
 pub mod recording;
 pub mod solve;

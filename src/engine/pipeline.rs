@@ -307,8 +307,9 @@ impl<'m> Runner<'m> {
         let mut offsets = vec![0.0; model.controls.len()];
         let mut truth_shift = vec![0.0; model.slots.len()];
         let last = opts.last.unwrap_or(model.stages.len() - 1);
+        warnings.extend(crate::engine::plausible::angles(model, opts.first.unwrap_or(0), last));
         for si in opts.first.unwrap_or(0)..=last.min(model.stages.len() - 1) {
-            let r = self.run_stage(si, opts, &results, &mut offsets, &mut truth_shift)?;
+            let r = self.run_stage(si, opts, &results, &mut offsets, &mut truth_shift, &mut warnings)?;
             let ok = r.status.ok();
             results.push(r);
             if !ok {
@@ -337,6 +338,7 @@ impl<'m> Runner<'m> {
         results: &[StageResult],
         offsets: &mut [f64],
         truth_shift: &mut [f64],
+        warnings: &mut Vec<Diagnostic>,
     ) -> Result<StageResult, Diagnostic> {
         let model = self.model;
         let stage = &model.stages[si];
@@ -361,6 +363,13 @@ impl<'m> Runner<'m> {
             }
             _ => data_files.is_none(),
         };
+        // Data read from a file at a unit factor from the model where the
+        // stage starts (only its first pass starts there).
+        if let Some(first) = data_files.and_then(|f| f.first())
+            && matches!(stage.source, StageSource::Schedule { .. } | StageSource::Time { .. })
+        {
+            warnings.extend(crate::engine::plausible::scale(model, stage, first, &values, offsets));
+        }
         let max_passes = stage.repeat.as_ref().map(|r| r.max as usize).unwrap_or(1);
         let mut passes: Vec<Pass> = Vec::new();
         let mut status = Status::Converged;
