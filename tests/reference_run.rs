@@ -85,7 +85,8 @@ fn simulate_then_run_with_data_equals_the_built_in_simulation() {
         let passes: Vec<calc::engine::data::Table> = s.passes.iter().filter_map(|p| p.rows.clone()).collect();
         let csv = calc::engine::datafile::write_csv(&m, &m.stages[s.stage], &passes);
         let id = sources.add("x.csv", "x.csv", csv.clone());
-        let back = calc::engine::datafile::parse_csv(&m, s.stage, &mut sources, id, &csv, &mut Vec::new()).expect("reads back");
+        let back = calc::engine::datafile::parse_csv(&m, s.stage, &mut sources, id, &csv, &mut Vec::new())
+            .expect("reads back");
         assert_eq!(back.len(), passes.len());
         for (a, b) in back.iter().zip(&passes) {
             assert_eq!(a.rows, b.rows, "rows differ after the round trip");

@@ -29,6 +29,7 @@ pub fn run(
     threads: Option<usize>,
     stage: Option<&str>,
     format: Format,
+    deny_warnings: bool,
 ) -> i32 {
     // A value no model could accept is a usage error, found before loading.
     if trials == 0 {
@@ -49,6 +50,11 @@ pub fn run(
         },
         None => None,
     };
+    // The trials simulate their data: only the model's angles can look wrong.
+    let warnings = calc::engine::plausible::angles(&model, 0, last.unwrap_or(model.stages.len().saturating_sub(1)));
+    if let Err(c) = super::warnings(&warnings, &sources, deny_warnings) {
+        return c;
+    }
     // A progress bar only for a person watching.
     let bar = (format == Format::Table && std::io::stderr().is_terminal()).then(|| {
         let b = indicatif::ProgressBar::new(trials as u64);

@@ -175,6 +175,9 @@ enum Command {
         stage: Option<String>,
         #[arg(long, value_enum, default_value = "table")]
         format: Format,
+        /// Treat plausibility warnings as errors (exit code 5).
+        #[arg(long)]
+        deny_warnings: bool,
     },
     /// Write the data a stage would see as CSV (the format `--data` reads),
     /// or a simulated recording (the format `--recording NAME=FILE` reads).
@@ -189,6 +192,9 @@ enum Command {
         seed: Option<u64>,
         #[arg(long = "set", value_name = "NAME=VALUE")]
         set: Vec<String>,
+        /// Treat plausibility warnings as errors (exit code 5).
+        #[arg(long)]
+        deny_warnings: bool,
     },
     /// Draw a stage's residuals (and, for a time series, the fit) as SVG files.
     Plot {
@@ -283,16 +289,16 @@ pub fn main() -> i32 {
         Command::Export { calibration, to, model, out, map, noise, value } => {
             apply::export(apply::ExportArgs { calibration, to, model, out, map, noise, value })
         }
-        Command::Simulate { file, stage, recording, seed, set } => {
-            run::simulate(&file, stage.as_deref(), recording.as_deref(), seed, &set)
+        Command::Simulate { file, stage, recording, seed, set, deny_warnings } => {
+            run::simulate(&file, stage.as_deref(), recording.as_deref(), seed, &set, deny_warnings)
         }
         Command::Analyze { file, stage, at, format } => analyze::analyze(&file, stage.as_deref(), at, format),
         Command::Compare { files, at, format } => analyze::compare(&files, at, format),
         Command::Design { file, stage, candidates, choose, format } => {
             design::run(&file, &stage, &candidates, choose, format)
         }
-        Command::Mc { file, trials, seed, threads, stage, format } => {
-            mc::run(&file, trials, seed, threads, stage.as_deref(), format)
+        Command::Mc { file, trials, seed, threads, stage, format, deny_warnings } => {
+            mc::run(&file, trials, seed, threads, stage.as_deref(), format, deny_warnings)
         }
         Command::Plot { file, stage, out, inputs } => plot::run(plot::PlotArgs { file, stage, out, inputs }),
         Command::Check { files, format } => check::run(&files, format),

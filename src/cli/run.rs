@@ -327,7 +327,14 @@ pub(super) fn run_to(model: &Model, sources: &Sources, opts: &Options, si: usize
     Ok(result)
 }
 
-pub fn simulate(file: &Path, stage: Option<&str>, recording: Option<&str>, seed: Option<u64>, set: &[String]) -> i32 {
+pub fn simulate(
+    file: &Path,
+    stage: Option<&str>,
+    recording: Option<&str>,
+    seed: Option<u64>,
+    set: &[String],
+    deny_warnings: bool,
+) -> i32 {
     let (sources, model) = match load(file, set) {
         Ok(x) => x,
         Err(c) => return c,
@@ -355,6 +362,9 @@ pub fn simulate(file: &Path, stage: Option<&str>, recording: Option<&str>, seed:
         Ok(r) => r,
         Err(c) => return c,
     };
+    if let Err(c) = super::warnings(&result.warnings, &sources, deny_warnings) {
+        return c;
+    }
     let sr = result.stages.last().expect("run_to ends at the stage");
     let passes: Vec<calc::engine::data::Table> = sr.passes.iter().filter_map(|p| p.rows.clone()).collect();
     super::out(&calc::engine::datafile::write_csv(&model, &model.stages[si], &passes));

@@ -489,22 +489,23 @@ fn read<R: BufRead>(
 /// The warning for a column the stage does not read, by what the name is.
 fn unused_column(model: &Model, stage: &Stage, want: &Columns, base: &str) -> Diagnostic {
     let name = base.strip_prefix("sigma ").map_or(base, str::trim);
-    let channel = model
-        .channels
-        .iter()
-        .find(|ch| (0..ch.len()).any(|k| ch.component_name(k) == name))
-        .map(|ch| ch.name.clone());
+    let channel =
+        model.channels.iter().find(|ch| (0..ch.len()).any(|k| ch.component_name(k) == name)).map(|ch| ch.name.clone());
     let known = channel.is_some() || model.controls.iter().any(|c| c.name == name);
     let msg = if let Some(ch) = channel {
         format!("column `{base}` is ignored: stage `{}` does not read channel `{ch}`", stage.name)
     } else if model.controls.iter().any(|c| c.name == name) {
-        format!("column `{base}` is ignored: control `{name}` is not a column of the schedule of stage `{}`", stage.name)
+        format!(
+            "column `{base}` is ignored: control `{name}` is not a column of the schedule of stage `{}`",
+            stage.name
+        )
     } else {
         format!("column `{base}` is ignored: it is not a column of stage `{}`", stage.name)
     };
     let mut names: Vec<String> = want.data.iter().map(|(c, k)| model.channels[*c].component_name(*k)).collect();
     names.extend(want.controls.iter().map(|c| model.controls[*c].name.clone()));
-    let mut d = Diagnostic::warning(Kind::Data, msg).with_note(format!("columns: pass, label or t, {}", names.join(", ")));
+    let mut d =
+        Diagnostic::warning(Kind::Data, msg).with_note(format!("columns: pass, label or t, {}", names.join(", ")));
     if !known && let Some(c) = crate::base::suggest::closest(name, names.iter().map(String::as_str)) {
         d = d.with_help(format!("did you mean `{c}`?"));
     }
