@@ -26,6 +26,8 @@ pub mod exit {
     pub const NOT_CONVERGED: i32 = 3;
     /// A stage converged, but its noise model rejects the fit (`poor_fit`).
     pub const POOR_FIT: i32 = 4;
+    /// Plausibility warnings under `--deny-warnings`.
+    pub const WARNINGS: i32 = 5;
     /// The command line itself is wrong.
     pub const USAGE: i32 = 64;
 }
@@ -70,6 +72,9 @@ pub struct Inputs {
     /// Read a recording of the model from another file.
     #[arg(long = "recording", value_name = "NAME=FILE")]
     pub recording: Vec<String>,
+    /// Treat plausibility warnings as errors (exit code 5).
+    #[arg(long)]
+    pub deny_warnings: bool,
 }
 
 #[derive(Subcommand)]
@@ -170,6 +175,9 @@ enum Command {
         stage: Option<String>,
         #[arg(long, value_enum, default_value = "table")]
         format: Format,
+        /// Treat plausibility warnings as errors (exit code 5).
+        #[arg(long)]
+        deny_warnings: bool,
     },
     /// Write the data a stage would see as CSV (the format `--data` reads),
     /// or a simulated recording (the format `--recording NAME=FILE` reads).
@@ -184,6 +192,9 @@ enum Command {
         seed: Option<u64>,
         #[arg(long = "set", value_name = "NAME=VALUE")]
         set: Vec<String>,
+        /// Treat plausibility warnings as errors (exit code 5).
+        #[arg(long)]
+        deny_warnings: bool,
     },
     /// Draw a stage's residuals (and, for a time series, the fit) as SVG files.
     Plot {
@@ -278,16 +289,16 @@ pub fn main() -> i32 {
         Command::Export { calibration, to, model, out, map, noise, value } => {
             apply::export(apply::ExportArgs { calibration, to, model, out, map, noise, value })
         }
-        Command::Simulate { file, stage, recording, seed, set } => {
-            run::simulate(&file, stage.as_deref(), recording.as_deref(), seed, &set)
+        Command::Simulate { file, stage, recording, seed, set, deny_warnings } => {
+            run::simulate(&file, stage.as_deref(), recording.as_deref(), seed, &set, deny_warnings)
         }
         Command::Analyze { file, stage, at, format } => analyze::analyze(&file, stage.as_deref(), at, format),
         Command::Compare { files, at, format } => analyze::compare(&files, at, format),
         Command::Design { file, stage, candidates, choose, format } => {
             design::run(&file, &stage, &candidates, choose, format)
         }
-        Command::Mc { file, trials, seed, threads, stage, format } => {
-            mc::run(&file, trials, seed, threads, stage.as_deref(), format)
+        Command::Mc { file, trials, seed, threads, stage, format, deny_warnings } => {
+            mc::run(&file, trials, seed, threads, stage.as_deref(), format, deny_warnings)
         }
         Command::Plot { file, stage, out, inputs } => plot::run(plot::PlotArgs { file, stage, out, inputs }),
         Command::Check { files, format } => check::run(&files, format),
@@ -311,6 +322,29 @@ pub fn load_or_report(file: &std::path::Path) -> Result<(calc::base::source::Sou
             Err(exit::MODEL)
         }
     }
+}
+
+/// Prints plausibility warnings on standard error, rendered, then their
+/// count. With `deny` (`--deny-warnings`) they are errors: rendered as
+/// such, and the exit code [`exit::WARNINGS`] to return.
+pub fn warnings(ws: &[calc::Diagnostic], sources: &calc::base::source::Sources, deny: bool) -> Result<(), i32> {
+    if ws.is_empty() {
+        return Ok(());
+    }
+    let n = ws.len();
+    let s = if n == 1 { "" } else { "s" };
+    if deny {
+        let errs: Vec<calc::Diagnostic> = ws
+            .iter()
+            .map(|w| calc::Diagnostic { severity: calc::base::diagnostic::Severity::Error, ..w.clone() })
+            .collect();
+        eprint!("{}", calc::base::diagnostic::render_all(&errs, sources));
+        eprintln!("error: {n} warning{s} denied (--deny-warnings)");
+        return Err(exit::WARNINGS);
+    }
+    eprint!("{}", calc::base::diagnostic::render_all(ws, sources));
+    eprintln!("{n} warning{s}");
+    Ok(())
 }
 
 /// Writes to stdout; a closed pipe (`calc ... | head`) is not an error.
