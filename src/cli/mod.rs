@@ -10,6 +10,7 @@ mod lsp;
 mod mc;
 mod noise;
 mod plot;
+mod report;
 mod run;
 
 use clap::{Parser, Subcommand, ValueEnum};
@@ -196,6 +197,16 @@ enum Command {
         #[command(flatten)]
         inputs: Inputs,
     },
+    /// Run the model and write one self-contained HTML page: estimates, fit verdicts, what the data cannot
+    /// determine, correlations, residual plots, errors against the truth.
+    Report {
+        file: PathBuf,
+        /// The HTML file to write (atomically).
+        #[arg(long, value_name = "REPORT.html")]
+        out: PathBuf,
+        #[command(flatten)]
+        inputs: Inputs,
+    },
     /// Allan deviation of a still stretch of recordings, fitted noise terms and `noise` lines.
     Noise {
         file: PathBuf,
@@ -290,6 +301,7 @@ pub fn main() -> i32 {
             mc::run(&file, trials, seed, threads, stage.as_deref(), format)
         }
         Command::Plot { file, stage, out, inputs } => plot::run(plot::PlotArgs { file, stage, out, inputs }),
+        Command::Report { file, out, inputs } => report::run(report::ReportArgs { file, out, inputs }),
         Command::Check { files, format } => check::run(&files, format),
         Command::Fmt { files, check } => fmt::run(&files, check),
         Command::Lsp => lsp::run(),

@@ -5,6 +5,7 @@
 pub mod apply;
 pub mod calfile;
 pub mod export;
+pub mod html;
 pub mod noise;
 #[cfg(feature = "plot")]
 pub mod plot;

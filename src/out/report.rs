@@ -424,7 +424,7 @@ fn intervals_report(model: &Model, r: &StageResult) -> Option<IntervalsReport> {
     })
 }
 
-fn intervals_line(iv: &IntervalsReport) -> String {
+pub(crate) fn intervals_line(iv: &IntervalsReport) -> String {
     let mut out = match iv.threshold {
         Some(t) => format!(
             "intervals: {} of `{}`, detected at threshold {} x the initial variance\n",
@@ -453,7 +453,7 @@ fn intervals_line(iv: &IntervalsReport) -> String {
 
 /// The fit verdict in words: `fit: chi2 36.3 on 36 degrees of freedom,
 /// p = 0.45`, the poor and accepted cases, or why there is no test.
-fn fit_line(f: &FitReport) -> String {
+pub(crate) fn fit_line(f: &FitReport) -> String {
     let Some(p) = f.p else {
         return format!("  fit not tested: {}\n", f.note.as_deref().unwrap_or(""));
     };
