@@ -169,7 +169,11 @@ fn reference_report_holds_the_run_and_loads_nothing() {
     // Correlations above 0.9, and the errors against the truth.
     let fine = section(&html, "stage-1");
     for c in stages[1]["correlated"].as_array().unwrap() {
-        let pair = format!("<td><code>{}</code></td><td><code>{}</code></td>", c["a"].as_str().unwrap(), c["b"].as_str().unwrap());
+        let pair = format!(
+            "<td><code>{}</code></td><td class=\"text\"><code>{}</code></td>",
+            c["a"].as_str().unwrap(),
+            c["b"].as_str().unwrap()
+        );
         assert!(fine.contains(&pair), "correlation {pair}");
     }
     let summary = section(&html, "summary");

@@ -63,10 +63,15 @@ pub fn run(args: ReportArgs) -> i32 {
     for sr in &result.stages {
         let st = &model.stages[sr.stage];
         let p = if !st.sets.is_empty() {
-            StagePlots { note: Some("computed in closed form (`set` lines): no residuals to plot".into()), ..Default::default() }
+            StagePlots {
+                note: Some("computed in closed form (`set` lines): no residuals to plot".into()),
+                ..Default::default()
+            }
         } else if matches!(st.source, StageSource::Estimates) {
             StagePlots {
-                note: Some("reads no measurements (its observations compare earlier estimates): no rows to plot over".into()),
+                note: Some(
+                    "reads no measurements (its observations compare earlier estimates): no rows to plot over".into(),
+                ),
                 ..Default::default()
             }
         } else {

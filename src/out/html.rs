@@ -44,6 +44,29 @@ pub fn escape(text: &str) -> String {
     out
 }
 
+/// Escaped text in which each pair of backticks marks code, as in the
+/// messages of `calc run` (`p_min = 0`): the code is set as `<code>`.
+fn prose(text: &str) -> String {
+    let parts: Vec<&str> = text.split('`').collect();
+    let mut out = String::new();
+    for (k, part) in parts.iter().enumerate() {
+        let inside = k % 2 == 1 && k + 1 < parts.len();
+        match (inside, k) {
+            (true, _) => out.push_str(&format!("<code>{}</code>", escape(part))),
+            // A backtick without its pair stays a backtick.
+            (false, 0) => out.push_str(&escape(part)),
+            (false, _) if k % 2 == 1 => out.push_str(&format!("`{}", escape(part))),
+            (false, _) => out.push_str(&escape(part)),
+        }
+    }
+    out
+}
+
+/// `n` and the noun, singular for one.
+fn count(n: usize, noun: &str) -> String {
+    format!("{n} {noun}{}", if n == 1 { "" } else { "s" })
+}
+
 const STYLE: &str = "
 :root { color-scheme: light; }
 body { font-family: system-ui, -apple-system, 'Segoe UI', Roboto, 'DejaVu Sans', sans-serif; margin: 0; color: #1d1d1f;
@@ -160,7 +183,7 @@ fn status_badge(status: &str) -> String {
 fn overview(h: &mut String, r: &RunReport, stopped: &[String]) {
     h.push_str("<section id=\"overview\">\n<h2>Stages</h2>\n");
     h.push_str(
-        "<table>\n<tr><th>stage</th><th>solver</th><th>status</th><th>fit</th><th>chi2</th><th>dof</th>\
+        "<table>\n<tr><th>stage</th><th class=\"text\">solver</th><th class=\"text\">status</th><th class=\"text\">fit</th><th>chi2</th><th>dof</th>\
          <th>p</th><th>rank</th><th>not determined</th><th>rows</th></tr>\n",
     );
     for (k, s) in r.stages.iter().enumerate() {
@@ -171,7 +194,7 @@ fn overview(h: &mut String, r: &RunReport, stopped: &[String]) {
             (g(s.fit.chi2, 4), s.fit.dof.to_string(), s.fit.p.map(|p| g(p, 3)).unwrap_or_else(|| "-".into()))
         };
         h.push_str(&format!(
-            "<tr><td><a href=\"#stage-{k}\">{}</a></td><td>{}</td><td>{}</td><td>{}</td><td class=\"num\">{chi2}</td>\
+            "<tr><td><a href=\"#stage-{k}\">{}</a></td><td class=\"text\">{}</td><td class=\"text\">{}</td><td class=\"text\">{}</td><td class=\"num\">{chi2}</td>\
              <td class=\"num\">{dof}</td><td class=\"num\">{p}</td><td class=\"num\">{} of {}</td>\
              <td class=\"num\">{}</td><td class=\"num\">{}</td></tr>\n",
             escape(&s.name),
@@ -186,7 +209,7 @@ fn overview(h: &mut String, r: &RunReport, stopped: &[String]) {
     }
     h.push_str("</table>\n");
     for line in stopped {
-        h.push_str(&format!("<p class=\"warn\">{}</p>\n", escape(line)));
+        h.push_str(&format!("<p class=\"warn\">{}</p>\n", prose(line)));
     }
     if r.summary.is_some() {
         h.push_str("<p class=\"note\"><a href=\"#summary\">Errors against the simulated truth</a></p>\n");
@@ -203,10 +226,10 @@ fn stage(h: &mut String, k: usize, s: &StageReport, plots: Option<&StagePlots>) 
     ));
     estimates(h, s);
     if let Some(iv) = &s.intervals {
-        h.push_str(&format!("<p>{}</p>\n", escape(intervals_line(iv).trim())));
+        h.push_str(&format!("<p>{}</p>\n", prose(intervals_line(iv).trim())));
     }
     if s.solver == "closed form" {
-        h.push_str(&format!("<p>computed in closed form from {} intervals</p>\n", s.rows));
+        h.push_str(&format!("<p>computed in closed form from {}</p>\n", count(s.rows, "interval")));
     } else {
         let passes = if s.passes > 1 { format!(" in {} passes", s.passes) } else { String::new() };
         let priors = if s.data_rank < s.rank {
@@ -215,13 +238,12 @@ fn stage(h: &mut String, k: usize, s: &StageReport, plots: Option<&StagePlots>) 
             String::new()
         };
         h.push_str(&format!(
-            "<p>{} iteration{}{passes}, rank {} of {}{priors}, residual RMS {} (whitened), {} rows</p>\n",
-            s.iterations,
-            if s.iterations == 1 { "" } else { "s" },
+            "<p>{}{passes}, rank {} of {}{priors}, residual RMS {} (whitened), {}</p>\n",
+            count(s.iterations, "iteration"),
             s.rank,
             s.unknowns,
             g(s.residual_rms, 4),
-            s.rows
+            count(s.rows, "row")
         ));
         verdict(h, &s.fit);
         observations(h, s);
@@ -253,7 +275,7 @@ fn stage(h: &mut String, k: usize, s: &StageReport, plots: Option<&StagePlots>) 
         ));
     }
     if let Some(m) = &s.message {
-        h.push_str(&format!("<p class=\"note\">note: {}</p>\n", escape(m)));
+        h.push_str(&format!("<p class=\"note\">note: {}</p>\n", prose(m)));
     }
     if let Some(p) = plots {
         if !p.svgs.is_empty() {
@@ -265,7 +287,7 @@ fn stage(h: &mut String, k: usize, s: &StageReport, plots: Option<&StagePlots>) 
             h.push_str("</figure>\n");
         }
         if let Some(n) = &p.note {
-            h.push_str(&format!("<p class=\"note\">{}</p>\n", escape(n)));
+            h.push_str(&format!("<p class=\"note\">{}</p>\n", prose(n)));
         }
     }
     h.push_str("</section>\n");
@@ -334,7 +356,7 @@ fn verdict(h: &mut String, f: &FitReport) {
     }
     // The sentence `calc run` prints, and its hint on the next line.
     for line in fit_line(f).lines() {
-        h.push_str(&format!("<p>{}</p>\n", escape(line.trim())));
+        h.push_str(&format!("<p>{}</p>\n", prose(line.trim())));
     }
 }
 
@@ -382,10 +404,10 @@ fn determination(h: &mut String, s: &StageReport) {
         h.push_str("</ul>\n");
     }
     if !s.correlated.is_empty() {
-        h.push_str("<h3>Correlations above 0.9</h3>\n<table>\n<tr><th>parameter</th><th>parameter</th><th>correlation</th></tr>\n");
+        h.push_str("<h3>Correlations above 0.9</h3>\n<table>\n<tr><th>parameter</th><th class=\"text\">parameter</th><th>correlation</th></tr>\n");
         for c in &s.correlated {
             h.push_str(&format!(
-                "<tr><td><code>{}</code></td><td><code>{}</code></td><td class=\"num\">{:+.3}</td></tr>\n",
+                "<tr><td><code>{}</code></td><td class=\"text\"><code>{}</code></td><td class=\"num\">{:+.3}</td></tr>\n",
                 escape(&c.a),
                 escape(&c.b),
                 c.rho
@@ -396,7 +418,7 @@ fn determination(h: &mut String, s: &StageReport) {
     if !s.poorly_determined.is_empty() {
         h.push_str(&format!(
             "<h3>Poorly determined</h3>\n<p class=\"note\">sigma over {}x what the data would give it alone</p>\n\
-             <table>\n<tr><th>parameter</th><th>inflation</th><th>most correlated with</th><th>correlation</th></tr>\n",
+             <table>\n<tr><th>parameter</th><th>inflation</th><th class=\"text\">most correlated with</th><th>correlation</th></tr>\n",
             g(POOR_INFLATION, 3)
         ));
         for p in &s.poorly_determined {
@@ -405,7 +427,7 @@ fn determination(h: &mut String, s: &StageReport) {
                 None => ("-".into(), "-".into()),
             };
             h.push_str(&format!(
-                "<tr><td><code>{}</code></td><td class=\"num\">{}x</td><td>{with}</td><td class=\"num\">{rho}</td></tr>\n",
+                "<tr><td><code>{}</code></td><td class=\"num\">{}x</td><td class=\"text\">{with}</td><td class=\"num\">{rho}</td></tr>\n",
                 escape(&p.name),
                 g(p.inflation, 3)
             ));
@@ -458,6 +480,14 @@ mod tests {
     fn escapes_markup_and_quotes() {
         assert_eq!(escape(r#"<b>&"x"'y'"#), "&lt;b&gt;&amp;&quot;x&quot;&#39;y&#39;");
         assert_eq!(escape("plain"), "plain");
+    }
+
+    #[test]
+    fn backticks_mark_code() {
+        assert_eq!(prose("sets `p_min = 0` <"), "sets <code>p_min = 0</code> &lt;");
+        assert_eq!(prose("`a` and `b<`"), "<code>a</code> and <code>b&lt;</code>");
+        assert_eq!(prose("one ` alone"), "one ` alone");
+        assert_eq!(prose("`a` b `c"), "<code>a</code> b `c");
     }
 
     #[test]
