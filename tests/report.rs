@@ -203,6 +203,36 @@ fn reference_report_holds_the_run_and_loads_nothing() {
     }
 }
 
+/// The peer models (recordings, interval sets, motion between them): every
+/// stage in the page, tags that nest, nothing loaded.
+#[test]
+fn peer_reports_hold_every_stage() {
+    for peer in &peers() {
+        let dir = Dir::new("peer");
+        let (_, html) = report(&dir, peer);
+        nesting(&html).unwrap_or_else(|e| panic!("{peer}: the page's tags do not nest: {e}"));
+        assert!(!html.contains("http://") && !html.contains("https://") && !html.contains("src="), "{peer}");
+        let model = common::model(peer);
+        for (k, st) in model.stages.iter().enumerate() {
+            let sec = section(&html, &format!("stage-{k}"));
+            assert!(sec.contains(&format!("<h2>stage {} ", calc::out::html::escape(&st.name))), "{peer}: {}", st.name);
+        }
+    }
+}
+
+/// Every model in `models/peers`.
+fn peers() -> Vec<String> {
+    let mut p: Vec<String> = std::fs::read_dir(root().join("models/peers"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".cal"))
+        .map(|n| format!("models/peers/{n}"))
+        .collect();
+    p.sort();
+    assert!(p.len() >= 3, "{p:?}");
+    p
+}
+
 #[test]
 fn model_text_is_escaped() {
     let dir = Dir::new("escape");
@@ -306,5 +336,12 @@ fn loads_in_headless_chromium() {
     assert!(dom.contains("id=\"summary\"") && dom.trim_end().ends_with("</html>"));
     if let Ok(keep) = std::env::var("CALC_REPORT_SCREENSHOT") {
         std::fs::copy(&png, keep).unwrap();
+    }
+    for peer in &peers() {
+        let dir = Dir::new("chromium-peer");
+        let (page, html) = report(&dir, peer);
+        let (dom, console) = chromium(&exe, &page, &dir.file("report.png"), &dir);
+        assert!(console.is_empty(), "{peer}: console messages:\n{}", console.join("\n"));
+        assert_eq!(dom.matches("<svg").count(), html.matches("<svg").count(), "{peer}");
     }
 }
