@@ -191,7 +191,12 @@ fn overview(h: &mut String, r: &RunReport, stopped: &[String]) {
         let (chi2, dof, p) = if closed {
             ("-".to_string(), "-".to_string(), "-".to_string())
         } else {
-            (g(s.fit.chi2, 4), s.fit.dof.to_string(), s.fit.p.map(|p| g(p, 3)).unwrap_or_else(|| "-".into()))
+            // Untested (a solve that did not converge, `sigma auto`): the
+            // degrees of freedom and p belong to no test.
+            match s.fit.p {
+                Some(p) => (g(s.fit.chi2, 4), s.fit.dof.to_string(), g(p, 3)),
+                None => (g(s.fit.chi2, 4), "-".to_string(), "-".to_string()),
+            }
         };
         h.push_str(&format!(
             "<tr><td><a href=\"#stage-{k}\">{}</a></td><td class=\"text\">{}</td><td class=\"text\">{}</td><td class=\"text\">{}</td><td class=\"num\">{chi2}</td>\
