@@ -129,7 +129,7 @@ fn reference_report_holds_the_run_and_loads_nothing() {
     let cal: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
     let hash = cal["model"]["sha256"].as_str().unwrap();
     assert_eq!(hash.len(), 64);
-    assert!(section(&html, "provenance").contains(&hash), "the model hash {hash}");
+    assert!(section(&html, "provenance").contains(hash), "the model hash {hash}");
     assert!(html.contains(&format!("<h1>{}</h1>", calc::out::html::escape(&model.name))));
 
     // Every stage, with its fit verdict as `calc run` computes it.
