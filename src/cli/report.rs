@@ -3,8 +3,8 @@
 //! plots inline, written atomically.
 
 use super::exit;
-use super::run::{failure, load, parse_pairs, read_data, read_recordings};
-use calc::engine::pipeline::{self, Options};
+use super::run::{failure, load, parse_pairs, read_data, read_recordings, run_warned};
+use calc::engine::pipeline::Options;
 use calc::lang::model::StageSource;
 use calc::out::calfile::{CalFile, DataInput, Provenance};
 use calc::out::html::StagePlots;
@@ -52,17 +52,10 @@ pub fn run(args: ReportArgs) -> i32 {
         }
     };
     let opts = Options { seed: args.inputs.seed, keep_rows: true, data, recordings, ..Options::default() };
-    let result = match pipeline::run(&model, &opts) {
+    let result = match run_warned(&model, &sources, &opts, &mut warnings, args.inputs.deny_warnings) {
         Ok(r) => r,
-        Err(d) => {
-            eprint!("{}", d.render(&sources));
-            return super::error_code(&d);
-        }
+        Err(c) => return c,
     };
-    warnings.extend(result.warnings.iter().cloned());
-    if let Err(c) = super::warnings(&warnings, &sources, args.inputs.deny_warnings) {
-        return c;
-    }
     let report = RunReport::new(&model, &result);
     let mut plots = Vec::new();
     for sr in &result.stages {

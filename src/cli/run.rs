@@ -218,17 +218,10 @@ pub fn run(args: RunArgs) -> i32 {
             return c;
         }
     }
-    let result = match pipeline::run(&model, &opts) {
+    let result = match run_warned(&model, &sources, &opts, &mut warnings, args.inputs.deny_warnings) {
         Ok(r) => r,
-        Err(d) => {
-            eprint!("{}", d.render(&sources));
-            return super::error_code(&d);
-        }
+        Err(c) => return c,
     };
-    warnings.extend(result.warnings.iter().cloned());
-    if let Err(c) = super::warnings(&warnings, &sources, args.inputs.deny_warnings) {
-        return c;
-    }
     let report = RunReport::new(&model, &result);
     let text = match args.format {
         Format::Table => report.render(),
@@ -395,4 +388,25 @@ fn simulate_recording(model: &Model, sources: &Sources, name: &str, seed: Option
             super::error_code(&d)
         }
     }
+}
+
+/// Runs the stages, then prints the warnings of the data and the run
+/// (`warnings` gets the run's), denying them with `deny`.
+pub(super) fn run_warned(
+    model: &Model,
+    sources: &Sources,
+    opts: &Options,
+    warnings: &mut Vec<calc::Diagnostic>,
+    deny: bool,
+) -> Result<calc::engine::pipeline::RunResult, i32> {
+    let result = match pipeline::run(model, opts) {
+        Ok(r) => r,
+        Err(d) => {
+            eprint!("{}", d.render(sources));
+            return Err(super::error_code(&d));
+        }
+    };
+    warnings.extend(result.warnings.iter().cloned());
+    super::warnings(warnings, sources, deny)?;
+    Ok(result)
 }

@@ -313,16 +313,9 @@ impl Entry {
                                     let p = it.current();
                                     let a: [f64; 9] = std::array::from_fn(|k| induced(k / 3, k % 3));
                                     // turn += h^2 P' A P
-                                    for u in 0..3 {
-                                        for v in 0..3 {
-                                            let mut acc = 0.0;
-                                            for k in 0..3 {
-                                                for l in 0..3 {
-                                                    acc += p[k * 3 + u] * a[k * 3 + l] * p[l * 3 + v];
-                                                }
-                                            }
-                                            turn[u * 3 + v] += h * h * acc;
-                                        }
+                                    let pap = congruence(&p, &a, true);
+                                    for (t, x) in turn.iter_mut().zip(pap) {
+                                        *t += h * h * x;
                                     }
                                 }
                             }
@@ -390,23 +383,27 @@ impl Entry {
     }
 }
 
+/// `P A P'` of 3 x 3 row-major matrices, or `P' A P` with `transposed`.
+fn congruence(p: &[f64], a: &[f64; 9], transposed: bool) -> [f64; 9] {
+    let at = |r: usize, c: usize| if transposed { p[c * 3 + r] } else { p[r * 3 + c] };
+    std::array::from_fn(|k| {
+        let (u, v) = (k / 3, k % 3);
+        let mut acc = 0.0;
+        for i in 0..3 {
+            for j in 0..3 {
+                acc += at(u, i) * a[i * 3 + j] * at(v, j);
+            }
+        }
+        acc
+    })
+}
+
 /// The covariance of the nine elements of a passive rotation `p` whose
 /// small error is a rotation vector `e` at the end, `p + dp = (I - [e]x) p`,
 /// with covariance `P_end turn P_end'`.
 fn rotation_cov(p: &[f64], turn: &[f64; 9], cov: &mut [f64]) {
     // The rotation vector's covariance in the end frame.
-    let mut st = [0.0; 9];
-    for u in 0..3 {
-        for v in 0..3 {
-            let mut acc = 0.0;
-            for k in 0..3 {
-                for l in 0..3 {
-                    acc += p[u * 3 + k] * turn[k * 3 + l] * p[v * 3 + l];
-                }
-            }
-            st[u * 3 + v] = acc;
-        }
-    }
+    let st = congruence(p, turn, false);
     // g[k][j]: element k of -[e_j]x p.
     let mut g = [[0.0; 3]; 9];
     for (j, e) in [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]].iter().enumerate() {
