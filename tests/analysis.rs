@@ -90,12 +90,17 @@ fn device_level_estimators_reach_the_bound() {
     let opts = McOptions { trials: 200, seed: Some(11), threads: None, last: m.stage("fine"), progress: None };
     let r = monte_carlo(&m, &opts).expect("runs");
     assert_eq!(r.failed, 0);
+    // The fine stage's installation angles take the coarse stage's K2
+    // uncertainty (`consider`) through their prior, which the trials hold
+    // at the same K2: about the target only their lower limit holds.
+    // Against the truth every fine parameter reaches 0.8 (issue 13).
     for p in &r.params {
         let e = p.efficiency_about_target.expect("bounded");
-        assert!(e > 0.7 && e < 1.4, "{} {}: efficiency about target {e}", p.stage, p.name);
-        if p.stage == "fine" && !p.name.starts_with("beta") {
+        let carried = p.stage == "fine" && p.name.starts_with("beta");
+        assert!(e > 0.7 && (carried || e < 1.4), "{} {}: efficiency about target {e}", p.stage, p.name);
+        if p.stage == "fine" {
             let e = p.efficiency.expect("truth");
-            assert!(e > 0.7, "{}: efficiency {e}", p.name);
+            assert!(e > 0.8, "{}: efficiency {e}", p.name);
         }
     }
 }
@@ -141,4 +146,42 @@ fn design_beats_or_matches_the_paper_schedule() {
     let text = format!("control t1, t2, t3 : rad\n{}", d.text);
     let l = calc::lang::loader::load_str("designed.cal", &text, &common::path("tests"));
     assert!(l.result.is_ok(), "{}", calc::base::diagnostic::render_all(l.diagnostics(), &l.sources));
+}
+
+#[test]
+fn a_stage_measuring_what_an_earlier_one_left_is_compared_with_each_trials_target() {
+    // `second` estimates r = b - b_first, which changes from trial to
+    // trial. About each trial's own target the spread is that of its own
+    // data (first principles: sigma / sqrt(4)), so the efficiency is 1
+    // within the sampling error of 400 trials (sd sqrt(2/400) = 0.07);
+    // about one noise-free target it would be 0.5 (the first stage's error
+    // has the same variance).
+    let s = common::Scratch::new(
+        "mc-targets.cal",
+        "model \"targets\"
+        control u : 1
+        param b = 0
+        measure y : 1 = b + 0 * u noise 0.1 at 1 Hz
+        schedule pts (u) dwell 1 s { 1: 1  2: 2  3: 3  4: 4 }
+        stage first on pts {
+          observe y
+          estimate b
+        }
+        stage second on pts from first {
+          param r = 0
+          observe left: y - b ~ r
+          estimate r
+        }
+        simulate { truth b = 1 }",
+    );
+    let m = calc::load(s.path()).unwrap();
+    let opts = McOptions { trials: 400, seed: Some(3), threads: None, last: None, progress: None };
+    let r = monte_carlo(&m, &opts).expect("runs");
+    use calc::study::montecarlo::TargetKind;
+    let first = r.params.iter().find(|p| p.stage == "first").unwrap();
+    assert_eq!(first.target_kind, TargetKind::NoiseFree);
+    let second = r.params.iter().find(|p| p.stage == "second").unwrap();
+    assert_eq!(second.target_kind, TargetKind::GivenEarlier);
+    let e = second.efficiency_about_target.unwrap();
+    assert!(e > 0.78 && e < 1.25, "efficiency about each trial's target {e}");
 }

@@ -364,14 +364,16 @@ fn a_stage_that_cannot_converge_exits_3_and_names_the_combination() {
 
 #[test]
 fn set_overrides_a_constant() {
-    let a = calc(&["run", REF, "--stage", "coarse", "--format", "json", "--set", "coarse_dwell=80 s"]);
+    let a = calc(&["run", REF, "--stage", "fine", "--format", "json", "--set", "fine_dwell=40 min"]);
     assert_eq!(a.status.code(), Some(0), "{}", stderr(&a));
     let v: serde_json::Value = serde_json::from_str(&stdout(&a)).unwrap();
-    // Four times the dwell halves the bias sigma (first principles: 1/sqrt(n)).
-    let b = calc(&["run", REF, "--stage", "coarse", "--format", "json"]);
+    // Four times the dwell halves the fine stage's bias sigma (first
+    // principles: 1/sqrt(n); the coarse stage's sigmas carry its considered
+    // K2 as well).
+    let b = calc(&["run", REF, "--stage", "fine", "--format", "json"]);
     let w: serde_json::Value = serde_json::from_str(&stdout(&b)).unwrap();
-    let s80 = v["stages"][0]["params"][3]["sigma_si"].as_f64().unwrap();
-    let s20 = w["stages"][0]["params"][3]["sigma_si"].as_f64().unwrap();
+    let s80 = v["stages"][1]["params"][3]["sigma_si"].as_f64().unwrap();
+    let s20 = w["stages"][1]["params"][3]["sigma_si"].as_f64().unwrap();
     assert!((s20 / s80 - 2.0).abs() < 1e-6, "{s20} {s80}");
     let bad = calc(&["run", REF, "--set", "coarse_dwel=80 s"]);
     assert_eq!(bad.status.code(), Some(1));

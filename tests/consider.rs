@@ -57,3 +57,60 @@ fn a_considered_parameter_adds_its_variance_through_the_sensitivity() {
     assert_eq!(v("held"), v("carried"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A stage that holds `c` at 0 while the data have c = 0.5, and considers
+/// it with a declared standard deviation.
+const DECLARED: &str = "
+model \"consider, declared\"
+control u : 1
+param c = 0
+param a = 0
+measure y : 1 = a + c * u noise 0.01 at 1 Hz
+schedule pts (u) dwell 1 s { 1: 1  2: 2  3: 3 }
+stage held on pts {
+  observe y
+  estimate a
+  fix c = 0
+  consider c prior 0.5
+}
+simulate {
+  truth c = 0.5
+  truth a = 2
+}
+";
+
+#[test]
+fn a_declared_prior_is_carried_and_the_fit_test_lets_the_parameter_move() {
+    let s = common::Scratch::new("consider-declared.cal", DECLARED);
+    let m = calc::load(s.path()).unwrap();
+    let opts = calc::Options { noise_free: true, ..calc::Options::default() };
+    let r = calc::run(&m, &opts).unwrap();
+    // First principles, u = 1, 2, 3 and sigma = 0.01: with c held at 0 the
+    // estimate is mean(y) = 2 + 0.5 * 2 and the residuals 0.5 (u - 2), so
+    // chi2 = 0.5 / 1e-4 = 5000. Free within sigma_c = 0.5 the minimum of
+    // (0.5 - c)^2 * 2 / sigma^2 + c^2 / sigma_c^2 is
+    // 0.25 * (2e4 * 4) / (2e4 + 4) = 0.99980, on 3 - 1 = 2 degrees of
+    // freedom: p = exp(-0.9998 / 2).
+    let rep = r.report();
+    let fit = &rep.stages[0].fit;
+    assert!((fit.chi2 - 5000.0).abs() < 1e-6, "{}", fit.chi2);
+    let want = 0.25 * 2e4 * 4.0 / (2e4 + 4.0);
+    let got = fit.chi2_considered.expect("considered");
+    assert!((got - want).abs() < 1e-9 * want, "{got} vs {want}");
+    assert_eq!(fit.dof, 2);
+    assert!((fit.p.unwrap() - (-want / 2.0).exp()).abs() < 1e-9);
+    assert_eq!(fit.result, "good");
+    // var(a) = sigma^2 / 3 + mean(u)^2 sigma_c^2.
+    let sigma = r.stage("held").unwrap().estimates()[0].sigma_si.unwrap();
+    let carried = (1e-4f64 / 3.0 + 4.0 * 0.25).sqrt();
+    assert!((sigma / carried - 1.0).abs() < 1e-9, "{sigma} vs {carried}");
+}
+
+#[test]
+fn without_the_prior_the_same_misfit_is_a_poor_fit() {
+    let s = common::Scratch::new("consider-none.cal", &DECLARED.replace("  consider c prior 0.5\n", ""));
+    let m = calc::load(s.path()).unwrap();
+    let opts = calc::Options { noise_free: true, ..calc::Options::default() };
+    let r = calc::run(&m, &opts).unwrap();
+    assert_eq!(r.report().stages[0].fit.result, "poor");
+}

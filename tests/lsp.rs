@@ -231,7 +231,7 @@ fn completion_offers_the_names_in_scope() {
         assert!(in_corrected.contains(&want.to_string()), "{want} not in {in_corrected:?}");
     }
     assert!(!in_corrected.contains(&"grad".to_string()), "separation's own parameter leaks");
-    let in_separation = names(&mut c, "let sL = sin(lat)\n  let cL = cos(lat)\n  # Group");
+    let in_separation = names(&mut c, "let k = g * (K2 - fine.K2)\n  # Group");
     assert!(in_separation.contains(&"grad".to_string()));
     assert!(!in_separation.contains(&"gr".to_string()));
     assert_eq!(c.shutdown(), Some(0));

@@ -448,3 +448,39 @@ stage fit on pts dwell 1 s {
         }
     }
 }
+
+#[test]
+fn the_covariance_of_a_min_norm_gauge_is_that_of_its_choice() {
+    // y = a + b sees only the sum s, var(s) = sigma^2 / n. The gauge takes
+    // the smallest change in show units (a in ppm, b in ppb): minimising
+    // (a / 1e-6)^2 + (b / 1e-9)^2 on a + b = s gives a = s w_a and b = s w_b
+    // with w_a = 1e-12 / (1e-12 + 1e-18), w_b = 1e-18 / (1e-12 + 1e-18)
+    // (Lagrange), so sigma_a = w_a sigma / sqrt(n), sigma_b = w_b sigma /
+    // sqrt(n), and their correlation is 1.
+    let m = model(
+        "model \"gauge\"
+        control u : 1
+        param a = 0 show ppm
+        param b = 0 show ppb
+        measure y : 1 = a + b + 0 * u noise 0.01 at 1 Hz
+        schedule pts (u) dwell 1 s { 1: 1  2: 2  3: 3  4: 4 }
+        stage s on pts {
+          observe y
+          estimate a, b
+          gauge min_norm a, b
+        }
+        simulate { truth a = 1e-3  truth b = 0 }",
+    );
+    let r = run(&m, &Options { noise_free: true, ..Options::default() }).unwrap();
+    let st = &r.stages[0];
+    assert_eq!(st.status, Status::Converged);
+    let c = st.covariance.as_ref().unwrap();
+    let (wa, wb) = (1e-12 / (1e-12 + 1e-18), 1e-18 / (1e-12 + 1e-18));
+    let s = 0.01 / 2.0;
+    assert!((c[(0, 0)].sqrt() / (wa * s) - 1.0).abs() < 1e-9, "{}", c[(0, 0)].sqrt());
+    assert!((c[(1, 1)].sqrt() / (wb * s) - 1.0).abs() < 1e-6, "{}", c[(1, 1)].sqrt());
+    assert!((c[(0, 1)] / (c[(0, 0)] * c[(1, 1)]).sqrt() - 1.0).abs() < 1e-6);
+    // The estimate is the same choice: a carries the sum.
+    let a = st.values[m.slot("a").unwrap()];
+    assert!((a / (wa * 1e-3) - 1.0).abs() < 1e-9, "{a}");
+}

@@ -3,7 +3,7 @@
 use super::{Format, exit};
 use calc::study::montecarlo::{McOptions, monte_carlo};
 use std::io::IsTerminal;
-use std::path::Path;
+use std::path::PathBuf;
 
 /// The exit code of a Monte Carlo error: a noise-free run that does not
 /// converge is a stage that did not converge (3), one that fits poorly a
@@ -22,25 +22,29 @@ fn code(d: &calc::Diagnostic) -> i32 {
     }
 }
 
-pub fn run(
-    file: &Path,
-    trials: usize,
-    seed: Option<u64>,
-    threads: Option<usize>,
-    stage: Option<&str>,
-    format: Format,
-    deny_warnings: bool,
-) -> i32 {
+pub struct McArgs {
+    pub file: PathBuf,
+    pub trials: usize,
+    pub seed: Option<u64>,
+    pub threads: Option<usize>,
+    pub stage: Option<String>,
+    pub set: Vec<String>,
+    pub format: Format,
+    pub deny_warnings: bool,
+}
+
+pub fn run(args: &McArgs) -> i32 {
+    let McArgs { ref file, trials, seed, threads, ref stage, ref set, format, deny_warnings } = *args;
     // A value no model could accept is a usage error, found before loading.
     if trials == 0 {
         eprintln!("error: --trials must be at least 1");
         return exit::USAGE;
     }
-    let (sources, model) = match super::load_or_report(file) {
+    let (sources, model) = match super::run::load(file, set) {
         Ok(x) => x,
         Err(c) => return c,
     };
-    let last = match stage {
+    let last = match stage.as_deref() {
         Some(s) => match model.stage(s) {
             Some(i) => Some(i),
             None => {

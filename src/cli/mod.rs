@@ -174,6 +174,9 @@ enum Command {
         /// Run the stages up to and including this one.
         #[arg(long)]
         stage: Option<String>,
+        /// Override a constant: `--set "span=6 h"`.
+        #[arg(long = "set", value_name = "NAME=VALUE")]
+        set: Vec<String>,
         #[arg(long, value_enum, default_value = "table")]
         format: Format,
         /// Treat plausibility warnings as errors (exit code 5).
@@ -308,8 +311,8 @@ pub fn main() -> i32 {
         Command::Design { file, stage, candidates, choose, format } => {
             design::run(&file, &stage, &candidates, choose, format)
         }
-        Command::Mc { file, trials, seed, threads, stage, format, deny_warnings } => {
-            mc::run(&file, trials, seed, threads, stage.as_deref(), format, deny_warnings)
+        Command::Mc { file, trials, seed, threads, stage, set, format, deny_warnings } => {
+            mc::run(&mc::McArgs { file, trials, seed, threads, stage, set, format, deny_warnings })
         }
         Command::Plot { file, stage, out, inputs } => plot::run(plot::PlotArgs { file, stage, out, inputs }),
         Command::Report { file, out, inputs } => report::run(report::ReportArgs { file, out, inputs }),

@@ -48,6 +48,11 @@ pub struct Options {
     /// Recordings already read (see [`crate::engine::recording::load`]); the
     /// others are read from their declared paths when a stage needs them.
     pub recordings: crate::engine::recording::Loaded,
+    /// Stages to run once more on noise-free data from the state the run
+    /// reached before them (the earlier stages' estimates and control
+    /// offsets): what they would estimate given what came before
+    /// ([`StageResult::target`]; `calc mc` compares with it).
+    pub targets: Vec<usize>,
 }
 
 /// Which intervals a stage on a detected interval set used: the threshold
@@ -88,6 +93,9 @@ pub struct StageResult {
     /// Covariance of the estimated slots (in the order of `free`), when
     /// meaningful.
     pub covariance: Option<Matrix>,
+    /// With `consider`: the part of `covariance` carried from the considered
+    /// parameters (`S P S'`, same order).
+    pub considered: Option<Matrix>,
     pub passes: Vec<Pass>,
     /// Truth the estimates are compared with, where simulated and known:
     /// the declared truth, moved by adjustments that cancel a parameter.
@@ -99,6 +107,10 @@ pub struct StageResult {
     pub n_rows: usize,
     /// For a stage on an interval set: the intervals it used.
     pub intervals: Option<IntervalChoice>,
+    /// Every slot's value after the stage run again without noise from the
+    /// same state, earlier stages' estimates replaced by their own targets
+    /// where they have one (for the stages in [`Options::targets`]).
+    pub target: Option<Vec<f64>>,
 }
 
 impl StageResult {
@@ -309,7 +321,24 @@ impl<'m> Runner<'m> {
         let last = opts.last.unwrap_or(model.stages.len() - 1);
         warnings.extend(crate::engine::plausible::angles(model, opts.first.unwrap_or(0), last));
         for si in opts.first.unwrap_or(0)..=last.min(model.stages.len() - 1) {
-            let r = self.run_stage(si, opts, &results, &mut offsets, &mut truth_shift, &mut warnings)?;
+            let before = opts.targets.contains(&si).then(|| (offsets.clone(), truth_shift.clone()));
+            let mut r = self.run_stage(si, opts, &results, &mut offsets, &mut truth_shift, &mut warnings)?;
+            if let Some((mut off, mut shift)) = before
+                && r.status.ok()
+            {
+                // Earlier stages with targets of their own enter with them:
+                // a stage that reads their estimates sees them noise-free.
+                let ideal = Options { noise_free: true, targets: Vec::new(), ..opts.clone() };
+                let earlier: Vec<StageResult> = results
+                    .iter()
+                    .map(|e| match &e.target {
+                        Some(t) => StageResult { values: t.clone(), ..e.clone() },
+                        None => e.clone(),
+                    })
+                    .collect();
+                let t = self.run_stage(si, &ideal, &earlier, &mut off, &mut shift, &mut Vec::new())?;
+                r.target = t.status.ok().then_some(t.values);
+            }
             let ok = r.status.ok();
             results.push(r);
             if !ok {
@@ -374,6 +403,7 @@ impl<'m> Runner<'m> {
         let mut passes: Vec<Pass> = Vec::new();
         let mut status = Status::Converged;
         let mut covariance = None;
+        let mut considered = None;
         let mut n_rows = 0;
         let mut intervals = None;
         for pass in 0..max_passes {
@@ -385,7 +415,7 @@ impl<'m> Runner<'m> {
             };
             let ctx = SolveCtx { si, free: &free, gauge: &gauge, scales: &scales, estimates: &estimates, results };
             let mut choice_aggregates = None;
-            let (mut report, verdict, mut rows, choice) = match (data_files, &stage.source) {
+            let (mut report, mut verdict, mut rows, choice) = match (data_files, &stage.source) {
                 (None, StageSource::Intervals { set, rows }) => {
                     let (report, verdict, rows, choice, aggs) = self.on_intervals(&ctx, *set, *rows, &values, opts)?;
                     choice_aggregates = Some(aggs);
@@ -418,17 +448,11 @@ impl<'m> Runner<'m> {
                         }
                         (None, StageSource::Intervals { .. }) => unreachable!("handled above"),
                     };
-                    let (report, mut verdict) = self.solve_rows(&ctx, rows.as_mut(), &values, None)?;
-                    if verdict.fit == Fit::Poor {
-                        verdict.hint = self.slip_hint(&ctx, rows.as_mut(), &values, &verdict);
-                    }
+                    let (report, verdict) = self.solve_rows(&ctx, rows.as_mut(), &values, None)?;
                     (report, verdict, rows, None)
                 }
             };
-            // A converged solve whose fit the noise model rejects.
-            if verdict.fit == Fit::Poor && report.status == Status::Converged {
-                report.status = Status::PoorFit;
-            }
+            considered = None;
             if !stage.consider.is_empty() && report.covariance.is_some() {
                 let x_values: Vec<f64> = {
                     let mut v = values.clone();
@@ -437,7 +461,16 @@ impl<'m> Runner<'m> {
                     }
                     v
                 };
-                self.consider(&ctx, rows.as_mut(), &x_values, opts, &mut report)?;
+                let (chi2, added) = self.consider(&ctx, rows.as_mut(), &x_values, opts, &mut report)?;
+                verdict.reconsider(stage, chi2);
+                considered = Matrix::square(added);
+            }
+            if verdict.fit == Fit::Poor && choice.is_none() {
+                verdict.hint = self.slip_hint(&ctx, rows.as_mut(), &values, &verdict);
+            }
+            // A converged solve whose fit the noise model rejects.
+            if verdict.fit == Fit::Poor && report.status == Status::Converged {
+                report.status = Status::PoorFit;
             }
             n_rows = rows.len();
             intervals = choice;
@@ -527,12 +560,14 @@ impl<'m> Runner<'m> {
             free,
             values,
             covariance,
+            considered,
             passes,
             truth,
             offsets: offsets.to_vec(),
             simulated,
             n_rows,
             intervals,
+            target: None,
         })
     }
 
@@ -651,22 +686,31 @@ impl<'m> Runner<'m> {
         values: &[f64],
         opts: &Options,
         report: &mut SolveReport,
-    ) -> Result<(), Diagnostic> {
+    ) -> Result<(f64, Vec<f64>), Diagnostic> {
         let model = self.model;
         let stage = &model.stages[ctx.si];
         let (n, m) = (ctx.free.len(), stage.consider.len());
-        let Some(cov) = report.covariance.as_mut() else { return Ok(()) };
-        // P: by the stage that estimated each slot last.
+        let Some(cov) = report.covariance.as_mut() else { return Err(Diagnostic::bug("consider without covariance")) };
+        // P: as declared, else by the stage that estimated each slot last.
         let mut p = vec![0.0; m * m];
+        let carried = |s: &Slot| {
+            let k = stage.consider.iter().position(|c| c == s).expect("a considered slot");
+            if stage.consider_sigma[k].is_some() {
+                return None;
+            }
+            ctx.results.iter().rev().find(|r| r.free.contains(s) && r.covariance.is_some())
+        };
         for (a, sa) in stage.consider.iter().enumerate() {
-            let from = ctx.results.iter().rev().find(|r| r.free.contains(sa) && r.covariance.is_some());
-            match from {
+            if let Some(sg) = stage.consider_sigma[a] {
+                p[a * m + a] = sg * sg;
+                continue;
+            }
+            match carried(sa) {
                 Some(r) => {
                     let c = r.covariance.as_ref().expect("checked");
                     let ia = r.free.iter().position(|f| f == sa).expect("checked");
                     for (b, sb) in stage.consider.iter().enumerate() {
-                        let later = ctx.results.iter().rev().find(|x| x.free.contains(sb) && x.covariance.is_some());
-                        if later.is_some_and(|x| x.stage == r.stage)
+                        if carried(sb).is_some_and(|x| x.stage == r.stage)
                             && let Some(ib) = r.free.iter().position(|f| f == sb)
                         {
                             p[a * m + b] = c[(ia, ib)];
@@ -713,7 +757,11 @@ impl<'m> Runner<'m> {
         }
         let x: Vec<f64> = ext.iter().map(|s| values[*s]).collect();
         let w = n + m;
+        // B = J_x' J_c, and for the fit test G0 = J_c' J_c, v = J_c' r.
         let mut b = vec![0.0; n * m];
+        let mut g0 = vec![0.0; m * m];
+        let mut v = vec![0.0; m];
+        let mut rr = 0.0;
         problem.evaluate(rows, &x, &mut |wr| {
             for i in 0..wr.r.len() {
                 let row = &wr.j[i * w..(i + 1) * w];
@@ -724,17 +772,28 @@ impl<'m> Runner<'m> {
                         }
                     }
                 }
+                let (c, r) = (&row[n..], wr.r[i]);
+                rr += r * r;
+                for a in 0..m {
+                    v[a] += c[a] * r;
+                    for k in 0..m {
+                        g0[a * m + k] += c[a] * c[k];
+                    }
+                }
             }
         })?;
-        // S = C B (n by m), then C += S P S'. With `sigma auto` C carries
-        // the variance factor, which the unit-weight B does not.
+        // With `sigma auto` C carries the variance factor, which the
+        // unit-weight B does not.
         let unscale = report.variance_factor.map_or(1.0, |f| if f > 0.0 { 1.0 / f } else { 1.0 });
+        let chi2 = considered_chi2(cov, unscale, &b, &g0, &v, rr, &p);
+        // S = C B (n by m), then C += S P S'.
         let mut sens = vec![0.0; n * m];
         for i in 0..n {
             for k in 0..m {
                 sens[i * m + k] = -unscale * (0..n).map(|j| cov[i * n + j] * b[j * m + k]).sum::<f64>();
             }
         }
+        let mut added = vec![0.0; n * n];
         for i in 0..n {
             for j in 0..n {
                 let mut add = 0.0;
@@ -744,9 +803,10 @@ impl<'m> Runner<'m> {
                     }
                 }
                 cov[i * n + j] += add;
+                added[i * n + j] = add;
             }
         }
-        Ok(())
+        Ok((chi2, added))
     }
 
     /// A stage on an interval set: one solve per candidate cutting of the
@@ -969,6 +1029,7 @@ impl<'m> Runner<'m> {
             free,
             values,
             covariance: None,
+            considered: None,
             passes: vec![Pass {
                 report,
                 adjust: Vec::new(),
@@ -981,6 +1042,7 @@ impl<'m> Runner<'m> {
             simulated: false,
             n_rows,
             intervals: Some(IntervalChoice { threshold: cand.threshold, count: n_rows, tried: Vec::new() }),
+            target: None,
         })
     }
 }
@@ -1241,5 +1303,40 @@ fn add_stage_priors(model: &Model, stage: &crate::lang::model::Stage, results: &
         }
         let _ = model;
         problem.priors.push(Prior { x0, sqrt_info: rows, rows: count });
+    }
+}
+
+/// The data chi2 of a stage with `consider` once the considered parameters
+/// may move within their covariance `P` (a prior on them, so the degrees of
+/// freedom stay), to first order about the estimate: with `C` the stage's
+/// covariance, `B = J_x' J_c`, `G = J_c' J_c - B' C B` (what the data say
+/// about the considered parameters beyond the stage's unknowns) and
+/// `v = J_c' r`, the minimum falls by `v' (I + P G)^-1 P v`, which needs no
+/// inverse of `P` (a zero variance holds its parameter).
+/// `unscale` undoes the variance factor `sigma auto` put into `C` (the
+/// whitened rows are unit-weight).
+fn considered_chi2(cov: &[f64], unscale: f64, b: &[f64], g0: &[f64], v: &[f64], rr: f64, p: &[f64]) -> f64 {
+    let m = v.len();
+    let n = b.len().checked_div(m).unwrap_or(0);
+    let mut g = g0.to_vec();
+    for a in 0..m {
+        for k in 0..m {
+            let mut s = 0.0;
+            for i in 0..n {
+                for j in 0..n {
+                    s += b[i * m + a] * cov[i * n + j] * b[j * m + k];
+                }
+            }
+            g[a * m + k] -= unscale * s;
+        }
+    }
+    // (I + P G) y = P v
+    let lhs = nalgebra::DMatrix::from_fn(m, m, |a, k| {
+        f64::from(u8::from(a == k)) + (0..m).map(|c| p[a * m + c] * g[c * m + k]).sum::<f64>()
+    });
+    let pv = nalgebra::DVector::from_fn(m, |a, _| (0..m).map(|c| p[a * m + c] * v[c]).sum::<f64>());
+    match lhs.lu().solve(&pv) {
+        Some(y) => (rr - (0..m).map(|a| v[a] * y[a]).sum::<f64>()).max(0.0),
+        None => rr,
     }
 }

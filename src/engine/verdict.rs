@@ -58,6 +58,10 @@ pub struct Verdict {
     pub fit: Fit,
     /// Sum of the squared whitened data residuals (priors left out).
     pub chi2: f64,
+    /// With `consider`: what `chi2` falls to when the considered parameters
+    /// may move within their uncertainty (the statistic the test uses).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub chi2_considered: Option<f64>,
     /// Scalar data residuals.
     pub observations: usize,
     /// The rank the data alone give (priors left out).
@@ -80,6 +84,7 @@ impl Verdict {
         Verdict {
             fit: Fit::NotTested,
             chi2: 0.0,
+            chi2_considered: None,
             observations: 0,
             data_rank: 0,
             dof: 0,
@@ -103,8 +108,18 @@ pub fn judge(stage: &Stage, report: &SolveReport, data_rank: usize) -> Verdict {
     let fitted = if stage.solver.kind() == SolverKind::None { 0 } else { data_rank };
     let dof = observations.saturating_sub(fitted);
     let p_min = stage.solver.p_min();
-    let mut v =
-        Verdict { fit: Fit::NotTested, chi2, observations, data_rank, dof, p: None, p_min, note: None, hint: None };
+    let mut v = Verdict {
+        fit: Fit::NotTested,
+        chi2,
+        chi2_considered: None,
+        observations,
+        data_rank,
+        dof,
+        p: None,
+        p_min,
+        note: None,
+        hint: None,
+    };
     let stopped = format!("the solve ended {}, so its residuals are not those of a fit", report.status.name());
     let why = if report.status != Status::Converged {
         Some(stopped.as_str())
@@ -123,18 +138,37 @@ pub fn judge(stage: &Stage, report: &SolveReport, data_rank: usize) -> Verdict {
         v.note = Some(w.to_string());
         return v;
     }
-    let p = chi2_sf(chi2, dof);
-    let default = SolverSpec::defaults(stage.solver.kind()).p_min();
-    v.p = Some(p);
-    v.fit = if p < p_min {
-        Fit::Poor
-    } else if p < default {
-        v.note = Some(format!("misfit accepted: the stage sets `p_min = {}`", g(p_min, 3)));
-        Fit::Accepted
-    } else {
-        Fit::Good
-    };
+    v.classify(stage, chi2);
     v
+}
+
+impl Verdict {
+    /// The test of a stage with `consider`, whose residuals hold what the
+    /// considered parameters' errors put there: `chi2` falls to
+    /// `considered` once they may move within their uncertainty (their
+    /// covariance as a prior, so the degrees of freedom stay). A stage
+    /// that was not tested stays so.
+    pub fn reconsider(&mut self, stage: &Stage, considered: f64) {
+        if self.p.is_some() {
+            self.chi2_considered = Some(considered);
+            self.note = None;
+            self.classify(stage, considered);
+        }
+    }
+
+    fn classify(&mut self, stage: &Stage, chi2: f64) {
+        let p = chi2_sf(chi2, self.dof);
+        let default = SolverSpec::defaults(stage.solver.kind()).p_min();
+        self.p = Some(p);
+        self.fit = if p < self.p_min {
+            Fit::Poor
+        } else if p < default {
+            self.note = Some(format!("misfit accepted: the stage sets `p_min = {}`", g(self.p_min, 3)));
+            Fit::Accepted
+        } else {
+            Fit::Good
+        };
+    }
 }
 
 /// What a unit slip may have scaled: a channel's data or a control's values.

@@ -430,6 +430,9 @@ pub struct Stage {
     /// stage that estimated them last, else their declared prior) is
     /// carried into this stage's covariance.
     pub consider: Vec<Slot>,
+    /// Per considered slot, the standard deviation declared with
+    /// `consider p prior S` (SI); `None` takes the carried covariance.
+    pub consider_sigma: Vec<Option<f64>>,
     /// Controls the stage defines (for time series, functions of time).
     pub controls: Vec<(usize, Expr)>,
     pub observations: Vec<Observation>,

@@ -451,10 +451,8 @@ impl Builder {
                         self.expr(e);
                     }
                 }
-                ast::StageItem::Estimate(refs, _) | ast::StageItem::Consider(refs, _) => {
-                    refs.iter().for_each(|r| self.param_ref(r))
-                }
-                ast::StageItem::Fix(items, _) => {
+                ast::StageItem::Estimate(refs, _) => refs.iter().for_each(|r| self.param_ref(r)),
+                ast::StageItem::Fix(items, _) | ast::StageItem::Consider(items, _) => {
                     for (r, e) in items {
                         self.param_ref(r);
                         if let Some(e) = e {

@@ -4,7 +4,7 @@
 use crate::base::fmt::{g, table};
 use crate::engine::pipeline::{RunResult, StageResult};
 use crate::lang::model::Model;
-use crate::study::montecarlo::McReport;
+use crate::study::montecarlo::{McReport, TargetKind};
 pub use crate::study::stats::{Correlation, POOR_INFLATION, PoorlyDetermined, Term, Unobservable};
 use crate::study::stats::{combination, determination, identifiable_basis, readable_basis, sensitivities};
 use serde::Serialize;
@@ -107,6 +107,10 @@ pub struct FitReport {
     /// `good`, `poor`, `accepted` or `not_tested`.
     pub result: String,
     pub chi2: f64,
+    /// With `consider`: the chi2 the test uses, once the considered
+    /// parameters may move within their uncertainty.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub chi2_considered: Option<f64>,
     pub dof: usize,
     /// Null when not tested.
     pub p: Option<f64>,
@@ -122,6 +126,7 @@ impl FitReport {
         FitReport {
             result: v.fit.name().to_string(),
             chi2: v.chi2,
+            chi2_considered: v.chi2_considered,
             dof: v.dof,
             p: v.p,
             p_min: v.p_min,
@@ -458,7 +463,11 @@ pub(crate) fn fit_line(f: &FitReport) -> String {
         return format!("  fit not tested: {}\n", f.note.as_deref().unwrap_or(""));
     };
     let dof = if f.dof == 1 { "1 degree".to_string() } else { format!("{} degrees", f.dof) };
-    let body = format!("chi2 {} on {dof} of freedom, p = {}", g(f.chi2, 4), g(p, 3));
+    let considered = f
+        .chi2_considered
+        .map(|c| format!(", {} with the considered parameters free within their uncertainty", g(c, 4)))
+        .unwrap_or_default();
+    let body = format!("chi2 {} on {dof} of freedom{considered}, p = {}", g(f.chi2, 4), g(p, 3));
     let mut out = match f.result.as_str() {
         "poor" => format!("  poor fit: {body}, below p_min = {}: the noise model rejects the fit\n", g(f.p_min, 3)),
         _ => format!("  fit: {body}{}\n", f.note.as_ref().map(|n| format!(" ({n})")).unwrap_or_default()),
@@ -800,10 +809,21 @@ pub fn render_mc(mc: &McReport) -> String {
                 g(p.mean_sigma / p.scale, 3),
                 d(p.crlb, p.scale),
                 p.efficiency.map(|e| format!("{e:.3}")).unwrap_or_else(|| "-".into()),
-                p.efficiency_about_target.map(|e| format!("{e:.3}")).unwrap_or_else(|| "-".into()),
+                p.efficiency_about_target
+                    .map(|e| {
+                        let mark = if p.target_kind == TargetKind::GivenEarlier { " *" } else { "" };
+                        format!("{e:.3}{mark}")
+                    })
+                    .unwrap_or_else(|| "-".into()),
             ]
         })
         .collect();
     out.push_str(&table(&header, &rows));
+    if mc.params.iter().any(|p| p.target_kind == TargetKind::GivenEarlier) {
+        out.push_str(
+            "* about each trial's own target: the stage run again without noise on that trial's earlier \
+             estimates,\n  against the stage's covariance before `consider`\n",
+        );
+    }
     out
 }

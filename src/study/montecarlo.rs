@@ -48,10 +48,24 @@ pub struct McParam {
     pub mean_sigma: f64,
     /// CRLB^2 / mean squared error against the truth.
     pub efficiency: Option<f64>,
-    /// CRLB^2 / mean squared error about the target.
+    /// CRLB^2 / mean squared error about the target, the CRLB without what
+    /// `consider` carried in (held at the target's values).
     pub efficiency_about_target: Option<f64>,
+    /// What "about target" is about: `noise_free`, the noise-free run's
+    /// estimate, or `given_earlier`, each trial's own (this stage run
+    /// again without noise on the trial's earlier estimates), compared
+    /// with the stage's covariance before `consider`.
+    pub target_kind: TargetKind,
     /// Display-unit scale (SI per display unit).
     pub scale: f64,
+}
+
+/// The reference of "about target" (see [`McParam::target_kind`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetKind {
+    NoiseFree,
+    GivenEarlier,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -79,6 +93,8 @@ struct Trial {
 
 struct StageTrial {
     values: Vec<f64>,
+    /// The trial's own target ([`Options::targets`]).
+    target: Option<Vec<f64>>,
     sigmas: Vec<f64>,
     truth: Vec<Option<f64>>,
 }
@@ -91,6 +107,7 @@ fn summarise(r: &RunResult, n_stages: usize) -> Trial {
         .iter()
         .map(|s| StageTrial {
             values: s.free.iter().map(|f| s.values[*f]).collect(),
+            target: s.target.as_ref().map(|t| s.free.iter().map(|f| t[*f]).collect()),
             sigmas: s.free.iter().map(|f| s.sigma(*f).unwrap_or(f64::NAN)).collect(),
             truth: s.free.iter().map(|f| s.truth.as_ref().and_then(|t| t[*f])).collect(),
         })
@@ -137,6 +154,17 @@ pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnost
         )
         .with_help("`calc run` shows which stage fails"));
     }
+    // A stage after the first measures what the earlier stages left, which
+    // changes from trial to trial: where it has no truth to compare with,
+    // each trial gets its own target.
+    let targets: Vec<usize> = ideal
+        .stages
+        .iter()
+        .skip(1)
+        .filter(|st| st.free.iter().any(|s| st.truth.as_ref().is_none_or(|t| t[*s].is_none())))
+        .map(|st| st.stage)
+        .collect();
+    let base = Options { targets, ..base };
     let work = || -> Result<Vec<Trial>, Diagnostic> {
         (0..opts.trials)
             .into_par_iter()
@@ -185,22 +213,35 @@ fn param(
     let target = ideal.values[s];
     let sigmas: Vec<f64> = good.iter().map(|t| t.stages[k].sigmas[j]).collect();
     let crlb = ideal.sigma(s);
-    // Errors against each trial's own truth; about the target, the
-    // noise-free run's error is taken off.
+    // About a target, what `consider` carried in is held at the same values
+    // (the noise-free run's, or the trial's own), so the spread is compared
+    // with the stage's covariance without it.
+    let given_earlier = good.iter().all(|t| t.stages[k].target.is_some()) && !good.is_empty();
+    let own = match (&ideal.covariance, &ideal.considered) {
+        (Some(c), Some(add)) => Some((c[(j, j)] - add[(j, j)]).max(0.0).sqrt()),
+        _ => crlb,
+    };
+    let mse = |f: &dyn Fn(&StageTrial) -> f64| good.iter().map(|t| f(&t.stages[k]).powi(2)).sum::<f64>() / n;
     let errors: Option<Vec<f64>> =
         good.iter().map(|t| t.stages[k].truth[j].map(|tr| t.stages[k].values[j] - tr)).collect();
-    let (bias, rms, efficiency, about) = match (&errors, truth) {
-        (Some(e), Some(t)) if !e.is_empty() => {
+    let (bias, rms, efficiency) = match (&errors, truth) {
+        (Some(e), Some(_)) if !e.is_empty() => {
             let m = e.iter().map(|x| x * x).sum::<f64>() / n;
-            let offset = target - t;
-            let mt = e.iter().map(|x| (x - offset) * (x - offset)).sum::<f64>() / n;
-            (Some(e.iter().sum::<f64>() / n), Some(m.sqrt()), crlb.map(|c| c * c / m), crlb.map(|c| c * c / mt))
+            (Some(e.iter().sum::<f64>() / n), Some(m.sqrt()), crlb.map(|c| c * c / m))
         }
-        _ => {
-            let values: Vec<f64> = good.iter().map(|t| t.stages[k].values[j]).collect();
-            let mt = values.iter().map(|v| (v - target) * (v - target)).sum::<f64>() / n;
-            (None, None, None, crlb.map(|c| c * c / mt))
-        }
+        _ => (None, None, None),
+    };
+    let about = if given_earlier {
+        let mt = mse(&|st| st.values[j] - st.target.as_ref().expect("checked")[j]);
+        own.map(|c| c * c / mt)
+    } else {
+        // About the noise-free estimate: against each trial's own truth
+        // with the noise-free run's error taken off, where there is one.
+        let mt = match (&errors, truth) {
+            (Some(e), Some(t)) if !e.is_empty() => e.iter().map(|x| (x - (target - t)).powi(2)).sum::<f64>() / n,
+            _ => mse(&|st| st.values[j] - target),
+        };
+        own.map(|c| c * c / mt)
     };
     let g = &model.groups[model.slots[s].group];
     McParam {
@@ -215,6 +256,7 @@ fn param(
         mean_sigma: sigmas.iter().sum::<f64>() / n,
         efficiency,
         efficiency_about_target: about,
+        target_kind: if given_earlier { TargetKind::GivenEarlier } else { TargetKind::NoiseFree },
         scale: g.show.scale,
     }
 }

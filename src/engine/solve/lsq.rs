@@ -127,7 +127,10 @@ pub fn solve(input: SolveInput, settings: LsqSettings) -> Result<SolveReport, Di
     }
     let (covariance, rank, null_space) = match lin {
         Lin::Tri(t) => (t.covariance(), n, Vec::new()),
-        Lin::Svd(a) => (a.covariance(), a.rank, a.null_space()),
+        Lin::Svd(a) => {
+            let null = a.null_space();
+            (gauge_covariance(a.covariance(), &null, &gauge, &scales), a.rank, null)
+        }
     };
     let gauge_used = rank < n;
     Ok(SolveReport {
@@ -176,4 +179,30 @@ fn analyse(
         return Err(stopped(Status::RankDeficient, x.to_vec(), Some(&a), sums.to_vec(), msg));
     }
     Ok(a)
+}
+
+/// The covariance of the gauge's estimate. `(J'J)^+` is that of the
+/// minimum-norm solution in the factor's column scaling; the gauge picks
+/// the minimum-norm one in the display units of its parameters, a
+/// projection `G` of any solution along the unobservable directions, so
+/// its covariance is `G C G'`.
+fn gauge_covariance(mut c: Vec<f64>, null: &[Vec<f64>], gauge: &[usize], scales: &[f64]) -> Vec<f64> {
+    let n = scales.len();
+    if null.is_empty() || gauge.is_empty() {
+        return c;
+    }
+    let mut col = vec![0.0; n];
+    for j in 0..n {
+        for i in 0..n {
+            col[i] = c[i * n + j];
+        }
+        min_norm_in_gauge(&mut col, null, gauge, scales);
+        for i in 0..n {
+            c[i * n + j] = col[i];
+        }
+    }
+    for i in 0..n {
+        min_norm_in_gauge(&mut c[i * n..(i + 1) * n], null, gauge, scales);
+    }
+    c
 }

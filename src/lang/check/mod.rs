@@ -633,6 +633,7 @@ fn placeholder_stage(name: &ast::Ident) -> Stage {
         prior_from: Vec::new(),
         prior_slots: Vec::new(),
         consider: Vec::new(),
+        consider_sigma: Vec::new(),
         controls: Vec::new(),
         observations: Vec::new(),
         estimate: Vec::new(),

@@ -341,8 +341,9 @@ pub enum StageItem {
         params: Vec<ParamRef>,
         span: Span,
     },
-    /// `consider p, q`: held parameters whose uncertainty is carried.
-    Consider(Vec<ParamRef>, Span),
+    /// `consider p, q prior S`: held parameters whose uncertainty is
+    /// carried, each with an optional declared standard deviation.
+    Consider(Vec<(ParamRef, Option<Expr>)>, Span),
     Simulate(SimulateDecl),
     /// `set p = EXPR`: a closed-form estimate.
     Set {

@@ -635,12 +635,17 @@ impl Builder {
                     s.items.push(StageItem::Observe { name, lhs, rhs, sigma, sigma_auto, span: qspan });
                 }
                 Rule::consider_stmt => {
-                    let refs = q
-                        .into_inner()
-                        .filter(|r| r.as_rule() == Rule::param_ref)
-                        .map(|r| self.param_ref(r))
-                        .collect::<Res<_>>()?;
-                    s.items.push(StageItem::Consider(refs, qspan));
+                    let mut items = Vec::new();
+                    for it in q.into_inner().filter(|r| r.as_rule() == Rule::consider_item) {
+                        let mut inner = it.into_inner();
+                        let r = self.param_ref(next(&mut inner, "consider")?)?;
+                        let prior = match inner.next() {
+                            Some(p) => Some(self.expr(next(&mut p.into_inner(), "prior")?)?),
+                            None => None,
+                        };
+                        items.push((r, prior));
+                    }
+                    s.items.push(StageItem::Consider(items, qspan));
                 }
                 Rule::estimate_stmt => {
                     let refs = q

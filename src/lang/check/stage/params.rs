@@ -89,14 +89,37 @@ impl Checker<'_> {
         }
     }
 
-    /// `consider p, ...`: the slots, each once.
-    pub(super) fn stage_consider(&mut self, dr: &mut Draft, refs: &[ast::ParamRef], span: Span) {
-        for r in refs {
-            if let Some(sl) = self.param_ref_slots(r, Some(&dr.sc)) {
-                for s in sl {
-                    if !dr.st.consider.contains(&s) {
-                        dr.st.consider.push(s);
+    /// `consider p, q prior S, ...`: the slots, each once, with the declared
+    /// standard deviations where given.
+    pub(super) fn stage_consider(&mut self, dr: &mut Draft, items: &[(ast::ParamRef, Option<ast::Expr>)], span: Span) {
+        for (r, prior) in items {
+            let Some(slots) = self.param_ref_slots(r, Some(&dr.sc)) else { continue };
+            let sigmas = match prior {
+                Some(p) => {
+                    let dim = self.groups[self.slots[slots[0]].group].dim;
+                    let what = "the standard deviation of a considered parameter";
+                    let Some((val, d, t)) = self.const_expr(p, &Scope::constant(what)) else { continue };
+                    if !t.fits(dim) {
+                        self.err(super::super::decls::unit_mismatch(p.span, what, dim, d));
+                        continue;
                     }
+                    let Some(vs) = self.per_element(&val, slots.len(), p.span, "prior", slots.len() > 1) else {
+                        continue;
+                    };
+                    if vs.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+                        let d = Diagnostic::error(Kind::Value, "a prior standard deviation must be positive")
+                            .at(p.span, "not positive");
+                        self.err(d);
+                        continue;
+                    }
+                    vs.into_iter().map(Some).collect()
+                }
+                None => vec![None; slots.len()],
+            };
+            for (s, sg) in slots.into_iter().zip(sigmas) {
+                if !dr.st.consider.contains(&s) {
+                    dr.st.consider.push(s);
+                    dr.st.consider_sigma.push(sg);
                 }
             }
         }
