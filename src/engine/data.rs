@@ -10,7 +10,7 @@
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::noise::Stream;
 use crate::engine::tape::Tape;
-use crate::lang::ir::{Expr, Input, OwnedEnv, Val};
+use crate::lang::ir::{Expr, Input, OwnedEnv, Substitution, Val, shared};
 use crate::lang::model::{Model, Noise, Samples, Stage, StageSource};
 
 /// One row.
@@ -137,10 +137,18 @@ pub fn channel_tape(model: &Model, stage: &Stage, truth: &[f64], offsets: &[f64]
     };
     // Stage-defined controls are inlined first, then shifted: a control
     // defined by the stage and adjusted moves by the same offset.
-    let defs: Vec<(usize, Expr)> = stage.controls.iter().map(|(c, e)| (*c, e.substitute(&shift))).collect();
+    // One substitution for all the definitions keeps what they share
+    // shared, and each (offset) definition is one shared node, so that a
+    // control read many times is evaluated once.
+    let mut shifting = Substitution::new(&shift);
+    let defs: Vec<(usize, Expr)> = stage
+        .controls
+        .iter()
+        .map(|(c, e)| (*c, shared(add_offset(shifting.apply(e), spec_offsets.get(*c).copied().unwrap_or(0.0)))))
+        .collect();
     let sub = |i: Input| match i {
         Input::Control(c) => match defs.iter().find(|(k, _)| *k == c) {
-            Some((_, e)) => Some(add_offset(e.clone(), spec_offsets.get(c).copied().unwrap_or(0.0))),
+            Some((_, e)) => Some(e.clone()),
             None => shift(i),
         },
         _ => None,

@@ -50,11 +50,15 @@ impl Tape {
         let mut outputs = Vec::new();
         let mut output_lens = Vec::new();
         {
-            let mut interp = Interp::new(&mut b, env);
+            // Checking bounds the size of every expression after inlining
+            // (`ir::MAX_EXPR_SIZE`); a tape holds a stage's expressions
+            // together, so its own budget is unbounded.
+            let mut interp = Interp::new(&mut b, env).with_budget(u64::MAX);
             for e in exprs {
                 let v = interp.eval(e).map_err(|err| match err {
                     EvalError::Bug(m) => Diagnostic::bug(format!("tape compilation: {m}")),
                     EvalError::NotConstant(i) => Diagnostic::bug(format!("tape compilation: input {i:?} unavailable")),
+                    EvalError::TooLarge => Diagnostic::bug("tape compilation: out of budget"),
                 })?;
                 output_lens.push(v.elems().len());
                 outputs.extend_from_slice(v.elems());
@@ -269,5 +273,9 @@ impl Emit for Builder<'_> {
 
     fn as_const(&self, s: Reg) -> Option<f64> {
         self.konst(s)
+    }
+
+    fn key(&self, s: Reg) -> Option<u64> {
+        Some(s as u64)
     }
 }

@@ -3,7 +3,8 @@
 use super::decls::unit_mismatch;
 use super::types::{Shape, Ty};
 use super::*;
-use crate::lang::ir::interp::eval_const;
+use crate::lang::ir::MAX_EXPR_SIZE;
+use crate::lang::ir::interp::{Counter, EvalError, Interp, eval_const};
 use crate::lang::ir::{BinOp as IBin, Input, Op2};
 use crate::lang::syntax::ast::{BinOp, ExprKind, UnOp};
 
@@ -28,14 +29,52 @@ impl<'a> Checker<'a> {
         let (ir, ty) = r?;
         // Fold constant sub-expressions to literals: the IR stays small and
         // tapes start from values, not recipes.
-        if ty.constant
-            && !matches!(ir, Expr::Lit(_))
-            && ty.shape != Shape::Bool
-            && let Ok(v) = eval_const(&ir, self.env())
-        {
-            return Some((Expr::Lit(v), ty));
+        if ty.constant && !matches!(ir, Expr::Lit(_)) && ty.shape != Shape::Bool {
+            match eval_const(&ir, self.env()) {
+                Ok(v) => return Some((Expr::Lit(v), ty)),
+                Err(EvalError::TooLarge) => {
+                    self.too_large(e.span);
+                    return None;
+                }
+                Err(_) => {}
+            }
+        }
+        // A whole expression (not part of one, not inside a function body,
+        // which is measured where it is called) is measured after inlining.
+        if self.depth == 0 && self.fn_stack.is_empty() && !self.check_size(&ir, e.span) {
+            return None;
         }
         Some((ir, ty))
+    }
+
+    /// Measures `ir` after inlining against `ir::MAX_EXPR_SIZE`, as a DAG
+    /// (each `let`, shared control definition and call with the same
+    /// arguments counted once); past it, a located error at `span`.
+    pub(super) fn check_size(&mut self, ir: &Expr, span: Span) -> bool {
+        if !ir.may_grow() {
+            return true;
+        }
+        let mut emit = Counter::default();
+        let mut it = Interp::new(&mut emit, self.env());
+        match it.eval(ir) {
+            Err(EvalError::TooLarge) => {
+                self.too_large(span);
+                false
+            }
+            _ => true,
+        }
+    }
+
+    fn too_large(&mut self, span: Span) {
+        self.err(
+            Diagnostic::error(
+                Kind::Value,
+                format!("this expression is too large after inlining (more than {MAX_EXPR_SIZE} nodes)"),
+            )
+            .at(span, "grows too large here")
+            .with_note("functions, `let`s and stage controls are inlined; a call with the same arguments counts once")
+            .with_help("compute the value in fewer steps, or split the model"),
+        );
     }
 
     fn expr_inner(&mut self, e: &ast::Expr, scope: &Scope) -> Typed {

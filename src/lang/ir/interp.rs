@@ -6,7 +6,8 @@
 //! builder it records a flat tape. Nothing else in calc knows what `rz` or
 //! `inv` mean.
 
-use super::{BinOp, Builtin, Env, Expr, Input, Op1, Op2, Val};
+use super::{BinOp, Builtin, Env, Expr, Input, MAX_EXPR_SIZE, Op1, Op2, Val, shared_key};
+use std::collections::HashMap;
 
 /// A target for scalar operations.
 pub trait Emit {
@@ -19,6 +20,12 @@ pub trait Emit {
     fn input(&mut self, i: Input) -> Option<Self::S>;
     /// The value of `s` when it is a known constant.
     fn as_const(&self, s: Self::S) -> Option<f64>;
+    /// An identity of `s`: two values with the same key are the same value
+    /// (a register, the bits of a number). Calls of a function with the
+    /// same argument keys are evaluated once.
+    fn key(&self, _s: Self::S) -> Option<u64> {
+        None
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -27,6 +34,9 @@ pub enum EvalError {
     NotConstant(Input),
     /// A shape mismatch the checker should have caught.
     Bug(String),
+    /// The expression, inlined, is larger than the interpreter's budget
+    /// ([`MAX_EXPR_SIZE`] unless set otherwise).
+    TooLarge,
 }
 
 type R<T> = Result<T, EvalError>;
@@ -41,26 +51,74 @@ struct Frame<S> {
     lets: Vec<Option<Val<S>>>,
 }
 
-/// Evaluates expressions against one [`Emit`] target. `let` bindings are
-/// evaluated once per interpreter and shared by every use.
+/// Evaluates expressions against one [`Emit`] target. `let` bindings and
+/// shared nodes are evaluated once per interpreter and shared by every use,
+/// and so are calls of a function with the same arguments (when the target
+/// gives values a [`Emit::key`]): an expression costs its size as a DAG.
+///
+/// The work is counted: every node evaluated, plus the elements of every
+/// vector or matrix it produces. Past the budget ([`MAX_EXPR_SIZE`] by
+/// default, counted since the last [`Interp::reset_lets`]) evaluation stops
+/// with [`EvalError::TooLarge`].
 pub struct Interp<'a, E: Emit> {
     pub emit: &'a mut E,
     env: Env<'a>,
     lets: Vec<Option<Val<E::S>>>,
     frames: Vec<Frame<E::S>>,
+    shared: HashMap<usize, Val<E::S>>,
+    calls: HashMap<(usize, Vec<u64>), Val<E::S>>,
+    work: u64,
+    budget: u64,
 }
 
 impl<'a, E: Emit> Interp<'a, E> {
     pub fn new(emit: &'a mut E, env: Env<'a>) -> Self {
-        Interp { emit, env, lets: vec![None; env.lets.len()], frames: Vec::new() }
+        Interp {
+            emit,
+            env,
+            lets: vec![None; env.lets.len()],
+            frames: Vec::new(),
+            shared: HashMap::new(),
+            calls: HashMap::new(),
+            work: 0,
+            budget: MAX_EXPR_SIZE,
+        }
     }
 
-    /// Forgets memoised `let` values (call when inputs change meaning).
+    /// Sets the work budget (see [`Interp`]).
+    pub fn with_budget(mut self, budget: u64) -> Self {
+        self.budget = budget;
+        self
+    }
+
+    /// The work done since the interpreter was made or last reset.
+    pub fn work(&self) -> u64 {
+        self.work
+    }
+
+    /// Forgets memoised `let`, shared and call values (call when inputs
+    /// change meaning) and the work done so far.
     pub fn reset_lets(&mut self) {
         self.lets.iter_mut().for_each(|l| *l = None);
+        self.shared.clear();
+        self.calls.clear();
+        self.work = 0;
     }
 
     pub fn eval(&mut self, e: &Expr) -> R<Val<E::S>> {
+        self.work += 1;
+        if self.work > self.budget {
+            return Err(EvalError::TooLarge);
+        }
+        let v = self.eval_node(e)?;
+        self.work += v.elems().len() as u64;
+        if self.work > self.budget {
+            return Err(EvalError::TooLarge);
+        }
+        Ok(v)
+    }
+
+    fn eval_node(&mut self, e: &Expr) -> R<Val<E::S>> {
         Ok(match e {
             Expr::Lit(v) => v.map(|x| self.emit.num(x)),
             Expr::Params { first, len, scalar } => self.inputs(*len, *scalar, |k| Input::Param(first + k))?,
@@ -149,10 +207,35 @@ impl<'a, E: Emit> Interp<'a, E> {
                 if self.frames.len() > 64 {
                     return bug("function calls nested too deep");
                 }
+                // The shape of each argument, then its elements' identities.
+                let key: Option<Vec<u64>> = args
+                    .iter()
+                    .flat_map(|a| {
+                        let (r, c) = a.shape();
+                        [Some(r as u64), Some(c as u64)].into_iter().chain(a.elems().iter().map(|s| self.emit.key(*s)))
+                    })
+                    .collect();
+                let key = key.map(|k| (*fi, k));
+                if let Some(v) = key.as_ref().and_then(|k| self.calls.get(k)) {
+                    return Ok(v.clone());
+                }
                 self.frames.push(Frame { fn_id: *fi, args, lets: vec![None; def.lets.len()] });
                 let r = self.eval(&def.body);
                 self.frames.pop();
-                r?
+                let v = r?;
+                if let Some(k) = key {
+                    self.calls.insert(k, v.clone());
+                }
+                v
+            }
+            Expr::Shared(x) => {
+                let k = shared_key(x);
+                if let Some(v) = self.shared.get(&k) {
+                    return Ok(v.clone());
+                }
+                let v = self.eval(x)?;
+                self.shared.insert(k, v.clone());
+                v
             }
             Expr::Index(x, idx) => {
                 let v = self.eval(x)?;
@@ -572,6 +655,92 @@ impl<F: FnMut(Input) -> Option<f64>> Emit for F64<F> {
     }
     fn as_const(&self, s: f64) -> Option<f64> {
         Some(s)
+    }
+    fn key(&self, s: f64) -> Option<u64> {
+        Some(s.to_bits())
+    }
+}
+
+/// A symbolic target that only measures: values are node numbers, with
+/// constants folded and equal operations on equal operands shared, as a
+/// tape shares them. Checking runs expressions through it to bound their
+/// size after inlining.
+#[derive(Default)]
+pub struct Counter {
+    consts: Vec<Option<f64>>,
+    memo: HashMap<(u8, u64, u32, u32), u32>,
+}
+
+impl Counter {
+    fn node(&mut self, key: (u8, u64, u32, u32), value: Option<f64>) -> u32 {
+        if let Some(n) = self.memo.get(&key) {
+            return *n;
+        }
+        let n = self.consts.len() as u32;
+        self.consts.push(value);
+        self.memo.insert(key, n);
+        n
+    }
+}
+
+impl Emit for Counter {
+    type S = u32;
+    fn num(&mut self, v: f64) -> u32 {
+        self.node((0, v.to_bits(), 0, 0), Some(v))
+    }
+    fn op1(&mut self, op: Op1, a: u32) -> u32 {
+        if let Some(c) = self.consts[a as usize] {
+            return self.num(apply1(op, c));
+        }
+        let (tag, extra) = match op {
+            Op1::Powi(n) => (1, n as u64),
+            Op1::Powf(p) => (2, p.to_bits()),
+            _ => (3, op1_index(op)),
+        };
+        self.node((tag, extra, a, 0), None)
+    }
+    fn op2(&mut self, op: Op2, a: u32, b: u32) -> u32 {
+        if let (Some(x), Some(y)) = (self.consts[a as usize], self.consts[b as usize]) {
+            return self.num(apply2(op, x, y));
+        }
+        self.node((4, op as u64, a, b), None)
+    }
+    fn input(&mut self, i: Input) -> Option<u32> {
+        let (tag, k) = match i {
+            Input::Param(s) => (0, s as u64),
+            Input::Control(c) => (1, c as u64),
+            Input::Channel(c, k) => (2, ((c as u64) << 32) | k as u64),
+            Input::Time => (3, 0),
+            Input::Estimate(st, s) => (4, ((st as u64) << 32) | s as u64),
+            Input::Sigma(s) => (5, s as u64),
+            Input::Aggregate(a, k) => (6, ((a as u64) << 32) | k as u64),
+        };
+        Some(self.node((5, k, tag, 0), None))
+    }
+    fn as_const(&self, s: u32) -> Option<f64> {
+        self.consts[s as usize]
+    }
+    fn key(&self, s: u32) -> Option<u64> {
+        Some(s as u64)
+    }
+}
+
+fn op1_index(op: Op1) -> u64 {
+    match op {
+        Op1::Neg => 0,
+        Op1::Sin => 1,
+        Op1::Cos => 2,
+        Op1::Tan => 3,
+        Op1::Asin => 4,
+        Op1::Acos => 5,
+        Op1::Atan => 6,
+        Op1::Sqrt => 7,
+        Op1::Exp => 8,
+        Op1::Ln => 9,
+        Op1::Abs => 10,
+        Op1::Recip => 11,
+        Op1::Not => 12,
+        Op1::Powi(_) | Op1::Powf(_) => 13,
     }
 }
 

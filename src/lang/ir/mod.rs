@@ -12,6 +12,17 @@ pub mod value;
 
 pub use value::Val;
 
+use std::collections::{HashMap, HashSet};
+use std::sync::Arc;
+
+/// The largest size of one expression after inlining (language.md section
+/// 19): `let`s, calls and stage controls expanded, each `let`, each stage
+/// control and each call with the same arguments counted once (the
+/// expression as a DAG, never as a tree), a vector or matrix counted as its
+/// number of elements. A tape of this size is about 16 MB; the reference
+/// model's largest expression is under 1,000.
+pub const MAX_EXPR_SIZE: u64 = 1_000_000;
+
 /// Index of a parameter scalar ("slot") in the model's flat parameter list.
 pub type Slot = usize;
 
@@ -258,6 +269,25 @@ pub enum Expr {
     /// 0-based constant indices.
     Index(Box<Expr>, Vec<usize>),
     Transpose(Box<Expr>),
+    /// A subexpression with several uses: a stage control's definition
+    /// inlined wherever the control is read. It reads no function argument
+    /// nor a function's `let`, so it has one value per evaluation: it is
+    /// evaluated, visited and substituted once however many times it is
+    /// used, and substituted expressions stay DAGs instead of trees.
+    Shared(Arc<Expr>),
+}
+
+/// `e` as a [`Expr::Shared`] node (itself if it is one already).
+pub fn shared(e: Expr) -> Expr {
+    match e {
+        Expr::Shared(_) => e,
+        e => Expr::Shared(Arc::new(e)),
+    }
+}
+
+/// The identity of a shared node, for memo tables.
+pub(crate) fn shared_key(a: &Arc<Expr>) -> usize {
+    Arc::as_ptr(a) as usize
 }
 
 /// A user function with its body resolved against its parameters.
@@ -278,10 +308,13 @@ pub struct Env<'a> {
 
 impl Expr {
     /// Calls `f` on every input the expression reads (through lets and
-    /// function bodies as well).
+    /// function bodies as well). Each let, function body and shared node is
+    /// walked once, so the cost is the size of the expression as written,
+    /// not after inlining. An input may be reported more than once.
     pub fn visit_inputs(&self, env: Env, f: &mut dyn FnMut(Input)) {
-        let mut seen_lets = vec![false; env.lets.len()];
-        self.visit(env, &mut seen_lets, &mut |e| match e {
+        let mut seen =
+            Seen { lets: vec![false; env.lets.len()], fns: vec![false; env.fns.len()], shared: HashSet::new() };
+        self.visit(env, &mut seen, &mut |e| match e {
             Expr::Input(i) => f(*i),
             Expr::Params { first, len, .. } => (0..*len).for_each(|k| f(Input::Param(first + k))),
             Expr::Channel { id, len, .. } => (0..*len).for_each(|k| f(Input::Channel(*id, k))),
@@ -291,12 +324,12 @@ impl Expr {
         });
     }
 
-    fn visit(&self, env: Env, seen: &mut Vec<bool>, f: &mut dyn FnMut(&Expr)) {
+    fn visit(&self, env: Env, seen: &mut Seen, f: &mut dyn FnMut(&Expr)) {
         f(self);
         match self {
             Expr::Let(i) => {
-                if let Some(false) = seen.get(*i).copied() {
-                    seen[*i] = true;
+                if let Some(false) = seen.lets.get(*i).copied() {
+                    seen.lets[*i] = true;
                     if let Some(d) = env.lets.get(*i) {
                         d.visit(env, seen, f);
                     }
@@ -305,9 +338,12 @@ impl Expr {
             Expr::Vector(es) | Expr::Builtin(_, es) => es.iter().for_each(|e| e.visit(env, seen, f)),
             Expr::Call(fi, args) => {
                 args.iter().for_each(|e| e.visit(env, seen, f));
-                if let Some(def) = env.fns.get(*fi) {
-                    def.lets.iter().for_each(|e| e.visit(env, seen, f));
-                    def.body.visit(env, seen, f);
+                if let Some(false) = seen.fns.get(*fi).copied() {
+                    seen.fns[*fi] = true;
+                    if let Some(def) = env.fns.get(*fi) {
+                        def.lets.iter().for_each(|e| e.visit(env, seen, f));
+                        def.body.visit(env, seen, f);
+                    }
                 }
             }
             Expr::Neg(e) | Expr::Not(e) | Expr::Index(e, _) | Expr::Transpose(e) => e.visit(env, seen, f),
@@ -315,26 +351,77 @@ impl Expr {
                 a.visit(env, seen, f);
                 b.visit(env, seen, f);
             }
+            Expr::Shared(a) if seen.shared.insert(shared_key(a)) => a.visit(env, seen, f),
             _ => {}
         }
     }
 }
 
 impl Expr {
+    /// Whether the expression can be larger evaluated than written down:
+    /// anything but a literal or a reference to inputs.
+    pub fn may_grow(&self) -> bool {
+        !matches!(
+            self,
+            Expr::Lit(_)
+                | Expr::Params { .. }
+                | Expr::Input(_)
+                | Expr::Channel { .. }
+                | Expr::Aggregate { .. }
+                | Expr::Estimates { .. }
+        )
+    }
+}
+
+struct Seen {
+    lets: Vec<bool>,
+    fns: Vec<bool>,
+    shared: HashSet<usize>,
+}
+
+impl Expr {
     /// A copy with every input `i` for which `f(i)` is `Some` replaced.
+    /// Shared nodes stay shared: each is substituted once.
     pub fn substitute(&self, f: &dyn Fn(Input) -> Option<Expr>) -> Expr {
-        let sub = |e: &Expr| e.substitute(f);
-        match self {
-            Expr::Input(i) => f(*i).unwrap_or_else(|| self.clone()),
-            Expr::Vector(es) => Expr::Vector(es.iter().map(sub).collect()),
-            Expr::Builtin(b, es) => Expr::Builtin(*b, es.iter().map(sub).collect()),
-            Expr::Call(fi, es) => Expr::Call(*fi, es.iter().map(sub).collect()),
-            Expr::Neg(e) => Expr::Neg(Box::new(sub(e))),
-            Expr::Not(e) => Expr::Not(Box::new(sub(e))),
-            Expr::Index(e, ix) => Expr::Index(Box::new(sub(e)), ix.clone()),
-            Expr::Transpose(e) => Expr::Transpose(Box::new(sub(e))),
-            Expr::Binary(op, a, b) => Expr::Binary(*op, Box::new(sub(a)), Box::new(sub(b))),
-            _ => self.clone(),
+        Substitution::new(f).apply(self)
+    }
+}
+
+/// Replaces inputs in several expressions with one memo, so that a shared
+/// node used by all of them is substituted once and stays shared.
+pub struct Substitution<'f> {
+    f: &'f dyn Fn(Input) -> Option<Expr>,
+    /// Substituted shared nodes by the identity of the original; the
+    /// originals are kept alive so that their addresses stay unique.
+    memo: HashMap<usize, (Arc<Expr>, Expr)>,
+}
+
+impl<'f> Substitution<'f> {
+    pub fn new(f: &'f dyn Fn(Input) -> Option<Expr>) -> Self {
+        Substitution { f, memo: HashMap::new() }
+    }
+
+    pub fn apply(&mut self, e: &Expr) -> Expr {
+        match e {
+            Expr::Input(i) => (self.f)(*i).unwrap_or_else(|| e.clone()),
+            Expr::Vector(es) => Expr::Vector(es.iter().map(|x| self.apply(x)).collect()),
+            Expr::Builtin(b, es) => Expr::Builtin(*b, es.iter().map(|x| self.apply(x)).collect()),
+            Expr::Call(fi, es) => Expr::Call(*fi, es.iter().map(|x| self.apply(x)).collect()),
+            Expr::Neg(x) => Expr::Neg(Box::new(self.apply(x))),
+            Expr::Not(x) => Expr::Not(Box::new(self.apply(x))),
+            Expr::Index(x, ix) => Expr::Index(Box::new(self.apply(x)), ix.clone()),
+            Expr::Transpose(x) => Expr::Transpose(Box::new(self.apply(x))),
+            Expr::Binary(op, a, b) => Expr::Binary(*op, Box::new(self.apply(a)), Box::new(self.apply(b))),
+            Expr::Shared(a) => {
+                let k = shared_key(a);
+                if let Some((_, done)) = self.memo.get(&k) {
+                    return done.clone();
+                }
+                let done = shared(self.apply(a));
+                self.memo.insert(k, (a.clone(), done.clone()));
+                done
+            }
+            _ => e.clone(),
         }
     }
 }
@@ -349,16 +436,17 @@ pub struct OwnedEnv {
 
 impl OwnedEnv {
     pub fn substituted(env: Env, f: &dyn Fn(Input) -> Option<Expr>) -> OwnedEnv {
+        let mut s = Substitution::new(f);
         OwnedEnv {
-            lets: env.lets.iter().map(|e| e.substitute(f)).collect(),
+            lets: env.lets.iter().map(|e| s.apply(e)).collect(),
             fns: env
                 .fns
                 .iter()
                 .map(|d| FnDef {
                     name: d.name.clone(),
                     arity: d.arity,
-                    lets: d.lets.iter().map(|e| e.substitute(f)).collect(),
-                    body: d.body.substitute(f),
+                    lets: d.lets.iter().map(|e| s.apply(e)).collect(),
+                    body: s.apply(&d.body),
                 })
                 .collect(),
         }

@@ -2,7 +2,7 @@
 
 use super::super::types::Shape;
 use super::*;
-use crate::lang::ir::Input;
+use crate::lang::ir::{Input, shared};
 
 impl Checker<'_> {
     pub(super) fn stage_controls(&mut self, dr: &mut Draft, defs: &[(ast::Ident, ast::Expr)]) {
@@ -34,12 +34,16 @@ impl Checker<'_> {
                 continue;
             }
             dr.controls_set.push(c);
+            dr.control_spans.push((c, value.span));
             dr.st.controls.push((c, ir));
         }
     }
 
     /// Controls defined in terms of other stage controls: inline the
     /// earlier definitions (a later one would be used before it is set).
+    /// Each definition becomes one shared node, so that `c2 = c1 + c1`
+    /// holds `c1` once, not twice: a chain of definitions stays as large as
+    /// its text. Each one is then measured as the DAG it is.
     pub(super) fn expand_controls(&mut self, s: &ast::StageDecl, dr: &mut Draft) {
         let mut expanded: Vec<(usize, Expr)> = Vec::new();
         for (c, e) in &dr.st.controls {
@@ -61,10 +65,12 @@ impl Checker<'_> {
                 .with_help("set controls in the order they depend on each other");
                 self.err(d);
             }
-            let e2 = e.substitute(&|i| match i {
+            let e2 = shared(e.substitute(&|i| match i {
                 Input::Control(k) => expanded.iter().find(|(x, _)| *x == k).map(|(_, d)| d.clone()),
                 _ => None,
-            });
+            }));
+            let span = dr.control_spans.iter().find(|(x, _)| x == c).map(|(_, s)| *s).unwrap_or(s.name.span);
+            self.check_size(&e2, span);
             expanded.push((*c, e2));
         }
         dr.st.controls = expanded;

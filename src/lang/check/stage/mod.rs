@@ -52,6 +52,8 @@ struct Draft {
     fixed: Vec<(usize, Span)>,
     /// Controls the stage sets with `control c = ...`.
     controls_set: Vec<usize>,
+    /// Where each of them is defined (its value).
+    control_spans: Vec<(usize, Span)>,
     /// The first `consider` line.
     consider_span: Option<Span>,
 }
@@ -77,6 +79,7 @@ impl<'a> Checker<'a> {
             estimated: Vec::new(),
             fixed: Vec::new(),
             controls_set: Vec::new(),
+            control_spans: Vec::new(),
             consider_span: None,
         };
         dr.st.span = s.span;
