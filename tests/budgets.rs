@@ -145,3 +145,74 @@ fn an_expression_just_within_the_budget_checks() {
     s += "measure y : 1 = f12(u) noise 1 at 1 Hz\n";
     load(&s).expect("checks");
 }
+
+#[test]
+fn ten_groups_of_ten_thousand_unknowns_stop_at_their_declarations() {
+    // The issue's reproduction: 10 x 10,000 unknowns ran 78 s and aborted.
+    let text: String = (0..10).map(|g| format!("param p{g}[1..10000] = 0\n")).collect();
+    let diags = load(&text).expect_err("too many unknowns");
+    assert_eq!(diags.len(), 10, "{diags:#?}");
+    for (g, d) in diags.iter().enumerate() {
+        assert!(d.message.contains("too many unknowns"), "{}", d.message);
+        let span = d.primary.as_ref().expect("located").span;
+        assert_eq!(&text[span.start as usize..span.end as usize], format!("p{g}"));
+    }
+}
+
+#[test]
+fn the_group_that_passes_the_unknowns_limit_is_the_error() {
+    // 4 x 1,000 = 4,000 unknowns fit under 4,096; the fifth group does not.
+    let text: String = (0..5).map(|g| format!("param p{g}[1..1000] = 0\n")).collect();
+    let (d, at) = error_at(&text);
+    assert_eq!(at, "p4");
+    assert_eq!(d.primary.unwrap().message, "1000 more, after 4000");
+}
+
+#[test]
+fn kept_samples_are_counted_before_they_are_made() {
+    // 1e6 h at 1 kHz would be 3.6e12 rows.
+    let text = "control u : 1
+param a = 0
+measure y : 1 = a * u + a noise 1 at 1 kHz
+schedule pts (u) dwell 1e6 h { 1: 0  2: 1 }
+stage fit on pts {
+  observe y
+  estimate a
+}
+simulate {
+  truth a = 1
+  samples kept
+}
+";
+    let model = load(text).expect("checks");
+    let err = calc::engine::pipeline::Runner::new(&model)
+        .run(&calc::engine::pipeline::Options::default())
+        .expect_err("too many samples");
+    assert!(err.message.contains("would keep 7200000000000 samples"), "{}", err.message);
+    let span = err.primary.expect("located").span;
+    assert!(text[span.start as usize..].starts_with("stage fit"));
+}
+
+#[test]
+fn rows_kept_for_simulate_and_plot_are_bounded_before_the_solve() {
+    // A time series of 1,000,001 samples: `calc run` streams it, `calc
+    // simulate` and `calc plot` (keep_rows) refuse it before solving.
+    let text = "control u : 1
+param a = 0
+measure y : 1 = a * u + a noise 1 at 1 Hz
+stage fit over t in 0 s .. 1000000 s step 1 s {
+  control u = 1e-6 rad/s * t
+  observe y
+  estimate a
+  solve kalman
+}
+simulate {
+  truth a = 1
+}
+";
+    let model = load(text).expect("checks");
+    let opts = calc::engine::pipeline::Options { keep_rows: true, ..Default::default() };
+    let err = calc::engine::pipeline::Runner::new(&model).run(&opts).expect_err("too many rows");
+    assert!(err.message.contains("1000001 rows, more than the 1000000"), "{}", err.message);
+    assert!(err.primary.is_some());
+}

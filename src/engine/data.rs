@@ -239,8 +239,15 @@ fn samples_mode(model: &Model, stage: &Stage) -> Samples {
     stage.samples.unwrap_or(model.simulate.samples)
 }
 
+/// The most rows of one stage held in memory at once (language.md section
+/// 19): the samples `samples kept` simulates for a schedule stage, and the
+/// rows `calc simulate`, `calc plot` and `calc report` keep. A row holds its
+/// controls, values, sigmas and label: 2,000,000 rows of a time series took
+/// 727 MB in `calc plot` (issue 14), so this is about 400 MB.
+pub const MAX_KEPT_ROWS: u64 = 1_000_000;
+
 /// Simulates the rows of a schedule stage (one per position, or one per
-/// sample with `samples kept`).
+/// sample with `samples kept`), at most [`MAX_KEPT_ROWS`].
 pub fn simulate_schedule(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<Table, Diagnostic> {
     let tape = channel_tape(model, stage, &spec.truth, &spec.offsets)?;
     simulate_schedule_with(model, stage, &tape, spec)
@@ -268,6 +275,23 @@ pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &
     let fastest = read.iter().map(|(_, r)| *r).fold(0.0, f64::max);
     let mode = samples_mode(model, stage);
     let nc = model.controls.len();
+    let reps_of = |d: Option<f64>| match (mode, d) {
+        (Samples::Kept, Some(d)) => ((fastest * d).round() as u64).max(1),
+        _ => 1,
+    };
+    // The rows are counted before any is made.
+    let total = sched.rows.iter().fold(0u64, |n, r| n.saturating_add(reps_of(dwell.or(r.dwell))));
+    if total > MAX_KEPT_ROWS {
+        return Err(Diagnostic::error(
+            Kind::Value,
+            format!(
+                "stage `{}` would keep {total} samples, more than {MAX_KEPT_ROWS}: `samples kept` makes a row of every sample of every dwell",
+                stage.name
+            ),
+        )
+        .at(stage.span, "simulated here")
+        .with_help("shorten the dwell times, lower the channels' rates, or simulate `samples averaged`"));
+    }
     let mut table = Table::default();
     let mut regs = Vec::new();
     let mut out = vec![0.0; tape.n_outputs()];
@@ -289,11 +313,10 @@ pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &
             })
             .collect();
         tape.eval_f64(&inputs, &mut regs, &mut out);
-        let (reps, per_row) = match (mode, dwell) {
-            (Samples::Averaged, Some(d)) => (1u64, d),
-            (Samples::Averaged, None) => (1, 0.0),
-            (Samples::Kept, Some(d)) => (((fastest * d).round() as u64).max(1), 0.0),
-            (Samples::Kept, None) => (1, 0.0),
+        let reps = reps_of(dwell);
+        let per_row = match (mode, dwell) {
+            (Samples::Averaged, Some(d)) => d,
+            _ => 0.0,
         };
         if spec.noisy && dwell.is_none() && !read.is_empty() {
             return Err(Diagnostic::error(

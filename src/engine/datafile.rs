@@ -304,7 +304,20 @@ fn read<R: BufRead>(
     let angle: Vec<bool> =
         cols.iter().map(|(col, _)| matches!(col, Col::Control(c) if is_angle(&model.controls[*c]))).collect();
     let mut turns: Vec<Option<(f64, crate::base::source::Span)>> = vec![None; cols.len()];
+    let max_rows = crate::engine::data::MAX_KEPT_ROWS;
+    let mut n_rows = 0u64;
     while reader.next_row(&mut line).map_err(|e| io(e, origin))? {
+        // Counted as they are read: the row beyond the limit is the error.
+        n_rows += 1;
+        if n_rows > max_rows {
+            diags.push(
+                Diagnostic::error(Kind::Data, format!("more than {max_rows} rows in one data file"))
+                    .at(origin.span(sources, cell(line.range())), "one row too many")
+                    .with_note("a data file is held in memory, a row per line")
+                    .with_help("split the measurements over stages, or give a recording, which is streamed"),
+            );
+            return Err(diags);
+        }
         if line.len() != cols.len() {
             diags.push(
                 Diagnostic::error(Kind::Data, format!("{} values, expected {}", line.len(), cols.len()))

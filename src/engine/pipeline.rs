@@ -418,6 +418,10 @@ impl<'m> Runner<'m> {
                         }
                         (None, StageSource::Intervals { .. }) => unreachable!("handled above"),
                     };
+                    if opts.keep_rows {
+                        // Before the solve: the rows will be kept after it.
+                        keepable(stage, rows.len())?;
+                    }
                     let (report, mut verdict) = self.solve_rows(&ctx, rows.as_mut(), &values, None)?;
                     if verdict.fit == Fit::Poor {
                         verdict.hint = self.slip_hint(&ctx, rows.as_mut(), &values, &verdict);
@@ -446,7 +450,7 @@ impl<'m> Runner<'m> {
             }
             status = report.status;
             covariance = report.covariance.clone().and_then(Matrix::square);
-            let kept = if opts.keep_rows { Some(collect_rows(rows.as_mut())) } else { None };
+            let kept = if opts.keep_rows { Some(collect_rows(stage, rows.as_mut())?) } else { None };
             let aggregates = match (opts.keep_rows, &choice_aggregates) {
                 (true, Some(a)) => Some(a.clone()),
                 _ => None,
@@ -1189,7 +1193,25 @@ pub(crate) fn cancelled_param(e: &Expr) -> Option<Slot> {
     }
 }
 
-fn collect_rows(rows: &mut dyn RowSource) -> Table {
+/// Whether `n` rows of `stage` may be kept in memory.
+fn keepable(stage: &crate::lang::model::Stage, n: usize) -> Result<(), Diagnostic> {
+    let max = crate::engine::data::MAX_KEPT_ROWS;
+    if n as u64 > max {
+        return Err(Diagnostic::error(
+            Kind::Data,
+            format!("stage `{}` has {n} rows, more than the {max} this command keeps in memory", stage.name),
+        )
+        .at(stage.span, "this stage")
+        .with_help("`calc run` streams any number of rows; simulate or plot a shorter span"));
+    }
+    Ok(())
+}
+
+/// The rows of a pass, kept for `calc simulate`, `calc plot` and `calc
+/// report`: at most [`MAX_KEPT_ROWS`](crate::engine::data::MAX_KEPT_ROWS),
+/// counted before any is made (`calc run` streams them and has no limit).
+fn collect_rows(stage: &crate::lang::model::Stage, rows: &mut dyn RowSource) -> Result<Table, Diagnostic> {
+    keepable(stage, rows.len())?;
     let mut t = Table::default();
     for k in 0..rows.len() {
         let mut r = crate::engine::data::Row::default();
@@ -1197,7 +1219,7 @@ fn collect_rows(rows: &mut dyn RowSource) -> Table {
         t.labels.push(rows.label(k));
         t.rows.push(r);
     }
-    t
+    Ok(t)
 }
 
 /// `prior from S`: the earlier stage's estimate and covariance, for the

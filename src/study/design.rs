@@ -139,19 +139,45 @@ impl Criterion {
     }
 
     fn score(&self, set: &[usize]) -> f64 {
+        let mut f = self.start();
+        for c in set {
+            self.add(&mut f, *c);
+        }
+        log_det(&f, &self.basis, self.n, self.rank)
+    }
+
+    /// The information of the empty design: the ridge.
+    fn start(&self) -> Vec<f64> {
         let n = self.n;
         let mut f = vec![0.0; n * n];
         for i in 0..n {
             f[i * n + i] = self.ridge;
         }
-        for c in set {
-            for (a, b) in f.iter_mut().zip(&self.scaled[*c]) {
-                *a += b;
-            }
+        f
+    }
+
+    fn add(&self, f: &mut [f64], c: usize) {
+        for (a, b) in f.iter_mut().zip(&self.scaled[c]) {
+            *a += b;
         }
-        log_det(&f, &self.basis, n, self.rank)
+    }
+
+    /// The score of the design whose information is `f` plus candidate
+    /// `c`: what [`Criterion::score`] gives for the set with `c` appended,
+    /// bit for bit (the same additions in the same order).
+    fn score_with(&self, f: &[f64], c: usize, scratch: &mut Vec<f64>) -> f64 {
+        scratch.clear();
+        scratch.extend_from_slice(f);
+        self.add(scratch, c);
+        log_det(scratch, &self.basis, self.n, self.rank)
     }
 }
+
+/// The most candidate rows `calc design` chooses from (cli.md): the greedy
+/// step scores every candidate for every row it adds and the exchange
+/// every pair of a chosen and an unchosen row, each score a log-determinant
+/// of the stage's unknowns; 200 of 10,000 candidates ran past 120 s.
+pub const MAX_CANDIDATES: usize = 2000;
 
 pub fn design(model: &Model, si: usize, cand: usize, k: usize) -> Result<Design, Diagnostic> {
     let (info, n) = contributions(model, si, cand)?;
@@ -159,21 +185,39 @@ pub fn design(model: &Model, si: usize, cand: usize, k: usize) -> Result<Design,
     if k == 0 || k > nc {
         return Err(Diagnostic::error(Kind::Value, format!("choose between 1 and {nc} rows")));
     }
+    if nc > MAX_CANDIDATES {
+        let sched = &model.schedules[cand];
+        return Err(Diagnostic::error(
+            Kind::Value,
+            format!(
+                "schedule `{}` has {nc} candidate rows, more than the {MAX_CANDIDATES} a design chooses from",
+                sched.name
+            ),
+        )
+        .at(sched.span, "the candidates")
+        .with_help("thin the candidate grid, or design in steps on coarser ones"));
+    }
     let crit = Criterion::new(&info, n)?;
     let rank = crit.rank;
     let score = |set: &[usize]| crit.score(set);
     let mut chosen: Vec<usize> = Vec::new();
+    let mut is_chosen = vec![false; nc];
+    // The greedy step adds each candidate to the running information of
+    // the rows chosen so far (n^2 additions) instead of summing the whole
+    // design again for every candidate.
+    let mut f = crit.start();
+    let mut scratch = Vec::new();
     while chosen.len() < k {
         let best = (0..nc)
-            .filter(|c| !chosen.contains(c))
-            .map(|c| {
-                let mut t = chosen.clone();
-                t.push(c);
-                (score(&t), c)
-            })
+            .filter(|c| !is_chosen[*c])
+            .map(|c| (crit.score_with(&f, c, &mut scratch), c))
             .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
         match best {
-            Some((_, c)) => chosen.push(c),
+            Some((_, c)) => {
+                chosen.push(c);
+                is_chosen[c] = true;
+                crit.add(&mut f, c);
+            }
             None => break,
         }
     }

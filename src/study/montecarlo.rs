@@ -137,68 +137,150 @@ pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnost
         )
         .with_help("`calc run` shows which stage fails"));
     }
-    let work = || -> Result<Vec<Trial>, Diagnostic> {
-        (0..opts.trials)
-            .into_par_iter()
-            .map_init(
-                || Runner::new(model),
-                |runner, k| {
-                    let r = runner.run(&Options { trial: k as u64 + 1, ..base.clone() });
-                    if let Some(p) = opts.progress {
-                        p();
-                    }
-                    r.map(|r| summarise(&r, n_stages))
-                },
-            )
-            .collect()
+    let pool = match opts.threads {
+        Some(t) => Some(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .map_err(|e| Diagnostic::error(Kind::Io, format!("cannot start {t} threads: {e}")))?,
+        ),
+        None => None,
     };
-    let trials = match opts.threads {
-        Some(t) => rayon::ThreadPoolBuilder::new()
-            .num_threads(t)
-            .build()
-            .map_err(|e| Diagnostic::error(Kind::Io, format!("cannot start {t} threads: {e}")))?
-            .install(work)?,
-        None => work()?,
-    };
-    let good: Vec<&Trial> = trials.iter().filter(|t| t.ok).collect();
-    let poor_fit = trials.iter().filter(|t| t.poor).count();
-    let failed = trials.len() - good.len() - poor_fit;
+    // Per free unknown of each stage, what its statistics need.
+    let mut sums: Vec<Vec<Sums>> = ideal
+        .stages
+        .iter()
+        .map(|st| {
+            st.free
+                .iter()
+                .map(|s| {
+                    let truth = st.truth.as_ref().and_then(|t| t[*s]);
+                    Sums::new(st.values[*s], truth)
+                })
+                .collect()
+        })
+        .collect();
+    let mut poor_fit = 0;
+    let mut good = 0;
+    // Trials run in parallel a chunk at a time and are added to running
+    // sums in trial order: memory does not grow with the number of trials,
+    // and the sums are the same whatever the thread count.
+    let mut next = 0;
+    while next < opts.trials {
+        let chunk = next..(next + CHUNK).min(opts.trials);
+        next = chunk.end;
+        let work = || -> Result<Vec<Trial>, Diagnostic> {
+            chunk
+                .clone()
+                .into_par_iter()
+                .map_init(
+                    || Runner::new(model),
+                    |runner, k| {
+                        let r = runner.run(&Options { trial: k as u64 + 1, ..base.clone() });
+                        if let Some(p) = opts.progress {
+                            p();
+                        }
+                        r.map(|r| summarise(&r, n_stages))
+                    },
+                )
+                .collect()
+        };
+        let trials = match &pool {
+            Some(pool) => pool.install(work)?,
+            None => work()?,
+        };
+        for t in &trials {
+            if t.poor {
+                poor_fit += 1;
+            }
+            if !t.ok {
+                continue;
+            }
+            good += 1;
+            for (k, per_stage) in sums.iter_mut().enumerate() {
+                for (j, acc) in per_stage.iter_mut().enumerate() {
+                    let st = &t.stages[k];
+                    acc.add(st.values[j], st.sigmas[j], st.truth[j]);
+                }
+            }
+        }
+    }
+    let failed = opts.trials - good - poor_fit;
     let mut params = Vec::new();
     for (k, st) in ideal.stages.iter().enumerate() {
         for (j, s) in st.free.iter().enumerate() {
-            params.push(param(model, st, k, j, *s, &good));
+            params.push(param(model, st, *s, &sums[k][j], good));
         }
     }
     Ok(McReport { model: model.name.clone(), trials: opts.trials, failed, poor_fit, params })
 }
 
-fn param(
-    model: &Model,
-    ideal: &crate::engine::pipeline::StageResult,
-    k: usize,
-    j: usize,
-    s: Slot,
-    good: &[&Trial],
-) -> McParam {
-    let n = good.len().max(1) as f64;
+/// Trials run together before their results are added up: bounds the
+/// memory of `calc mc` whatever `--trials` is.
+const CHUNK: usize = 1024;
+
+/// Running sums of one unknown over the good trials, in trial order.
+/// Every statistic is a mean about a point known before the trials (zero,
+/// the noise-free run's error, its estimate), so plain sums are exact
+/// where Welford's update would be needed for a mean about the sample
+/// mean. They start at -0.0, as `Iterator::sum` does.
+struct Sums {
+    target: f64,
+    truth: Option<f64>,
+    /// Every good trial had a truth for this unknown.
+    all_truths: bool,
+    sigma: f64,
+    error: f64,
+    error2: f64,
+    error2_about: f64,
+    about_target2: f64,
+}
+
+impl Sums {
+    fn new(target: f64, truth: Option<f64>) -> Sums {
+        Sums {
+            target,
+            truth,
+            all_truths: true,
+            sigma: -0.0,
+            error: -0.0,
+            error2: -0.0,
+            error2_about: -0.0,
+            about_target2: -0.0,
+        }
+    }
+
+    fn add(&mut self, value: f64, sigma: f64, truth: Option<f64>) {
+        self.sigma += sigma;
+        self.about_target2 += (value - self.target) * (value - self.target);
+        match (truth, self.truth) {
+            (Some(tr), Some(t)) => {
+                let e = value - tr;
+                let offset = self.target - t;
+                self.error += e;
+                self.error2 += e * e;
+                self.error2_about += (e - offset) * (e - offset);
+            }
+            _ => self.all_truths = false,
+        }
+    }
+}
+
+fn param(model: &Model, ideal: &crate::engine::pipeline::StageResult, s: Slot, acc: &Sums, good: usize) -> McParam {
+    let n = good.max(1) as f64;
     let truth = ideal.truth.as_ref().and_then(|t| t[s]);
     let target = ideal.values[s];
-    let sigmas: Vec<f64> = good.iter().map(|t| t.stages[k].sigmas[j]).collect();
     let crlb = ideal.sigma(s);
     // Errors against each trial's own truth; about the target, the
     // noise-free run's error is taken off.
-    let errors: Option<Vec<f64>> =
-        good.iter().map(|t| t.stages[k].truth[j].map(|tr| t.stages[k].values[j] - tr)).collect();
-    let (bias, rms, efficiency, about) = match (&errors, truth) {
-        (Some(e), Some(t)) if !e.is_empty() => {
-            let m = e.iter().map(|x| x * x).sum::<f64>() / n;
-            let offset = target - t;
-            let mt = e.iter().map(|x| (x - offset) * (x - offset)).sum::<f64>() / n;
-            (Some(e.iter().sum::<f64>() / n), Some(m.sqrt()), crlb.map(|c| c * c / m), crlb.map(|c| c * c / mt))
+    let (bias, rms, efficiency, about) = match truth {
+        Some(_) if acc.all_truths && good > 0 => {
+            let m = acc.error2 / n;
+            let mt = acc.error2_about / n;
+            (Some(acc.error / n), Some(m.sqrt()), crlb.map(|c| c * c / m), crlb.map(|c| c * c / mt))
         }
         _ => {
-            let values: Vec<f64> = good.iter().map(|t| t.stages[k].values[j]).collect();
-            let mt = values.iter().map(|v| (v - target) * (v - target)).sum::<f64>() / n;
+            let mt = acc.about_target2 / n;
             (None, None, None, crlb.map(|c| c * c / mt))
         }
     };
@@ -212,7 +294,7 @@ fn param(
         crlb,
         bias,
         rms,
-        mean_sigma: sigmas.iter().sum::<f64>() / n,
+        mean_sigma: acc.sigma / n,
         efficiency,
         efficiency_about_target: about,
         scale: g.show.scale,

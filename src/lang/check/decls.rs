@@ -7,6 +7,13 @@ use crate::base::units::Unit;
 use crate::lang::ir::Env;
 use crate::lang::ir::interp::eval_const;
 
+/// The most unknowns (parameter scalars) a model may declare, stage-local
+/// ones included (language.md section 19). A stage holds its information
+/// and covariance as dense n x n matrices and factors them (O(n^3)): at
+/// 4,096 one such matrix is 128 MiB and a factorisation tens of seconds,
+/// where the reference model has 18.
+pub const MAX_UNKNOWNS: usize = 4096;
+
 impl<'a> Checker<'a> {
     pub(super) fn env(&self) -> Env<'_> {
         Env { lets: &self.lets, fns: &self.fns }
@@ -141,6 +148,7 @@ impl<'a> Checker<'a> {
     }
 
     /// Checks a parameter declaration and allocates its slots.
+    /// At most [`MAX_UNKNOWNS`] slots in all: checked before they are made.
     pub(super) fn param_group(&mut self, i: usize) {
         let decl = self.param_decls[i];
         self.declare_group(decl, None);
@@ -150,6 +158,16 @@ impl<'a> Checker<'a> {
     pub(super) fn declare_group(&mut self, decl: &ast::ParamDecl, stage: Option<usize>) -> Option<usize> {
         let labels = self.labels(decl.labels.as_ref(), &decl.name.name)?;
         let n = labels.len().max(1);
+        if self.slots.len() + n > MAX_UNKNOWNS {
+            let d = Diagnostic::error(
+                Kind::Value,
+                format!("too many unknowns: at most {MAX_UNKNOWNS} in a model, stage parameters included"),
+            )
+            .at(decl.name.span, format!("{n} more, after {}", self.slots.len()))
+            .with_note("a stage's information and covariance are dense matrices of n x n unknowns");
+            self.err(d);
+            return None;
+        }
         let init = self.const_expr(&decl.init, &Scope::constant("a parameter's initial value"));
         let (init_vals, mut dim, init_ty) = match init {
             Some((v, dim, ty)) => match self.per_element(&v, n, decl.init.span, "initial value", !labels.is_empty()) {
