@@ -216,3 +216,32 @@ simulate {
     assert!(err.message.contains("1000001 rows, more than the 1000000"), "{}", err.message);
     assert!(err.primary.is_some());
 }
+
+#[test]
+fn a_data_file_stops_at_the_row_beyond_the_limit() {
+    // 1,000,001 rows of a time series: the last one is the error, at its
+    // line (the issue's 2,000,000 rows took 1.06 GB; 10,000,000 aborted).
+    let text = "control u : 1
+param a = 0
+measure y : 1 = a * u + a noise 1 at 1 Hz
+stage fit over t in 0 s .. 10 s step 1 s {
+  control u = 1e-6 rad/s * t
+  observe y
+  estimate a
+}
+";
+    let model = load(text).expect("checks");
+    let mut csv = String::from("t (s),y (1)\n");
+    for i in 0..1_000_001 {
+        csv += &format!("{i},1\n");
+    }
+    let mut sources = calc::base::source::Sources::new();
+    let id = sources.add("d.csv", "d.csv", &csv);
+    let diags = calc::engine::datafile::parse_csv(&model, 0, &mut sources, id, &csv, &mut Vec::new())
+        .expect_err("too many rows");
+    assert_eq!(diags.len(), 1, "{diags:#?}");
+    assert!(diags[0].message.contains("more than 1000000 rows"), "{}", diags[0].message);
+    let span = diags[0].primary.as_ref().expect("located").span;
+    // Line 1 is the header: the row beyond the limit is on line 1,000,002.
+    assert!(csv[span.start as usize..].starts_with("1000000,1\n"));
+}
