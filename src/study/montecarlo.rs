@@ -165,84 +165,175 @@ pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnost
         .map(|st| st.stage)
         .collect();
     let base = Options { targets, ..base };
-    let work = || -> Result<Vec<Trial>, Diagnostic> {
-        (0..opts.trials)
-            .into_par_iter()
-            .map_init(
-                || Runner::new(model),
-                |runner, k| {
-                    let r = runner.run(&Options { trial: k as u64 + 1, ..base.clone() });
-                    if let Some(p) = opts.progress {
-                        p();
-                    }
-                    r.map(|r| summarise(&r, n_stages))
-                },
-            )
-            .collect()
+    let pool = match opts.threads {
+        Some(t) => Some(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .map_err(|e| Diagnostic::error(Kind::Io, format!("cannot start {t} threads: {e}")))?,
+        ),
+        None => None,
     };
-    let trials = match opts.threads {
-        Some(t) => rayon::ThreadPoolBuilder::new()
-            .num_threads(t)
-            .build()
-            .map_err(|e| Diagnostic::error(Kind::Io, format!("cannot start {t} threads: {e}")))?
-            .install(work)?,
-        None => work()?,
-    };
-    let good: Vec<&Trial> = trials.iter().filter(|t| t.ok).collect();
-    let poor_fit = trials.iter().filter(|t| t.poor).count();
-    let failed = trials.len() - good.len() - poor_fit;
+    // Per free unknown of each stage, what its statistics need.
+    let mut sums: Vec<Vec<Sums>> = ideal
+        .stages
+        .iter()
+        .map(|st| {
+            st.free
+                .iter()
+                .map(|s| {
+                    let truth = st.truth.as_ref().and_then(|t| t[*s]);
+                    Sums::new(st.values[*s], truth)
+                })
+                .collect()
+        })
+        .collect();
+    let mut poor_fit = 0;
+    let mut good = 0;
+    // Trials run in parallel a chunk at a time and are added to running
+    // sums in trial order: memory does not grow with the number of trials,
+    // and the sums are the same whatever the thread count.
+    let mut next = 0;
+    while next < opts.trials {
+        let chunk = next..(next + CHUNK).min(opts.trials);
+        next = chunk.end;
+        let work = || -> Result<Vec<Trial>, Diagnostic> {
+            chunk
+                .clone()
+                .into_par_iter()
+                .map_init(
+                    || Runner::new(model),
+                    |runner, k| {
+                        let r = runner.run(&Options { trial: k as u64 + 1, ..base.clone() });
+                        if let Some(p) = opts.progress {
+                            p();
+                        }
+                        r.map(|r| summarise(&r, n_stages))
+                    },
+                )
+                .collect()
+        };
+        let trials = match &pool {
+            Some(pool) => pool.install(work)?,
+            None => work()?,
+        };
+        for t in &trials {
+            if t.poor {
+                poor_fit += 1;
+            }
+            if !t.ok {
+                continue;
+            }
+            good += 1;
+            for (k, per_stage) in sums.iter_mut().enumerate() {
+                for (j, acc) in per_stage.iter_mut().enumerate() {
+                    let st = &t.stages[k];
+                    acc.add(st.values[j], st.sigmas[j], st.truth[j], st.target.as_ref().map(|t| t[j]));
+                }
+            }
+        }
+    }
+    let failed = opts.trials - good - poor_fit;
     let mut params = Vec::new();
     for (k, st) in ideal.stages.iter().enumerate() {
         for (j, s) in st.free.iter().enumerate() {
-            params.push(param(model, st, k, j, *s, &good));
+            params.push(param(model, st, *s, &sums[k][j], good));
         }
     }
     Ok(McReport { model: model.name.clone(), trials: opts.trials, failed, poor_fit, params })
 }
 
-fn param(
-    model: &Model,
-    ideal: &crate::engine::pipeline::StageResult,
-    k: usize,
-    j: usize,
-    s: Slot,
-    good: &[&Trial],
-) -> McParam {
-    let n = good.len().max(1) as f64;
+/// Trials run together before their results are added up: bounds the
+/// memory of `calc mc` whatever `--trials` is.
+const CHUNK: usize = 1024;
+
+/// Running sums of one unknown over the good trials, in trial order.
+/// Every statistic is a mean about a point known before the trials (zero,
+/// the noise-free run's error, its estimate), so plain sums are exact
+/// where Welford's update would be needed for a mean about the sample
+/// mean. They start at -0.0, as `Iterator::sum` does.
+struct Sums {
+    target: f64,
+    truth: Option<f64>,
+    /// Every good trial had a truth for this unknown.
+    all_truths: bool,
+    /// Every good trial had a target of its own ([`Options::targets`]).
+    all_targets: bool,
+    /// Squared distance from each trial's own target.
+    about_own2: f64,
+    sigma: f64,
+    error: f64,
+    error2: f64,
+    error2_about: f64,
+    about_target2: f64,
+}
+
+impl Sums {
+    fn new(target: f64, truth: Option<f64>) -> Sums {
+        Sums {
+            target,
+            truth,
+            all_truths: true,
+            all_targets: true,
+            about_own2: -0.0,
+            sigma: -0.0,
+            error: -0.0,
+            error2: -0.0,
+            error2_about: -0.0,
+            about_target2: -0.0,
+        }
+    }
+
+    fn add(&mut self, value: f64, sigma: f64, truth: Option<f64>, own: Option<f64>) {
+        self.sigma += sigma;
+        self.about_target2 += (value - self.target) * (value - self.target);
+        match own {
+            Some(t) => self.about_own2 += (value - t) * (value - t),
+            None => self.all_targets = false,
+        }
+        match (truth, self.truth) {
+            (Some(tr), Some(t)) => {
+                let e = value - tr;
+                let offset = self.target - t;
+                self.error += e;
+                self.error2 += e * e;
+                self.error2_about += (e - offset) * (e - offset);
+            }
+            _ => self.all_truths = false,
+        }
+    }
+}
+
+fn param(model: &Model, ideal: &crate::engine::pipeline::StageResult, s: Slot, acc: &Sums, good: usize) -> McParam {
+    let n = good.max(1) as f64;
     let truth = ideal.truth.as_ref().and_then(|t| t[s]);
     let target = ideal.values[s];
-    let sigmas: Vec<f64> = good.iter().map(|t| t.stages[k].sigmas[j]).collect();
     let crlb = ideal.sigma(s);
     // About a target, what `consider` carried in is held at the same values
     // (the noise-free run's, or the trial's own), so the spread is compared
     // with the stage's covariance without it.
-    let given_earlier = good.iter().all(|t| t.stages[k].target.is_some()) && !good.is_empty();
-    let own = match (&ideal.covariance, &ideal.considered) {
-        (Some(c), Some(add)) => Some((c[(j, j)] - add[(j, j)]).max(0.0).sqrt()),
+    let own = match (&ideal.covariance, &ideal.considered, ideal.free.iter().position(|f| *f == s)) {
+        (Some(c), Some(add), Some(j)) => Some((c[(j, j)] - add[(j, j)]).max(0.0).sqrt()),
         _ => crlb,
     };
-    let mse = |f: &dyn Fn(&StageTrial) -> f64| good.iter().map(|t| f(&t.stages[k]).powi(2)).sum::<f64>() / n;
-    let errors: Option<Vec<f64>> =
-        good.iter().map(|t| t.stages[k].truth[j].map(|tr| t.stages[k].values[j] - tr)).collect();
-    let (bias, rms, efficiency) = match (&errors, truth) {
-        (Some(e), Some(_)) if !e.is_empty() => {
-            let m = e.iter().map(|x| x * x).sum::<f64>() / n;
-            (Some(e.iter().sum::<f64>() / n), Some(m.sqrt()), crlb.map(|c| c * c / m))
+    let given_earlier = acc.all_targets && good > 0;
+    let (bias, rms, efficiency) = match truth {
+        Some(_) if acc.all_truths && good > 0 => {
+            let m = acc.error2 / n;
+            (Some(acc.error / n), Some(m.sqrt()), crlb.map(|c| c * c / m))
         }
         _ => (None, None, None),
     };
-    let about = if given_earlier {
-        let mt = mse(&|st| st.values[j] - st.target.as_ref().expect("checked")[j]);
-        own.map(|c| c * c / mt)
+    // About the noise-free estimate: against each trial's own truth with
+    // the noise-free run's error taken off, where there is one.
+    let mt = if given_earlier {
+        acc.about_own2
+    } else if truth.is_some() && acc.all_truths {
+        acc.error2_about
     } else {
-        // About the noise-free estimate: against each trial's own truth
-        // with the noise-free run's error taken off, where there is one.
-        let mt = match (&errors, truth) {
-            (Some(e), Some(t)) if !e.is_empty() => e.iter().map(|x| (x - (target - t)).powi(2)).sum::<f64>() / n,
-            _ => mse(&|st| st.values[j] - target),
-        };
-        own.map(|c| c * c / mt)
-    };
+        acc.about_target2
+    } / n;
+    let about = own.map(|c| c * c / mt);
     let g = &model.groups[model.slots[s].group];
     McParam {
         stage: model.stages[ideal.stage].name.clone(),
@@ -253,7 +344,7 @@ fn param(
         crlb,
         bias,
         rms,
-        mean_sigma: sigmas.iter().sum::<f64>() / n,
+        mean_sigma: acc.sigma / n,
         efficiency,
         efficiency_about_target: about,
         target_kind: if given_earlier { TargetKind::GivenEarlier } else { TargetKind::NoiseFree },
