@@ -315,7 +315,9 @@ fn intervals_that_match_no_pose_are_named() {
     // imucal's session has nine labelled parts; a schedule of the six
     // holds cannot place the three turns, and one without `z_a` misses one.
     let dir = Dir::new("poses");
-    let session = common::root().join(SESSION);
+    // A copy inside the model's folder: a model reads no file outside it.
+    let session = PathBuf::from(dir.file("session.csv"));
+    std::fs::copy(common::root().join(SESSION), &session).unwrap();
     let model = |rows: &str, only: &str| {
         format!(
             "measure acc[x, y, z] : 1

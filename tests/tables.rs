@@ -113,7 +113,9 @@ fn mpu_model(dir: &Dir, recording: &str, intervals: &str) -> String {
     let text = text
         .replace("\"../../tests/data/mpu6050_tedaldi/example_data_calibration.csv\"", &format!("{recording:?}"))
         .replace("\"../../tests/data/mpu6050_tedaldi/expected_static_intervals.csv\"", &format!("{intervals:?}"))
-        .replace("\"mpu6050_init.csv\"", &format!("{:?}", common::root().join("models/peers/mpu6050_init.csv")));
+        .replace("\"mpu6050_init.csv\"", "\"init.csv\"");
+    // A copy beside the model: a model reads no file outside its folder.
+    std::fs::copy(common::root().join("models/peers/mpu6050_init.csv"), dir.0.join("init.csv")).unwrap();
     assert!(text.contains(recording) && text.contains(intervals), "the model's paths changed");
     dir.write("mpu.cal", text.as_bytes())
 }

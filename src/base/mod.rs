@@ -8,6 +8,7 @@ pub mod fmt;
 pub mod matrix;
 pub mod noise;
 pub mod output;
+pub mod paths;
 pub mod settings;
 pub mod source;
 pub mod special;

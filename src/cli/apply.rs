@@ -19,15 +19,10 @@ pub(super) fn open(calibration: &Path, model_arg: Option<&Path>) -> Result<(CalF
         eprintln!("error: calibration file `{}`: {e}", calibration.display());
         exit::DATA
     })?;
-    let model_path = model_arg.map(Path::to_path_buf).unwrap_or_else(|| cal.model.file.clone().into());
-    if model_arg.is_none() && !model_path.exists() {
-        eprintln!(
-            "error: the model of `{}` was `{}`, which is not there from this folder; pass --model FILE",
-            calibration.display(),
-            cal.model.file
-        );
-        return Err(exit::USAGE);
-    }
+    let model_path = match model_arg {
+        Some(m) => m.to_path_buf(),
+        None => named_model(calibration, &cal.model.file)?,
+    };
     let (sources, model) = super::run::load(&model_path, &cal.model.overrides)?;
     let hash = calc::out::calfile::model_hash(&sources, &cal.model.overrides);
     if hash != cal.model.sha256 {
@@ -55,6 +50,36 @@ pub(super) fn open(calibration: &Path, model_arg: Option<&Path>) -> Result<(CalF
         exit::DATA
     })?;
     Ok((cal, sources, model, values))
+}
+
+/// The model a calibration file names (`model.file`, relative to the
+/// current folder as it was saved): read only if it is a `.cal` file inside
+/// the current folder or the calibration file's folder (or the project
+/// folder above it marked by [`calc::base::paths::DATA_ROOT_MARKER`]), so
+/// that a calibration file from elsewhere cannot make calc read, and show
+/// lines of, any other file. `--model` names any.
+fn named_model(calibration: &Path, file: &str) -> Result<std::path::PathBuf, i32> {
+    use calc::base::paths::{Refused, confine, data_root};
+    let path = Path::new(file);
+    let refuse = |why: &str| {
+        eprintln!("error: the model of `{}` is `{file}`, {why}; pass --model FILE", calibration.display());
+        exit::USAGE
+    };
+    if path.extension().is_none_or(|e| e != "cal") {
+        return Err(refuse("which is not a `.cal` file"));
+    }
+    let folder = calibration.canonicalize().ok().and_then(|c| c.parent().map(Path::to_path_buf)).unwrap_or_default();
+    let here = std::env::current_dir().and_then(|d| d.canonicalize()).unwrap_or_default();
+    let found = match confine(&data_root(&folder), path) {
+        Err(Refused::Outside) => confine(&here, path),
+        r => r,
+    };
+    match found {
+        Ok(p) if p.is_file() => Ok(path.to_path_buf()),
+        Ok(_) => Err(refuse("which is not a regular file")),
+        Err(Refused::Outside) => Err(refuse("which is outside the current folder and the calibration file's folder")),
+        Err(Refused::Io(_)) => Err(refuse("which is not there from this folder")),
+    }
 }
 
 /// The first 12 characters of a hash (a hostile file's need not be ASCII).

@@ -159,8 +159,14 @@ fn recordings(model: &Model, items: &[String]) -> Result<Vec<(usize, PathBuf)>, 
         eprintln!("error: the model declares no recording, so there is nothing to analyse");
         return Err(exit::DATA);
     }
+    let declared = |i: usize| {
+        calc::engine::recording::declared_path(model, i).map_err(|d| {
+            eprint!("{}", d.render(&model.sources));
+            super::error_code(&d)
+        })
+    };
     if items.is_empty() {
-        return Ok(model.recordings.iter().enumerate().map(|(i, r)| (i, r.path.clone())).collect());
+        return (0..model.recordings.len()).map(|i| Ok((i, declared(i)?))).collect();
     }
     let mut out: Vec<(usize, PathBuf)> = Vec::new();
     for it in items {
@@ -187,7 +193,11 @@ fn recordings(model: &Model, items: &[String]) -> Result<Vec<(usize, PathBuf)>, 
             eprintln!("error: --recording {name} is given twice");
             return Err(exit::USAGE);
         }
-        out.push((i, file.unwrap_or_else(|| model.recordings[i].path.clone())));
+        let path = match file {
+            Some(f) => f,
+            None => declared(i)?,
+        };
+        out.push((i, path));
     }
     Ok(out)
 }

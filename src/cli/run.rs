@@ -150,7 +150,16 @@ pub(super) fn read_recordings(
         if r.motion.is_some() && !overrides.contains_key(&r.name) {
             continue;
         }
-        let path = overrides.get(&r.name).cloned().unwrap_or_else(|| r.path.clone());
+        let path = match overrides.get(&r.name) {
+            Some(p) => p.clone(),
+            None => match calc::engine::recording::declared_path(model, i) {
+                Ok(p) => p,
+                Err(d) => {
+                    eprint!("{}", d.render(sources));
+                    return Err(super::error_code(&d));
+                }
+            },
+        };
         match calc::engine::recording::load(model, i, &path, sources) {
             Ok(s) => {
                 loaded.insert(i, std::sync::Arc::new(s));

@@ -178,7 +178,8 @@ impl<'m> Runner<'m> {
             return Ok(s.clone());
         }
         let mut sources = crate::base::source::Sources::new();
-        let path = self.model.recordings[r].path.clone();
+        // Its span is in the model, which the caller's sources hold.
+        let path = crate::engine::recording::declared_path(self.model, r)?;
         match crate::engine::recording::load(self.model, r, &path, &mut sources) {
             Ok(s) => {
                 let s = Arc::new(s);

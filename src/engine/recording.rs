@@ -102,6 +102,40 @@ pub fn correction_inputs(model: &Model, c: usize, samples: &Samples) -> Result<(
 /// repeated stages).
 pub type Loaded = HashMap<usize, Arc<Samples>>;
 
+/// The file recording `index` declares, resolved, if it lies inside the
+/// model's folder (as imports must): a model cannot make calc read, and a
+/// diagnostic show lines of, a file elsewhere. A file outside is read only
+/// when the command line names it (`--recording NAME=FILE`).
+pub fn declared_path(model: &Model, index: usize) -> Result<PathBuf, Diagnostic> {
+    let rec = &model.recordings[index];
+    confined(model, &rec.path, rec.path_span, &format!("recording `{}`", rec.name)).map_err(|d| {
+        d.with_help(format!("to read a file elsewhere, name it on the command line: --recording {}=FILE", rec.name))
+    })
+}
+
+/// `path`, which the model writes at `span`, resolved if it lies inside the
+/// model's folder.
+fn confined(model: &Model, path: &Path, span: crate::base::source::Span, what: &str) -> Result<PathBuf, Diagnostic> {
+    let root = crate::base::paths::data_root(&model.root_dir());
+    match crate::base::paths::confine(&root, path) {
+        Ok(p) => Ok(p),
+        Err(crate::base::paths::Refused::Outside) => Err(Diagnostic::error(
+            Kind::Io,
+            format!("{what}: `{}` is outside the model's folder", path.display()),
+        )
+        .at(span, "outside the model's folder")
+        .with_note(format!(
+            "data files a model names must lie inside {} (the root model's folder, or the nearest folder above it holding a file `{}`)",
+            root.display(),
+            crate::base::paths::DATA_ROOT_MARKER
+        ))),
+        Err(crate::base::paths::Refused::Io(e)) => {
+            Err(Diagnostic::error(Kind::Io, format!("{what}: cannot read {}: {e}", path.display()))
+                .at(span, "named here"))
+        }
+    }
+}
+
 /// Reads recording `index` of the model from `path`, as a stream: only the
 /// columns the recording feeds (and its time and labels) are kept, and the
 /// file is added to `sources` only if there is a problem to show in it.
@@ -290,7 +324,8 @@ pub fn candidates(
             }
             Ok(vec![Candidate { threshold: None, intervals: out }])
         }
-        IntervalSource::File(path) => {
+        IntervalSource::File(path, span) => {
+            let path = &confined(model, path, *span, &format!("the intervals of `{}`", iv.name))?;
             let io = |e: std::io::Error| {
                 Diagnostic::error(
                     Kind::Io,

@@ -5,6 +5,7 @@
 //! cycle of imports is an error that names the cycle.
 
 use crate::base::diagnostic::{Diagnostic, Kind};
+use crate::base::paths::{self, Refused};
 use crate::base::source::{FileId, Sources, Span};
 use crate::lang::check;
 use crate::lang::model::Model;
@@ -149,19 +150,31 @@ impl Names {
     }
 }
 
-/// Resolves `.` and `..` without touching the file system.
-fn lexical(p: &Path) -> PathBuf {
-    let mut out = PathBuf::new();
-    for c in p.components() {
-        match c {
-            std::path::Component::ParentDir => {
-                out.pop();
-            }
-            std::path::Component::CurDir => {}
-            c => out.push(c),
+/// How deep imports may nest, the root model counting as the first file:
+/// far more than a model needs, and far less than the parser's stack
+/// guard allows (an import chain is parsed recursively).
+pub const MAX_IMPORT_DEPTH: usize = 64;
+
+/// What a file that is not a regular file is, in words.
+fn file_type(m: &std::fs::Metadata) -> &'static str {
+    let t = m.file_type();
+    if t.is_dir() {
+        return "a folder";
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if t.is_fifo() {
+            return "a FIFO";
+        }
+        if t.is_char_device() || t.is_block_device() {
+            return "a device";
+        }
+        if t.is_socket() {
+            return "a socket";
         }
     }
-    out
+    "not a regular file"
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -177,29 +190,31 @@ fn visit(
     poisoned: &mut Vec<String>,
 ) {
     let root_dir = names.root_dir.as_path();
-    // Refuse paths that leave the root folder before asking the file system
-    // anything about them.
-    if from.is_some() {
-        let abs = if path.is_absolute() {
-            path.to_path_buf()
-        } else {
-            std::env::current_dir().unwrap_or_default().join(path)
-        };
-        if !lexical(&abs).starts_with(root_dir) {
-            let d = escape_error(&display, from, names);
-            diags.push(d);
-            return;
-        }
-    }
-    let canon = match path.canonicalize() {
-        Ok(p) => p,
-        Err(e) => {
-            let mut d = Diagnostic::error(Kind::Import, format!("cannot find `{display}` ({})", e.kind()));
-            if let Some(s) = from {
-                d = d.at(s, "imported here");
+    let canon = if from.is_some() {
+        // Paths that leave the root folder are refused before the file
+        // system is asked anything about them.
+        match paths::confine(root_dir, path) {
+            Ok(p) => p,
+            Err(Refused::Outside) => {
+                diags.push(escape_error(&display, from, names));
+                return;
             }
-            diags.push(d);
-            return;
+            Err(Refused::Io(e)) => {
+                let mut d = Diagnostic::error(Kind::Import, format!("cannot find `{display}` ({})", e.kind()));
+                if let Some(s) = from {
+                    d = d.at(s, "imported here");
+                }
+                diags.push(d);
+                return;
+            }
+        }
+    } else {
+        match path.canonicalize() {
+            Ok(p) => p,
+            Err(e) => {
+                diags.push(Diagnostic::error(Kind::Import, format!("cannot find `{display}` ({})", e.kind())));
+                return;
+            }
         }
     };
     if let Some(pos) = stack.iter().position(|p| *p == canon) {
@@ -215,9 +230,36 @@ fn visit(
     if sources.find_path(&canon).is_some() {
         return; // already loaded through another import
     }
-    if !canon.starts_with(root_dir) {
-        diags.push(escape_error(&display, from, names));
+    if let Some(s) = from
+        && stack.len() >= MAX_IMPORT_DEPTH
+    {
+        let d = Diagnostic::error(Kind::Import, format!("imports are nested more than {MAX_IMPORT_DEPTH} deep"))
+            .at(s, "one import too deep")
+            .with_note(format!("a chain of imports may be at most {MAX_IMPORT_DEPTH} files long, the root model first"));
+        diags.push(d);
         return;
+    }
+    // A FIFO, a device or a folder would block or fail the read: only
+    // regular files are opened (the type is read without opening).
+    match std::fs::metadata(&canon) {
+        Ok(m) if m.is_file() => {}
+        Ok(m) => {
+            let mut d =
+                Diagnostic::error(Kind::Import, format!("`{display}` is not a regular file ({})", file_type(&m)));
+            if let Some(s) = from {
+                d = d.at(s, "imported here");
+            }
+            diags.push(d);
+            return;
+        }
+        Err(e) => {
+            let mut d = Diagnostic::error(Kind::Io, format!("cannot read `{display}` ({})", e.kind()));
+            if let Some(s) = from {
+                d = d.at(s, "imported here");
+            }
+            diags.push(d);
+            return;
+        }
     }
     let text = match std::fs::read_to_string(&canon) {
         Ok(t) => lone_cr_to_lf(t),

@@ -41,6 +41,16 @@ pub struct Model {
 }
 
 impl Model {
+    /// The folder of the root model file, canonical: the files a model
+    /// names (imports, recordings, interval files) must lie inside it (see
+    /// [`crate::base::paths::confine`]). Empty for a model without files.
+    pub fn root_dir(&self) -> std::path::PathBuf {
+        self.sources
+            .get(crate::base::source::FileId(0))
+            .and_then(|f| f.path.parent().map(std::path::Path::to_path_buf))
+            .unwrap_or_default()
+    }
+
     pub fn env(&self) -> Env<'_> {
         Env { lets: &self.lets, fns: &self.fns }
     }
@@ -203,6 +213,8 @@ pub struct Recording {
     /// the columns `calc simulate` writes.
     pub motion: Option<Motion>,
     pub span: Span,
+    /// Where the path is written.
+    pub path_span: Span,
 }
 
 /// A simulated recording's motion: the positions of a schedule visited in
@@ -224,8 +236,9 @@ pub enum IntervalSource {
     /// One interval per run of samples with the same label; with `only`,
     /// just the runs with those labels.
     Labels { only: Option<Vec<String>> },
-    /// Start and end sample indices (0-based, inclusive) in a file.
-    File(std::path::PathBuf),
+    /// Start and end sample indices (0-based, inclusive) in a file, and
+    /// where its path is written.
+    File(std::path::PathBuf, Span),
     /// Still periods of a channel, found by a sliding-window variance.
     Detect { channel: usize, settings: DetectSettings },
 }

@@ -145,6 +145,7 @@ impl<'a> Checker<'a> {
             data,
             motion,
             span: r.name.span,
+            path_span: r.path_span,
         })
     }
 
@@ -298,7 +299,7 @@ impl<'a> Checker<'a> {
                 if path.trim().is_empty() {
                     self.err(Diagnostic::error(Kind::Data, "an interval file needs a path").at(*span, "empty path"));
                 }
-                IntervalSource::File(self.folder_of(*span).join(path))
+                IntervalSource::File(self.folder_of(*span).join(path), *span)
             }
             ast::IntervalSource::Detect { channel, settings, .. } => {
                 let c = match self.names.get(&channel.name).copied() {
