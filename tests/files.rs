@@ -243,3 +243,28 @@ fn imports_nest_at_most_the_documented_depth() {
     assert_eq!(e.matches("error[").count(), 1, "{e}");
     assert!(e.contains("imports are nested more than 64 deep"), "{e}");
 }
+
+#[test]
+fn calc_fmt_keeps_permissions_and_removes_its_own_stale_temporaries() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = Dir::new("fmt-mode");
+    // A process id no process has: past Linux's largest pid_max (2^22).
+    let dead = 4_194_305u32;
+    let stale = format!(".b.cal.{dead}.5eed.0.tmp");
+    dir.write(&stale, "half a file");
+    let kept = ".b.cal.notours.tmp";
+    dir.write(kept, "someone else's");
+    for (name, mode) in [("a.cal", 0o600), ("b.cal", 0o755)] {
+        let p = dir.write(name, "const   k=1\n");
+        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(mode)).unwrap();
+    }
+    let o = calc_in(&dir.0, &["fmt", "a.cal", "b.cal"]);
+    assert_eq!(o.status.code(), Some(0), "{}", err(&o));
+    for (name, mode) in [("a.cal", 0o600), ("b.cal", 0o755)] {
+        let p = dir.path(name);
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "const k = 1\n", "{name} was rewritten");
+        assert_eq!(std::fs::metadata(&p).unwrap().permissions().mode() & 0o7777, mode, "{name}");
+    }
+    assert!(!dir.path(&stale).exists(), "the dead process's temporary of b.cal is removed");
+    assert!(dir.path(kept).exists(), "a file of another name scheme is left alone");
+}

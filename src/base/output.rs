@@ -7,6 +7,12 @@
 //! The temporary is created exclusively (`O_CREAT | O_EXCL`) under a name
 //! that changes with every call: a file or symbolic link planted at a
 //! temporary's name is never written through, another name is tried.
+//!
+//! A rewritten file keeps its permission bits (the temporary gets them
+//! before it is renamed). Temporaries of the same target left by a process
+//! that was killed are removed when the target is next written: only names
+//! of this module's scheme (`.NAME.PID.STAMP.K.tmp`, see [`stale`]), and
+//! only if their process is gone or they are older than [`STALE_AFTER`].
 
 use std::fs::{File, OpenOptions};
 use std::io::Write;
@@ -24,8 +30,14 @@ pub fn write_atomic_with(
     bytes: &[u8],
     before_rename: impl FnOnce(&Path) -> std::io::Result<()>,
 ) -> std::io::Result<()> {
+    remove_stale(path);
     let (tmp, mut f) = create_exclusive(candidates(path))?;
     let result = (|| {
+        // A file that is replaced keeps its permissions (an executable
+        // script, a private 0600 file), set before the content is written.
+        if let Ok(m) = std::fs::metadata(path) {
+            f.set_permissions(m.permissions())?;
+        }
         f.write_all(bytes)?;
         f.sync_all()?;
         drop(f);
@@ -61,6 +73,56 @@ fn candidates(path: &Path) -> impl Iterator<Item = PathBuf> {
     let stamp = nanos ^ CALLS.fetch_add(1, Ordering::Relaxed).rotate_left(40);
     let pid = std::process::id();
     (0..64u32).map(move |k| dir.join(format!(".{name}.{pid}.{stamp:x}.{k}.tmp")))
+}
+
+/// How old a temporary of a live process must be to count as left behind:
+/// no write of calc takes an hour between creating its temporary and
+/// renaming it.
+pub const STALE_AFTER: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// Whether `entry` (a file name in the target's folder) is a temporary of
+/// `target`'s under this module's naming scheme, `.NAME.PID.STAMP.K.tmp`
+/// (PID decimal, STAMP hexadecimal, K decimal), and if so its process id.
+fn ours(entry: &str, target: &str) -> Option<u32> {
+    let rest = entry.strip_prefix('.')?.strip_prefix(target)?.strip_prefix('.')?.strip_suffix(".tmp")?;
+    let mut parts = rest.split('.');
+    let (pid, stamp, k) = (parts.next()?, parts.next()?, parts.next()?);
+    let digits = |s: &str, hex: bool| {
+        !s.is_empty() && s.chars().all(|c| if hex { c.is_ascii_hexdigit() } else { c.is_ascii_digit() })
+    };
+    if parts.next().is_some() || !digits(pid, false) || !digits(stamp, true) || !digits(k, false) {
+        return None;
+    }
+    pid.parse().ok()
+}
+
+/// Whether a temporary of process `pid`, last modified `age` ago, was left
+/// behind: older than [`STALE_AFTER`], or of a process that is no longer
+/// running (known where `/proc` lists processes; never this process's own,
+/// which may be writing it now).
+fn stale(pid: u32, age: std::time::Duration) -> bool {
+    if age >= STALE_AFTER {
+        return true;
+    }
+    let proc_listed = Path::new("/proc/self").exists();
+    pid != std::process::id() && proc_listed && !Path::new(&format!("/proc/{pid}")).exists()
+}
+
+/// Removes the stale temporaries of `path` (see [`stale`]); symbolic links
+/// and anything not a regular file are left alone, and every failure is
+/// ignored (the write does not depend on it).
+fn remove_stale(path: &Path) {
+    let Some(target) = path.file_name().and_then(|n| n.to_str()) else { return };
+    let Ok(entries) = std::fs::read_dir(folder(path)) else { return };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(pid) = name.to_str().and_then(|n| ours(n, target)) else { continue };
+        let Ok(m) = std::fs::symlink_metadata(e.path()) else { continue };
+        let age = m.modified().ok().and_then(|t| t.elapsed().ok()).unwrap_or_default();
+        if m.file_type().is_file() && stale(pid, age) {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
 }
 
 /// Creates the first candidate that does not exist yet, exclusively (a
@@ -143,6 +205,68 @@ mod tests {
         // process id alone.
         let p = dir.join("cal.json");
         assert_ne!(candidates(&p).next(), candidates(&p).next());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn only_our_own_names_count_as_temporaries() {
+        let p = Path::new("/x/cal.json");
+        let made = candidates(p).next().unwrap();
+        let name = made.file_name().unwrap().to_str().unwrap();
+        assert_eq!(ours(name, "cal.json"), Some(std::process::id()));
+        assert_eq!(ours(".cal.json.123.ab12.0.tmp", "cal.json"), Some(123));
+        for other in [
+            ".cal.json.x.ab12.0.tmp",
+            ".cal.json.123.zz.0.tmp",
+            ".cal.json.123.ab12.tmp",
+            ".cal.json.123.ab12.0.1.tmp",
+            "cal.json.123.ab12.0.tmp",
+            ".cal.json.123.ab12.0.tmp~",
+        ] {
+            assert_eq!(ours(other, "cal.json"), None, "{other}");
+        }
+        assert_eq!(ours(".cal.json.123.ab12.0.tmp", "cal"), None, "another target's");
+    }
+
+    #[test]
+    fn stale_temporaries_are_removed_and_others_kept() {
+        let dir = scratch("stale");
+        let p = dir.join("cal.json");
+        // A process id that is not running: past the kernel's largest
+        // (pid_max is at most 2^22 on Linux).
+        let dead = 4_194_305u32;
+        let own = std::process::id();
+        let dead_tmp = format!(".cal.json.{dead}.1f.0.tmp");
+        let live_tmp = format!(".cal.json.{own}.2f.0.tmp");
+        let other_target = format!(".m.cal.{dead}.3f.0.tmp");
+        let foreign = ".cal.json.mine.tmp";
+        for n in [dead_tmp.as_str(), live_tmp.as_str(), other_target.as_str(), foreign] {
+            std::fs::write(dir.join(n), "left").unwrap();
+        }
+        write_atomic(&p, b"new").unwrap();
+        let mut want = vec![foreign.to_string(), other_target.clone(), live_tmp.clone(), "cal.json".to_string()];
+        want.sort();
+        assert_eq!(entries(&dir), want, "the dead process's temporary of cal.json is gone, nothing else");
+        // Of this (live) process, a temporary is removed once an hour old.
+        assert!(!stale(own, STALE_AFTER - std::time::Duration::from_secs(1)));
+        assert!(stale(own, STALE_AFTER));
+        assert!(stale(dead, std::time::Duration::ZERO));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_rewritten_file_keeps_its_permissions() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = scratch("mode");
+        for mode in [0o600, 0o755, 0o640] {
+            let p = dir.join(format!("f{mode:o}"));
+            std::fs::write(&p, "old").unwrap();
+            std::fs::set_permissions(&p, std::fs::Permissions::from_mode(mode)).unwrap();
+            write_atomic(&p, b"new").unwrap();
+            assert_eq!(std::fs::metadata(&p).unwrap().permissions().mode() & 0o7777, mode);
+            assert_eq!(std::fs::read_to_string(&p).unwrap(), "new");
+        }
         let _ = std::fs::remove_dir_all(&dir);
     }
 
