@@ -20,7 +20,8 @@ pub enum Refused {
 /// system is asked anything about it, then with symbolic links resolved,
 /// so that neither `../x` nor a link inside the folder reaches out of it.
 pub fn confine(root: &Path, path: &Path) -> Result<PathBuf, Refused> {
-    let abs = if path.is_absolute() { path.to_path_buf() } else { std::env::current_dir().unwrap_or_default().join(path) };
+    let abs =
+        if path.is_absolute() { path.to_path_buf() } else { std::env::current_dir().unwrap_or_default().join(path) };
     if !lexical(&abs).starts_with(root) {
         return Err(Refused::Outside);
     }
@@ -41,11 +42,7 @@ pub const DATA_ROOT_MARKER: &str = ".calcroot";
 /// and its recordings in sibling folders by marking their common parent;
 /// a model from elsewhere reaches no further than its own folder.
 pub fn data_root(model_dir: &Path) -> PathBuf {
-    model_dir
-        .ancestors()
-        .find(|d| d.join(DATA_ROOT_MARKER).is_file())
-        .unwrap_or(model_dir)
-        .to_path_buf()
+    model_dir.ancestors().find(|d| d.join(DATA_ROOT_MARKER).is_file()).unwrap_or(model_dir).to_path_buf()
 }
 
 /// Resolves `.` and `..` without touching the file system.

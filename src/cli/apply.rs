@@ -23,7 +23,7 @@ pub(super) fn open(calibration: &Path, model_arg: Option<&Path>) -> Result<(CalF
         Some(m) => m.to_path_buf(),
         None => named_model(calibration, &cal.model.file)?,
     };
-    let (sources, model) = super::run::load(&model_path, &cal.model.overrides)?;
+    let (sources, model) = super::run::load_from(&model_path, &cal.model.overrides, Some(calibration))?;
     let hash = calc::out::calfile::model_hash(&sources, &cal.model.overrides);
     if hash != cal.model.sha256 {
         if model_arg.is_none() {
@@ -308,11 +308,12 @@ fn imu_tk(a: &ExportArgs, cal: &CalFile, root: &Path, maps: &[(String, String)],
     let overrides = match super::run::parse_pairs(&cal.model.overrides, "NAME=VALUE") {
         Ok(o) => o,
         Err(e) => {
-            eprintln!("error: the calibration file's overrides: {e}");
+            eprintln!("error: {}: model.overrides entry {e}", a.calibration.display());
             return exit::DATA;
         }
     };
-    let loaded = calc::lang::loader::load_with_extra(root, &overrides, &[("--map".to_string(), text)]);
+    let origin = format!("{}: model.overrides", a.calibration.display());
+    let loaded = calc::lang::loader::load_with_origin(root, &overrides, &origin, &[("--map".to_string(), text)]);
     let model = match loaded.result {
         Ok(m) => m,
         Err(diags) => {

@@ -30,21 +30,33 @@ pub(super) fn parse_pairs(items: &[String], what: &str) -> Result<Vec<(String, S
 }
 
 pub(super) fn load(file: &Path, set: &[String]) -> Result<(Sources, Model), i32> {
+    load_from(file, set, None)
+}
+
+/// [`load`] with the overrides of calibration file `cal` when given (its
+/// `model.overrides`, which its errors then name: exit code 2, a data
+/// error, rather than 64 for a `--set` nobody gave), else of `--set`.
+pub(super) fn load_from(file: &Path, set: &[String], cal: Option<&Path>) -> Result<(Sources, Model), i32> {
+    let (origin, code) = match cal {
+        None => ("--set".to_string(), exit::USAGE),
+        Some(c) => (format!("{}: model.overrides", c.display()), exit::DATA),
+    };
     let overrides = match parse_pairs(set, "NAME=VALUE") {
         Ok(o) => o,
         Err(e) => {
-            eprintln!("error: --set {e}");
-            return Err(exit::USAGE);
+            let entry = if cal.is_some() { " entry" } else { "" };
+            eprintln!("error: {origin}{entry} {e}");
+            return Err(code);
         }
     };
     // Two values for one constant: which one the user meant is not ours to pick.
     for (k, (name, _)) in overrides.iter().enumerate() {
         if overrides[..k].iter().any(|(n, _)| n == name) {
-            eprintln!("error: --set {name} is given twice");
-            return Err(exit::USAGE);
+            eprintln!("error: {origin} {name} is given twice");
+            return Err(code);
         }
     }
-    let loaded = calc::lang::loader::load_with(file, &overrides);
+    let loaded = calc::lang::loader::load_with_origin(file, &overrides, &origin, &[]);
     match loaded.result {
         Ok(m) => Ok((loaded.sources, m)),
         Err(diags) => {
@@ -257,6 +269,9 @@ pub fn run(args: RunArgs) -> i32 {
         let file = calc::out::calfile::CalFile::new(&model, &result, prov);
         let json = serde_json::to_string_pretty(&file).unwrap_or_default() + "\n";
         if let Err(e) = calc::base::output::write_atomic(path, json.as_bytes()) {
+            // The run's results are not lost with the file: the report
+            // first, then why the file is not there.
+            super::out(&text);
             eprintln!("error: cannot write the calibration file `{}`: {e}", path.display());
             return exit::DATA;
         }

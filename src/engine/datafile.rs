@@ -332,7 +332,16 @@ fn read<R: BufRead>(
                 _ => {}
             }
             let v = match t.parse::<f64>() {
-                Ok(v) if v.is_finite() => v * scale,
+                Ok(v) if v.is_finite() && (v * scale).is_finite() => v * scale,
+                Ok(v) if v.is_finite() => {
+                    diags.push(
+                        Diagnostic::error(Kind::Data, format!("`{t}` overflows when converted to SI units"))
+                            .at(origin.span(sources, at.clone()), "past the largest double (about 1.8e308) in SI units")
+                            .with_note(format!("the column's unit is {scale:e} times its SI unit")),
+                    );
+                    bad = true;
+                    continue;
+                }
                 Ok(_) => {
                     diags.push(
                         Diagnostic::error(Kind::Data, format!("`{t}` is not a measurement"))

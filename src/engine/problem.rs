@@ -28,6 +28,8 @@ pub struct Group {
     pub unit: String,
     /// Output offset and length of its declared sigma, if any.
     sigma: Option<(usize, usize)>,
+    /// The `observe` line.
+    span: crate::base::source::Span,
 }
 
 /// A prior as square-root-information rows: `A (x - x0)`, one row per
@@ -185,7 +187,7 @@ impl Problem {
                 sig_expr += 1;
                 (at, l)
             });
-            groups.push(Group { name: o.name.clone(), start, len, unit: format!("{:#}", o.dim), sigma });
+            groups.push(Group { name: o.name.clone(), start, len, unit: format!("{:#}", o.dim), sigma, span: o.span });
             start += len;
         }
         let bounds = free.iter().map(|s| model.slots[*s].bounds).collect();
@@ -351,6 +353,13 @@ impl Problem {
                     sc.cov.resize(l * l, 0.0);
                     for a in 0..l {
                         let s = out[so + if sl == 1 { 0 } else { a }];
+                        // A sigma whose square leaves the doubles (1e300,
+                        // 5e-324) is not "no noise": say which it is.
+                        if s.is_finite() && s != 0.0 && !(s * s).is_normal() {
+                            return Err(EvalError::Other(
+                                sigma_out_of_range(&g.name, &rows.label(r), s).at(g.span, "weighted by this sigma"),
+                            ));
+                        }
                         sc.cov[a * l + a] = s * s;
                     }
                     sc.comps.clear();
@@ -588,6 +597,16 @@ fn aggregate_covariance(ag: &Aggregator, cols: &[(usize, usize)], row: usize, ja
         }
     }
     c
+}
+
+fn sigma_out_of_range(group: &str, row: &str, sigma: f64) -> Diagnostic {
+    let (what, why) = if sigma.abs() > 1.0 { ("large", "overflows") } else { ("small", "underflows") };
+    Diagnostic::error(
+        Kind::Data,
+        format!("observation `{group}`: sigma {sigma:e} (SI) is too {what} to weight it by (row `{row}`)"),
+    )
+    .with_note(format!("its square, the variance, {why} the range of double-precision numbers"))
+    .with_help("give the observation's sigma in range: between about 1e-150 and 1e150 in SI units")
 }
 
 fn no_noise(group: &str, row: &str) -> Diagnostic {

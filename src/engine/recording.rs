@@ -217,10 +217,17 @@ pub fn load(model: &Model, index: usize, path: &Path, sources: &mut Sources) -> 
             )
             .at(origin.span(sources, cell(row.range())), format!("line {}", row.line())));
         }
-        let mut number = |k: usize| -> Result<f64, Diagnostic> {
+        // A value in SI units; one finite as written may overflow once
+        // scaled (`1e306` in km/s^2).
+        let mut number = |k: usize, scale: f64| -> Result<f64, Diagnostic> {
             let s = row.get(k);
             match s.parse::<f64>() {
-                Ok(v) if v.is_finite() => Ok(v),
+                Ok(v) if v.is_finite() && (v * scale).is_finite() => Ok(v * scale),
+                Ok(v) if v.is_finite() => Err(Diagnostic::error(
+                    Kind::Data,
+                    format!("`{s}` overflows when converted to SI units (column `{}`)", names[k]),
+                )
+                .at(origin.span(sources, cell(row.at(k))), "past the largest double (about 1.8e308) in SI units")),
                 _ => Err(Diagnostic::error(Kind::Data, format!("`{s}` is not a measurement (column `{}`)", names[k]))
                     .at(origin.span(sources, cell(row.at(k))), "expected a finite number")),
             }
@@ -228,11 +235,11 @@ pub fn load(model: &Model, index: usize, path: &Path, sources: &mut Sources) -> 
         for ((c, idx), (_, out)) in data_cols.iter().zip(values.iter_mut()) {
             let scale = model.channels[*c].unit.scale;
             for (k, i) in idx.iter().enumerate() {
-                out[k].push(number(*i)? * scale);
+                out[k].push(number(*i, scale)?);
             }
         }
         if let Some((i, scale)) = time_col {
-            times.push(number(i)? * scale);
+            times.push(number(i, scale)?);
         }
         if let Some(i) = label_col {
             labels.push(row.get(i).to_string());

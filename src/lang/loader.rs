@@ -47,6 +47,17 @@ pub fn load_with(path: &Path, overrides: &[(String, String)]) -> Loaded {
 /// that its diagnostics name (`calc export --map` writes its mapping as an
 /// `export` declaration).
 pub fn load_with_extra(path: &Path, overrides: &[(String, String)], extra: &[(String, String)]) -> Loaded {
+    load_with_origin(path, overrides, "--set", extra)
+}
+
+/// [`load_with_extra`] with overrides that come from `origin`, which their
+/// diagnostics name (`--set`, or a calibration file's `model.overrides`).
+pub fn load_with_origin(
+    path: &Path,
+    overrides: &[(String, String)],
+    origin: &str,
+    extra: &[(String, String)],
+) -> Loaded {
     let mut sources = Sources::new();
     let mut diags = Vec::new();
     let root_dir = match path.canonicalize() {
@@ -65,7 +76,7 @@ pub fn load_with_extra(path: &Path, overrides: &[(String, String)], extra: &[(St
     visit(path, display, None, &names, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
     let mut parsed = Vec::new();
     for (name, text) in overrides {
-        let id = sources.add(PathBuf::from(format!("--set {name}")), format!("--set {name}"), text.clone());
+        let id = sources.add(PathBuf::from(format!("{origin} {name}")), format!("{origin} {name}"), text.clone());
         let span = crate::base::source::Span::new(id, 0, text.len());
         match syntax::parse_expr(id, text) {
             Ok(e) => parsed.push((ast::Ident { name: name.clone(), span }, e)),
@@ -235,7 +246,9 @@ fn visit(
     {
         let d = Diagnostic::error(Kind::Import, format!("imports are nested more than {MAX_IMPORT_DEPTH} deep"))
             .at(s, "one import too deep")
-            .with_note(format!("a chain of imports may be at most {MAX_IMPORT_DEPTH} files long, the root model first"));
+            .with_note(format!(
+                "a chain of imports may be at most {MAX_IMPORT_DEPTH} files long, the root model first"
+            ));
         diags.push(d);
         return;
     }

@@ -221,9 +221,14 @@ impl CalFile {
             },
         }
         let f: CalFile = serde_json::from_value(v).map_err(|e| format!("malformed: {e}"))?;
+        let mut seen = std::collections::HashSet::new();
         for p in &f.params {
             if !p.value_si.is_finite() {
                 return Err(format!("parameter `{}` is not a finite number", p.name));
+            }
+            // Which of two values was meant is not ours to pick.
+            if !seen.insert(p.name.as_str()) {
+                return Err(format!("parameter `{}` is listed twice in `params`", p.name));
             }
         }
         Ok(f)
