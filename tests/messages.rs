@@ -137,3 +137,39 @@ fn a_parameter_listed_twice_in_a_calibration_file_is_refused() {
     assert_eq!(o.status.code(), Some(2), "{}", err(&o));
     assert!(err(&o).contains(&format!("parameter `{name}` is listed twice in `params`")), "{}", err(&o));
 }
+
+#[test]
+fn ten_thousand_unknown_names_are_each_reported_and_only_the_first_get_hints() {
+    // Each unknown `zzI` is compared with the 10,001 declared names for a
+    // hint: quadratic (issue 14: 5,000 took 47.5 s). The hints are
+    // budgeted (`calc::base::suggest::BUDGET` comparisons per check).
+    let n = 10_000;
+    let dir = Dir::new("unknowns");
+    let mut text = String::from("const k = 1\n");
+    for i in 0..n {
+        text.push_str(&format!("const c{i} = zz{i}\n"));
+    }
+    let m = dir.write("u.cal", &text);
+    let o = calc(&["check", &m]);
+    let e = err(&o);
+    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(e.matches("error[name]: unknown name `zz").count(), n, "every error is reported");
+    assert!(e.contains(&format!("u.cal:{}:", n + 1)), "the last one located on line {}", n + 1);
+    let hints = e.matches("did you mean").count();
+    // `zz0` is 2 edits from `c0`: the first searches find a hint.
+    assert!(e.contains("help: did you mean `c0`?"), "{}", &e[..2000.min(e.len())]);
+    let most = (calc::base::suggest::BUDGET as usize).div_ceil(n);
+    assert!(hints > 0 && hints <= most, "{hints} hints, at most {most} within the budget");
+}
+
+#[test]
+fn a_thread_count_out_of_range_is_refused_before_any_thread_starts() {
+    for t in ["0", "1025", "100000"] {
+        let o = calc(&["mc", TILT, "--trials", "2", "--threads", t]);
+        assert_eq!(o.status.code(), Some(64), "{}", err(&o));
+        assert!(err(&o).contains(&format!("error: --threads {t}: must be between 1 and 1024")), "{}", err(&o));
+        assert!(out(&o).is_empty());
+    }
+    let o = calc(&["mc", TILT, "--trials", "2", "--threads", "1024"]);
+    assert_eq!(o.status.code(), Some(0), "the largest allowed runs: {}", err(&o));
+}

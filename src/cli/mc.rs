@@ -22,6 +22,10 @@ fn code(d: &calc::Diagnostic) -> i32 {
     }
 }
 
+/// The most worker threads `--threads` may ask for: far more than cores on
+/// any machine calc runs on; each thread reserves a stack.
+pub const MAX_THREADS: usize = 1024;
+
 pub fn run(
     file: &Path,
     trials: usize,
@@ -34,6 +38,14 @@ pub fn run(
     // A value no model could accept is a usage error, found before loading.
     if trials == 0 {
         eprintln!("error: --trials must be at least 1");
+        return exit::USAGE;
+    }
+    // Checked before any thread is started: building a pool of 100,000
+    // threads took 46 s before it failed (issue 14).
+    if let Some(t) = threads
+        && !(1..=MAX_THREADS).contains(&t)
+    {
+        eprintln!("error: --threads {t}: must be between 1 and {MAX_THREADS}");
         return exit::USAGE;
     }
     let (sources, model) = match super::load_or_report(file) {

@@ -113,6 +113,7 @@ fn finish(
     poisoned: Vec<String>,
     overrides: &[(ast::Ident, ast::Expr)],
 ) -> Loaded {
+    crate::base::suggest::reset_budget();
     let result = match check::check_full(&sources, &files, &poisoned, overrides) {
         Ok(mut model) if diags.is_empty() => {
             model.sources = sources.clone();

@@ -607,10 +607,13 @@ impl<'a> Checker<'a> {
         if self.poisoned.contains(&name.name) {
             return;
         }
-        let cands = self.candidate_names(scope);
         let mut d = Diagnostic::error(Kind::Name, format!("unknown {kind} `{}`", name.name))
             .at(name.span, format!("not declared{}", where_hint(scope)));
-        if let Some(s) = suggest::closest(&name.name, cands.iter().map(|s| s.as_str())) {
+        // The candidate list costs as much as the search: built only while
+        // hints are searched for (see `base::suggest`).
+        if suggest::searching()
+            && let Some(s) = suggest::closest(&name.name, self.candidate_names(scope).iter().map(|s| s.as_str()))
+        {
             d = d.with_help(format!("did you mean `{s}`?"));
         }
         self.err(d);
