@@ -237,6 +237,19 @@ fn mpu6050_gyroscope_against_the_published_parameters() {
         let (x, s) = (p["value"].as_f64().unwrap(), p["sigma"].as_f64().unwrap());
         assert!((x - w).abs() < 2.0 * s, "{}: {x} +- {s} mrad against {w}", p["name"]);
     }
+    // The poorly determined ones are named: every misalignment the data do
+    // not tell from 0 (its initial value) at 2 sigma, and no other.
+    let near: Vec<&str> = fit["near_initial"].as_array().unwrap().iter().map(|n| n.as_str().unwrap()).collect();
+    for p in fit["params"].as_array().unwrap() {
+        let name = p["name"].as_str().unwrap();
+        if name.starts_with("mg[") {
+            let ratio = p["value"].as_f64().unwrap().abs() / p["sigma"].as_f64().unwrap();
+            assert_eq!(near.contains(&name), ratio < 2.0, "{name}: {ratio} sigma from 0, flagged: {near:?}");
+        }
+    }
+    assert!(near.contains(&"mg[xz]") && near.contains(&"mg[yx]"), "{near:?}");
+    // `solve none` moved nothing: it flags nothing.
+    assert!(published.get("near_initial").is_none(), "{published}");
 }
 
 #[test]

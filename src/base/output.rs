@@ -11,7 +11,7 @@
 //! A rewritten file keeps its permission bits (the temporary gets them
 //! before it is renamed). Temporaries of the same target left by a process
 //! that was killed are removed when the target is next written: only names
-//! of this module's scheme (`.NAME.PID.STAMP.K.tmp`, see [`stale`]), and
+//! of this module's scheme (`.NAME.PID.STAMP.K.tmp`, see `stale`), and
 //! only if their process is gone or they are older than [`STALE_AFTER`].
 
 use std::fs::{File, OpenOptions};

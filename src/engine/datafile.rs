@@ -181,7 +181,8 @@ fn read<R: BufRead>(
     let mut header = table::Row::default();
     if !reader.next_row(&mut header).map_err(|e| io(e, origin))? {
         return Err(vec![
-            Diagnostic::error(Kind::Data, "the data file is empty").with_note("expected a header row and data rows"),
+            Diagnostic::error(Kind::Data, format!("the data file `{}` is empty", origin.path().display()))
+                .with_note("expected a header row and data rows"),
         ]);
     }
     // Header: names and units.

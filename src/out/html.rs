@@ -16,7 +16,9 @@
 
 use crate::base::fmt::g;
 use crate::out::calfile::CalFile;
-use crate::out::report::{FitReport, POOR_INFLATION, RunReport, StageReport, Summary, fit_line, intervals_line};
+use crate::out::report::{
+    FitReport, NEAR_INITIAL, POOR_INFLATION, RunReport, StageReport, Summary, fit_line, intervals_line,
+};
 
 /// The plots of one stage of the report, or why it has none.
 #[derive(Debug, Clone, Default)]
@@ -438,6 +440,14 @@ fn determination(h: &mut String, s: &StageReport) {
             ));
         }
         h.push_str("</table>\n");
+    }
+    if !s.near_initial.is_empty() {
+        let names: Vec<String> = s.near_initial.iter().map(|n| format!("<code>{}</code>", escape(n))).collect();
+        h.push_str(&format!(
+            "<h3>Not told from their initial value</h3>\n<p class=\"note\">within {} sigma of it: {}</p>\n",
+            g(NEAR_INITIAL, 3),
+            names.join(", ")
+        ));
     }
 }
 

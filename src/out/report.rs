@@ -5,7 +5,7 @@ use crate::base::fmt::{g, table};
 use crate::engine::pipeline::{RunResult, StageResult};
 use crate::lang::model::Model;
 use crate::study::montecarlo::{McReport, TargetKind};
-pub use crate::study::stats::{Correlation, POOR_INFLATION, PoorlyDetermined, Term, Unobservable};
+pub use crate::study::stats::{Correlation, NEAR_INITIAL, POOR_INFLATION, PoorlyDetermined, Term, Unobservable};
 use crate::study::stats::{combination, determination, identifiable_basis, readable_basis, sensitivities};
 use serde::Serialize;
 
@@ -91,6 +91,10 @@ pub struct StageReport {
     /// were known (the square root of the variance inflation factor).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub poorly_determined: Vec<PoorlyDetermined>,
+    /// Estimates less than [`NEAR_INITIAL`] sigmas from the parameter's
+    /// declared initial value: the data do not tell them from it.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub near_initial: Vec<String>,
     /// For a stage on an interval set: which intervals it used.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub intervals: Option<IntervalsReport>,
@@ -341,6 +345,18 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         Some(c) if meaningful => determination(c.as_slice(), &names),
         _ => (Vec::new(), Vec::new()),
     };
+    // `solve none` evaluates its parameters where they are: nothing moved.
+    let fitted = st.solver.kind() != crate::base::settings::SolverKind::None;
+    let near_initial = r
+        .free
+        .iter()
+        .filter(|_| fitted)
+        .filter(|s| {
+            let sigma = if meaningful { r.sigma(**s) } else { None };
+            sigma.is_some_and(|sg| sg > 0.0 && (r.values[**s] - model.slots[**s].init).abs() < NEAR_INITIAL * sg)
+        })
+        .map(|s| model.slots[*s].name.clone())
+        .collect();
     let unobservable = readable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();
     let identifiable =
         identifiable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();
@@ -404,6 +420,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         residual_sigma: rep.variance_factor.map(f64::sqrt),
         correlated,
         poorly_determined,
+        near_initial,
         intervals: intervals_report(model, r),
         fit: FitReport::new(r.verdict()),
         sigma_with_priors: r.free.iter().any(|s| model.slots[*s].prior_sigma.is_some()) || !st.prior_from.is_empty(),
@@ -549,6 +566,13 @@ fn render_stage(s: &StageReport) -> String {
                 .unwrap_or_default();
             out.push_str(&format!("    {}: {}x{with}\n", p.name, g(p.inflation, 3)));
         }
+    }
+    if !s.near_initial.is_empty() {
+        out.push_str(&format!(
+            "  within {} sigma of their initial value (the data do not tell them from it): {}\n",
+            g(NEAR_INITIAL, 3),
+            s.near_initial.join(", ")
+        ));
     }
     if !s.correlated.is_empty() {
         let pairs: Vec<String> = s.correlated.iter().map(|c| format!("{}~{} {:+.3}", c.a, c.b, c.rho)).collect();

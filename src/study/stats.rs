@@ -21,6 +21,11 @@ pub struct PoorlyDetermined {
 /// variance inflation factor of 100).
 pub const POOR_INFLATION: f64 = 10.0;
 
+/// An estimate closer than this many sigmas to its parameter's declared
+/// initial value is one the data do not tell from it (a two-sided test at
+/// about 5 %).
+pub const NEAR_INITIAL: f64 = 2.0;
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Term {
     pub name: String,
