@@ -790,28 +790,21 @@ impl<'m> Runner<'m> {
         // With `sigma auto` C carries the variance factor, which the
         // unit-weight B does not.
         let unscale = report.variance_factor.map_or(1.0, |f| if f > 0.0 { 1.0 / f } else { 1.0 });
-        let chi2 = considered_chi2(cov, unscale, &b, &g0, &v, rr, &p);
-        // S = C B (n by m), then C += S P S'.
-        let mut sens = vec![0.0; n * m];
-        for i in 0..n {
-            for k in 0..m {
-                sens[i * m + k] = -unscale * (0..n).map(|j| cov[i * n + j] * b[j * m + k]).sum::<f64>();
-            }
-        }
-        let mut added = vec![0.0; n * n];
+        use nalgebra::{DMatrix, DVector};
+        let c = DMatrix::from_row_slice(n, n, cov);
+        let bm = DMatrix::from_row_slice(n, m, &b);
+        let pm = DMatrix::from_row_slice(m, m, &p);
+        let chi2 =
+            considered_chi2(&c * unscale, &bm, DMatrix::from_row_slice(m, m, &g0), &DVector::from_vec(v), rr, &pm);
+        // S = -C B (n by m), then C += S P S'.
+        let sens = &c * &bm * -unscale;
+        let added = &sens * &pm * sens.transpose();
         for i in 0..n {
             for j in 0..n {
-                let mut add = 0.0;
-                for a in 0..m {
-                    for c in 0..m {
-                        add += sens[i * m + a] * p[a * m + c] * sens[j * m + c];
-                    }
-                }
-                cov[i * n + j] += add;
-                added[i * n + j] = add;
+                cov[i * n + j] += added[(i, j)];
             }
         }
-        Ok((chi2, added))
+        Ok((chi2, added.transpose().as_slice().to_vec()))
     }
 
     /// A stage on an interval set: one solve per candidate cutting of the
@@ -1332,34 +1325,22 @@ fn add_stage_priors(model: &Model, stage: &crate::lang::model::Stage, results: &
 /// The data chi2 of a stage with `consider` once the considered parameters
 /// may move within their covariance `P` (a prior on them, so the degrees of
 /// freedom stay), to first order about the estimate: with `C` the stage's
-/// covariance, `B = J_x' J_c`, `G = J_c' J_c - B' C B` (what the data say
-/// about the considered parameters beyond the stage's unknowns) and
-/// `v = J_c' r`, the minimum falls by `v' (I + P G)^-1 P v`, which needs no
-/// inverse of `P` (a zero variance holds its parameter).
-/// `unscale` undoes the variance factor `sigma auto` put into `C` (the
-/// whitened rows are unit-weight).
-fn considered_chi2(cov: &[f64], unscale: f64, b: &[f64], g0: &[f64], v: &[f64], rr: f64, p: &[f64]) -> f64 {
-    let m = v.len();
-    let n = b.len().checked_div(m).unwrap_or(0);
-    let mut g = g0.to_vec();
-    for a in 0..m {
-        for k in 0..m {
-            let mut s = 0.0;
-            for i in 0..n {
-                for j in 0..n {
-                    s += b[i * m + a] * cov[i * n + j] * b[j * m + k];
-                }
-            }
-            g[a * m + k] -= unscale * s;
-        }
-    }
-    // (I + P G) y = P v
-    let lhs = nalgebra::DMatrix::from_fn(m, m, |a, k| {
-        f64::from(u8::from(a == k)) + (0..m).map(|c| p[a * m + c] * g[c * m + k]).sum::<f64>()
-    });
-    let pv = nalgebra::DVector::from_fn(m, |a, _| (0..m).map(|c| p[a * m + c] * v[c]).sum::<f64>());
-    match lhs.lu().solve(&pv) {
-        Some(y) => (rr - (0..m).map(|a| v[a] * y[a]).sum::<f64>()).max(0.0),
+/// covariance (unit-weight), `B = J_x' J_c`, `G = J_c' J_c - B' C B` (what
+/// the data say about the considered parameters beyond the stage's
+/// unknowns) and `v = J_c' r`, the minimum falls by `v' (I + P G)^-1 P v`,
+/// which needs no inverse of `P` (a zero variance holds its parameter).
+fn considered_chi2(
+    c: nalgebra::DMatrix<f64>,
+    b: &nalgebra::DMatrix<f64>,
+    g0: nalgebra::DMatrix<f64>,
+    v: &nalgebra::DVector<f64>,
+    rr: f64,
+    p: &nalgebra::DMatrix<f64>,
+) -> f64 {
+    let g = g0 - b.transpose() * c * b;
+    let lhs = nalgebra::DMatrix::identity(v.len(), v.len()) + p * g;
+    match lhs.lu().solve(&(p * v)) {
+        Some(y) => (rr - v.dot(&y)).max(0.0),
         None => rr,
     }
 }

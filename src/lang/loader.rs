@@ -255,34 +255,26 @@ fn visit(
     }
     // A FIFO, a device or a folder would block or fail the read: only
     // regular files are opened (the type is read without opening).
-    match std::fs::metadata(&canon) {
-        Ok(m) if m.is_file() => {}
+    let refused = |message: String| {
+        let d = Diagnostic::error(Kind::Io, message);
+        match from {
+            Some(s) => d.at(s, "imported here"),
+            None => d,
+        }
+    };
+    let text = match std::fs::metadata(&canon) {
+        Ok(m) if m.is_file() => std::fs::read_to_string(&canon).map(lone_cr_to_lf),
         Ok(m) => {
-            let mut d =
-                Diagnostic::error(Kind::Import, format!("`{display}` is not a regular file ({})", file_type(&m)));
-            if let Some(s) = from {
-                d = d.at(s, "imported here");
-            }
-            diags.push(d);
+            let d = refused(format!("`{display}` is not a regular file ({})", file_type(&m)));
+            diags.push(Diagnostic { kind: Kind::Import, ..d });
             return;
         }
+        Err(e) => Err(e),
+    };
+    let text = match text {
+        Ok(t) => t,
         Err(e) => {
-            let mut d = Diagnostic::error(Kind::Io, format!("cannot read `{display}` ({})", e.kind()));
-            if let Some(s) = from {
-                d = d.at(s, "imported here");
-            }
-            diags.push(d);
-            return;
-        }
-    }
-    let text = match std::fs::read_to_string(&canon) {
-        Ok(t) => lone_cr_to_lf(t),
-        Err(e) => {
-            let mut d = Diagnostic::error(Kind::Io, format!("cannot read `{display}` ({})", e.kind()));
-            if let Some(s) = from {
-                d = d.at(s, "imported here");
-            }
-            diags.push(d);
+            diags.push(refused(format!("cannot read `{display}` ({})", e.kind())));
             return;
         }
     };
