@@ -309,14 +309,18 @@ fn param(model: &Model, ideal: &crate::engine::pipeline::StageResult, s: Slot, a
     let truth = ideal.truth.as_ref().and_then(|t| t[s]);
     let target = ideal.values[s];
     let crlb = ideal.sigma(s);
-    // About a target, what `consider` carried in is held at the same values
-    // (the noise-free run's, or the trial's own), so the spread is compared
-    // with the stage's covariance without it.
+    let given_earlier = acc.all_targets && good > 0;
+    // About a target, the considered parameters hold the same values as in
+    // the trial (its own target's rerun holds the trial's; every trial holds
+    // a declared `prior`'s at the same value), so the spread is compared
+    // with the stage's covariance without what `consider` carried in. Held
+    // at each trial's earlier estimates, they move the spread about the
+    // noise-free target, and the whole covariance stays.
+    let declared = model.stages[ideal.stage].consider_sigma.iter().all(Option::is_some);
     let own = match (&ideal.covariance, &ideal.considered, ideal.free.iter().position(|f| *f == s)) {
-        (Some(c), Some(add), Some(j)) => Some((c[(j, j)] - add[(j, j)]).max(0.0).sqrt()),
+        (Some(c), Some(add), Some(j)) if given_earlier || declared => Some((c[(j, j)] - add[(j, j)]).max(0.0).sqrt()),
         _ => crlb,
     };
-    let given_earlier = acc.all_targets && good > 0;
     let (bias, rms, efficiency) = match truth {
         Some(_) if acc.all_truths && good > 0 => {
             let m = acc.error2 / n;
