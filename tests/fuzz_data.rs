@@ -435,7 +435,6 @@ const WORDS: &[&str] = &[
     "initial",
     "--check",
     "--deny-warnings",
-    "--",
     "-",
     "",
     "models/space_stable_9pos.cal",
@@ -450,8 +449,9 @@ proptest! {
     #[test]
     fn random_command_lines_give_a_documented_exit(words in prop::collection::vec(0..WORDS.len(), 1..7)) {
         let mut args: Vec<String> = words.iter().map(|w| WORDS[*w].to_string()).collect();
-        // Nothing the fuzzer names may be written (no `--out` or `--save`
-        // among the words), and `fmt` without `--check` would rewrite models.
+        // Nothing the fuzzer names may be written: no `--out` or `--save`
+        // among the words, and no `--`, after which `--check` would be a
+        // file name; `fmt` without `--check` would rewrite the models.
         if args.iter().any(|a| a == "fmt") && !args.iter().any(|a| a == "--check") {
             args.push("--check".into());
         }
