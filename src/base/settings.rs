@@ -17,14 +17,22 @@ pub enum SolverKind {
     Kalman,
     /// Gauss-Newton whose steps are bound/constraint-respecting QPs.
     Qp,
+    /// Extended Kalman filter over a stage's states (augmented with its
+    /// estimated parameters) and a Rauch-Tung-Striebel smoother.
+    Ekf,
     /// No solve: the observations and the information of the `estimate`d
     /// parameters are evaluated at their current values.
     None,
 }
 
 impl SolverKind {
-    pub const ALL: [(&'static str, SolverKind); 4] =
-        [("lsq", SolverKind::Lsq), ("kalman", SolverKind::Kalman), ("qp", SolverKind::Qp), ("none", SolverKind::None)];
+    pub const ALL: [(&'static str, SolverKind); 5] = [
+        ("lsq", SolverKind::Lsq),
+        ("kalman", SolverKind::Kalman),
+        ("qp", SolverKind::Qp),
+        ("ekf", SolverKind::Ekf),
+        ("none", SolverKind::None),
+    ];
 
     pub fn lookup(name: &str) -> Option<SolverKind> {
         SolverKind::ALL.iter().find(|(n, _)| *n == name).map(|(_, k)| *k)
@@ -35,6 +43,7 @@ impl SolverKind {
             SolverKind::Lsq => "lsq",
             SolverKind::Kalman => "kalman",
             SolverKind::Qp => "qp",
+            SolverKind::Ekf => "ekf",
             SolverKind::None => "none",
         }
     }
@@ -44,6 +53,7 @@ impl SolverKind {
             SolverKind::Lsq => LSQ,
             SolverKind::Kalman => KALMAN,
             SolverKind::Qp => QP,
+            SolverKind::Ekf => EKF,
             SolverKind::None => NONE,
         }
     }
@@ -122,6 +132,21 @@ const KALMAN: &[SettingSpec] = &[
     s("tol_step", 1e-6, 0.0, 1.0, false, "stop after a pass that moves every estimate by at most this many sigmas"),
     s("init_sigma", 1e3, 0.0, 1e30, false, "initial standard deviation (SI) for parameters with no prior"),
     s("rank_tol", 1e-9, 1e-16, 1e-2, false, "relative information below which a direction counts as unobserved"),
+    P_MIN,
+];
+
+const EKF: &[SettingSpec] = &[
+    s("smoother", 1.0, 0.0, 1.0, true, "1: smooth the states over the whole run (Rauch-Tung-Striebel); 0: filter only"),
+    s(
+        "iterations",
+        1.0,
+        1.0,
+        100.0,
+        true,
+        "measurement updates per step, each re-linearising the observations about the last (1: the plain EKF)",
+    ),
+    s("init_sigma", 1e3, 0.0, 1e30, false, "initial standard deviation (SI) for parameters and states with no prior"),
+    RANK_TOL,
     P_MIN,
 ];
 
@@ -324,6 +349,40 @@ impl Settings for KalmanSettings {
     }
 }
 
+/// Settings of `solve ekf`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct EkfSettings {
+    /// Whether to run the Rauch-Tung-Striebel smoother after the filter
+    /// (1) or report the filtered states (0). Default 1: the smoothed states
+    /// use every observation, before and after; the estimated parameters,
+    /// constant states of the filter, are the filter's final estimate
+    /// either way. The smoother stores each step's filtered mean,
+    /// covariance and transition (docs/language.md, state-space stages).
+    pub smoother: usize,
+    /// Measurement updates per step (the iterated EKF): each linearises the
+    /// observations about the estimate the last one reached. Default 1, the
+    /// plain EKF, exact for observations linear in the states and
+    /// parameters.
+    pub iterations: usize,
+    /// Initial standard deviation (SI) of parameters and states with no
+    /// prior. Default 1e3, as `kalman`'s `init_sigma`; 0 demands a prior for
+    /// every one.
+    pub init_sigma: f64,
+    /// Relative information below which a direction of the estimated
+    /// parameters counts as unobserved. Default 1e-9, as `lsq`'s `rank_tol`.
+    pub rank_tol: f64,
+    /// The fit test on the normalised innovations, as `lsq`'s `p_min`.
+    pub p_min: f64,
+}
+
+impl Settings for EkfSettings {
+    const TABLE: &'static [SettingSpec] = EKF;
+
+    fn from_values(v: &[f64]) -> Self {
+        build!(EkfSettings, EKF, v, [smoother, iterations, init_sigma, rank_tol, p_min])
+    }
+}
+
 /// Settings of `solve qp`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct QpSettings {
@@ -382,6 +441,7 @@ pub enum SolverSpec {
     Lsq(LsqSettings),
     Kalman(KalmanSettings),
     Qp(QpSettings),
+    Ekf(EkfSettings),
     None(NoneSettings),
 }
 
@@ -391,6 +451,7 @@ impl SolverSpec {
             SolverSpec::Lsq(_) => SolverKind::Lsq,
             SolverSpec::Kalman(_) => SolverKind::Kalman,
             SolverSpec::Qp(_) => SolverKind::Qp,
+            SolverSpec::Ekf(_) => SolverKind::Ekf,
             SolverSpec::None(_) => SolverKind::None,
         }
     }
@@ -401,6 +462,7 @@ impl SolverSpec {
             SolverKind::Lsq => SolverSpec::Lsq(LsqSettings::from_values(values)),
             SolverKind::Kalman => SolverSpec::Kalman(KalmanSettings::from_values(values)),
             SolverKind::Qp => SolverSpec::Qp(QpSettings::from_values(values)),
+            SolverKind::Ekf => SolverSpec::Ekf(EkfSettings::from_values(values)),
             SolverKind::None => SolverSpec::None(NoneSettings::from_values(values)),
         }
     }
@@ -415,6 +477,7 @@ impl SolverSpec {
             SolverSpec::Lsq(s) => s.rank_tol,
             SolverSpec::Kalman(s) => s.rank_tol,
             SolverSpec::Qp(s) => s.rank_tol,
+            SolverSpec::Ekf(s) => s.rank_tol,
             SolverSpec::None(s) => s.rank_tol,
         }
     }
@@ -425,6 +488,7 @@ impl SolverSpec {
             SolverSpec::Lsq(s) => s.p_min,
             SolverSpec::Kalman(s) => s.p_min,
             SolverSpec::Qp(s) => s.p_min,
+            SolverSpec::Ekf(s) => s.p_min,
             SolverSpec::None(s) => s.p_min,
         }
     }
@@ -553,6 +617,10 @@ mod tests {
                 SolverSpec::Qp(_) => {
                     check::<QpSettings>(name, &[]);
                     QpSettings::TABLE
+                }
+                SolverSpec::Ekf(_) => {
+                    check::<EkfSettings>(name, &[]);
+                    EkfSettings::TABLE
                 }
                 SolverSpec::None(_) => {
                     check::<NoneSettings>(name, &[]);

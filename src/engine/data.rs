@@ -205,7 +205,7 @@ pub fn effective_noise<'m>(model: &'m Model, stage: &'m Stage, c: usize) -> Opti
 
 /// Standard deviation of one row's value of every channel component, for
 /// rows that average `n` samples; NaN where the channel declares no noise.
-fn row_sigmas(model: &Model, stage: &Stage, n: f64) -> Vec<f64> {
+pub(crate) fn row_sigmas(model: &Model, stage: &Stage, n: f64) -> Vec<f64> {
     let layout = ChannelLayout::new(model);
     let mut s = vec![f64::NAN; layout.width];
     for (c, ch) in model.channels.iter().enumerate() {

@@ -111,6 +111,22 @@ pub struct StageResult {
     /// same state, earlier stages' estimates replaced by their own targets
     /// where they have one (for the stages in [`Options::targets`]).
     pub target: Option<Vec<f64>>,
+    /// A state-space stage's states over time.
+    pub trajectory: Option<Trajectory>,
+}
+
+/// The states of a state-space stage at every step: estimate and standard
+/// deviation (smoothed, or filtered), and the truth where simulated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trajectory {
+    /// The state slots, in the order of each step's values.
+    pub slots: Vec<Slot>,
+    pub times: Vec<f64>,
+    /// `slots.len()` values per step.
+    pub mean: Vec<f64>,
+    pub sigma: Vec<f64>,
+    pub truth: Option<Vec<f64>>,
+    pub smoothed: bool,
 }
 
 impl StageResult {
@@ -376,6 +392,9 @@ impl<'m> Runner<'m> {
         if !stage.sets.is_empty() {
             return self.closed_form(si, opts, results, values, offsets);
         }
+        if stage.dynamics.is_some() {
+            return crate::engine::filtered::run_stage(model, si, opts, results, values, offsets);
+        }
         let free = stage.estimate.clone();
         let seed = opts.seed.unwrap_or(model.simulate.seed);
         let estimates: Vec<(usize, Slot, f64)> =
@@ -573,6 +592,7 @@ impl<'m> Runner<'m> {
             n_rows,
             intervals,
             target: None,
+            trajectory: None,
         })
     }
 
@@ -1041,6 +1061,7 @@ impl<'m> Runner<'m> {
             n_rows,
             intervals: Some(IntervalChoice { threshold: cand.threshold, count: n_rows, tried: Vec::new() }),
             target: None,
+            trajectory: None,
         })
     }
 }
@@ -1250,7 +1271,7 @@ pub(crate) fn cancelled_param(e: &Expr) -> Option<Slot> {
 }
 
 /// Whether `n` rows of `stage` may be kept in memory.
-fn keepable(stage: &crate::lang::model::Stage, n: usize) -> Result<(), Diagnostic> {
+pub(crate) fn keepable(stage: &crate::lang::model::Stage, n: usize) -> Result<(), Diagnostic> {
     let max = crate::engine::data::MAX_KEPT_ROWS;
     if n as u64 > max {
         return Err(Diagnostic::error(

@@ -105,7 +105,9 @@ pub fn data_chi2(report: &SolveReport) -> (f64, usize) {
 /// Tests the fit of `report`, whose data alone have rank `data_rank`.
 pub fn judge(stage: &Stage, report: &SolveReport, data_rank: usize) -> Verdict {
     let (chi2, observations) = data_chi2(report);
-    let fitted = if stage.solver.kind() == SolverKind::None { 0 } else { data_rank };
+    // An evaluation fits nothing; a filter's innovations are independent
+    // of what it estimates, each with its own predicted variance.
+    let fitted = if matches!(stage.solver.kind(), SolverKind::None | SolverKind::Ekf) { 0 } else { data_rank };
     let dof = observations.saturating_sub(fitted);
     let p_min = stage.solver.p_min();
     let mut v = Verdict {

@@ -109,6 +109,9 @@ pub struct ParamGroup {
     pub fixed: bool,
     /// The stage that declares it, for stage-local parameters.
     pub stage: Option<usize>,
+    /// A `state` of a time-series stage: its value evolves by the stage's
+    /// [`Dynamics`] (its initial value and `prior` describe the start).
+    pub state: bool,
     pub span: Span,
 }
 
@@ -470,7 +473,63 @@ pub struct Stage {
     /// the covariance is scaled by the a-posteriori variance factor
     /// chi2 / (rows - rank).
     pub sigma_auto: bool,
+    /// States and their equations: a state-space stage (solved by `ekf`).
+    pub dynamics: Option<Dynamics>,
     pub span: Span,
+}
+
+/// The form of a stage's state equations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DynamicsKind {
+    /// `d/dt x = f(x, ...)`: integrated over each step by the classical
+    /// fourth-order Runge-Kutta scheme, the data held at the step's start.
+    Continuous,
+    /// `next x = f(x, ...)`: the value one step later.
+    Discrete,
+}
+
+/// How the process noise of a state is given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoiseForm {
+    /// The square root of a white-noise spectral density (state unit per
+    /// root second): a step of `dt` adds variance `q^2 dt`.
+    Density,
+    /// A standard deviation added at every step.
+    PerStep,
+}
+
+/// One state group of a state-space stage.
+#[derive(Debug, Clone)]
+pub struct StateDef {
+    /// Its parameter group (stage-local, `state` set).
+    pub group: usize,
+    /// The right-hand side of its equation, one value per component.
+    pub equation: Expr,
+    /// Process noise per component (SI), and its form.
+    pub noise: Vec<f64>,
+    pub noise_form: NoiseForm,
+    pub span: Span,
+}
+
+/// A state-space stage's states, in declaration order.
+#[derive(Debug, Clone)]
+pub struct Dynamics {
+    pub kind: DynamicsKind,
+    pub states: Vec<StateDef>,
+}
+
+impl Dynamics {
+    /// The state slots in order: the filter's state vector.
+    pub fn slots<'a>(&'a self, model: &'a Model) -> impl Iterator<Item = Slot> + 'a {
+        self.states.iter().flat_map(move |s| {
+            let g = &model.groups[s.group];
+            g.first..g.first + g.len
+        })
+    }
+
+    pub fn len(&self, model: &Model) -> usize {
+        self.states.iter().map(|s| model.groups[s.group].len).sum()
+    }
 }
 
 #[derive(Debug, Clone)]

@@ -37,6 +37,8 @@ pub enum SymbolKind {
     LoopVar,
     /// The time variable of a time-series stage.
     Time,
+    /// A state of a state-space stage.
+    State,
 }
 
 impl SymbolKind {
@@ -57,6 +59,7 @@ impl SymbolKind {
             SymbolKind::Argument => "argument",
             SymbolKind::LoopVar => "loop variable",
             SymbolKind::Time => "time variable",
+            SymbolKind::State => "state",
         }
     }
 }
@@ -269,6 +272,7 @@ impl Builder {
                         let (name, kind, labels) = match it {
                             ast::StageItem::Let(l) => (&l.name, SymbolKind::Let, vec![]),
                             ast::StageItem::Param(p) => (&p.name, SymbolKind::Param, labels_of(p.labels.as_ref())),
+                            ast::StageItem::State(p, _) => (&p.name, SymbolKind::State, labels_of(p.labels.as_ref())),
                             _ => continue,
                         };
                         let id = self.add(name, kind, scope, labels);
@@ -446,6 +450,16 @@ impl Builder {
                 }
                 ast::StageItem::Let(l) => self.expr(&l.value),
                 ast::StageItem::Param(p) => self.param(p),
+                ast::StageItem::State(p, noise) => {
+                    self.param(p);
+                    if let Some(e) = noise {
+                        self.expr(e);
+                    }
+                }
+                ast::StageItem::Dynamics { target, value, .. } => {
+                    self.name(target);
+                    self.expr(value);
+                }
                 ast::StageItem::Observe { lhs, rhs, sigma, .. } => {
                     for e in std::iter::once(lhs).chain(rhs).chain(sigma) {
                         self.expr(e);

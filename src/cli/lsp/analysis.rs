@@ -189,7 +189,7 @@ fn signature(s: &Symbol) -> String {
 fn completion_kind(k: SymbolKind) -> lsp::CompletionItemKind {
     use lsp::CompletionItemKind as C;
     match k {
-        SymbolKind::Param | SymbolKind::Let | SymbolKind::Argument | SymbolKind::LoopVar | SymbolKind::Time => {
+        SymbolKind::Param | SymbolKind::State | SymbolKind::Let | SymbolKind::Argument | SymbolKind::LoopVar | SymbolKind::Time => {
             C::VARIABLE
         }
         SymbolKind::Const => C::CONSTANT,

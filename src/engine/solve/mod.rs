@@ -14,6 +14,7 @@
 //! - [`none`]: no solve; the residuals and the information at the given
 //!   values (published parameters, say).
 
+pub mod ekf;
 pub mod kalman;
 pub mod linalg;
 pub mod lsq;
@@ -113,6 +114,7 @@ pub fn solve(input: SolveInput) -> Result<SolveReport, Diagnostic> {
         SolverSpec::Kalman(s) => kalman::solve(input, s),
         SolverSpec::Qp(s) => qp::solve(input, s),
         SolverSpec::None(s) => none::solve(input, s),
+        SolverSpec::Ekf(_) => Err(Diagnostic::bug("a state-space stage reached the static solvers")),
     }
 }
 

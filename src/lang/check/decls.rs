@@ -301,6 +301,7 @@ impl<'a> Checker<'a> {
             show,
             fixed: decl.fixed.is_some(),
             stage,
+            state: false,
             span: decl.name.span,
         });
         Some(g)

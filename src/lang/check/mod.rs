@@ -651,6 +651,7 @@ fn placeholder_stage(name: &ast::Ident) -> Stage {
         channels: Vec::new(),
         sets: Vec::new(),
         sigma_auto: false,
+        dynamics: None,
         span: name.span,
     }
 }

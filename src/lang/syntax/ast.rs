@@ -345,12 +345,32 @@ pub enum StageItem {
     /// carried, each with an optional declared standard deviation.
     Consider(Vec<(ParamRef, Option<Expr>)>, Span),
     Simulate(SimulateDecl),
+    /// `state v[x, y] = INIT prior S noise Q`: a state of a time-series
+    /// stage (a stage-local group whose value evolves), with its process
+    /// noise.
+    State(Box<ParamDecl>, Option<Expr>),
+    /// `d/dt v = EXPR` or `next v = EXPR`: how a state evolves.
+    Dynamics {
+        kind: DynamicsKind,
+        target: Ident,
+        value: Expr,
+        span: Span,
+    },
     /// `set p = EXPR`: a closed-form estimate.
     Set {
         target: ParamRef,
         value: Expr,
         span: Span,
     },
+}
+
+/// The form of a state's equation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DynamicsKind {
+    /// `d/dt x = f`: the rate, integrated over each step.
+    Continuous,
+    /// `next x = f`: the value one step later.
+    Discrete,
 }
 
 #[derive(Debug, Clone, PartialEq)]

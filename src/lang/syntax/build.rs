@@ -634,6 +634,27 @@ impl Builder {
                     let lhs = lhs.ok_or_else(|| Diagnostic::bug("observe without expression"))?;
                     s.items.push(StageItem::Observe { name, lhs, rhs, sigma, sigma_auto, span: qspan });
                 }
+                Rule::state_decl => {
+                    let noise = match q.clone().into_inner().find(|r| r.as_rule() == Rule::process_noise) {
+                        Some(n) => {
+                            let mut ni = n.into_inner();
+                            next(&mut ni, "keyword")?;
+                            Some(self.expr(next(&mut ni, "noise")?)?)
+                        }
+                        None => None,
+                    };
+                    let decl = self.param_decl(qspan, q.into_inner())?;
+                    s.items.push(StageItem::State(Box::new(decl), noise));
+                }
+                Rule::dynamics_stmt => {
+                    let mut g = q.into_inner();
+                    let kw = next(&mut g, "keyword")?;
+                    let kind =
+                        if kw.as_rule() == Rule::deriv_kw { DynamicsKind::Continuous } else { DynamicsKind::Discrete };
+                    let target = self.ident(next(&mut g, "state")?);
+                    let value = self.expr(next(&mut g, "value")?)?;
+                    s.items.push(StageItem::Dynamics { kind, target, value, span: qspan });
+                }
                 Rule::consider_stmt => {
                     let mut items = Vec::new();
                     for it in q.into_inner().filter(|r| r.as_rule() == Rule::consider_item) {

@@ -28,7 +28,7 @@ pub(super) const ITEM_KEYWORDS: &[&str] = &[
 /// Words that start an item of a stage.
 pub(super) const STAGE_KEYWORDS: &[&str] = &[
     "control", "let", "param", "observe", "estimate", "fix", "gauge", "solve", "repeat", "subject", "prior",
-    "simulate", "set", "consider",
+    "simulate", "set", "consider", "state", "d/dt", "next",
 ];
 
 /// The reserved words of `keyword` in the grammar.
@@ -66,6 +66,7 @@ pub(super) const RESERVED: &[&str] = &[
     "correct",
     "export",
     "set",
+    "state",
 ];
 
 /// A readable name of what a rule matches ("an expression").
@@ -147,6 +148,11 @@ pub(super) fn rule_name(r: Rule) -> &'static str {
         kw_correct | correct_decl => "`correct`",
         kw_export | export_decl => "`export`",
         kw_set | set_stmt => "`set`",
+        kw_state | state_decl => "`state`",
+        process_noise => "`noise`",
+        dynamics_stmt => "`d/dt` or `next`",
+        deriv_kw => "`d/dt`",
+        next_kw => "`next`",
         rec_skip => "`skip`",
         rec_columns => "`columns`",
         rec_rate => "`rate`",

@@ -22,6 +22,7 @@ mod repeat;
 mod sets;
 mod solve;
 mod source;
+mod states;
 
 use super::*;
 
@@ -56,6 +57,8 @@ struct Draft {
     control_spans: Vec<(usize, Span)>,
     /// The first `consider` line.
     consider_span: Option<Span>,
+    /// `state` and equation lines, checked at the end of the stage.
+    states: states::PendingStates,
 }
 
 impl<'a> Checker<'a> {
@@ -81,6 +84,7 @@ impl<'a> Checker<'a> {
             controls_set: Vec::new(),
             control_spans: Vec::new(),
             consider_span: None,
+            states: states::PendingStates::default(),
         };
         dr.st.span = s.span;
 
@@ -100,6 +104,7 @@ impl<'a> Checker<'a> {
 
         // Whole-stage checks.
         self.settle_estimates(&mut dr);
+        self.settle_states(s, &mut dr);
         self.constraints_need_qp(&dr);
         if !dr.st.sets.is_empty() {
             self.closed_form_alone(s, &dr);
@@ -138,6 +143,10 @@ impl<'a> Checker<'a> {
             ast::StageItem::PriorFrom { stages, params, .. } => self.stage_prior_from(dr, stages, params),
             ast::StageItem::Set { target, value, span } => self.stage_set(dr, target, value, span),
             ast::StageItem::Simulate(sim) => self.stage_simulate(dr, sim),
+            ast::StageItem::State(p, noise) => self.stage_state(dr, p, noise),
+            ast::StageItem::Dynamics { kind, target, value, span } => {
+                self.stage_dynamics(dr, *kind, target, value, *span)
+            }
         }
     }
 
@@ -194,7 +203,9 @@ impl<'a> Checker<'a> {
                 .with_help("add `observe N` (a measured channel) or `observe expr ~ expr`");
             self.err(d);
         }
-        if dr.st.estimate.is_empty() {
+        // A state-space stage estimates its states; its parameters may all
+        // be known.
+        if dr.st.estimate.is_empty() && dr.st.dynamics.is_none() {
             let d = Diagnostic::error(Kind::Stage, format!("stage `{}` estimates nothing", s.name.name))
                 .at(s.name.span, "no `estimate` line")
                 .with_help("add `estimate p, q` with the parameters to solve for");

@@ -157,6 +157,11 @@ impl Checker<'_> {
                     sg.visit_inputs(env, &mut add);
                 }
             }
+            // A state equation reads data as inputs (a strapdown
+            // mechanization reads the triads it integrates).
+            for d in st.dynamics.iter().flat_map(|d| &d.states) {
+                d.equation.visit_inputs(env, &mut add);
+            }
         }
         let mut channels: Vec<usize> =
             inputs.iter().filter_map(|i| if let Input::Channel(c, _) = i { Some(*c) } else { None }).collect();

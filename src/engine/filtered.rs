@@ -1,0 +1,247 @@
+//! A state-space stage in the pipeline: its samples (simulated in lockstep
+//! with the filter, or a data file), the filter's start (the states'
+//! initial values and `prior`s, the parameters' priors, declared or from
+//! earlier stages), the filter and smoother, and what the run keeps: the
+//! parameters' estimates and covariance, the states over time, the fit
+//! test on the normalised innovations, and the rank of what the run
+//! determines of the parameters.
+
+use crate::base::diagnostic::{Diagnostic, Kind};
+use crate::base::matrix::Matrix;
+use crate::base::noise::Stream;
+use crate::base::settings::SolverSpec;
+use crate::engine::data::Table;
+use crate::engine::pipeline::{Options, Pass, StageResult, Trajectory, keepable};
+use crate::engine::problem::GroupSums;
+use crate::engine::solve::{SolveReport, Status, ekf};
+use crate::engine::statespace::{Samples, Simulator, StateSpace};
+use crate::engine::verdict;
+use crate::lang::ir::Slot;
+use crate::lang::model::Model;
+use nalgebra::DMatrix;
+
+/// Runs state-space stage `si` from `values` (every slot's value so far).
+pub fn run_stage(
+    model: &Model,
+    si: usize,
+    opts: &Options,
+    results: &[StageResult],
+    mut values: Vec<f64>,
+    offsets: &[f64],
+) -> Result<StageResult, Diagnostic> {
+    let stage = &model.stages[si];
+    let SolverSpec::Ekf(settings) = stage.solver else {
+        return Err(Diagnostic::bug("a state-space stage without `solve ekf`"));
+    };
+    let free = stage.estimate.clone();
+    for (s, v) in &stage.fixes {
+        if let Some(v) = v {
+            values[*s] = *v;
+        }
+    }
+    let estimates: Vec<(usize, Slot, f64)> =
+        results.iter().flat_map(|r| (0..model.slots.len()).map(move |s| (r.stage, s, r.values[s]))).collect();
+    let seed = opts.seed.unwrap_or(model.simulate.seed);
+    let stream = Stream { seed, stage: stage.stream.unwrap_or(si) as u64, trial: opts.trial, pass: 0 };
+    let data = opts.data.get(&si).and_then(|f| f.first());
+    let simulated = data.is_none();
+    let samples = match data {
+        Some(t) => Samples::Table(t.clone()),
+        None => Samples::Simulated(Box::new(Simulator::new(model, si, &model.simulate.truth, stream, !opts.noise_free)?)),
+    };
+    let mut ss = StateSpace::new(model, si, &free, &values, &estimates, samples)?;
+    let n_steps = ekf::System::n_steps(&ss);
+    if opts.keep_rows {
+        keepable(stage, n_steps)?;
+        ss.kept = Some(Table::default());
+    }
+    let (ns, np) = (ss.states.len(), free.len());
+    let n = ns + np;
+    let (z0, p0) = start(model, stage, results, &ss.states, &free, &values, settings.init_sigma)?;
+    let n_groups = ss.n_groups();
+    let out = ekf::run(&mut ss, &z0, &p0, n_groups, &settings)?;
+
+    // What the run determines of the parameters: their information beyond
+    // the prior, in the prior's whitened coordinates.
+    let prior_pp = block(&p0, n, ns);
+    let post_pp = block(&out.p, n, ns);
+    let (rank, null_space) = determined(&prior_pp, &post_pp, np, settings.rank_tol);
+    let mut status = Status::Converged;
+    let mut message = None;
+    let mut covariance = Some(post_pp.clone());
+    if rank < np {
+        status = Status::RankDeficient;
+        message = Some("the run does not determine every parameter".to_string());
+        covariance = None;
+    }
+    for (k, s) in ss.states.iter().enumerate() {
+        values[*s] = out.z[k];
+    }
+    for (k, s) in free.iter().enumerate() {
+        values[*s] = out.z[ns + k];
+    }
+    let mut groups: Vec<GroupSums> =
+        out.nis.iter().zip(ss.raw2()).map(|((chi2, count), raw2)| GroupSums { chi2: *chi2, raw2: *raw2, count: *count }).collect();
+    groups.push(GroupSums::default());
+    let report = SolveReport {
+        status,
+        x: out.z[ns..].to_vec(),
+        covariance: covariance.clone(),
+        iterations: 1,
+        trace: Vec::new(),
+        rank,
+        null_space,
+        gauge_used: false,
+        groups,
+        message,
+        variance_factor: None,
+    };
+    let verdict = verdict::judge(stage, &report, rank);
+    let mut report = report;
+    if verdict.fit == verdict::Fit::Poor && report.status == Status::Converged {
+        report.status = Status::PoorFit;
+        status = Status::PoorFit;
+    }
+    let times = (0..n_steps).map(|k| ss.time(k)).collect();
+    let trajectory = Trajectory {
+        slots: ss.states.clone(),
+        times,
+        mean: out.states,
+        sigma: out.sigmas,
+        truth: ss.truth().map(<[f64]>::to_vec),
+        smoothed: out.smoothed,
+    };
+    let truth = simulated.then(|| {
+        (0..model.slots.len())
+            .map(|s| {
+                let state = model.groups[model.slots[s].group].state;
+                (!state && (model.simulate.declared[s] || free.contains(&s))).then(|| model.simulate.truth[s])
+            })
+            .collect()
+    });
+    let kept = ss.kept.take();
+    Ok(StageResult {
+        stage: si,
+        status,
+        free,
+        values,
+        covariance: covariance.and_then(Matrix::square),
+        considered: None,
+        passes: vec![Pass { report, adjust: Vec::new(), rows: kept, aggregates: None, verdict }],
+        truth,
+        offsets: offsets.to_vec(),
+        simulated,
+        n_rows: n_steps,
+        intervals: None,
+        target: None,
+        trajectory: Some(trajectory),
+    })
+}
+
+/// The filter's start: the states at their initial values with their
+/// `prior` (else `init_sigma`), the parameters at their values with the
+/// covariance `prior from` carries, else their declared prior, else
+/// `init_sigma`.
+fn start(
+    model: &Model,
+    stage: &crate::lang::model::Stage,
+    results: &[StageResult],
+    states: &[Slot],
+    free: &[Slot],
+    values: &[f64],
+    init_sigma: f64,
+) -> Result<(Vec<f64>, Vec<f64>), Diagnostic> {
+    let z_slots: Vec<Slot> = states.iter().chain(free).copied().collect();
+    let n = z_slots.len();
+    let mut z0: Vec<f64> = z_slots.iter().map(|s| values[*s]).collect();
+    for (k, s) in states.iter().enumerate() {
+        z0[k] = model.slots[*s].init;
+    }
+    let mut p0 = vec![0.0; n * n];
+    let mut set = vec![false; n];
+    for ps in &stage.prior_from {
+        let Some(r) = results.iter().find(|r| r.stage == *ps) else { continue };
+        let Some(cov) = &r.covariance else { continue };
+        let shared: Vec<(usize, usize)> = z_slots
+            .iter()
+            .enumerate()
+            .skip(states.len())
+            .filter(|(k, s)| !set[*k] && (stage.prior_slots.is_empty() || stage.prior_slots.contains(s)))
+            .filter_map(|(k, s)| r.free.iter().position(|f| f == s).map(|j| (k, j)))
+            .collect();
+        for (a, ja) in &shared {
+            z0[*a] = r.values[r.free[*ja]];
+            for (b, jb) in &shared {
+                p0[a * n + b] = cov[(*ja, *jb)];
+            }
+        }
+        for (a, _) in &shared {
+            set[*a] = true;
+        }
+    }
+    for (k, s) in z_slots.iter().enumerate() {
+        if set[k] {
+            continue;
+        }
+        let sigma = match model.slots[*s].prior_sigma {
+            Some(p) => p,
+            None if init_sigma > 0.0 => init_sigma,
+            None => {
+                return Err(Diagnostic::error(
+                    Kind::Solver,
+                    format!("`{}` has no prior, and `init_sigma` is 0", model.slots[*s].name),
+                )
+                .with_help("give it `prior SIGMA`, or let `init_sigma` start it diffuse"));
+            }
+        };
+        p0[k * n + k] = sigma * sigma;
+    }
+    Ok((z0, p0))
+}
+
+/// The parameter block of an augmented covariance.
+fn block(p: &[f64], n: usize, ns: usize) -> Vec<f64> {
+    let np = n - ns;
+    let mut b = vec![0.0; np * np];
+    for i in 0..np {
+        for j in 0..np {
+            b[i * np + j] = p[(ns + i) * n + ns + j];
+        }
+    }
+    b
+}
+
+/// The rank of what the run added to the prior of the parameters, and
+/// the directions it did not touch: with `L L'` the prior covariance,
+/// `M = L^-1 P L^-T` has eigenvalue 1 where the data say nothing and
+/// `1 / lambda - 1` is the data's information in the prior's whitened
+/// coordinates. Directions below `rank_tol` of the largest are
+/// unobserved; they are returned in parameter coordinates (SI), unit
+/// length.
+fn determined(prior: &[f64], post: &[f64], np: usize, rank_tol: f64) -> (usize, Vec<Vec<f64>>) {
+    if np == 0 {
+        return (0, Vec::new());
+    }
+    let p0 = DMatrix::from_row_slice(np, np, prior);
+    let p1 = DMatrix::from_row_slice(np, np, post);
+    let Some(ch) = p0.clone().cholesky() else { return (0, Vec::new()) };
+    let l = ch.l();
+    let Some(linv) = l.clone().try_inverse() else { return (0, Vec::new()) };
+    let m = &linv * p1 * linv.transpose();
+    let m = (&m + m.transpose()) * 0.5;
+    let eig = m.symmetric_eigen();
+    let info: Vec<f64> = eig.eigenvalues.iter().map(|l| (1.0 / l.max(f64::MIN_POSITIVE) - 1.0).max(0.0)).collect();
+    let max = info.iter().cloned().fold(0.0, f64::max);
+    let mut rank = 0;
+    let mut null = Vec::new();
+    for (k, i) in info.iter().enumerate() {
+        if max > 0.0 && *i > rank_tol * max {
+            rank += 1;
+        } else {
+            let v = &l * eig.eigenvectors.column(k);
+            let norm = v.norm();
+            null.push(v.iter().map(|x| x / norm).collect());
+        }
+    }
+    (rank, null)
+}
