@@ -110,6 +110,7 @@ pub fn run_stage(
         sigma: out.sigmas,
         truth: ss.truth().map(<[f64]>::to_vec),
         smoothed: out.smoothed,
+        last_covariance: out.p.clone(),
     };
     let truth = simulated.then(|| {
         (0..model.slots.len())

@@ -127,6 +127,9 @@ pub struct Trajectory {
     pub sigma: Vec<f64>,
     pub truth: Option<Vec<f64>>,
     pub smoothed: bool,
+    /// The covariance of the states and the estimated parameters (in that
+    /// order) at the last step, row-major.
+    pub last_covariance: Vec<f64>,
 }
 
 impl StageResult {
