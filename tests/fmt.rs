@@ -228,3 +228,13 @@ fn the_models_and_examples_are_formatted() {
     let o = common::calc(&["fmt", "--check", "models", "docs/examples"]);
     assert_eq!(o.status.code(), Some(0), "not formatted:\n{}", common::stdout(&o));
 }
+
+/// Found by `mutated_models_never_panic`: a lone carriage return (a line
+/// end) right after an opening brace made a blank line that rendering
+/// drops but that ended the run of trailing comments being aligned, so a
+/// second formatting aligned them again, differently.
+#[test]
+fn a_blank_line_after_an_opening_brace_does_not_split_comment_alignment() {
+    let text = "control h, e : deg\nschedule s (h, e) {  # header comment\n \r a: 90 10   # one\n  b: 1 2 # two\n}\n";
+    check_answer(text);
+}

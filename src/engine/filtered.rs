@@ -11,24 +11,73 @@ use crate::base::matrix::Matrix;
 use crate::base::noise::Stream;
 use crate::base::settings::SolverSpec;
 use crate::engine::data::Table;
-use crate::engine::pipeline::{Options, Pass, StageResult, Trajectory, keepable};
 use crate::engine::problem::GroupSums;
 use crate::engine::solve::{SolveReport, Status, ekf};
 use crate::engine::statespace::{Samples, Simulator, StateSpace};
-use crate::engine::verdict;
+use crate::engine::verdict::{self, Verdict};
 use crate::lang::ir::Slot;
 use crate::lang::model::Model;
 use nalgebra::DMatrix;
+
+/// The states of a state-space stage at every step: estimate and standard
+/// deviation (smoothed, or filtered), and the truth where simulated.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trajectory {
+    /// The state slots, in the order of each step's values.
+    pub slots: Vec<Slot>,
+    pub times: Vec<f64>,
+    /// `slots.len()` values per step.
+    pub mean: Vec<f64>,
+    pub sigma: Vec<f64>,
+    pub truth: Option<Vec<f64>>,
+    pub smoothed: bool,
+    /// The covariance of the states and the estimated parameters (in that
+    /// order) at the last step, row-major.
+    pub last_covariance: Vec<f64>,
+}
+
+/// How the pipeline runs the stage.
+pub struct Inputs<'a> {
+    pub seed: u64,
+    pub trial: u64,
+    /// A data file's rows instead of simulation.
+    pub data: Option<&'a Table>,
+    pub keep_rows: bool,
+    pub noise_free: bool,
+}
+
+/// An earlier stage as the filter's start sees it: its index, estimated
+/// slots, every slot's value and its covariance.
+pub struct Earlier<'a> {
+    pub stage: usize,
+    pub free: &'a [Slot],
+    pub values: &'a [f64],
+    pub covariance: Option<&'a Matrix>,
+}
+
+/// What the run of a state-space stage gives the pipeline.
+pub struct Filtered {
+    pub status: Status,
+    pub free: Vec<Slot>,
+    pub values: Vec<f64>,
+    pub covariance: Option<Matrix>,
+    pub report: SolveReport,
+    pub verdict: Verdict,
+    pub rows: Option<Table>,
+    pub truth: Option<Vec<Option<f64>>>,
+    pub simulated: bool,
+    pub n_rows: usize,
+    pub trajectory: Trajectory,
+}
 
 /// Runs state-space stage `si` from `values` (every slot's value so far).
 pub fn run_stage(
     model: &Model,
     si: usize,
-    opts: &Options,
-    results: &[StageResult],
+    inputs: &Inputs,
+    results: &[Earlier],
     mut values: Vec<f64>,
-    offsets: &[f64],
-) -> Result<StageResult, Diagnostic> {
+) -> Result<Filtered, Diagnostic> {
     let stage = &model.stages[si];
     let SolverSpec::Ekf(settings) = stage.solver else {
         return Err(Diagnostic::bug("a state-space stage without `solve ekf`"));
@@ -41,18 +90,18 @@ pub fn run_stage(
     }
     let estimates: Vec<(usize, Slot, f64)> =
         results.iter().flat_map(|r| (0..model.slots.len()).map(move |s| (r.stage, s, r.values[s]))).collect();
-    let seed = opts.seed.unwrap_or(model.simulate.seed);
-    let stream = Stream { seed, stage: stage.stream.unwrap_or(si) as u64, trial: opts.trial, pass: 0 };
-    let data = opts.data.get(&si).and_then(|f| f.first());
-    let simulated = data.is_none();
-    let samples = match data {
+    let stream = Stream { seed: inputs.seed, stage: stage.stream.unwrap_or(si) as u64, trial: inputs.trial, pass: 0 };
+    let simulated = inputs.data.is_none();
+    let samples = match inputs.data {
         Some(t) => Samples::Table(t.clone()),
-        None => Samples::Simulated(Box::new(Simulator::new(model, si, &model.simulate.truth, stream, !opts.noise_free)?)),
+        None => {
+            let sim = Simulator::new(model, si, &model.simulate.truth, stream, !inputs.noise_free)?;
+            Samples::Simulated(Box::new(sim))
+        }
     };
     let mut ss = StateSpace::new(model, si, &free, &values, &estimates, samples)?;
     let n_steps = ekf::System::n_steps(&ss);
-    if opts.keep_rows {
-        keepable(stage, n_steps)?;
+    if inputs.keep_rows {
         ss.kept = Some(Table::default());
     }
     let (ns, np) = (ss.states.len(), free.len());
@@ -80,8 +129,12 @@ pub fn run_stage(
     for (k, s) in free.iter().enumerate() {
         values[*s] = out.z[ns + k];
     }
-    let mut groups: Vec<GroupSums> =
-        out.nis.iter().zip(ss.raw2()).map(|((chi2, count), raw2)| GroupSums { chi2: *chi2, raw2: *raw2, count: *count }).collect();
+    let mut groups: Vec<GroupSums> = out
+        .nis
+        .iter()
+        .zip(ss.raw2())
+        .map(|((chi2, count), raw2)| GroupSums { chi2: *chi2, raw2: *raw2, count: *count })
+        .collect();
     groups.push(GroupSums::default());
     let report = SolveReport {
         status,
@@ -120,22 +173,18 @@ pub fn run_stage(
             })
             .collect()
     });
-    let kept = ss.kept.take();
-    Ok(StageResult {
-        stage: si,
+    Ok(Filtered {
         status,
         free,
         values,
         covariance: covariance.and_then(Matrix::square),
-        considered: None,
-        passes: vec![Pass { report, adjust: Vec::new(), rows: kept, aggregates: None, verdict }],
+        report,
+        verdict,
+        rows: ss.kept.take(),
         truth,
-        offsets: offsets.to_vec(),
         simulated,
         n_rows: n_steps,
-        intervals: None,
-        target: None,
-        trajectory: Some(trajectory),
+        trajectory,
     })
 }
 
@@ -146,7 +195,7 @@ pub fn run_stage(
 fn start(
     model: &Model,
     stage: &crate::lang::model::Stage,
-    results: &[StageResult],
+    results: &[Earlier],
     states: &[Slot],
     free: &[Slot],
     values: &[f64],
@@ -162,7 +211,7 @@ fn start(
     let mut set = vec![false; n];
     for ps in &stage.prior_from {
         let Some(r) = results.iter().find(|r| r.stage == *ps) else { continue };
-        let Some(cov) = &r.covariance else { continue };
+        let Some(cov) = r.covariance else { continue };
         let shared: Vec<(usize, usize)> = z_slots
             .iter()
             .enumerate()

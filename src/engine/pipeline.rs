@@ -115,22 +115,7 @@ pub struct StageResult {
     pub trajectory: Option<Trajectory>,
 }
 
-/// The states of a state-space stage at every step: estimate and standard
-/// deviation (smoothed, or filtered), and the truth where simulated.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Trajectory {
-    /// The state slots, in the order of each step's values.
-    pub slots: Vec<Slot>,
-    pub times: Vec<f64>,
-    /// `slots.len()` values per step.
-    pub mean: Vec<f64>,
-    pub sigma: Vec<f64>,
-    pub truth: Option<Vec<f64>>,
-    pub smoothed: bool,
-    /// The covariance of the states and the estimated parameters (in that
-    /// order) at the last step, row-major.
-    pub last_covariance: Vec<f64>,
-}
+pub use crate::engine::filtered::Trajectory;
 
 impl StageResult {
     pub fn report(&self) -> &SolveReport {
@@ -396,7 +381,7 @@ impl<'m> Runner<'m> {
             return self.closed_form(si, opts, results, values, offsets);
         }
         if stage.dynamics.is_some() {
-            return crate::engine::filtered::run_stage(model, si, opts, results, values, offsets);
+            return self.filtered(si, opts, results, values, offsets);
         }
         let free = stage.estimate.clone();
         let seed = opts.seed.unwrap_or(model.simulate.seed);
@@ -596,6 +581,58 @@ impl<'m> Runner<'m> {
             intervals,
             target: None,
             trajectory: None,
+        })
+    }
+
+    /// A state-space stage: filtered and smoothed ([`crate::engine::filtered`]).
+    fn filtered(
+        &mut self,
+        si: usize,
+        opts: &Options,
+        results: &[StageResult],
+        values: Vec<f64>,
+        offsets: &[f64],
+    ) -> Result<StageResult, Diagnostic> {
+        use crate::engine::filtered::{Earlier, Inputs, run_stage};
+        let model = self.model;
+        let stage = &model.stages[si];
+        let data = opts.data.get(&si).and_then(|f| f.first());
+        if opts.keep_rows {
+            keepable(stage, data.map(|t| t.rows.len()).unwrap_or(crate::engine::data::sample_count(stage) as usize))?;
+        }
+        let inputs = Inputs {
+            seed: opts.seed.unwrap_or(model.simulate.seed),
+            trial: opts.trial,
+            data,
+            keep_rows: opts.keep_rows,
+            noise_free: opts.noise_free,
+        };
+        let earlier: Vec<Earlier> = results
+            .iter()
+            .map(|r| Earlier { stage: r.stage, free: &r.free, values: &r.values, covariance: r.covariance.as_ref() })
+            .collect();
+        let f = run_stage(model, si, &inputs, &earlier, values)?;
+        Ok(StageResult {
+            stage: si,
+            status: f.status,
+            free: f.free,
+            values: f.values,
+            covariance: f.covariance,
+            considered: None,
+            passes: vec![Pass {
+                report: f.report,
+                adjust: Vec::new(),
+                rows: f.rows,
+                aggregates: None,
+                verdict: f.verdict,
+            }],
+            truth: f.truth,
+            offsets: offsets.to_vec(),
+            simulated: f.simulated,
+            n_rows: f.n_rows,
+            intervals: None,
+            target: None,
+            trajectory: Some(f.trajectory),
         })
     }
 
@@ -1274,7 +1311,7 @@ pub(crate) fn cancelled_param(e: &Expr) -> Option<Slot> {
 }
 
 /// Whether `n` rows of `stage` may be kept in memory.
-pub(crate) fn keepable(stage: &crate::lang::model::Stage, n: usize) -> Result<(), Diagnostic> {
+fn keepable(stage: &crate::lang::model::Stage, n: usize) -> Result<(), Diagnostic> {
     let max = crate::engine::data::MAX_KEPT_ROWS;
     if n as u64 > max {
         return Err(Diagnostic::error(

@@ -216,7 +216,8 @@ impl StateSpace {
         samples: Samples,
     ) -> Result<StateSpace, Diagnostic> {
         let stage = &model.stages[si];
-        let dynamics = stage.dynamics.as_ref().ok_or_else(|| Diagnostic::bug("StateSpace on a stage without states"))?;
+        let dynamics =
+            stage.dynamics.as_ref().ok_or_else(|| Diagnostic::bug("StateSpace on a stage without states"))?;
         let StageSource::Time { start, step, .. } = stage.source else {
             return Err(Diagnostic::bug("a state-space stage without a time span"));
         };
@@ -476,7 +477,9 @@ impl System for StateSpace {
                     Kind::Data,
                     format!("observation `{}` has no noise to weight it by (row `{label}`)", g.name),
                 )
-                .with_help("declare `noise SIGMA at RATE` on the measured channel, or `sigma EXPR` on the observation"));
+                .with_help(
+                    "declare `noise SIGMA at RATE` on the measured channel, or `sigma EXPR` on the observation",
+                ));
             };
             // Whiten: L^-1 r and L^-1 H (forward substitution).
             let base = r.len();

@@ -189,9 +189,12 @@ fn signature(s: &Symbol) -> String {
 fn completion_kind(k: SymbolKind) -> lsp::CompletionItemKind {
     use lsp::CompletionItemKind as C;
     match k {
-        SymbolKind::Param | SymbolKind::State | SymbolKind::Let | SymbolKind::Argument | SymbolKind::LoopVar | SymbolKind::Time => {
-            C::VARIABLE
-        }
+        SymbolKind::Param
+        | SymbolKind::State
+        | SymbolKind::Let
+        | SymbolKind::Argument
+        | SymbolKind::LoopVar
+        | SymbolKind::Time => C::VARIABLE,
         SymbolKind::Const => C::CONSTANT,
         SymbolKind::Control | SymbolKind::Channel | SymbolKind::Correction => C::FIELD,
         SymbolKind::Fn => C::FUNCTION,

@@ -106,7 +106,9 @@ pub fn run(
                     MAX_SMOOTHER_BYTES as f64 / 1e9
                 ),
             )
-            .with_help("set `smoother = 0` in `solve ekf { }`: the parameters are the filter's final estimate either way"));
+            .with_help(
+                "set `smoother = 0` in `solve ekf { }`: the parameters are the filter's final estimate either way",
+            ));
         }
     }
     let mut z = z0.to_vec();
@@ -274,7 +276,9 @@ fn rts(store: &[Stored], ns: usize, n: usize, out: &mut EkfOutput) -> Result<(),
             Some(ch) => ch.solve(&rhs),
             None => match pp.clone().pseudo_inverse(1e-14) {
                 Ok(inv) => inv * rhs,
-                Err(_) => return Err(Diagnostic::error(Kind::Solver, "the smoother's predicted covariance is singular")),
+                Err(_) => {
+                    return Err(Diagnostic::error(Kind::Solver, "the smoother's predicted covariance is singular"));
+                }
             },
         };
         let c = ct.transpose();

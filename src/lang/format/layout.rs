@@ -89,6 +89,17 @@ pub(super) fn lines(text: &str, toks: &[Token]) -> Vec<Line> {
             stack.push(open);
         }
     }
+    // No blank line after an opening brace or before a closing one: the
+    // lines say so themselves, so that alignment (whose runs a blank line
+    // ends) and rendering agree, and a second formatting changes nothing.
+    for k in 1..out.len() {
+        let opens =
+            out[k - 1].toks.last().is_some_and(|&t| toks[t].kind == TokenKind::Open && toks[t].text(text) == "{");
+        let closes = out[k].toks.first().is_some_and(|&t| toks[t].text(text) == "}");
+        if opens || closes {
+            out[k].blank_before = false;
+        }
+    }
     out
 }
 

@@ -319,8 +319,9 @@ fn describe_expected(rules: &[Rule], tokens: &[String]) -> String {
         let bare = t.trim_matches('`');
         if unit_names.contains(&bare) || bare == "sqrt" {
             unit = true;
-        } else if bare.chars().all(|c| c.is_ascii_alphabetic() || c == '_') {
-            // keywords: described by the rules below
+        } else if bare.chars().all(|c| c.is_ascii_alphabetic() || c == '_') || (is_stage && bare == "d/dt") {
+            // keywords (and `d/dt`, a stage statement): described by the
+            // rules below
         } else if ["+", "-", "*", "/", ".*", "./", "^", ".^", "<", "<=", ">", ">=", "==", "!=", "'"].contains(&bare) {
             operator = true;
         } else if !punct.contains(t) {

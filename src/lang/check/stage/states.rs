@@ -78,7 +78,9 @@ impl<'a> Checker<'a> {
             if uses_ekf {
                 let d = Diagnostic::error(Kind::Stage, "`solve ekf` filters states, and this stage declares none")
                     .at(dr.solve_seen.unwrap_or(s.name.span), "ekf")
-                    .with_help("declare `state x = ...` with `d/dt x = ...`, or solve constant parameters with `kalman`");
+                    .with_help(
+                        "declare `state x = ...` with `d/dt x = ...`, or solve constant parameters with `kalman`",
+                    );
                 self.err(d);
             }
             return;
@@ -142,8 +144,8 @@ impl<'a> Checker<'a> {
                 continue;
             };
             if defs[pos].is_some() {
-                let d = Diagnostic::error(Kind::Stage, format!("`{}` has two equations", target.name))
-                    .at(*span, "again");
+                let d =
+                    Diagnostic::error(Kind::Stage, format!("`{}` has two equations", target.name)).at(*span, "again");
                 self.err(d);
                 continue;
             }
@@ -201,12 +203,10 @@ impl<'a> Checker<'a> {
                         NoiseForm::Density
                     } else {
                         let msg = format!("the process noise of `{name}` is in {d}");
-                        let d = Diagnostic::error(Kind::Unit, msg)
-                            .at(e.span, format!("in {d}"))
-                            .with_note(format!(
-                                "a density is in {density} (the state's unit per root second, e.g. `/sqrt(Hz)`), \
+                        let d = Diagnostic::error(Kind::Unit, msg).at(e.span, format!("in {d}")).with_note(format!(
+                            "a density is in {density} (the state's unit per root second, e.g. `/sqrt(Hz)`), \
                                  a standard deviation per step in {gdim}"
-                            ));
+                        ));
                         self.err(d);
                         continue;
                     };
