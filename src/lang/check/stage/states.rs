@@ -181,15 +181,6 @@ impl<'a> Checker<'a> {
         for ((g, noise, span), def) in states.into_iter().zip(defs) {
             let group = &self.groups[g];
             let (name, gdim, glen, labelled) = (group.name.clone(), group.dim, group.len, !group.labels.is_empty());
-            let Some(equation) = def else {
-                if !equations.iter().any(|e| e.1.name == name) {
-                    let d = Diagnostic::error(Kind::Stage, format!("state `{name}` has no equation"))
-                        .at(span, "declared here")
-                        .with_help(format!("say how it evolves: `d/dt {name} = ...` or `next {name} = ...`"));
-                    self.err(d);
-                }
-                continue;
-            };
             let (noise, noise_form) = match &noise {
                 None => (vec![0.0; glen], NoiseForm::PerStep),
                 Some(e) => {
@@ -219,6 +210,15 @@ impl<'a> Checker<'a> {
                     }
                     (vals, form)
                 }
+            };
+            let Some(equation) = def else {
+                if !equations.iter().any(|e| e.1.name == name) {
+                    let d = Diagnostic::error(Kind::Stage, format!("state `{name}` has no equation"))
+                        .at(span, "declared here")
+                        .with_help(format!("say how it evolves: `d/dt {name} = ...` or `next {name} = ...`"));
+                    self.err(d);
+                }
+                continue;
             };
             out.push(StateDef { group: g, equation, noise, noise_form, span });
         }
