@@ -145,3 +145,62 @@ fn filter_errors_match_its_covariance_over_200_trials() {
     check("NEES of the smoothed position mid-run", nees_mid, trials as f64);
     check("NIS", nis, nis_dof as f64);
 }
+
+/// Two biases on one sensor: the run cannot tell them apart. It says so
+/// (`rank_deficient`, the combination `bv - bw` by name in the report) and
+/// gives no sigmas; `calc analyze` names the same direction before any run.
+#[test]
+fn a_run_that_cannot_separate_two_parameters_names_the_combination() {
+    let text = MODEL
+        .replace("param bv = 0 m/s prior 1 m/s", "param bv = 0 m/s\nparam bw = 0 m/s")
+        .replace("observe y ~ v + bv", "observe y ~ v + bv + bw")
+        .replace("estimate bv", "estimate bv, bw");
+    let dir = std::env::temp_dir().join(format!("calc-state-space-poor-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("poor.cal");
+    std::fs::write(&file, text).unwrap();
+    let m = calc::load(&file).unwrap();
+    let run = pipeline::run(&m, &Options::default()).unwrap();
+    let st = &run.stages[0];
+    assert_eq!(st.status, calc::engine::solve::Status::RankDeficient);
+    assert!(st.covariance.is_none());
+    let null = &st.report().null_space;
+    assert_eq!(null.len(), 1);
+    // First principles: only bv + bw enters, so the null direction is (1, -1) / sqrt 2.
+    assert!((null[0][0] + null[0][1]).abs() < 1e-6 && (null[0][0].abs() - 0.5f64.sqrt()).abs() < 1e-6, "{null:?}");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_calc")).arg("run").arg(&file).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("not observable:\n    bv - bw"), "{stdout}");
+    assert_eq!(out.status.code(), Some(3));
+    let a = calc::study::analysis::analyze_stage(&m, 0, calc::study::analysis::At::Truth).unwrap();
+    assert_eq!(a.rank, 1);
+    assert!((a.unobservable[0][0] + a.unobservable[0][1]).abs() < 1e-6 * a.unobservable[0][0].abs());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `calc analyze` of a state-space stage bounds what the run determines:
+/// on the track its bound of bv is the filter's sigma on noise-free data,
+/// and `calc plot` draws the states with their sigma band.
+#[test]
+fn analyze_bounds_and_plot_draws_the_states() {
+    let m = model();
+    let a = calc::study::analysis::analyze_stage(&m, 0, calc::study::analysis::At::Truth).unwrap();
+    let run = pipeline::run(&m, &Options { noise_free: true, ..Options::default() }).unwrap();
+    let sigma = run.stages[0].covariance.as_ref().unwrap()[(0, 0)].sqrt();
+    // bv has a prior of 1 m/s, which the bound with priors includes.
+    let with = a.crlb_with_priors[0].unwrap();
+    assert!((with / sigma - 1.0).abs() < 1e-6, "analyze {with} vs run {sigma}");
+    assert!(a.crlb[0].unwrap() >= with);
+    let dir = std::env::temp_dir().join(format!("calc-state-space-plot-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("track.cal"), MODEL).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_calc"))
+        .args(["plot", "track.cal", "--stage", "track", "--out", "plots"])
+        .current_dir(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let svg = std::fs::read_to_string(dir.join("plots/track_states.svg")).unwrap();
+    assert!(svg.contains("smoothed") && svg.contains("truth") && svg.contains("sigma"));
+    std::fs::remove_dir_all(&dir).ok();
+}

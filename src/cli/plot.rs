@@ -59,9 +59,14 @@ pub fn run(args: PlotArgs) -> i32 {
         return c;
     }
     let sr = result.stages.last().expect("run_to ends at the stage");
-    let svgs = match calc::study::residuals::stage_residuals(&model, &result, si)
-        .and_then(|t| calc::out::plot::render(&model, &t))
-    {
+    // A state-space stage: its states over time (its residuals are
+    // innovations, which the fit line of `calc run` reports).
+    let drawn = match &sr.trajectory {
+        Some(t) => calc::out::plot::states(&model, si, t).map(|s| vec![s]),
+        None => calc::study::residuals::stage_residuals(&model, &result, si)
+            .and_then(|t| calc::out::plot::render(&model, &t)),
+    };
+    let svgs = match drawn {
         Ok(s) => s,
         Err(d) => {
             eprint!("{}", d.render(&sources));

@@ -295,3 +295,63 @@ fn determined(prior: &[f64], post: &[f64], np: usize, rank_tol: f64) -> (usize, 
     }
     (rank, null)
 }
+
+/// What a state-space stage's run tells about its estimated parameters:
+/// the filter run on noise-free data simulated at `truth`, the parameters
+/// started at their values in `point` with a diffuse `init_sigma` and the
+/// states at their declared start; the information is the final inverse
+/// covariance minus the diffuse start's, returned as a square-root factor
+/// (`R' R` is the information, `R` n x n, row-major), with the steps and
+/// the scalar observations of the run. The states' initial uncertainty is
+/// part of the model, so it stays in.
+pub fn information(
+    model: &Model,
+    si: usize,
+    point: &[f64],
+    truth: &[f64],
+) -> Result<(Vec<f64>, usize, usize), Diagnostic> {
+    let stage = &model.stages[si];
+    let SolverSpec::Ekf(mut settings) = stage.solver else {
+        return Err(Diagnostic::bug("information of a stage without `solve ekf`"));
+    };
+    settings.smoother = 0;
+    let free = stage.estimate.clone();
+    let stream = Stream { seed: 0, stage: 0, trial: 0, pass: 0 };
+    let sim = Simulator::new(model, si, truth, stream, false)?;
+    let mut ss = StateSpace::new(model, si, &free, point, &[], Samples::Simulated(Box::new(sim)))?;
+    let (ns, np) = (ss.states.len(), free.len());
+    let n = ns + np;
+    let (z0, mut p0) = start(model, stage, &[], &ss.states, &free, point, settings.init_sigma.max(1.0))?;
+    let diffuse = settings.init_sigma.max(1.0).powi(2);
+    for k in ns..n {
+        for j in 0..n {
+            p0[k * n + j] = 0.0;
+            p0[j * n + k] = 0.0;
+        }
+        p0[k * n + k] = diffuse;
+    }
+    let steps = ekf::System::n_steps(&ss);
+    let n_groups = ss.n_groups();
+    let out = ekf::run(&mut ss, &z0, &p0, n_groups, &settings)?;
+    let observations = out.nis.iter().map(|g| g.1).sum();
+    // In the diffuse start's whitened coordinates the covariance `M = P /
+    // d` has eigenvalue 1 where the data say nothing and `1 / l - 1` is the
+    // data's information elsewhere: decided there, to the precision of `M`
+    // (the information itself, as `P^-1 - 1 / d`, would leave only the
+    // square root of the rounding to tell a null direction by).
+    let m = DMatrix::from_row_slice(np, np, &block(&out.p, n, ns)) / diffuse;
+    let eig = ((&m + m.transpose()) * 0.5).symmetric_eigen();
+    let gain: Vec<f64> = eig.eigenvalues.iter().map(|l| (1.0 / l.max(f64::MIN_POSITIVE) - 1.0).max(0.0)).collect();
+    let max = gain.iter().cloned().fold(0.0, f64::max);
+    let mut r = vec![0.0; np * np];
+    for k in 0..np {
+        if !(max > 0.0 && gain[k] > settings.rank_tol * max) {
+            continue;
+        }
+        let s = (gain[k] / diffuse).sqrt();
+        for j in 0..np {
+            r[k * np + j] = s * eig.eigenvectors[(j, k)];
+        }
+    }
+    Ok((r, steps, observations))
+}

@@ -566,6 +566,75 @@ fn allan_panel(area: &Area, r: &RecordingReport, series: &[&SeriesReport]) -> Dr
     Ok(entries)
 }
 
+/// The states of a state-space stage over time: each component's estimate
+/// (smoothed, or filtered), its ±1 sigma band and, where simulated, the
+/// truth, decimated as the residuals are.
+pub fn states(model: &Model, si: usize, t: &crate::engine::filtered::Trajectory) -> Result<Svg, Diagnostic> {
+    let stage = &model.stages[si].name;
+    let ns = t.slots.len();
+    if ns == 0 || t.times.is_empty() {
+        return Err(Diagnostic::error(Kind::Data, format!("stage `{stage}` has no states to plot")));
+    }
+    let how = if t.smoothed { "smoothed" } else { "filtered" };
+    let head = format!("stage {stage}: the states, {how}, with their standard deviation");
+    let sub = format!("{}; {} steps", model.name, t.times.len());
+    let text = draw(ns, &head, &sub, |area, c| state_over_time(area, model, t, c))?;
+    Ok(Svg { file: format!("{stage}_states.svg"), text })
+}
+
+fn state_over_time(area: &Area, model: &Model, t: &crate::engine::filtered::Trajectory, c: usize) -> Drawn<Vec<Entry>> {
+    let ns = t.slots.len();
+    let n = t.times.len();
+    let (lo_t, hi_t) = bounds(t.times.iter().copied());
+    let (ts, tu) = if hi_t - lo_t >= 7200.0 {
+        (3600.0, "h")
+    } else if hi_t - lo_t >= 120.0 {
+        (60.0, "min")
+    } else {
+        (1.0, "s")
+    };
+    let x: Vec<f64> = t.times.iter().map(|v| v / ts).collect();
+    let slot = &model.slots[t.slots[c]];
+    let show = &model.groups[slot.group].show;
+    let mean: Vec<f64> = (0..n).map(|k| t.mean[k * ns + c]).collect();
+    let sig: Vec<f64> = (0..n).map(|k| t.sigma[k * ns + c]).collect();
+    let truth: Option<Vec<f64>> = t.truth.as_ref().map(|v| (0..n).map(|k| v[k * ns + c]).collect());
+    let (scale, unit) = display_unit(show, largest(mean.iter().chain(truth.iter().flatten()).copied()));
+    let up: Vec<f64> = mean.iter().zip(&sig).map(|(m, s)| (m + s) / scale).collect();
+    let down: Vec<f64> = mean.iter().zip(&sig).map(|(m, s)| (m - s) / scale).collect();
+    let mean: Vec<f64> = mean.iter().map(|v| v / scale).collect();
+    // The band's envelope per bucket: the highest upper and lowest lower edge.
+    let mut upper = Vec::new();
+    let mut lower = Vec::new();
+    for b in buckets(n, BUCKETS) {
+        let hi = up[b.clone()].iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let lo = down[b.clone()].iter().cloned().fold(f64::INFINITY, f64::min);
+        let xm = x[b.start];
+        if hi.is_finite() && lo.is_finite() {
+            upper.push((xm, hi));
+            lower.push((xm, lo));
+        }
+    }
+    let line = decimate(&x, &mean);
+    let truth_line = truth.map(|v| decimate(&x, &v.iter().map(|v| v / scale).collect::<Vec<_>>()));
+    let (lo, hi) = bounds(upper.iter().chain(&lower).chain(&line).chain(truth_line.iter().flatten()).map(|p| p.1));
+    let (xr, yr) = (x_range(&x), y_range(lo, hi));
+    let mut ch = chart(area, &format!("{} [{unit}]", slot.name), xr.clone(), yr.clone())?;
+    time_mesh(&mut ch, &xr, &yr, tu, &format!("{} [{unit}]", slot.name))?;
+    if !upper.is_empty() {
+        let poly: Vec<(f64, f64)> = upper.iter().copied().chain(lower.iter().rev().copied()).collect();
+        ch.draw_series(std::iter::once(Polygon::new(poly, BAND.filled())))?;
+    }
+    let mut entries = vec![Entry(Swatch::Fill(BAND), "±1 sigma".into(), None)];
+    if let Some(tl) = truth_line {
+        ch.draw_series(std::iter::once(PathElement::new(tl, DATA.stroke_width(2))))?;
+        entries.push(Entry(Swatch::Line(DATA, 2), "truth".into(), Some("simulated".into())));
+    }
+    ch.draw_series(std::iter::once(PathElement::new(line, FIT.stroke_width(1))))?;
+    entries.push(Entry(Swatch::Line(FIT, 1), "estimate".into(), per_bucket(n)));
+    Ok(entries)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

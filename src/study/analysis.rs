@@ -159,6 +159,9 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
         At::Initial => model.initial_values(),
     };
     let point = stage_point(stage, &base);
+    if stage.dynamics.is_some() {
+        return analyze_states(model, si, &point, &truth);
+    }
     // Noise-free data at the truth; a time series is streamed, not stored.
     let mut rows: Box<dyn RowSource> = match &stage.source {
         StageSource::Time { .. } => {
@@ -266,5 +269,81 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
         rank_with_priors,
         crlb_with_priors,
         priors_from,
+    })
+}
+
+/// A state-space stage: the information the filter's run gives about the
+/// estimated parameters ([`crate::engine::filtered::information`]), with
+/// and without their declared priors.
+fn analyze_states(model: &Model, si: usize, point: &[f64], truth: &[f64]) -> Result<StageAnalysis, Diagnostic> {
+    let stage = &model.stages[si];
+    let free = stage.estimate.clone();
+    let n = free.len();
+    let (r, rows, observations) = crate::engine::filtered::information(model, si, point, truth)?;
+    let info = Info::new(&r, n).ok_or_else(|| Diagnostic::bug("the SVD of the information failed"))?;
+    let cov = info.covariance();
+    let bounds = |info: &Info, cov: &[f64]| {
+        (0..n)
+            .map(|k| {
+                let moved = (info.rank..n).any(|j| info.v[k * n + j].abs() > 1e-2);
+                (!moved).then(|| cov[k * n + k].max(0.0).sqrt())
+            })
+            .collect::<Vec<_>>()
+    };
+    let crlb = bounds(&info, &cov);
+    let has_priors = free.iter().any(|s| model.slots[*s].prior_sigma.is_some());
+    let (rank_with_priors, crlb_with_priors) = if has_priors {
+        let mut acc = Accumulator::new(n);
+        for i in 0..n {
+            acc.push(&r[i * n..(i + 1) * n], 0.0);
+        }
+        for (k, s) in free.iter().enumerate() {
+            if let Some(p) = model.slots[*s].prior_sigma {
+                let mut row = vec![0.0; n];
+                row[k] = 1.0 / p;
+                acc.push(&row, 0.0);
+            }
+        }
+        let ip = Info::new(&acc.finish().r, n).ok_or_else(|| Diagnostic::bug("the SVD of the information failed"))?;
+        let cp = ip.covariance();
+        (ip.rank, bounds(&ip, &cp))
+    } else {
+        (info.rank, crlb.clone())
+    };
+    let mut correlated = Vec::new();
+    for i in 0..n {
+        for j in i + 1..n {
+            if let (Some(_), Some(_)) = (crlb[i], crlb[j]) {
+                let rho = cov[i * n + j] / (cov[i * n + i] * cov[j * n + j]).sqrt();
+                if rho.abs() > 0.9 {
+                    correlated.push((i, j, rho));
+                }
+            }
+        }
+    }
+    let smax = info.s.first().copied().unwrap_or(0.0);
+    let smin = info.s.get(info.rank.saturating_sub(1)).copied().unwrap_or(0.0);
+    let total_time = match &stage.source {
+        StageSource::Time { start, end, .. } => end - start,
+        _ => 0.0,
+    };
+    Ok(StageAnalysis {
+        stage: stage.name.clone(),
+        free,
+        rows,
+        observations,
+        singular_values: info.s.clone(),
+        rank: info.rank,
+        condition: if smin > 0.0 { smax / smin } else { f64::INFINITY },
+        crlb,
+        unobservable: info.null(),
+        correlated,
+        held: Vec::new(),
+        blind: Vec::new(),
+        total_time,
+        has_priors,
+        rank_with_priors,
+        crlb_with_priors,
+        priors_from: stage.prior_from.iter().map(|s| model.stages[*s].name.clone()).collect(),
     })
 }
