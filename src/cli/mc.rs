@@ -1,9 +1,11 @@
-//! `calc mc FILE --trials N`
+//! `calc mc FILE --trials N`, its shards (`--shard I/N --out PART.json`)
+//! and `calc mc merge PART...`.
 
 use super::{Format, exit};
-use calc::study::montecarlo::{McOptions, monte_carlo};
+use calc::study::mc_reduce::{McPart, McReport, Shard};
+use calc::study::montecarlo::{McOptions, merge as merge_parts, run_part};
 use std::io::IsTerminal;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// The exit code of a Monte Carlo error: a noise-free run that does not
 /// converge is a stage that did not converge (3), one that fits poorly a
@@ -35,10 +37,13 @@ pub struct McArgs {
     pub set: Vec<String>,
     pub format: Format,
     pub deny_warnings: bool,
+    pub shard: Option<String>,
+    pub out: Option<PathBuf>,
 }
 
 pub fn run(args: &McArgs) -> i32 {
-    let McArgs { ref file, trials, seed, threads, ref stage, ref set, format, deny_warnings } = *args;
+    let McArgs { ref file, trials, seed, threads, ref stage, ref set, format, deny_warnings, ref shard, ref out } =
+        *args;
     // A value no model could accept is a usage error, found before loading.
     if trials == 0 {
         eprintln!("error: --trials must be at least 1");
@@ -52,6 +57,23 @@ pub fn run(args: &McArgs) -> i32 {
         eprintln!("error: --threads {t}: must be between 1 and {MAX_THREADS}");
         return exit::USAGE;
     }
+    // A shard without a file to hold its part would be lost; `--out`
+    // alone writes the whole run as the one part of one shard.
+    let shard = match (shard, out) {
+        (Some(_), None) => {
+            eprintln!("error: --shard needs --out PART.json: the part is what `calc mc merge` reads");
+            return exit::USAGE;
+        }
+        (Some(s), Some(_)) => match Shard::parse(s) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                eprintln!("error: --shard {e}");
+                return exit::USAGE;
+            }
+        },
+        (None, Some(_)) => Some(Shard::WHOLE),
+        (None, None) => None,
+    };
     let (sources, model) = match super::run::load(file, set) {
         Ok(x) => x,
         Err(c) => return c,
@@ -85,23 +107,96 @@ pub fn run(args: &McArgs) -> i32 {
             b.inc(1);
         }
     };
+    if let Some(out) = out
+        && let Err(c) = super::refuse_overwrite(out, model.sources.iter().map(|f| f.path.as_path()))
+    {
+        return c;
+    }
     let opts = McOptions { trials, seed, threads, last, progress: Some(&tick) };
-    let report = match monte_carlo(&model, &opts) {
-        Ok(r) => r,
+    let finish_bar = || {
+        if let Some(b) = &bar {
+            b.finish_and_clear();
+        }
+    };
+    let part = match run_part(&model, &opts, shard.unwrap_or(Shard::WHOLE)) {
+        Ok(p) => p,
         Err(d) => {
-            if let Some(b) = &bar {
-                b.finish_and_clear();
-            }
+            finish_bar();
             eprint!("{}", d.render(&sources));
             return code(&d);
         }
     };
-    if let Some(b) = &bar {
-        b.finish_and_clear();
+    finish_bar();
+    if let Some(path) = out {
+        return write_part(&part, path);
     }
+    // The single run is the merge of its one part: the same additions.
+    match merge_parts(&[("the run".to_string(), part)]) {
+        Ok(report) => {
+            print_report(&report, format);
+            exit::OK
+        }
+        Err(d) => {
+            eprint!("{}", d.render(&sources));
+            code(&d)
+        }
+    }
+}
+
+fn print_report(report: &McReport, format: Format) {
     match format {
-        Format::Json => super::out(&(serde_json::to_string_pretty(&report).unwrap_or_default() + "\n")),
-        Format::Table => super::out(&calc::out::report::render_mc(&report)),
+        Format::Json => super::out(&(serde_json::to_string_pretty(report).unwrap_or_default() + "\n")),
+        Format::Table => super::out(&calc::out::report::render_mc(report)),
     }
+}
+
+/// Writes a shard's part atomically and says what it holds.
+fn write_part(part: &McPart, path: &Path) -> i32 {
+    let json = serde_json::to_string(part).unwrap_or_default() + "\n";
+    if let Err(e) = calc::base::output::write_atomic(path, json.as_bytes()) {
+        eprintln!("error: cannot write `{}`: {e}", path.display());
+        return exit::DATA;
+    }
+    let trials: usize =
+        part.blocks.iter().map(|b| calc::study::mc_reduce::block_trials(part.trials, b.index).len()).sum();
+    eprintln!(
+        "{}: shard {} of the {} trials: {trials} trials in {} blocks",
+        path.display(),
+        part.shard,
+        part.trials,
+        part.blocks.len()
+    );
     exit::OK
+}
+
+/// `calc mc merge PART...`: the report of the run the parts are the shards of.
+pub fn merge(paths: &[PathBuf], format: Format) -> i32 {
+    let mut parts = Vec::with_capacity(paths.len());
+    for p in paths {
+        let name = p.display().to_string();
+        let text = match std::fs::read_to_string(p) {
+            Ok(t) => t,
+            Err(e) => {
+                eprintln!("error: cannot read `{name}` ({})", e.kind());
+                return exit::DATA;
+            }
+        };
+        match McPart::from_json(&text) {
+            Ok(part) => parts.push((name, part)),
+            Err(d) => {
+                eprintln!("error: `{name}`: {}", d.message);
+                return exit::DATA;
+            }
+        }
+    }
+    match merge_parts(&parts) {
+        Ok(r) => {
+            print_report(&r, format);
+            exit::OK
+        }
+        Err(d) => {
+            eprint!("{}", d.render(&calc::base::source::Sources::default()));
+            exit::DATA
+        }
+    }
 }

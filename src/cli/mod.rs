@@ -78,6 +78,18 @@ pub struct Inputs {
     pub deny_warnings: bool,
 }
 
+/// `calc mc merge`.
+#[derive(Subcommand)]
+enum McCommand {
+    /// Merge the parts of a sharded run (`calc mc ... --shard I/N --out PART.json`) into its report.
+    Merge {
+        #[arg(required = true)]
+        parts: Vec<PathBuf>,
+        #[arg(long, value_enum, default_value = "table")]
+        format: Format,
+    },
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run the model's stages in order and report the estimates.
@@ -162,10 +174,14 @@ enum Command {
         format: Format,
     },
     /// Monte Carlo: repeated simulate-and-estimate against the truth and the bound.
+    #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
     Mc {
-        file: PathBuf,
-        #[arg(long)]
-        trials: usize,
+        #[command(subcommand)]
+        merge: Option<McCommand>,
+        #[arg(required = true)]
+        file: Option<PathBuf>,
+        #[arg(long, required = true)]
+        trials: Option<usize>,
         #[arg(long)]
         seed: Option<u64>,
         /// Worker threads (default: one per core). Results do not depend on it.
@@ -182,6 +198,12 @@ enum Command {
         /// Treat plausibility warnings as errors (exit code 5).
         #[arg(long)]
         deny_warnings: bool,
+        /// Run only shard I of N (from 0) and write its part with `--out`; `calc mc merge` adds the parts up.
+        #[arg(long, value_name = "I/N")]
+        shard: Option<String>,
+        /// Write the run's part (atomically) instead of the report: the file `calc mc merge` reads.
+        #[arg(long, value_name = "PART.json")]
+        out: Option<PathBuf>,
     },
     /// Write the data a stage would see as CSV (the format `--data` reads),
     /// or a simulated recording (the format `--recording NAME=FILE` reads).
@@ -311,8 +333,11 @@ pub fn main() -> i32 {
         Command::Design { file, stage, candidates, choose, format } => {
             design::run(&file, &stage, &candidates, choose, format)
         }
-        Command::Mc { file, trials, seed, threads, stage, set, format, deny_warnings } => {
-            mc::run(&mc::McArgs { file, trials, seed, threads, stage, set, format, deny_warnings })
+        Command::Mc { merge: Some(McCommand::Merge { parts, format }), .. } => mc::merge(&parts, format),
+        Command::Mc { merge: None, file, trials, seed, threads, stage, set, format, deny_warnings, shard, out } => {
+            // clap requires both without the subcommand.
+            let (Some(file), Some(trials)) = (file, trials) else { return exit::USAGE };
+            mc::run(&mc::McArgs { file, trials, seed, threads, stage, set, format, deny_warnings, shard, out })
         }
         Command::Plot { file, stage, out, inputs } => plot::run(plot::PlotArgs { file, stage, out, inputs }),
         Command::Report { file, out, inputs } => report::run(report::ReportArgs { file, out, inputs }),

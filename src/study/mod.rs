@@ -6,6 +6,7 @@
 pub mod allan;
 pub mod analysis;
 pub mod design;
+pub mod mc_reduce;
 pub mod montecarlo;
 pub mod residuals;
 pub mod stats;

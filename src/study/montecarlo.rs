@@ -3,8 +3,10 @@
 //!
 //! Trial `k` runs the pipeline on noise stream `k` (see [`crate::base::noise`]);
 //! trials run in parallel on rayon, each thread with its own compiled
-//! [`Runner`], and the statistics are reduced in trial order, so the result
-//! is the same for every thread count.
+//! [`Runner`], and the statistics are reduced in fixed blocks of trials in
+//! trial order ([`crate::study::mc_reduce`]), so the result is the same for
+//! every thread count, and for every number of shards a run is split into
+//! ([`run_part`], [`merge`]).
 //!
 //! The bound and the target come from one noise-free run of the same
 //! pipeline (the ideal experiment): its estimates are what the estimators
@@ -13,11 +15,16 @@
 //! Cramer-Rao bounds of the stages as declared (priors included).
 
 use crate::base::diagnostic::{Diagnostic, Kind};
-use crate::engine::pipeline::{Options, RunResult, Runner};
+use crate::engine::pipeline::{Options, RunResult, Runner, StageResult};
 use crate::lang::ir::Slot;
 use crate::lang::model::{Model, StageSource};
+use crate::study::mc_reduce::{
+    Block, McPart, PART_FORMAT, PART_VERSION, ParamPlan, Shard, Sums, block_len, block_trials, n_blocks,
+};
 use rayon::prelude::*;
-use serde::Serialize;
+use sha2::{Digest, Sha256};
+
+pub use crate::study::mc_reduce::{McParam, McReport, TargetKind, merge};
 
 pub struct McOptions<'a> {
     pub trials: usize,
@@ -28,58 +35,6 @@ pub struct McOptions<'a> {
     pub last: Option<usize>,
     /// Called after each trial (from any thread).
     pub progress: Option<&'a (dyn Fn() + Sync)>,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct McParam {
-    pub stage: String,
-    pub name: String,
-    pub unit: String,
-    /// All SI.
-    pub truth: Option<f64>,
-    /// The noise-free estimate.
-    pub target: f64,
-    /// Cramer-Rao bound (1-sigma) of the stage as declared.
-    pub crlb: Option<f64>,
-    /// Mean error against the truth.
-    pub bias: Option<f64>,
-    /// RMS error against the truth.
-    pub rms: Option<f64>,
-    pub mean_sigma: f64,
-    /// CRLB^2 / mean squared error against the truth.
-    pub efficiency: Option<f64>,
-    /// CRLB^2 / mean squared error about the target, the CRLB without what
-    /// `consider` carried in (held at the target's values).
-    pub efficiency_about_target: Option<f64>,
-    /// What "about target" is about: `noise_free`, the noise-free run's
-    /// estimate, or `given_earlier`, each trial's own (this stage run
-    /// again without noise on the trial's earlier estimates), compared
-    /// with the stage's covariance before `consider`.
-    pub target_kind: TargetKind,
-    /// Display-unit scale (SI per display unit).
-    pub scale: f64,
-}
-
-/// The reference of "about target" (see [`McParam::target_kind`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TargetKind {
-    NoiseFree,
-    GivenEarlier,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct McReport {
-    pub model: String,
-    pub trials: usize,
-    /// Trials in which some stage did not converge (left out of the
-    /// statistics).
-    pub failed: usize,
-    /// Trials that stopped at a stage whose fit the noise model rejects
-    /// (`poor_fit`; left out of the statistics, not counted in `failed`).
-    /// With a right noise model, about `p_min` per stage and trial.
-    pub poor_fit: usize,
-    pub params: Vec<McParam>,
 }
 
 /// One trial's outcome: per stage, the estimates, sigmas and truths of its
@@ -115,7 +70,26 @@ fn summarise(r: &RunResult, n_stages: usize) -> Trial {
     Trial { ok, poor, stages }
 }
 
+/// Runs the Monte Carlo study of `model` in one process.
 pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnostic> {
+    let part = run_part(model, opts, Shard::WHOLE)?;
+    merge(&[("the run".to_string(), part)])
+}
+
+/// SHA-256 of the texts of the model's files and overrides, in order:
+/// parts of one model have the same whatever path it was loaded by.
+fn fingerprint(model: &Model) -> String {
+    let mut h = Sha256::new();
+    for f in model.sources.iter() {
+        h.update((f.text.len() as u64).to_le_bytes());
+        h.update(f.text.as_bytes());
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Runs the blocks of trials that `shard` owns and keeps their sums apart
+/// ([`McPart`]); [`merge`] of all shards is [`monte_carlo`]'s report.
+pub fn run_part(model: &Model, opts: &McOptions, shard: Shard) -> Result<McPart, Diagnostic> {
     if opts.trials == 0 {
         return Err(Diagnostic::error(Kind::Value, "at least one trial is needed"));
     }
@@ -174,31 +148,23 @@ pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnost
         ),
         None => None,
     };
-    // Per free unknown of each stage, what its statistics need.
-    let mut sums: Vec<Vec<Sums>> = ideal
-        .stages
-        .iter()
-        .map(|st| {
-            st.free
-                .iter()
-                .map(|s| {
-                    let truth = st.truth.as_ref().and_then(|t| t[*s]);
-                    Sums::new(st.values[*s], truth)
-                })
-                .collect()
-        })
-        .collect();
-    let mut poor_fit = 0;
-    let mut good = 0;
-    // Trials run in parallel a chunk at a time and are added to running
-    // sums in trial order: memory does not grow with the number of trials,
-    // and the sums are the same whatever the thread count.
-    let mut next = 0;
-    while next < opts.trials {
-        let chunk = next..(next + CHUNK).min(opts.trials);
-        next = chunk.end;
+    // Per free unknown of each stage, in stage order, what its statistics need.
+    let plans: Vec<ParamPlan> =
+        ideal.stages.iter().flat_map(|st| st.free.iter().map(move |s| plan(model, st, *s))).collect();
+    // Blocks run in parallel a batch at a time (about `BATCH` trials) and
+    // are reduced each in trial order: memory does not grow with the
+    // number of trials, and the sums are the same whatever the thread
+    // count.
+    let mine = shard.blocks(n_blocks(opts.trials));
+    let per_batch = (BATCH / block_len(opts.trials)).max(1);
+    let mut blocks = Vec::with_capacity(mine.len());
+    let mut next = mine.start;
+    while next < mine.end {
+        let batch = next..(next + per_batch).min(mine.end);
+        next = batch.end;
+        let trials = block_trials(opts.trials, batch.start).start..block_trials(opts.trials, batch.end - 1).end;
         let work = || -> Result<Vec<Trial>, Diagnostic> {
-            chunk
+            trials
                 .clone()
                 .into_par_iter()
                 .map_init(
@@ -213,145 +179,70 @@ pub fn monte_carlo(model: &Model, opts: &McOptions) -> Result<McReport, Diagnost
                 )
                 .collect()
         };
-        let trials = match &pool {
+        let done = match &pool {
             Some(pool) => pool.install(work)?,
             None => work()?,
         };
-        for t in &trials {
-            if t.poor {
-                poor_fit += 1;
-            }
-            if !t.ok {
-                continue;
-            }
-            good += 1;
-            for (k, per_stage) in sums.iter_mut().enumerate() {
-                for (j, acc) in per_stage.iter_mut().enumerate() {
-                    let st = &t.stages[k];
-                    acc.add(st.values[j], st.sigmas[j], st.truth[j], st.target.as_ref().map(|t| t[j]));
-                }
-            }
+        for b in batch {
+            let range = block_trials(opts.trials, b);
+            blocks.push(reduce(b, &done[range.start - trials.start..range.end - trials.start], &plans));
         }
     }
-    let failed = opts.trials - good - poor_fit;
-    let mut params = Vec::new();
-    for (k, st) in ideal.stages.iter().enumerate() {
-        for (j, s) in st.free.iter().enumerate() {
-            params.push(param(model, st, *s, &sums[k][j], good));
-        }
-    }
-    Ok(McReport { model: model.name.clone(), trials: opts.trials, failed, poor_fit, params })
+    Ok(McPart {
+        format: PART_FORMAT.to_string(),
+        version: PART_VERSION,
+        model: model.name.clone(),
+        fingerprint: fingerprint(model),
+        seed: opts.seed.unwrap_or(model.simulate.seed),
+        trials: opts.trials,
+        stages: ideal.stages.iter().map(|s| model.stages[s.stage].name.clone()).collect(),
+        block_trials: block_len(opts.trials),
+        shard,
+        params: plans,
+        blocks,
+    })
 }
 
 /// Trials run together before their results are added up: bounds the
 /// memory of `calc mc` whatever `--trials` is.
-const CHUNK: usize = 1024;
+const BATCH: usize = 1024;
 
-/// Running sums of one unknown over the good trials, in trial order.
-/// Every statistic is a mean about a point known before the trials (zero,
-/// the noise-free run's error, its estimate), so plain sums are exact
-/// where Welford's update would be needed for a mean about the sample
-/// mean. They start at -0.0, as `Iterator::sum` does.
-struct Sums {
-    target: f64,
-    truth: Option<f64>,
-    /// Every good trial had a truth for this unknown.
-    all_truths: bool,
-    /// Every good trial had a target of its own ([`Options::targets`]).
-    all_targets: bool,
-    /// Squared distance from each trial's own target.
-    about_own2: f64,
-    sigma: f64,
-    error: f64,
-    error2: f64,
-    error2_about: f64,
-    about_target2: f64,
-}
-
-impl Sums {
-    fn new(target: f64, truth: Option<f64>) -> Sums {
-        Sums {
-            target,
-            truth,
-            all_truths: true,
-            all_targets: true,
-            about_own2: -0.0,
-            sigma: -0.0,
-            error: -0.0,
-            error2: -0.0,
-            error2_about: -0.0,
-            about_target2: -0.0,
+/// One block's trials added up in trial order.
+fn reduce(index: usize, trials: &[Trial], plans: &[ParamPlan]) -> Block {
+    let mut sums = vec![Sums::default(); plans.len()];
+    let (mut good, mut poor_fit) = (0, 0);
+    for t in trials {
+        if t.poor {
+            poor_fit += 1;
+        }
+        if !t.ok {
+            continue;
+        }
+        good += 1;
+        let per_param = t.stages.iter().flat_map(|st| (0..st.values.len()).map(move |j| (st, j)));
+        for ((acc, plan), (st, j)) in sums.iter_mut().zip(plans).zip(per_param) {
+            acc.add(plan, st.values[j], st.sigmas[j], st.truth[j], st.target.as_ref().map(|t| t[j]));
         }
     }
-
-    fn add(&mut self, value: f64, sigma: f64, truth: Option<f64>, own: Option<f64>) {
-        self.sigma += sigma;
-        self.about_target2 += (value - self.target) * (value - self.target);
-        match own {
-            Some(t) => self.about_own2 += (value - t) * (value - t),
-            None => self.all_targets = false,
-        }
-        match (truth, self.truth) {
-            (Some(tr), Some(t)) => {
-                let e = value - tr;
-                let offset = self.target - t;
-                self.error += e;
-                self.error2 += e * e;
-                self.error2_about += (e - offset) * (e - offset);
-            }
-            _ => self.all_truths = false,
-        }
-    }
+    Block { index, good, poor_fit, sums }
 }
 
-fn param(model: &Model, ideal: &crate::engine::pipeline::StageResult, s: Slot, acc: &Sums, good: usize) -> McParam {
-    let n = good.max(1) as f64;
-    let truth = ideal.truth.as_ref().and_then(|t| t[s]);
-    let target = ideal.values[s];
-    let crlb = ideal.sigma(s);
-    let given_earlier = acc.all_targets && good > 0;
-    // About a target, the considered parameters hold the same values as in
-    // the trial (its own target's rerun holds the trial's; every trial holds
-    // a declared `prior`'s at the same value), so the spread is compared
-    // with the stage's covariance without what `consider` carried in. Held
-    // at each trial's earlier estimates, they move the spread about the
-    // noise-free target, and the whole covariance stays.
-    let declared = model.stages[ideal.stage].consider_sigma.iter().all(Option::is_some);
-    let own = match (&ideal.covariance, &ideal.considered, ideal.free.iter().position(|f| *f == s)) {
-        (Some(c), Some(add), Some(j)) if given_earlier || declared => Some((c[(j, j)] - add[(j, j)]).max(0.0).sqrt()),
-        _ => crlb,
+/// What the statistics of unknown `s` need from the noise-free run.
+fn plan(model: &Model, ideal: &StageResult, s: Slot) -> ParamPlan {
+    let crlb_own = match (&ideal.covariance, &ideal.considered, ideal.free.iter().position(|f| *f == s)) {
+        (Some(c), Some(add), Some(j)) => Some((c[(j, j)] - add[(j, j)]).max(0.0).sqrt()),
+        _ => None,
     };
-    let (bias, rms, efficiency) = match truth {
-        Some(_) if acc.all_truths && good > 0 => {
-            let m = acc.error2 / n;
-            (Some(acc.error / n), Some(m.sqrt()), crlb.map(|c| c * c / m))
-        }
-        _ => (None, None, None),
-    };
-    // About the noise-free estimate: against each trial's own truth with
-    // the noise-free run's error taken off, where there is one.
-    let mt = if given_earlier {
-        acc.about_own2
-    } else if truth.is_some() && acc.all_truths {
-        acc.error2_about
-    } else {
-        acc.about_target2
-    } / n;
-    let about = own.map(|c| c * c / mt);
     let g = &model.groups[model.slots[s].group];
-    McParam {
+    ParamPlan {
         stage: model.stages[ideal.stage].name.clone(),
         name: model.slots[s].name.clone(),
         unit: g.show.text.clone(),
-        truth,
-        target,
-        crlb,
-        bias,
-        rms,
-        mean_sigma: acc.sigma / n,
-        efficiency,
-        efficiency_about_target: about,
-        target_kind: if given_earlier { TargetKind::GivenEarlier } else { TargetKind::NoiseFree },
         scale: g.show.scale,
+        truth: ideal.truth.as_ref().and_then(|t| t[s]),
+        target: ideal.values[s],
+        crlb: ideal.sigma(s),
+        crlb_own,
+        declared: model.stages[ideal.stage].consider_sigma.iter().all(Option::is_some),
     }
 }
