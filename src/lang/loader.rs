@@ -94,6 +94,12 @@ pub fn load_with_origin(
 
 /// Parses and checks a model given as text (imports resolve against `dir`).
 pub fn load_str(name: &str, text: &str, dir: &Path) -> Loaded {
+    load_str_with(name, text, dir, &[], "")
+}
+
+/// [`load_str`] with `--set`-style overrides named after `origin` (the
+/// Python package's `set=`).
+pub fn load_str_with(name: &str, text: &str, dir: &Path, overrides: &[(String, String)], origin: &str) -> Loaded {
     let mut sources = Sources::new();
     let mut diags = Vec::new();
     let mut files = Vec::new();
@@ -103,7 +109,16 @@ pub fn load_str(name: &str, text: &str, dir: &Path) -> Loaded {
     let mut stack = vec![root_dir.join(name)];
     let names = Names { root_dir: root_dir.clone(), shown_dir: dir.to_path_buf() };
     parse_and_follow(id, &names, &mut sources, &mut files, &mut stack, &mut diags, &mut poisoned);
-    finish(sources, files, diags, poisoned, &[])
+    let mut parsed = Vec::new();
+    for (name, text) in overrides {
+        let id = sources.add(PathBuf::from(format!("{origin} {name}")), format!("{origin} {name}"), text.clone());
+        let span = crate::base::source::Span::new(id, 0, text.len());
+        match syntax::parse_expr(id, text) {
+            Ok(e) => parsed.push((ast::Ident { name: name.clone(), span }, e)),
+            Err(d) => diags.push(d),
+        }
+    }
+    finish(sources, files, diags, poisoned, &parsed)
 }
 
 fn finish(
