@@ -38,6 +38,7 @@ __all__ = [
     "load",
     "loads",
     "mc_merge",
+    "mc_shard",
 ]
 
 __version__ = _native.__version__
@@ -380,3 +381,18 @@ def mc_merge(parts: Iterable[Union[McPart, PathLike]]) -> McResult:
             with open(p, encoding="utf-8") as f:
                 texts.append((os.fspath(p), f.read()))
     return McResult(_native.mc_merge(texts))
+
+
+def mc_shard(
+    path: PathLike,
+    trials: int,
+    shard: tuple[int, int],
+    seed: Optional[int] = None,
+    stage: Optional[str] = None,
+    threads: Optional[int] = None,
+    set: Optional[Mapping[str, str]] = None,
+) -> McPart:
+    """Loads the model in ``path`` and runs one shard of its Monte Carlo
+    study: the task a cluster worker runs (a plain function of picklable
+    arguments, importable wherever calc is installed)."""
+    return load(path, set=set).mc(trials, seed=seed, shard=shard, stage=stage, threads=threads)
