@@ -75,7 +75,9 @@ impl Shard {
 
     /// The blocks this shard runs: a contiguous share of the `n` blocks.
     pub fn blocks(&self, n: usize) -> Range<usize> {
-        (self.index * n / self.count)..((self.index + 1) * n / self.count)
+        // In u128: a part read from a file may hold any count.
+        let at = |i: usize| (i as u128 * n as u128 / self.count.max(1) as u128) as usize;
+        at(self.index)..at(self.index.saturating_add(1))
     }
 }
 
@@ -338,10 +340,11 @@ fn check(parts: &[(String, McPart)]) -> Result<(), Diagnostic> {
             Err(data_error(format!("`{name0}` and `{name}` are parts of different runs: {what} {a} and {b}")))
         };
         if p.fingerprint != p0.fingerprint || p.model != p0.model {
+            let short = |f: &str| f.chars().take(12).collect::<String>();
             return differ(
                 "models",
-                format!("`{}` ({})", p0.model, &p0.fingerprint[..p0.fingerprint.len().min(12)]),
-                format!("`{}` ({})", p.model, &p.fingerprint[..p.fingerprint.len().min(12)]),
+                format!("`{}` ({})", p0.model, short(&p0.fingerprint)),
+                format!("`{}` ({})", p.model, short(&p.fingerprint)),
             );
         }
         if p.seed != p0.seed {
@@ -363,27 +366,29 @@ fn check(parts: &[(String, McPart)]) -> Result<(), Diagnostic> {
         }
     }
     let count = p0.shard.count;
-    let mut seen: Vec<Option<&str>> = vec![None; count];
+    let mut seen: std::collections::BTreeMap<usize, &str> = Default::default();
     for (name, p) in parts {
         if p.shard.index >= count {
             return Err(data_error(format!("`{name}`: shard {} is not below its count", p.shard)));
         }
-        if let Some(first) = seen[p.shard.index] {
+        if let Some(first) = seen.insert(p.shard.index, name) {
             return Err(data_error(format!("shard {} is given twice: `{first}` and `{name}`", p.shard)));
         }
-        seen[p.shard.index] = Some(name);
         let want: Vec<usize> = p.shard.blocks(n_blocks(p.trials)).collect();
         let have: Vec<usize> = p.blocks.iter().map(|b| b.index).collect();
-        let counts_fit = |b: &Block| b.good + b.poor_fit <= block_trials(p.trials, b.index).len();
+        let counts_fit =
+            |b: &Block| b.good.checked_add(b.poor_fit).is_some_and(|n| n <= block_trials(p.trials, b.index).len());
         if want != have || p.blocks.iter().any(|b| b.sums.len() != p.params.len() || !counts_fit(b)) {
             return Err(data_error(format!("`{name}` does not hold the blocks of shard {} (damaged?)", p.shard)));
         }
     }
+    // The first few missing shards (the count may be anything a file says).
     let missing: Vec<String> =
-        (0..count).filter(|i| seen[*i].is_none()).map(|i| Shard { index: i, count }.to_string()).collect();
+        (0..count).filter(|i| !seen.contains_key(i)).take(8).map(|i| Shard { index: i, count }.to_string()).collect();
     if !missing.is_empty() {
         let s = if missing.len() == 1 { "" } else { "s" };
-        let msg = format!("shard{s} {} missing: every shard of the run is needed", missing.join(", "));
+        let more = if count - seen.len() > missing.len() { ", ..." } else { "" };
+        let msg = format!("shard{s} {}{more} missing: every shard of the run is needed", missing.join(", "));
         return Err(data_error(msg).with_help(format!("run `calc mc ... --shard I/{count} --out PART.json` for each")));
     }
     Ok(())
@@ -472,6 +477,30 @@ mod tests {
                 assert_eq!(owned, (0..n).collect::<Vec<_>>(), "{trials} trials, {count} shards");
             }
         }
+    }
+
+    #[test]
+    fn hostile_parts_are_refused_without_panicking() {
+        let mut part = McPart {
+            format: PART_FORMAT.into(),
+            version: PART_VERSION,
+            model: "m".into(),
+            fingerprint: "é".repeat(20),
+            seed: 1,
+            trials: usize::MAX,
+            stages: vec![],
+            block_trials: 1,
+            shard: Shard { index: usize::MAX - 1, count: usize::MAX },
+            params: vec![],
+            blocks: vec![Block { index: 0, good: usize::MAX, poor_fit: usize::MAX, sums: vec![] }],
+        };
+        assert!(merge(&[("a".into(), part.clone())]).is_err());
+        part.shard = Shard { index: 0, count: 1 };
+        part.trials = 3;
+        assert!(merge(&[("a".into(), part.clone())]).is_err());
+        let mut other = part.clone();
+        other.fingerprint = "x".into();
+        assert!(merge(&[("a".into(), part), ("b".into(), other)]).is_err());
     }
 
     #[test]
