@@ -81,7 +81,9 @@ pub fn from_csv(text: &str) -> Result<Table, Failure> {
         let rec = rec.map_err(bug)?;
         for (k, field) in rec.iter().enumerate() {
             if Some(k) == label {
-                labels.as_mut().map(|l| l.push(field.to_string()));
+                if let Some(l) = labels.as_mut() {
+                    l.push(field.to_string());
+                }
             } else {
                 let v = field
                     .parse::<f64>()

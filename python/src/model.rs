@@ -440,6 +440,7 @@ impl Run {
 
     /// The covariance of a stage's estimates (SI) and their names; None
     /// where the stage has no meaningful covariance.
+    #[allow(clippy::type_complexity)]
     fn covariance<'py>(
         &self,
         py: Python<'py>,
