@@ -122,3 +122,14 @@ def test_repr_html(reference):
     h = r._repr_html_()
     assert "<table" in h and "dK[x]" in h and "coarse" in h
     assert "coarse" in repr(r)
+
+
+def test_recordings_read_from_given_files_as_calc_run_recording():
+    path = "tests/data/imucal_ferraris/annotated_session.csv"
+    model = calc.load(ROOT / "models" / "peers" / "imucal_ferraris.cal")
+    want = cli("run", "models/peers/imucal_ferraris.cal", "--recording", f"session={path}", "--format", "json").stdout
+    assert model.run(recordings={"session": ROOT / path}).to_json() == want
+    with pytest.raises(calc.DataError, match="no recording `sesion`"):
+        model.run(recordings={"sesion": ROOT / path})
+    with pytest.raises(calc.DataError):
+        model.run(recordings={"session": ROOT / "no" / "such.csv"})
