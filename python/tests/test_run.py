@@ -12,9 +12,10 @@ import calc
 from conftest import REFERENCE, ROOT, cli
 
 
-def test_reference_run_is_calc_run_json_byte_for_byte(reference):
+def test_reference_run_is_calc_run_json_byte_for_byte(monkeypatch):
+    monkeypatch.chdir(ROOT)
     out = cli("run", "models/space_stable_18pos.cal", "--format", "json").stdout
-    result = reference.run()
+    result = calc.load("models/space_stable_18pos.cal").run()
     assert result.ok
     # The text itself, and the object serialised again with the same key order.
     assert result.to_json() == out
