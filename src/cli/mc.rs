@@ -2,7 +2,7 @@
 //! and `calc mc merge PART...`.
 
 use super::{Format, exit};
-use calc::study::mc_reduce::{McPart, McReport, Shard};
+use calc::study::mc_reduce::{McPart, McReport, Shard, block_trials, n_blocks};
 use calc::study::montecarlo::{McOptions, merge as merge_parts, run_part};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -93,9 +93,12 @@ pub fn run(args: &McArgs) -> i32 {
     if let Err(c) = super::warnings(&warnings, &sources, deny_warnings) {
         return c;
     }
-    // A progress bar only for a person watching.
+    // A progress bar only for a person watching, over the trials this
+    // process runs.
+    let mine = shard.unwrap_or(Shard::WHOLE).blocks(n_blocks(trials));
+    let own_trials: usize = mine.map(|b| block_trials(trials, b).len()).sum();
     let bar = (format == Format::Table && std::io::stderr().is_terminal()).then(|| {
-        let b = indicatif::ProgressBar::new(trials as u64);
+        let b = indicatif::ProgressBar::new(own_trials as u64);
         b.set_style(
             indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} trials, {per_sec}, eta {eta}")
                 .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
@@ -157,8 +160,7 @@ fn write_part(part: &McPart, path: &Path) -> i32 {
         eprintln!("error: cannot write `{}`: {e}", path.display());
         return exit::DATA;
     }
-    let trials: usize =
-        part.blocks.iter().map(|b| calc::study::mc_reduce::block_trials(part.trials, b.index).len()).sum();
+    let trials: usize = part.blocks.iter().map(|b| block_trials(part.trials, b.index).len()).sum();
     eprintln!(
         "{}: shard {} of the {} trials: {trials} trials in {} blocks",
         path.display(),
