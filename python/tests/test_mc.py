@@ -96,3 +96,11 @@ def test_example_script_runs_end_to_end(tmp_path):
     assert example.main([str(REFERENCE), "--trials", "64", "--seed", "7", "--stage", "coarse",
                          "--shards", "4", "--workers", "2", "--threads", "1", "--out", str(out)]) == 0
     assert out.read_text() == cli_single()
+
+
+def test_every_stage_of_the_reference_model_shards_exactly(reference):
+    # All seven stages, the later ones with each trial's own target: 4
+    # trials over 4 shards of one trial each.
+    want = cli("mc", MODEL, "--trials", "4", "--seed", "3", "--format", "json").stdout
+    parts = [reference.mc(4, seed=3, shard=(i, 4)) for i in range(4)]
+    assert calc.mc_merge(parts).to_json() == want
