@@ -71,7 +71,7 @@ fn cli_parts_merge_to_the_single_run_bit_for_bit() {
 
 #[test]
 fn every_stage_of_the_reference_model_merges_exactly() {
-    // All three stages, with the later stages' per-trial targets: 6
+    // Every stage of the reference model, the later ones with per-trial targets: 6
     // trials (blocks of 1) over 4 shards of 1 or 2 trials each.
     let m = common::reference();
     let opts = McOptions { trials: 6, seed: Some(3), threads: None, last: None, progress: None };
