@@ -34,6 +34,14 @@ pub const MAX_LINE: usize = 1 << 20;
 /// `.gz` file can make calc read.
 pub const MAX_BYTES: usize = 4 << 30;
 
+/// Most lines in a row that hold no row: blank lines, and comment lines
+/// where the format has comments. A table separates its rows by a blank
+/// line at most; a long run of them is what a gzip bomb is made of (1 GB
+/// of newlines is a 1 MB `.gz`), and each costs a line's work, so that
+/// reading 10^9 of them took more than a minute. Past this many the input
+/// is refused at the line that passes the bound, after about a megabyte.
+pub const MAX_EMPTY_RUN: usize = 1_000_000;
+
 /// How fields are separated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Sep {
@@ -160,6 +168,29 @@ struct Lines<R> {
     at: usize,
     /// 1-based number of the next line.
     number: usize,
+    /// Whether `#` lines hold no row (for [`MAX_EMPTY_RUN`]).
+    comments: bool,
+    /// Whether runs of empty lines are bounded: reading a table, not
+    /// excerpts of one already read.
+    bounded: bool,
+    /// Lines without a row just read, in a row.
+    empty_run: usize,
+}
+
+impl<R> Lines<R> {
+    fn new(input: R, comments: bool) -> Lines<R> {
+        Lines { input, at: 0, number: 1, comments, bounded: true, empty_run: 0 }
+    }
+}
+
+/// Whether a line (with its line end) holds no row: blank, or a comment
+/// where `comments`. Lines that are not UTF-8 are rows (and errors).
+fn holds_no_row(line: &[u8], comments: bool) -> bool {
+    let b = body(line);
+    if b.iter().all(|c| c.is_ascii_whitespace()) {
+        return true;
+    }
+    std::str::from_utf8(b).is_ok_and(|t| is_blank(t) || comments && is_comment(t))
 }
 
 impl<R: BufRead> Lines<R> {
@@ -187,6 +218,25 @@ impl<R: BufRead> Lines<R> {
         }
         if self.number == 1 && buf[from..].starts_with(BOM) {
             buf.drain(from..from + BOM.len());
+        }
+        if self.bounded {
+            if holds_no_row(&buf[from..], self.comments) {
+                self.empty_run += 1;
+            } else {
+                self.empty_run = 0;
+            }
+            if self.empty_run > MAX_EMPTY_RUN {
+                buf.truncate(from);
+                let what = if self.comments { "blank or comment" } else { "blank" };
+                return Err(io::Error::new(
+                    io::ErrorKind::InvalidData,
+                    format!(
+                        "lines {} to {} are {what}: more than {MAX_EMPTY_RUN} lines in a row without a row is not a table",
+                        self.number - MAX_EMPTY_RUN,
+                        self.number
+                    ),
+                ));
+            }
         }
         let at = (self.at, self.number);
         self.at += buf.len() - from;
@@ -274,14 +324,18 @@ impl<R: BufRead> Reader<R> {
     /// Starts reading: drops the byte order mark and the `skip` lines, and
     /// chooses the separator.
     pub fn new(input: R, format: Format) -> io::Result<Reader<R>> {
-        let mut lines = Lines { input, at: 0, number: 1 };
+        let mut lines = Lines::new(input, format.comments);
         let mut buf = Vec::new();
+        // Skipped lines are whatever the model says to skip; the bound is
+        // on the lines after them.
+        lines.bounded = false;
         for _ in 0..format.skip {
             buf.clear();
             if lines.next(&mut buf)?.is_none() {
                 break;
             }
         }
+        lines.bounded = true;
         // The first line that can be a row.
         let first = loop {
             buf.clear();
@@ -561,7 +615,8 @@ fn excerpt(path: &Path, range: &Range<usize>) -> io::Result<Excerpt> {
         let bytes = head.strip_prefix(BOM).unwrap_or(&head);
         return Ok(Excerpt::Whole(String::from_utf8_lossy(bytes).into_owned()));
     }
-    let mut lines = Lines { input: open(path)?, at: 0, number: 1 };
+    let mut lines = Lines::new(open(path)?, false);
+    lines.bounded = false;
     let mut kept: std::collections::VecDeque<(usize, usize, Vec<u8>)> = std::collections::VecDeque::new();
     let mut after = 0;
     loop {
@@ -756,6 +811,39 @@ mod tests {
         }
         assert_eq!(count, n);
         assert_eq!(r.bytes_read(), text.len());
+    }
+
+    #[test]
+    fn a_run_of_lines_without_rows_is_bounded() {
+        // Rows separated by MAX_EMPTY_RUN blank lines read; one more blank
+        // line is an error naming the run, in both engines. Comment lines
+        // count as blank where the format has comments.
+        let gap = "\n".repeat(MAX_EMPTY_RUN);
+        for f in [CSV, AUTO] {
+            let ok = format!("a,b\n{gap}1,2\n");
+            assert_eq!(rows(&ok, f).len(), 2);
+            let bad = format!("a,b\n{gap}\n1,2\n");
+            let e = Reader::new(bad.as_bytes(), f).and_then(|mut r| {
+                let mut row = Row::default();
+                while r.next_row(&mut row)? {}
+                Ok(())
+            });
+            let msg = e.expect_err("too many blank lines").to_string();
+            assert!(msg.contains("lines 2 to 1000002 are blank"), "{msg}");
+        }
+        let comments = format!("a,b\n{}1,2\n", "# c\n".repeat(MAX_EMPTY_RUN + 1));
+        let e = Reader::new(comments.as_bytes(), CSV).and_then(|mut r| {
+            let mut row = Row::default();
+            while r.next_row(&mut row)? {}
+            Ok(())
+        });
+        assert!(e.expect_err("too many comments").to_string().contains("blank or comment"));
+        // Before the first row, and after the skipped lines.
+        let lead = format!("{}1 2\n", "\n".repeat(MAX_EMPTY_RUN + 1));
+        assert!(Reader::new(lead.as_bytes(), AUTO).is_err());
+        let f = Format { sep: Sep::Auto, skip: 10, comments: false };
+        let skipped = format!("{}1 2\n", "\n".repeat(MAX_EMPTY_RUN + 10));
+        assert_eq!(rows(&skipped, f).len(), 1);
     }
 
     #[test]

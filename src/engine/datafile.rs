@@ -152,9 +152,17 @@ pub fn parse_csv(
     read(model, stage_idx, sources, text.as_bytes(), &mut origin, warnings)
 }
 
+/// A data file that cannot be read, or stops being a table (a line past
+/// `base::table::MAX_LINE`, a run past `MAX_EMPTY_RUN`): the reader's
+/// message says which line.
 fn io_error(path: &Path, e: &std::io::Error) -> Diagnostic {
-    Diagnostic::error(Kind::Io, format!("cannot read data file `{}` ({})", path.display(), e.kind()))
+    Diagnostic::error(Kind::Io, format!("cannot read data file `{}`: {e}", path.display()))
 }
+
+/// Errors reported in the rows of one data file before reading stops: a
+/// file that is wrong on every line says so in its first errors, and each
+/// error of a large file reads it again to show its line.
+pub const MAX_ROW_ERRORS: usize = 100;
 
 /// Comma-separated, `#` comments.
 const FORMAT: Format = Format { sep: Sep::Comma, skip: 0, comments: true };
@@ -308,6 +316,12 @@ fn read<R: BufRead>(
     let max_rows = crate::engine::data::MAX_KEPT_ROWS;
     let mut n_rows = 0u64;
     while reader.next_row(&mut line).map_err(|e| io(e, origin))? {
+        if diags.len() >= MAX_ROW_ERRORS {
+            if let Some(last) = diags.pop() {
+                diags.push(last.with_note(format!("reading stopped after {MAX_ROW_ERRORS} errors")));
+            }
+            return Err(diags);
+        }
         // Counted as they are read: the row beyond the limit is the error.
         n_rows += 1;
         if n_rows > max_rows {
