@@ -185,3 +185,22 @@ fn a_stage_measuring_what_an_earlier_one_left_is_compared_with_each_trials_targe
     let e = second.efficiency_about_target.unwrap();
     assert!(e > 0.78 && e < 1.25, "efficiency about each trial's target {e}");
 }
+
+#[test]
+fn the_rank_one_search_chooses_as_the_reference_search_does() {
+    // `design` tries candidates by the determinant lemma, `design_reference`
+    // by factoring each try again: the same steps, so the same rows, in
+    // both stages of the paper's model and for several K.
+    let m = common::model("models/space_stable_design.cal");
+    let cand = m.schedules.iter().position(|s| s.name == "candidates").unwrap();
+    for stage in ["coarse", "fine"] {
+        let si = m.stage(stage).unwrap();
+        for k in [1, 5, 18, 40] {
+            let fast = calc::study::design::design(&m, si, cand, k).unwrap();
+            let slow = calc::study::design::design_reference(&m, si, cand, k).unwrap();
+            assert_eq!(fast.labels, slow.labels, "{stage}, K = {k}");
+            assert_eq!(fast.log_det, slow.log_det, "{stage}, K = {k}");
+            assert_eq!(fast.text, slow.text, "{stage}, K = {k}");
+        }
+    }
+}

@@ -6,8 +6,17 @@
 //! the truth, the stage's dwell). Where the stage cannot determine every
 //! unknown on any subset (the fine stage's rigid rotations), the
 //! determinant is taken on the subspace the whole candidate set determines.
+//! The search (`search.rs`) updates a factor of the design's information
+//! by the rows a step adds or swaps (the determinant lemma) instead of
+//! factoring the information again for every candidate it tries;
+//! `reference.rs` is the search that does factor again, kept as the
+//! baseline of `benches/design.rs` and of the test that both choose alike
+//! ([`design_reference`]).
 //! References: Fedorov, *Theory of Optimal Experiments*, 1972; Atkinson,
 //! Donev and Tobias, *Optimum Experimental Designs*, 2007, ch. 12.
+
+mod reference;
+mod search;
 
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::engine::data::noise_free_rows;
@@ -16,7 +25,6 @@ use crate::engine::problem::Problem;
 use crate::engine::solve::linalg::svd;
 use crate::lang::model::{Model, StageSource};
 use serde::Serialize;
-
 #[derive(Debug, Clone, Serialize)]
 pub struct Design {
     pub stage: String,
@@ -33,8 +41,36 @@ pub struct Design {
     pub text: String,
 }
 
-/// Per-candidate information matrices of `stage` on `candidates`.
-fn contributions(model: &Model, si: usize, cand: usize) -> Result<(Vec<Vec<f64>>, usize), Diagnostic> {
+/// The whitened Jacobian rows of every candidate: what it adds to the
+/// information is `A_c' A_c`, `A_c` its rows (`m x n`, row-major).
+struct Candidates {
+    n: usize,
+    rows: Vec<Vec<f64>>,
+}
+
+impl Candidates {
+    fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    /// Candidate `c`'s information matrix (n x n), summed row by row in the
+    /// order the stage's residuals come.
+    fn info(&self, c: usize) -> Vec<f64> {
+        let n = self.n;
+        let mut f = vec![0.0; n * n];
+        for j in self.rows[c].chunks_exact(n) {
+            for a in 0..n {
+                for b in 0..n {
+                    f[a * n + b] += j[a] * j[b];
+                }
+            }
+        }
+        f
+    }
+}
+
+/// The whitened rows of `stage` on `candidates`, by candidate.
+fn contributions(model: &Model, si: usize, cand: usize) -> Result<Candidates, Diagnostic> {
     let mut m = model.clone();
     let dwell = match &m.stages[si].source {
         StageSource::Schedule { dwell, .. } => *dwell,
@@ -61,23 +97,16 @@ fn contributions(model: &Model, si: usize, cand: usize) -> Result<(Vec<Vec<f64>>
     let mut p = Problem::new(&m, si, &free, &point)?;
     let groups = p.groups.len();
     let x: Vec<f64> = free.iter().map(|s| point[*s]).collect();
-    let mut info = vec![vec![0.0; n * n]; rows.rows.len()];
+    let mut out = vec![Vec::new(); rows.rows.len()];
     let mut block = 0usize;
     p.evaluate(&mut rows, &x, &mut |w| {
         let r = block / groups;
-        if let Some(f) = info.get_mut(r) {
-            for i in 0..w.r.len() {
-                let j = &w.j[i * n..(i + 1) * n];
-                for a in 0..n {
-                    for b in 0..n {
-                        f[a * n + b] += j[a] * j[b];
-                    }
-                }
-            }
+        if let Some(f) = out.get_mut(r) {
+            f.extend_from_slice(&w.j[..w.r.len() * n]);
         }
         block += 1;
     })?;
-    Ok((info, n))
+    Ok(Candidates { n, rows: out })
 }
 
 /// log det of `basis' F basis` (F n x n, basis n x k).
@@ -103,45 +132,65 @@ fn log_det(f: &[f64], basis: &[f64], n: usize, k: usize) -> f64 {
 /// The scaled criterion of a given subset of candidate rows (to compare a
 /// design with a schedule written by hand).
 pub fn score(model: &Model, si: usize, cand: usize, set: &[usize]) -> Result<f64, Diagnostic> {
-    let (info, n) = contributions(model, si, cand)?;
-    let crit = Criterion::new(&info, n)?;
+    let cands = contributions(model, si, cand)?;
+    let crit = Criterion::new(&cands)?;
     Ok(crit.score(set))
 }
 
 /// log det on the determinable subspace of the candidate set, in columns
 /// scaled by the whole set's information (the design is scale-invariant;
 /// the scaling keeps the arithmetic well conditioned).
-struct Criterion {
+struct Criterion<'a> {
+    cands: &'a Candidates,
     n: usize,
     rank: usize,
-    scaled: Vec<Vec<f64>>,
+    /// The columns' scales: the square roots of the whole set's diagonal.
+    d: Vec<f64>,
+    /// Orthonormal basis of the determinable subspace (n x rank).
     basis: Vec<f64>,
     ridge: f64,
 }
 
-impl Criterion {
-    fn new(info: &[Vec<f64>], n: usize) -> Result<Criterion, Diagnostic> {
+impl<'a> Criterion<'a> {
+    fn new(cands: &'a Candidates) -> Result<Criterion<'a>, Diagnostic> {
+        let n = cands.n;
         let mut total = vec![0.0; n * n];
-        for f in info {
-            for (t, v) in total.iter_mut().zip(f) {
+        for c in 0..cands.len() {
+            for (t, v) in total.iter_mut().zip(&cands.info(c)) {
                 *t += v;
             }
         }
         let d: Vec<f64> = (0..n).map(|i| total[i * n + i].sqrt().max(f64::MIN_POSITIVE)).collect();
-        let scaled: Vec<Vec<f64>> =
-            info.iter().map(|f| (0..n * n).map(|i| f[i] / (d[i / n] * d[i % n])).collect()).collect();
         let tot_s: Vec<f64> = (0..n * n).map(|i| total[i] / (d[i / n] * d[i % n])).collect();
         let (_, s, v) = svd(&tot_s, n, n).ok_or_else(|| Diagnostic::bug("SVD failed"))?;
         let rank = s.iter().filter(|x| **x > 1e-9 * s[0]).count();
         let basis: Vec<f64> = (0..n).flat_map(|i| (0..rank).map(move |j| (i, j))).map(|(i, j)| v[i * n + j]).collect();
         // A small ridge lets the greedy start from an empty design.
-        Ok(Criterion { n, rank, scaled, basis, ridge: 1e-9 * s[0] })
+        Ok(Criterion { cands, n, rank, d, basis, ridge: 1e-9 * s[0] })
+    }
+
+    /// Candidate `c`'s information in the scaled columns (n x n).
+    fn scaled(&self, c: usize) -> Vec<f64> {
+        let (n, d) = (self.n, &self.d);
+        self.cands.info(c).iter().enumerate().map(|(i, f)| f / (d[i / n] * d[i % n])).collect()
+    }
+
+    /// Candidate `c`'s rows in the scaled columns, projected on the basis:
+    /// `m` vectors of `rank`, whose outer products sum to the projection
+    /// of [`Criterion::scaled`].
+    fn projected(&self, c: usize) -> Vec<f64> {
+        let (n, k) = (self.n, self.rank);
+        let mut out = Vec::new();
+        for j in self.cands.rows[c].chunks_exact(n) {
+            out.extend((0..k).map(|b| (0..n).map(|a| j[a] / self.d[a] * self.basis[a * k + b]).sum::<f64>()));
+        }
+        out
     }
 
     fn score(&self, set: &[usize]) -> f64 {
         let mut f = self.start();
         for c in set {
-            self.add(&mut f, *c);
+            self.add(&mut f, &self.scaled(*c));
         }
         log_det(&f, &self.basis, self.n, self.rank)
     }
@@ -156,32 +205,38 @@ impl Criterion {
         f
     }
 
-    fn add(&self, f: &mut [f64], c: usize) {
-        for (a, b) in f.iter_mut().zip(&self.scaled[c]) {
+    fn add(&self, f: &mut [f64], scaled: &[f64]) {
+        for (a, b) in f.iter_mut().zip(scaled) {
             *a += b;
         }
     }
-
-    /// The score of the design whose information is `f` plus candidate
-    /// `c`: what [`Criterion::score`] gives for the set with `c` appended,
-    /// bit for bit (the same additions in the same order).
-    fn score_with(&self, f: &[f64], c: usize, scratch: &mut Vec<f64>) -> f64 {
-        scratch.clear();
-        scratch.extend_from_slice(f);
-        self.add(scratch, c);
-        log_det(scratch, &self.basis, self.n, self.rank)
-    }
 }
 
-/// The most candidate rows `calc design` chooses from (cli.md): the greedy
-/// step scores every candidate for every row it adds and the exchange
-/// every pair of a chosen and an unchosen row, each score a log-determinant
-/// of the stage's unknowns; 200 of 10,000 candidates ran past 120 s.
-pub const MAX_CANDIDATES: usize = 2000;
+/// The most candidate rows `calc design` chooses from (cli.md). The search
+/// keeps each candidate's rows projected on the determinable subspace
+/// (`m x rank` numbers) and tries a candidate in `O(m rank^2)`: 200 of
+/// 10,000 candidates take seconds, where factoring the information again
+/// for each try ran past 120 s.
+pub const MAX_CANDIDATES: usize = 20_000;
 
+/// Chooses `k` rows of schedule `cand` for stage `si`.
 pub fn design(model: &Model, si: usize, cand: usize, k: usize) -> Result<Design, Diagnostic> {
-    let (info, n) = contributions(model, si, cand)?;
-    let nc = info.len();
+    design_with(model, si, cand, k, search::choose)
+}
+
+/// [`design`] with the search of [`reference`]: the same choices, each
+/// candidate tried by factoring the information again.
+pub fn design_reference(model: &Model, si: usize, cand: usize, k: usize) -> Result<Design, Diagnostic> {
+    design_with(model, si, cand, k, reference::choose)
+}
+
+/// A search: the chosen candidates, in the order the exchange leaves them.
+type Search = fn(&Criterion, usize) -> Result<Vec<usize>, Diagnostic>;
+
+fn design_with(model: &Model, si: usize, cand: usize, k: usize, search: Search) -> Result<Design, Diagnostic> {
+    let cands = contributions(model, si, cand)?;
+    let nc = cands.len();
+    let n = cands.n;
     if k == 0 || k > nc {
         return Err(Diagnostic::error(Kind::Value, format!("choose between 1 and {nc} rows")));
     }
@@ -197,59 +252,17 @@ pub fn design(model: &Model, si: usize, cand: usize, k: usize) -> Result<Design,
         .at(sched.span, "the candidates")
         .with_help("thin the candidate grid, or design in steps on coarser ones"));
     }
-    let crit = Criterion::new(&info, n)?;
+    let crit = Criterion::new(&cands)?;
     let rank = crit.rank;
-    let score = |set: &[usize]| crit.score(set);
-    let mut chosen: Vec<usize> = Vec::new();
-    let mut is_chosen = vec![false; nc];
-    // The greedy step adds each candidate to the running information of
-    // the rows chosen so far (n^2 additions) instead of summing the whole
-    // design again for every candidate.
-    let mut f = crit.start();
-    let mut scratch = Vec::new();
-    while chosen.len() < k {
-        let best = (0..nc)
-            .filter(|c| !is_chosen[*c])
-            .map(|c| (crit.score_with(&f, c, &mut scratch), c))
-            .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
-        match best {
-            Some((_, c)) => {
-                chosen.push(c);
-                is_chosen[c] = true;
-                crit.add(&mut f, c);
-            }
-            None => break,
-        }
-    }
-    // Exchange: swap a chosen row for an unchosen one while that helps.
-    let mut current = score(&chosen);
-    loop {
-        let mut improved = false;
-        for i in 0..chosen.len() {
-            for c in 0..nc {
-                if chosen.contains(&c) {
-                    continue;
-                }
-                let mut t = chosen.clone();
-                t[i] = c;
-                let sc = score(&t);
-                if sc > current + 1e-12 * current.abs().max(1.0) {
-                    chosen = t;
-                    current = sc;
-                    improved = true;
-                }
-            }
-        }
-        if !improved {
-            break;
-        }
-    }
+    let mut chosen = search(&crit, k)?;
+    // The design's score as [`score`] gives it, whichever search chose.
+    let current = crit.score(&chosen);
     chosen.sort();
     // Bounds under the design (unscaled information, pseudo-inverse on the
     // determinable subspace).
     let mut f = vec![0.0; n * n];
     for c in &chosen {
-        for (a, b) in f.iter_mut().zip(&info[*c]) {
+        for (a, b) in f.iter_mut().zip(&cands.info(*c)) {
             *a += b;
         }
     }
