@@ -135,3 +135,162 @@ fn a_recording_keeps_its_columns_not_its_text() {
     assert!(text_per_sample > 70, "{text_per_sample} B per line");
     assert!(per_sample <= 48, "{per_sample} B per sample kept (text: {text_per_sample} B per line)");
 }
+
+/// A schedule stage whose `repeat` adjusts control `u`, then a time series
+/// of two passes that reads `u` moved by that offset.
+const REPEATED: &str = "
+control u : 1
+param a = 0 show ppm
+param e = 0
+measure y : 1 = a + 1e-3 * sin(u + e) noise 10 ppm at 1 Hz
+schedule pts (u) dwell 10 s { p1: 0  p2: 1  p3: 2  p4: 3 }
+stage level on pts {
+  observe y
+  estimate a, e
+  repeat at most 3 until abs(e) < 0.01 {
+    adjust u by -e
+  }
+}
+stage fit over t in 0 s .. SPAN step 1 s {
+  control u = 2e-3 rad/s * t
+  observe y
+  estimate a
+  solve lsq
+  repeat at most 2 until abs(a) < 0 {
+  }
+}
+simulate {
+  truth a = 5 ppm
+  truth e = 0.05
+}
+";
+
+fn repeated(n: usize) -> calc::lang::model::Model {
+    let text = REPEATED.replace("SPAN", &format!("{} s", n - 1));
+    calc::lang::loader::load_str("repeated.cal", &text, std::path::Path::new(".")).result.expect("checks")
+}
+
+/// `calc simulate`'s CSV of stage `fit`, and its plots: (from the kept
+/// rows, streamed from the series made again).
+fn kept_and_streamed(m: &calc::lang::model::Model) -> ((String, String), (Vec<String>, Vec<String>)) {
+    use calc::engine::pipeline::{Options, run};
+    let si = m.stage("fit").unwrap();
+    let stage = &m.stages[si];
+    let kept = Options { last: Some(si), keep_rows: true, ..Options::default() };
+    let r = run(m, &kept).expect("runs");
+    assert_eq!(r.stages[0].passes.len(), 2, "the first stage adjusts u once");
+    assert_eq!(r.stages[1].passes.len(), 2, "the series has two passes");
+    let tables: Vec<calc::engine::data::Table> = r.stages[1].passes.iter().filter_map(|p| p.rows.clone()).collect();
+    let csv_kept = calc::engine::datafile::write_csv(m, stage, &tables);
+    let t = calc::study::residuals::stage_residuals(m, &r, si).expect("residuals");
+    let svg_kept: Vec<String> = calc::out::plot::render(m, &t).expect("plots").into_iter().map(|s| s.text).collect();
+
+    let streamed = Options { last: Some(si), ..Options::default() };
+    let r = run(m, &streamed).expect("runs");
+    assert!(r.stages[1].passes.iter().all(|p| p.rows.is_none()));
+    let mut series = calc::engine::replay::passes(m, &r, si, &streamed).expect("replays").expect("a series");
+    let mut csv = Vec::new();
+    calc::engine::datafile::write_series(m, stage, &mut series, &mut csv).expect("writes");
+    let mut last = series.pop().unwrap();
+    let n = calc::engine::data::RowSource::len(&last);
+    let mut reduced: Option<calc::out::decimate::Series> = None;
+    calc::study::residuals::stream_residuals(m, &r, si, &mut last, &mut |chunk| {
+        reduced.get_or_insert_with(|| calc::out::decimate::Series::new(chunk, n)).push(chunk);
+    })
+    .expect("residuals");
+    let mut reduced = reduced.expect("rows");
+    reduced.finish();
+    let svg: Vec<String> =
+        calc::out::plot::render_series(m, &reduced).expect("plots").into_iter().map(|s| s.text).collect();
+    ((csv_kept, String::from_utf8(csv).unwrap()), (svg_kept, svg))
+}
+
+#[test]
+fn simulate_and_plot_stream_what_they_wrote_of_the_kept_rows() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // 2,000 samples are drawn whole, 5,000 in buckets (more than 2 x 1,500):
+    // the streamed series, made again from the run's result with the
+    // offsets the first stage left, writes and draws byte for byte what the
+    // kept rows did.
+    for n in [2_000, 5_000] {
+        let ((csv_kept, csv), (svg_kept, svg)) = kept_and_streamed(&repeated(n));
+        assert_eq!(csv.lines().count(), 1 + 2 * n);
+        assert!(csv == csv_kept, "the streamed CSV differs ({n} samples)");
+        assert_eq!(svg.len(), 2);
+        assert!(svg == svg_kept, "the streamed plots differ ({n} samples)");
+    }
+}
+
+/// Peak live heap bytes while stage `fit` of [`REPEATED`] with `n` samples
+/// runs, is made again, written as CSV and reduced for its plot.
+fn stream_peak(n: usize) -> usize {
+    use calc::engine::pipeline::{Options, run};
+    let m = repeated(n);
+    let si = m.stage("fit").unwrap();
+    let base = LIVE.load(Ordering::Relaxed);
+    PEAK.store(base, Ordering::Relaxed);
+    let opts = Options { last: Some(si), ..Options::default() };
+    let r = run(&m, &opts).expect("runs");
+    let mut series = calc::engine::replay::passes(&m, &r, si, &opts).unwrap().unwrap();
+    calc::engine::datafile::write_series(&m, &m.stages[si], &mut series, &mut std::io::sink()).unwrap();
+    let mut last = series.pop().unwrap();
+    let mut reduced = None;
+    calc::study::residuals::stream_residuals(&m, &r, si, &mut last, &mut |chunk| {
+        reduced.get_or_insert_with(|| calc::out::decimate::Series::new(chunk, n)).push(chunk);
+    })
+    .unwrap();
+    let mut reduced = reduced.unwrap();
+    reduced.finish();
+    calc::out::plot::render_series(&m, &reduced).unwrap();
+    PEAK.load(Ordering::Relaxed) - base
+}
+
+#[test]
+fn simulate_and_plot_memory_does_not_grow_with_the_sample_count() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    stream_peak(2_000);
+    let small = stream_peak(20_000);
+    let large = stream_peak(200_000);
+    // Kept rows cost hundreds of bytes each: 180,000 more would be tens of
+    // megabytes. The reduction holds at most a few thousand points.
+    eprintln!("peak live heap: {small} B for 20 000 samples, {large} B for 200 000");
+    assert!(large < small + 200_000, "peak {small} B for 20 000 samples, {large} B for 200 000");
+}
+
+#[test]
+fn simulate_and_plot_of_two_million_samples_run_in_100_mb() {
+    // The issue's figures: 922 MB and 727 MB for 2,000,000 samples, and a
+    // refusal past 1,000,000. Under an address-space limit of 100 MB
+    // (prlimit), in a folder of their own.
+    let Some(prlimit) = ["/usr/bin/prlimit", "/bin/prlimit"].into_iter().find(|p| std::path::Path::new(p).exists())
+    else {
+        return;
+    };
+    let dir = std::env::temp_dir().join(format!("calc-streaming-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("m.cal"), MODEL.replace("SPAN", "1999999 s")).unwrap();
+    let calc = |args: &[&str], stdout: std::process::Stdio| {
+        std::process::Command::new(prlimit)
+            .arg("--as=100000000")
+            .arg("--")
+            .arg(env!("CARGO_BIN_EXE_calc"))
+            .args(args)
+            .current_dir(&dir)
+            .stdout(stdout)
+            .output()
+            .expect("calc runs")
+    };
+    let csv = std::fs::File::create(dir.join("out.csv")).unwrap();
+    let o = calc(&["simulate", "m.cal", "--stage", "fit"], csv.into());
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(dir.join("out.csv")).unwrap();
+    assert_eq!(text.lines().count(), 2_000_001);
+    assert!(text.starts_with("t (s),y (1),sigma y (1)\n0.0,"), "{}", &text[..80]);
+    drop(text);
+    let o = calc(&["plot", "m.cal", "--stage", "fit", "--out", "plots"], std::process::Stdio::piped());
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    let svg = std::fs::read_to_string(dir.join("plots/fit_residuals.svg")).unwrap();
+    assert!(svg.contains("2000000 samples") && svg.contains("min and max of each 1334 samples"));
+    let _ = std::fs::remove_dir_all(&dir);
+}

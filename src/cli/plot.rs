@@ -48,8 +48,12 @@ pub fn run(args: PlotArgs) -> i32 {
         Ok((r, _)) => r,
         Err(c) => return c,
     };
+    // A simulated time series is not kept: its samples are made again
+    // after the run and reduced for drawing as they come.
+    let stage = &model.stages[si];
+    let series = stage.source.is_time() && stage.sets.is_empty() && !data.contains_key(&si);
     let opts =
-        Options { seed: args.inputs.seed, last: Some(si), keep_rows: true, data, recordings, ..Options::default() };
+        Options { seed: args.inputs.seed, last: Some(si), keep_rows: !series, data, recordings, ..Options::default() };
     let result = match super::run::run_to(&model, &sources, &opts, si) {
         Ok(r) => r,
         Err(c) => return c,
@@ -59,9 +63,12 @@ pub fn run(args: PlotArgs) -> i32 {
         return c;
     }
     let sr = result.stages.last().expect("run_to ends at the stage");
-    let svgs = match calc::study::residuals::stage_residuals(&model, &result, si)
-        .and_then(|t| calc::out::plot::render(&model, &t))
-    {
+    let drawn = if series {
+        streamed(&model, &result, si, &opts)
+    } else {
+        calc::study::residuals::stage_residuals(&model, &result, si).and_then(|t| calc::out::plot::render(&model, &t))
+    };
+    let svgs = match drawn {
         Ok(s) => s,
         Err(d) => {
             eprint!("{}", d.render(&sources));
@@ -98,6 +105,32 @@ pub fn run(args: PlotArgs) -> i32 {
         );
     }
     exit::OK
+}
+
+/// The plots of a simulated time series, its last pass made again
+/// ([`calc::engine::replay`]) and its residuals reduced as they stream.
+fn streamed(
+    model: &calc::lang::model::Model,
+    result: &calc::engine::pipeline::RunResult,
+    si: usize,
+    opts: &Options,
+) -> Result<Vec<calc::out::plot::Svg>, calc::Diagnostic> {
+    let mut passes = calc::engine::replay::passes(model, result, si, opts)?
+        .ok_or_else(|| calc::Diagnostic::bug("a simulated time series has no passes to plot"))?;
+    let mut last = passes.pop().ok_or_else(|| calc::Diagnostic::bug("a stage ran no pass"))?;
+    let mut reduced: Option<calc::out::decimate::Series> = None;
+    let n = calc::engine::data::RowSource::len(&last);
+    calc::study::residuals::stream_residuals(model, result, si, &mut last, &mut |chunk| {
+        reduced.get_or_insert_with(|| calc::out::decimate::Series::new(chunk, n)).push(chunk);
+    })?;
+    let mut reduced = reduced.ok_or_else(|| {
+        calc::Diagnostic::error(
+            calc::base::diagnostic::Kind::Data,
+            format!("stage `{}` has no residuals to plot", model.stages[si].name),
+        )
+    })?;
+    reduced.finish();
+    calc::out::plot::render_series(model, &reduced)
 }
 
 /// A file calc plot may write: one that does not exist, or an SVG it wrote

@@ -373,8 +373,10 @@ pub fn simulate(
         return exit::DATA;
     }
     // Exactly the rows the run would see: the stages before it run too,
-    // because a `repeat` pass depends on their estimates.
-    let opts = Options { seed, last: Some(si), keep_rows: true, ..Options::default() };
+    // because a `repeat` pass depends on their estimates. A time series is
+    // not kept: its samples are made again and written as they come.
+    let series = model.stages[si].source.is_time() && model.stages[si].sets.is_empty();
+    let opts = Options { seed, last: Some(si), keep_rows: !series, ..Options::default() };
     let result = match run_to(&model, &sources, &opts, si) {
         Ok(r) => r,
         Err(c) => return c,
@@ -382,9 +384,23 @@ pub fn simulate(
     if let Err(c) = super::warnings(&result.warnings, &sources, deny_warnings) {
         return c;
     }
-    let sr = result.stages.last().expect("run_to ends at the stage");
-    let passes: Vec<calc::engine::data::Table> = sr.passes.iter().filter_map(|p| p.rows.clone()).collect();
-    super::out(&calc::engine::datafile::write_csv(&model, &model.stages[si], &passes));
+    let stage = &model.stages[si];
+    match calc::engine::replay::passes(&model, &result, si, &opts) {
+        Ok(Some(mut passes)) => {
+            let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+            // A closed pipe (`| head`) ends the output; nothing to report.
+            let _ = calc::engine::datafile::write_series(&model, stage, &mut passes, &mut out);
+        }
+        Ok(None) => {
+            let sr = result.stages.last().expect("run_to ends at the stage");
+            let passes: Vec<calc::engine::data::Table> = sr.passes.iter().filter_map(|p| p.rows.clone()).collect();
+            super::out(&calc::engine::datafile::write_csv(&model, stage, &passes));
+        }
+        Err(d) => {
+            eprint!("{}", d.render(&sources));
+            return super::error_code(&d);
+        }
+    }
     exit::OK
 }
 

@@ -241,7 +241,8 @@ fn samples_mode(model: &Model, stage: &Stage) -> Samples {
 
 /// The most rows of one stage held in memory at once (language.md section
 /// 19): the samples `samples kept` simulates for a schedule stage, and the
-/// rows `calc simulate`, `calc plot` and `calc report` keep. A row holds its
+/// rows `calc simulate`, `calc plot` and `calc report` keep (a simulated
+/// time series is streamed by all but `calc report`). A row holds its
 /// controls, values, sigmas and label: 2,000,000 rows of a time series took
 /// 727 MB in `calc plot` (issue 14), so this is about 400 MB.
 pub const MAX_KEPT_ROWS: u64 = 1_000_000;

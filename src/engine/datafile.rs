@@ -21,7 +21,7 @@ use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::source::{FileId, Sources};
 use crate::base::table::{self, Format, Origin, Sep};
 use crate::base::units::{self, Dim};
-use crate::engine::data::{ChannelLayout, Row, Table};
+use crate::engine::data::{ChannelLayout, Row, RowSource, SimulatedSeries, Table};
 use crate::lang::model::{Model, Stage, StageSource};
 use std::io::BufRead;
 use std::path::Path;
@@ -29,71 +29,135 @@ use std::path::Path;
 /// Writes the rows of a stage, one table per pass.
 pub fn write_csv(model: &Model, stage: &Stage, passes: &[Table]) -> String {
     let layout = ChannelLayout::new(model);
-    let cols = columns(model, stage);
-    let mut out = String::new();
-    let mut header: Vec<String> = Vec::new();
-    if passes.len() > 1 {
-        header.push("pass".into());
-    }
-    match stage.source {
-        StageSource::Time { .. } => header.push("t (s)".into()),
-        _ => header.push("label".into()),
-    }
-    for c in &cols.controls {
-        let ctl = &model.controls[*c];
-        header.push(format!("{} ({})", ctl.name, ctl.unit.text));
-    }
-    for (c, k) in &cols.data {
-        let ch = &model.channels[*c];
-        header.push(format!("{} ({})", ch.component_name(*k), ch.unit.text));
-    }
     // A component has a `sigma` column only if every row gives it a
     // standard deviation: a channel without noise has none to write (`NaN`
     // would not read back), and reading the file derives none either.
-    let sigmas: Vec<(usize, usize)> = cols
-        .data
-        .iter()
-        .copied()
-        .filter(|(c, k)| {
-            let idx = layout.offsets[*c] + k;
-            passes.iter().flat_map(|t| &t.rows).all(|r| r.sigma[idx].is_finite())
-        })
-        .collect();
-    for (c, k) in &sigmas {
-        let ch = &model.channels[*c];
-        header.push(format!("sigma {} ({})", ch.component_name(*k), ch.unit.text));
-    }
-    out.push_str(&header.join(","));
-    out.push('\n');
+    let known = |idx: usize| passes.iter().flat_map(|t| &t.rows).all(|r| r.sigma[idx].is_finite());
+    let w = CsvWriter::new(model, stage, &layout, passes.len(), &known);
+    let mut out = w.header();
     for (p, table) in passes.iter().enumerate() {
         for (r, row) in table.rows.iter().enumerate() {
-            let mut f: Vec<String> = Vec::new();
-            if passes.len() > 1 {
-                f.push((p + 1).to_string());
-            }
-            match stage.source {
-                StageSource::Time { .. } => f.push(num(row.time)),
-                _ => f.push(table.labels[r].clone()),
-            }
-            for c in &cols.controls {
-                f.push(num(row.controls[*c] / model.controls[*c].unit.scale));
-            }
-            for (c, k) in &cols.data {
-                f.push(num(row.data[layout.offsets[*c] + k] / model.channels[*c].unit.scale));
-            }
-            for (c, k) in &sigmas {
-                f.push(num(row.sigma[layout.offsets[*c] + k] / model.channels[*c].unit.scale));
-            }
-            out.push_str(&f.join(","));
-            out.push('\n');
+            w.row(&mut out, p, &table.labels[r], row);
         }
     }
     out
 }
 
-/// Shortest text that reads back as the same number.
-fn num(v: f64) -> String {
-    format!("{v:?}")
+/// Writes the samples of a simulated time series, pass after pass, to
+/// `out` as they are made: what [`write_csv`] writes of the same rows
+/// kept, without keeping them (a few tens of kilobytes at a time).
+pub fn write_series(
+    model: &Model,
+    stage: &Stage,
+    passes: &mut [SimulatedSeries],
+    out: &mut dyn std::io::Write,
+) -> std::io::Result<()> {
+    let layout = ChannelLayout::new(model);
+    // Every sample of a series has the same standard deviations (the
+    // declared noise at the series' step): the first says which
+    // components have one.
+    let mut row = Row::default();
+    let first = passes.iter_mut().find(|s| !s.is_empty()).map(|s| {
+        s.fill(0, &mut row);
+        row.sigma.clone()
+    });
+    let known = |idx: usize| first.as_ref().is_none_or(|s| s[idx].is_finite());
+    let w = CsvWriter::new(model, stage, &layout, passes.len(), &known);
+    let mut buf = w.header();
+    for (p, series) in passes.iter_mut().enumerate() {
+        for k in 0..series.len() {
+            series.fill(k, &mut row);
+            w.row(&mut buf, p, "", &row);
+            if buf.len() >= 1 << 16 {
+                out.write_all(buf.as_bytes())?;
+                buf.clear();
+            }
+        }
+    }
+    out.write_all(buf.as_bytes())?;
+    out.flush()
+}
+
+/// The columns of a stage's data file and how each row is written.
+struct CsvWriter<'m> {
+    model: &'m Model,
+    layout: &'m ChannelLayout,
+    time: bool,
+    passes: usize,
+    cols: Columns,
+    sigmas: Vec<(usize, usize)>,
+}
+
+impl<'m> CsvWriter<'m> {
+    fn new(
+        model: &'m Model,
+        stage: &Stage,
+        layout: &'m ChannelLayout,
+        passes: usize,
+        sigma_known: &dyn Fn(usize) -> bool,
+    ) -> CsvWriter<'m> {
+        let cols = columns(model, stage);
+        let sigmas = cols.data.iter().copied().filter(|(c, k)| sigma_known(layout.offsets[*c] + k)).collect();
+        let time = matches!(stage.source, StageSource::Time { .. });
+        CsvWriter { model, layout, time, passes, cols, sigmas }
+    }
+
+    fn header(&self) -> String {
+        let model = self.model;
+        let mut header: Vec<String> = Vec::new();
+        if self.passes > 1 {
+            header.push("pass".into());
+        }
+        header.push(if self.time { "t (s)" } else { "label" }.into());
+        for c in &self.cols.controls {
+            let ctl = &model.controls[*c];
+            header.push(format!("{} ({})", ctl.name, ctl.unit.text));
+        }
+        for (c, k) in &self.cols.data {
+            let ch = &model.channels[*c];
+            header.push(format!("{} ({})", ch.component_name(*k), ch.unit.text));
+        }
+        for (c, k) in &self.sigmas {
+            let ch = &model.channels[*c];
+            header.push(format!("sigma {} ({})", ch.component_name(*k), ch.unit.text));
+        }
+        header.join(",") + "\n"
+    }
+
+    /// Row `row` of pass `pass` (from 0), labelled `label` (schedule rows).
+    fn row(&self, out: &mut String, pass: usize, label: &str, row: &Row) {
+        use std::fmt::Write;
+        let (model, offsets) = (self.model, &self.layout.offsets);
+        let mut first = true;
+        let mut sep = |out: &mut String| {
+            if !std::mem::take(&mut first) {
+                out.push(',');
+            }
+        };
+        if self.passes > 1 {
+            sep(out);
+            let _ = write!(out, "{}", pass + 1);
+        }
+        sep(out);
+        if self.time {
+            let _ = write!(out, "{:?}", row.time);
+        } else {
+            out.push_str(label);
+        }
+        for c in &self.cols.controls {
+            sep(out);
+            let _ = write!(out, "{:?}", row.controls[*c] / model.controls[*c].unit.scale);
+        }
+        for (c, k) in &self.cols.data {
+            sep(out);
+            let _ = write!(out, "{:?}", row.data[offsets[*c] + k] / model.channels[*c].unit.scale);
+        }
+        for (c, k) in &self.sigmas {
+            sep(out);
+            let _ = write!(out, "{:?}", row.sigma[offsets[*c] + k] / model.channels[*c].unit.scale);
+        }
+        out.push('\n');
+    }
 }
 
 struct Columns {

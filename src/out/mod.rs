@@ -4,6 +4,7 @@
 
 pub mod apply;
 pub mod calfile;
+pub mod decimate;
 pub mod export;
 pub mod html;
 pub mod noise;

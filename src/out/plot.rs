@@ -2,10 +2,12 @@
 //!
 //! Pure rendering of a [`ResidualTable`]: every number drawn comes from
 //! [`crate::study::residuals`]; here they are only scaled to a display unit and,
-//! for long time series, decimated. Decimation is deterministic: the rows
-//! are cut into at most [`BUCKETS`] consecutive buckets and each bucket
-//! contributes its smallest and its largest value (in row order), so that
-//! the envelope of the noise and every outlier stay visible.
+//! for time series, decimated ([`crate::out::decimate`]). Decimation is
+//! deterministic: the rows are cut into at most [`BUCKETS`] consecutive
+//! buckets and each bucket contributes its smallest and its largest value
+//! (in row order), so that the envelope of the noise and every outlier stay
+//! visible. A time series too long to keep is drawn from its reduction
+//! alone ([`render_series`]), made while its rows stream.
 //!
 //! Text is written as SVG `<text>` elements for the viewer to render;
 //! plotters lays it out with its built-in estimate of text extents, so no
@@ -15,6 +17,7 @@ use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::fmt::g;
 use crate::base::units::Unit;
 use crate::lang::model::Model;
+use crate::out::decimate::{MEAN_BUCKETS, Series};
 use crate::out::noise::{NoiseReport, RecordingReport, SeriesReport};
 use crate::study::residuals::{ResidualTable, Sides};
 use plotters::coord::Shift;
@@ -26,12 +29,7 @@ use std::ops::Range;
 /// plot` overwrites only files that carry it.
 pub const MARKER: &str = "<!-- written by calc plot -->";
 
-/// At most this many buckets per series of a time series (each gives two
-/// points).
-pub const BUCKETS: usize = 1500;
-
-/// Buckets of the averaged data in the lower panel of a fit plot.
-const MEAN_BUCKETS: usize = 240;
+pub use crate::out::decimate::BUCKETS;
 
 const WIDTH: u32 = 1200;
 /// Width of the legend right of each panel.
@@ -57,23 +55,35 @@ pub struct Svg {
 /// The plots of a stage: its residuals, and for a time series with a
 /// measured side the data and the fitted model.
 pub fn render(model: &Model, t: &ResidualTable) -> Result<Vec<Svg>, Diagnostic> {
+    if t.time_series {
+        return render_series(model, &Series::of(t));
+    }
     let stage = &model.stages[t.stage].name;
     if t.n_components() == 0 || t.n_rows() == 0 {
         return Err(Diagnostic::error(Kind::Data, format!("stage `{stage}` has no residuals to plot")));
     }
     let pass = if t.pass > 0 { format!(" (pass {})", t.pass + 1) } else { String::new() };
-    let rows = if t.time_series { "samples" } else { "rows" };
-    let sub = format!("{}; {} {rows}", model.name, t.n_rows());
+    let sub = format!("{}; {} rows", model.name, t.n_rows());
+    let head = format!("stage {stage}{pass}: residuals at the final estimates");
+    let text = draw(t.n_components(), &head, &sub, |area, c| residuals_by_row(area, t, c))?;
+    Ok(vec![Svg { file: format!("{stage}_residuals.svg"), text }])
+}
+
+/// The plots of a time series from its reduction: its residuals, and with
+/// a measured side the data and the fitted model.
+pub fn render_series(model: &Model, t: &Series) -> Result<Vec<Svg>, Diagnostic> {
+    let stage = &model.stages[t.stage].name;
+    if t.components.is_empty() || t.n == 0 {
+        return Err(Diagnostic::error(Kind::Data, format!("stage `{stage}` has no residuals to plot")));
+    }
+    let pass = if t.pass > 0 { format!(" (pass {})", t.pass + 1) } else { String::new() };
+    let sub = format!("{}; {} samples", model.name, t.n);
     let mut out = Vec::new();
     let head = format!("stage {stage}{pass}: residuals at the final estimates");
-    let text = if t.time_series {
-        draw(t.n_components(), &head, &sub, |area, c| residuals_over_time(area, t, c))?
-    } else {
-        draw(t.n_components(), &head, &sub, |area, c| residuals_by_row(area, t, c))?
-    };
+    let text = draw(t.components.len(), &head, &sub, |area, c| residuals_over_time(area, t, c))?;
     out.push(Svg { file: format!("{stage}_residuals.svg"), text });
-    let fits: Vec<usize> = (0..t.n_components()).filter(|c| t.components[*c].has_fit()).collect();
-    if t.time_series && !fits.is_empty() {
+    let fits: Vec<usize> = (0..t.components.len()).filter(|c| t.components[*c].has_fit()).collect();
+    if !fits.is_empty() {
         let head = format!("stage {stage}{pass}: the data and the fitted model");
         let text = draw(2 * fits.len(), &head, &sub, |area, k| {
             let c = fits[k / 2];
@@ -191,8 +201,7 @@ fn y_range(lo: f64, hi: f64) -> Range<f64> {
     (lo - pad)..(hi + pad)
 }
 
-fn x_range(x: &[f64]) -> Range<f64> {
-    let (lo, hi) = bounds(x.iter().copied());
+fn x_range((lo, hi): (f64, f64)) -> Range<f64> {
     if lo.is_finite() && hi > lo { lo..hi } else { y_range(lo, hi) }
 }
 
@@ -214,8 +223,7 @@ fn chart<'a, 'b>(area: &'a Area<'b>, caption: &str, x: Range<f64>, y: Range<f64>
 
 /// The caption of a residual panel: the component, the unit and what the
 /// residual is.
-fn residual_caption(t: &ResidualTable, c: usize, unit: &str) -> String {
-    let comp = &t.components[c];
+fn residual_caption(comp: &crate::study::residuals::Component, unit: &str) -> String {
     let what = match comp.sides {
         Some(Sides::ModelMinusData) => ", model - data",
         Some(Sides::DataMinusModel) => ", data - model",
@@ -234,7 +242,7 @@ fn residuals_by_row(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry
     let s: Vec<f64> = s.iter().map(|v| v / scale).collect();
     let (lo, hi) = bounds(r.iter().copied().chain(s.iter().flat_map(|v| [*v, -v])).chain([0.0]));
     let yr = y_range(lo, hi);
-    let mut ch = chart(area, &residual_caption(t, c, &unit), -0.5..n as f64 - 0.5, yr.clone())?;
+    let mut ch = chart(area, &residual_caption(&t.components[c], &unit), -0.5..n as f64 - 0.5, yr.clone())?;
     let labels = &t.labels;
     let x_fmt = |x: &f64| {
         let k = x.round();
@@ -254,7 +262,7 @@ fn residuals_by_row(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry
         .x_labels(n.min(40))
         .x_label_formatter(&x_fmt)
         .y_label_formatter(&y_fmt)
-        .x_desc(if t.time_series { "sample" } else { "row" })
+        .x_desc("row")
         .y_desc(format!("residual [{unit}]"))
         .draw()?;
     ch.draw_series(s.iter().enumerate().filter(|(_, v)| v.is_finite()).map(|(k, v)| {
@@ -274,8 +282,8 @@ fn residuals_by_row(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry
 }
 
 /// The time axis: hours, minutes or seconds, whichever suits the span.
-fn time_unit(t: &ResidualTable) -> (f64, &'static str) {
-    let (lo, hi) = bounds(t.times.iter().copied());
+fn time_unit(t: &Series) -> (f64, &'static str) {
+    let (lo, hi) = t.times;
     let span = hi - lo;
     if span >= 2.0 * 3600.0 {
         (3600.0, "h")
@@ -286,67 +294,20 @@ fn time_unit(t: &ResidualTable) -> (f64, &'static str) {
     }
 }
 
-/// Row ranges of at most `max` consecutive buckets covering `n` rows.
-fn buckets(n: usize, max: usize) -> impl Iterator<Item = Range<usize>> {
-    let b = n.min(max).max(1);
-    (0..b).map(move |k| (k * n / b)..((k + 1) * n / b)).filter(|r| !r.is_empty())
-}
-
-/// Min/max decimation of `v` against `x`: every point if there are few, else
-/// each bucket's smallest and largest value, in row order.
-fn decimate(x: &[f64], v: &[f64]) -> Vec<(f64, f64)> {
-    let n = v.len();
-    if n <= 2 * BUCKETS {
-        return x.iter().zip(v).filter(|(_, v)| v.is_finite()).map(|(x, v)| (*x, *v)).collect();
-    }
-    let mut out = Vec::with_capacity(2 * BUCKETS);
-    for b in buckets(n, BUCKETS) {
-        let (mut lo, mut hi) = (None::<usize>, None::<usize>);
-        for k in b {
-            if !v[k].is_finite() {
-                continue;
-            }
-            if lo.is_none_or(|j| v[k] < v[j]) {
-                lo = Some(k);
-            }
-            if hi.is_none_or(|j| v[k] > v[j]) {
-                hi = Some(k);
-            }
-        }
-        let mut ks: Vec<usize> = lo.into_iter().chain(hi).collect();
-        ks.sort_unstable();
-        ks.dedup();
-        out.extend(ks.into_iter().map(|k| (x[k], v[k])));
-    }
-    out
-}
-
 /// A note on how many rows each pair of drawn points stands for.
 fn per_bucket(n: usize) -> Option<String> {
     (n > 2 * BUCKETS).then(|| format!("min and max of each {} samples", n.div_ceil(BUCKETS)))
 }
 
-/// The largest finite value of each bucket, at the bucket's first and last
-/// time (a step curve).
-fn bucket_max(x: &[f64], v: &[f64]) -> Vec<(f64, f64)> {
-    buckets(v.len(), BUCKETS)
-        .filter_map(|b| {
-            let m = v[b.clone()].iter().copied().filter(|s| s.is_finite()).fold(f64::NAN, f64::max);
-            m.is_finite().then(|| [(x[b.start], m), (x[b.end - 1], m)])
-        })
-        .flatten()
-        .collect()
+/// Points (time in s, value in SI) in the axes' units.
+fn scaled(points: &[(f64, f64)], ts: f64, scale: f64) -> Vec<(f64, f64)> {
+    points.iter().map(|(x, v)| (x / ts, v / scale)).collect()
 }
 
-/// The mean of each bucket, at the bucket's middle time.
-fn bucket_mean(x: &[f64], v: &[f64], max: usize) -> Vec<(f64, f64)> {
-    buckets(v.len(), max)
-        .filter_map(|b| {
-            let vals: Vec<f64> = v[b.clone()].iter().copied().filter(|s| s.is_finite()).collect();
-            let mean = vals.iter().sum::<f64>() / vals.len() as f64;
-            (!vals.is_empty()).then(|| ((x[b.start] + x[b.end - 1]) / 2.0, mean))
-        })
-        .collect()
+/// The x range of the series, in the time unit `ts`.
+fn series_x(t: &Series, ts: f64) -> Range<f64> {
+    let (lo, hi) = t.times;
+    if lo.is_finite() { x_range((lo / ts, hi / ts)) } else { x_range((lo, hi)) }
 }
 
 fn time_mesh(ch: &mut Chart, x: &Range<f64>, y: &Range<f64>, tu: &str, ydesc: &str) -> Drawn {
@@ -363,20 +324,17 @@ fn time_mesh(ch: &mut Chart, x: &Range<f64>, y: &Range<f64>, tu: &str, ydesc: &s
     Ok(())
 }
 
-fn residuals_over_time(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry>> {
-    let n = t.n_rows();
+fn residuals_over_time(area: &Area, t: &Series, c: usize) -> Drawn<Vec<Entry>> {
+    let n = t.n;
     let (ts, tu) = time_unit(t);
-    let x: Vec<f64> = t.times.iter().map(|v| v / ts).collect();
-    let r: Vec<f64> = (0..n).map(|k| t.residual(k, c)).collect();
-    let s: Vec<f64> = (0..n).map(|k| t.sigma(k, c)).collect();
-    let (scale, unit) = display_unit(&t.components[c].show, largest(s.iter().chain(&r).copied()));
-    let r: Vec<f64> = r.iter().map(|v| v / scale).collect();
-    let s: Vec<f64> = s.iter().map(|v| v / scale).collect();
-    let line = decimate(&x, &r);
-    let band = bucket_max(&x, &s);
+    let tr = &t.tracks[c];
+    let (scale, unit) = display_unit(&t.components[c].show, tr.largest_residual);
+    let line = scaled(tr.residual.points(), ts, scale);
+    let band = scaled(tr.sigma.points(), ts, scale);
     let (lo, hi) = bounds(line.iter().map(|p| p.1).chain(band.iter().flat_map(|p| [p.1, -p.1])).chain([0.0]));
-    let (xr, yr) = (x_range(&x), y_range(lo, hi));
-    let mut ch = chart(area, &residual_caption(t, c, &unit), xr.clone(), yr.clone())?;
+    let (xr, yr) = (series_x(t, ts), y_range(lo, hi));
+    let caption = residual_caption(&t.components[c], &unit);
+    let mut ch = chart(area, &caption, xr.clone(), yr.clone())?;
     time_mesh(&mut ch, &xr, &yr, tu, &format!("residual [{unit}]"))?;
     let lower: Vec<(f64, f64)> = band.iter().map(|(x, s)| (*x, -s)).collect();
     if !band.is_empty() {
@@ -395,47 +353,37 @@ fn residuals_over_time(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<En
     Ok(entries)
 }
 
-/// The fit panels' common display unit and the measured and fitted values
-/// of `c` in it.
-fn fit_values(t: &ResidualTable, c: usize) -> (Vec<f64>, Vec<f64>, String) {
-    let n = t.n_rows();
-    let m: Vec<f64> = (0..n).map(|k| t.measured(k, c)).collect();
-    let f: Vec<f64> = (0..n).map(|k| t.fitted(k, c)).collect();
-    let (scale, unit) = display_unit(&t.components[c].show, largest(m.iter().chain(&f).copied()));
-    (m.iter().map(|v| v / scale).collect(), f.iter().map(|v| v / scale).collect(), unit)
-}
-
 /// The data (min/max envelope) with the fitted model over them.
-fn fit_over_time(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry>> {
+fn fit_over_time(area: &Area, t: &Series, c: usize) -> Drawn<Vec<Entry>> {
     let (ts, tu) = time_unit(t);
-    let x: Vec<f64> = t.times.iter().map(|v| v / ts).collect();
-    let (m, f, unit) = fit_values(t, c);
-    let data = decimate(&x, &m);
-    let fit = decimate(&x, &f);
+    let tr = &t.tracks[c];
+    let (scale, unit) = display_unit(&t.components[c].show, tr.largest_value);
+    let data = scaled(tr.measured.points(), ts, scale);
+    let fit = scaled(tr.fitted.points(), ts, scale);
     let (lo, hi) = bounds(data.iter().chain(&fit).map(|p| p.1));
-    let (xr, yr) = (x_range(&x), y_range(lo, hi));
+    let (xr, yr) = (series_x(t, ts), y_range(lo, hi));
     let name = &t.components[c].name;
     let mut ch = chart(area, &format!("{name} [{unit}]: the data and the model"), xr.clone(), yr.clone())?;
     time_mesh(&mut ch, &xr, &yr, tu, &format!("{name} [{unit}]"))?;
     ch.draw_series(std::iter::once(PathElement::new(data, DATA)))?;
     ch.draw_series(std::iter::once(PathElement::new(fit, FIT.stroke_width(2))))?;
     Ok(vec![
-        Entry(Swatch::Line(DATA, 1), "data".into(), per_bucket(t.n_rows())),
+        Entry(Swatch::Line(DATA, 1), "data".into(), per_bucket(t.n)),
         Entry(Swatch::Line(FIT, 2), "fitted model".into(), None),
     ])
 }
 
 /// The data averaged over buckets, with the fitted model: the fit at the
 /// scale of the signal rather than of the noise.
-fn fit_averaged(area: &Area, t: &ResidualTable, c: usize) -> Drawn<Vec<Entry>> {
+fn fit_averaged(area: &Area, t: &Series, c: usize) -> Drawn<Vec<Entry>> {
     let (ts, tu) = time_unit(t);
-    let x: Vec<f64> = t.times.iter().map(|v| v / ts).collect();
-    let (m, f, unit) = fit_values(t, c);
-    let n = t.n_rows();
-    let mean = bucket_mean(&x, &m, MEAN_BUCKETS);
-    let fit = decimate(&x, &f);
+    let tr = &t.tracks[c];
+    let (scale, unit) = display_unit(&t.components[c].show, tr.largest_value);
+    let n = t.n;
+    let mean = scaled(tr.mean.points(), ts, scale);
+    let fit = scaled(tr.fitted.points(), ts, scale);
     let (lo, hi) = bounds(mean.iter().chain(&fit).map(|p| p.1));
-    let (xr, yr) = (x_range(&x), y_range(lo, hi));
+    let (xr, yr) = (series_x(t, ts), y_range(lo, hi));
     let per = n.div_ceil(MEAN_BUCKETS.min(n).max(1));
     let name = &t.components[c].name;
     let caption = format!("{name} [{unit}]: the data averaged, and the model");
@@ -569,33 +517,6 @@ fn allan_panel(area: &Area, r: &RecordingReport, series: &[&SeriesReport]) -> Dr
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn decimation_keeps_extremes_in_order() {
-        let n = 10 * BUCKETS;
-        let x: Vec<f64> = (0..n).map(|k| k as f64).collect();
-        let mut v: Vec<f64> = (0..n).map(|k| (k as f64 * 0.1).sin()).collect();
-        v[1234] = 50.0;
-        v[777] = -50.0;
-        let d = decimate(&x, &v);
-        assert!(d.len() <= 2 * BUCKETS);
-        assert!(d.contains(&(1234.0, 50.0)) && d.contains(&(777.0, -50.0)));
-        assert!(d.windows(2).all(|w| w[0].0 < w[1].0));
-        // Deterministic, and every point is a real sample.
-        assert_eq!(d, decimate(&x, &v));
-        assert!(d.iter().all(|(x, y)| v[*x as usize] == *y));
-    }
-
-    #[test]
-    fn buckets_cover_every_row_once() {
-        for (n, max) in [(10, 3), (3, 10), (1_000_001, 1500)] {
-            let bs: Vec<_> = buckets(n, max).collect();
-            assert!(bs.len() <= max);
-            assert_eq!(bs.first().unwrap().start, 0);
-            assert_eq!(bs.last().unwrap().end, n);
-            assert!(bs.windows(2).all(|w| w[0].end == w[1].start));
-        }
-    }
 
     #[test]
     fn display_units() {
