@@ -294,3 +294,32 @@ fn simulate_and_plot_of_two_million_samples_run_in_100_mb() {
     assert!(svg.contains("2000000 samples") && svg.contains("min and max of each 1334 samples"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_run_reads_a_data_file_in_place() {
+    // The run used to copy a data file's rows before solving on them (1
+    // million rows of three columns: 462 MB, half of it the copy). Now
+    // what it allocates beyond the rows it is given does not grow with
+    // them: 200,000 rows are tens of megabytes, the run's own peak far less.
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let n = 200_000;
+    let text = MODEL.replace("SPAN", &format!("{} s", n - 1));
+    let m = calc::lang::loader::load_str("data.cal", &text, std::path::Path::new(".")).result.expect("checks");
+    let si = m.stage("fit").unwrap();
+    let r = calc::engine::pipeline::run(
+        &m,
+        &calc::engine::pipeline::Options { last: Some(si), keep_rows: true, ..Default::default() },
+    )
+    .expect("runs");
+    let tables: Vec<calc::engine::data::Table> = r.stages[0].passes.iter().filter_map(|p| p.rows.clone()).collect();
+    drop(r);
+    let data: std::collections::HashMap<usize, Vec<calc::engine::data::Table>> = [(si, tables)].into();
+    let opts = calc::engine::pipeline::Options { last: Some(si), data, ..Default::default() };
+    let base = LIVE.load(Ordering::Relaxed);
+    PEAK.store(base, Ordering::Relaxed);
+    let r = calc::engine::pipeline::run(&m, &opts).expect("runs");
+    let peak = PEAK.load(Ordering::Relaxed) - base;
+    assert_eq!(r.stages[0].n_rows, n);
+    eprintln!("the run's peak beyond {n} rows of data: {peak} B");
+    assert!(peak < 2_000_000, "the run allocated {peak} B beyond {n} rows");
+}

@@ -56,6 +56,20 @@ impl RowSource for Table {
     }
 }
 
+/// Rows read where they are (a data file's, held by the run's options),
+/// not copied.
+impl RowSource for &Table {
+    fn len(&self) -> usize {
+        self.rows.len()
+    }
+    fn label(&self, k: usize) -> String {
+        self.labels[k].clone()
+    }
+    fn fill(&mut self, k: usize, row: &mut Row) {
+        row.clone_from(&self.rows[k]);
+    }
+}
+
 /// Where each channel's components sit in a row's data vector.
 #[derive(Debug, Clone)]
 pub struct ChannelLayout {

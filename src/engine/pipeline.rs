@@ -423,9 +423,10 @@ impl<'m> Runner<'m> {
                     (report, verdict, rows, Some(choice))
                 }
                 _ => {
-                    let mut rows: Box<dyn RowSource> = match (data_files, &stage.source) {
+                    let mut rows: Box<dyn RowSource + '_> = match (data_files, &stage.source) {
                         (Some(files), _) => match files.get(pass) {
-                            Some(t) => Box::new(t.clone()),
+                            // Read in place: a data file's rows are not copied.
+                            Some(t) => Box::new(t),
                             None => {
                                 // No data for another pass: the last pass stands.
                                 let msg = format!("the data hold {} pass(es); `repeat` needed another", files.len());
