@@ -224,7 +224,7 @@ pub fn design(model: &Model, si: usize, cand: usize, k: usize) -> Result<Design,
     design_with(model, si, cand, k, search::choose)
 }
 
-/// [`design`] with the search of [`reference`]: the same choices, each
+/// [`design`] with the search of `reference.rs`: the same choices, each
 /// candidate tried by factoring the information again.
 pub fn design_reference(model: &Model, si: usize, cand: usize, k: usize) -> Result<Design, Diagnostic> {
     design_with(model, si, cand, k, reference::choose)
