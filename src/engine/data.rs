@@ -56,6 +56,20 @@ impl RowSource for Table {
     }
 }
 
+/// Rows read where they are (a data file's, held by the run's options),
+/// not copied.
+impl RowSource for &Table {
+    fn len(&self) -> usize {
+        self.rows.len()
+    }
+    fn label(&self, k: usize) -> String {
+        self.labels[k].clone()
+    }
+    fn fill(&mut self, k: usize, row: &mut Row) {
+        row.clone_from(&self.rows[k]);
+    }
+}
+
 /// Where each channel's components sit in a row's data vector.
 #[derive(Debug, Clone)]
 pub struct ChannelLayout {
@@ -241,7 +255,8 @@ fn samples_mode(model: &Model, stage: &Stage) -> Samples {
 
 /// The most rows of one stage held in memory at once (language.md section
 /// 19): the samples `samples kept` simulates for a schedule stage, and the
-/// rows `calc simulate`, `calc plot` and `calc report` keep. A row holds its
+/// rows `calc simulate`, `calc plot` and `calc report` keep (a simulated
+/// time series is streamed by all but `calc report`). A row holds its
 /// controls, values, sigmas and label: 2,000,000 rows of a time series took
 /// 727 MB in `calc plot` (issue 14), so this is about 400 MB.
 pub const MAX_KEPT_ROWS: u64 = 1_000_000;
