@@ -238,3 +238,12 @@ fn a_blank_line_after_an_opening_brace_does_not_split_comment_alignment() {
     let text = "control h, e : deg\nschedule s (h, e) {  # header comment\n \r a: 90 10   # one\n  b: 1 2 # two\n}\n";
     check_answer(text);
 }
+
+/// Found by `mutated_models_never_panic`: in `1 s^- 1` the space after the
+/// minus makes `^` a power of the quantity; without it `1 s^-1` is a unit,
+/// another syntax tree, and formatting was refused as a bug.
+#[test]
+fn a_negated_exponent_keeps_its_space() {
+    check_answer("const a8 = 1 s^- 1 + 1 Hz\n");
+    assert_eq!(format(FileId(0), "const a = 1 s^- 1\n").unwrap(), "const a = 1 s^- 1\n");
+}

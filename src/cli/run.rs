@@ -375,9 +375,8 @@ pub fn simulate(
     // Exactly the rows the run would see: the stages before it run too,
     // because a `repeat` pass depends on their estimates. A time series is
     // not kept: its samples are made again and written as they come.
-    let series = model.stages[si].source.is_time()
-        && model.stages[si].sets.is_empty()
-        && model.stages[si].dynamics.is_none();
+    let series =
+        model.stages[si].source.is_time() && model.stages[si].sets.is_empty() && model.stages[si].dynamics.is_none();
     let opts = Options { seed, last: Some(si), keep_rows: !series, ..Options::default() };
     let result = match run_to(&model, &sources, &opts, si) {
         Ok(r) => r,

@@ -199,6 +199,11 @@ pub(super) fn space(text: &str, a: &Token, b: &Token) -> usize {
             _ => keep,
         };
     }
+    // A negated exponent keeps the user's space: in `1 s^- 1` the space is
+    // what makes `^` a power of the quantity (`1 s^-1` is a unit).
+    if is(a, Rule::neg_op) && a.path.iter().any(|p| p.0 == Rule::power) {
+        return keep;
+    }
     if is(b, Rule::transpose) || is(a, Rule::neg_op) {
         return 0;
     }
