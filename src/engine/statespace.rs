@@ -530,7 +530,7 @@ fn cholesky(a: &[f64], n: usize) -> Option<Vec<f64>> {
         for j in 0..=i {
             let s: f64 = a[i * n + j] - (0..j).map(|k| l[i * n + k] * l[j * n + k]).sum::<f64>();
             if i == j {
-                if !(s > 0.0) || !s.is_finite() {
+                if s.is_nan() || s <= 0.0 || !s.is_finite() {
                     return None;
                 }
                 l[i * n + i] = s.sqrt();
@@ -696,8 +696,8 @@ impl Simulator {
                 let mut xs = x.clone();
                 for (c, (w, h)) in [(1.0, 0.0), (2.0, 0.5), (2.0, 0.5), (1.0, 1.0)].iter().enumerate() {
                     self.f.value(&xs, &[], t + h * self.dt, &row.data);
-                    for i in 0..ns {
-                        acc[i] += w * self.f.out[i];
+                    for (a, k) in acc.iter_mut().zip(&self.f.out) {
+                        *a += w * k;
                     }
                     if c < 3 {
                         let hn = if c == 2 { 1.0 } else { 0.5 };
