@@ -204,3 +204,19 @@ fn analyze_bounds_and_plot_draws_the_states() {
     assert!(svg.contains("smoothed") && svg.contains("truth") && svg.contains("sigma"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `calc jacobian` of a state-space stage prints the transition `[A B]`
+/// and the observations' `H` at a step. First principles for the track:
+/// one step of 0.1 s moves p by 0.1 v; the residuals `z - p` and
+/// `y - v - bv` have derivatives -1.
+#[test]
+fn jacobian_prints_the_transition_and_the_observations_at_a_step() {
+    let m = model();
+    let t = calc::engine::filtered::jacobian_table(&m, 0, &m.truth_values(), &m.truth_values(), &[1.5]).unwrap();
+    assert_eq!(t.rows, ["t=1.5s next p", "t=1.5s next v", "t=1.5s obs1[1]", "t=1.5s obs2[1]"]);
+    assert_eq!(t.columns, ["p", "v", "bv"]);
+    let want = [1.0, 0.1, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0, -1.0];
+    for (a, b) in t.values.iter().zip(want) {
+        assert!((a - b).abs() < 1e-12, "{:?}", t.values);
+    }
+}

@@ -39,6 +39,22 @@ pub fn run(file: &Path, stage: &str, at: Point, format: Format, times: &[String]
         Point::Initial => model.initial_values(),
         Point::Truth => truth.clone(),
     };
+    if st.dynamics.is_some() {
+        // A state-space stage: its transition and observations at steps.
+        return match calc::engine::filtered::jacobian_table(&model, si, &point, &truth, &times) {
+            Ok(table) => {
+                match format {
+                    Format::Json => super::out(&(serde_json::to_string_pretty(&table).unwrap_or_default() + "\n")),
+                    Format::Table => super::out(&render(&table, at)),
+                }
+                exit::OK
+            }
+            Err(d) => {
+                eprint!("{}", d.render(&sources));
+                super::error_code(&d)
+            }
+        };
+    }
     let rows = match noise_free_rows(&model, st, &truth, sel) {
         Ok(r) => r,
         Err(d) => {

@@ -355,3 +355,76 @@ pub fn information(
     }
     Ok((r, steps, observations))
 }
+
+/// `calc jacobian` of a state-space stage: at the steps nearest `times`
+/// (the first step if none), the transition's rows (the states one step
+/// on, by the states and the estimated parameters: `[A B]`) and the
+/// observations' raw residual rows (`H`), linearised at the noise-free true
+/// states of that step and the parameters at `point`.
+pub fn jacobian_table(
+    model: &Model,
+    si: usize,
+    point: &[f64],
+    truth: &[f64],
+    times: &[f64],
+) -> Result<crate::engine::jacobian::JacobianTable, Diagnostic> {
+    use ekf::System;
+    let stage = &model.stages[si];
+    let free = stage.estimate.clone();
+    let stream = Stream { seed: 0, stage: 0, trial: 0, pass: 0 };
+    let sim = Simulator::new(model, si, truth, stream, false)?;
+    let mut ss = StateSpace::new(model, si, &free, point, &[], Samples::Simulated(Box::new(sim)))?;
+    let (ns, n, steps) = (ss.n_states(), ss.n_states() + free.len(), ss.n_steps());
+    let z_slots: Vec<Slot> = ss.states.iter().chain(&free).copied().collect();
+    let unit = |s: &Slot| format!("{:#}", model.groups[model.slots[*s].group].dim);
+    let mut table = crate::engine::jacobian::JacobianTable {
+        stage: stage.name.clone(),
+        rows: Vec::new(),
+        columns: z_slots.iter().map(|s| model.slots[*s].name.clone()).collect(),
+        column_units: z_slots.iter().map(unit).collect(),
+        row_units: Vec::new(),
+        residuals: Vec::new(),
+        values: Vec::new(),
+    };
+    let t0 = ss.time(0);
+    let dt = if steps > 1 { ss.time(1) - t0 } else { 1.0 };
+    let mut wanted: Vec<usize> = times
+        .iter()
+        .map(|t| (((t - t0) / dt).round().max(0.0) as usize).min(steps.saturating_sub(1)))
+        .collect();
+    if wanted.is_empty() {
+        wanted.push(0);
+    }
+    let last = wanted.iter().copied().max().unwrap_or(0);
+    let obs: Vec<(String, String)> = stage
+        .observations
+        .iter()
+        .flat_map(|o| (0..o.len).map(move |k| (format!("{}[{}]", o.name, k + 1), format!("{:#}", o.dim))))
+        .collect();
+    for k in 0..=last {
+        ss.begin(k)?;
+        if !wanted.contains(&k) {
+            continue;
+        }
+        let truth_k = ss.truth().map(|t| t[k * ns..(k + 1) * ns].to_vec()).unwrap_or_default();
+        let mut z: Vec<f64> = free.iter().map(|s| point[*s]).collect();
+        z.splice(0..0, truth_k);
+        let label = crate::engine::data::fmt_time(ss.time(k));
+        let (mut x, mut phi, mut q) = (vec![0.0; ns], vec![0.0; ns * n], vec![0.0; ns]);
+        ss.propagate(&z, &mut x, &mut phi, &mut q)?;
+        for s in &ss.states {
+            table.rows.push(format!("{label} next {}", model.slots[*s].name));
+            table.row_units.push(unit(s));
+        }
+        table.residuals.extend_from_slice(&x);
+        table.values.extend_from_slice(&phi);
+        let (r, h) = ss.raw_observation(&z);
+        for (name, u) in obs.iter().take(r.len()) {
+            table.rows.push(format!("{label} {name}"));
+            table.row_units.push(u.clone());
+        }
+        table.residuals.extend_from_slice(&r);
+        table.values.extend_from_slice(&h);
+    }
+    Ok(table)
+}

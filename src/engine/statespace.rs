@@ -304,6 +304,21 @@ impl StateSpace {
         self.groups.len()
     }
 
+    /// The observations' raw residuals at `z` (model minus measurement,
+    /// SI) and their Jacobian with respect to `z` (rows by `z`,
+    /// row-major), at the step last read.
+    pub fn raw_observation(&mut self, z: &[f64]) -> (Vec<f64>, Vec<f64>) {
+        let n = z.len();
+        let nc = n + self.h_data.len();
+        let data = std::mem::take(&mut self.row.data);
+        self.h.eval(z, &self.point, self.t, &data);
+        self.row.data = data;
+        let m: usize = self.groups.iter().map(|g| g.len).sum();
+        let r = self.h.out[..m].to_vec();
+        let j = (0..m).flat_map(|i| self.h.jac[i * nc..i * nc + n].to_vec()).collect();
+        (r, j)
+    }
+
     pub fn raw2(&self) -> &[f64] {
         &self.raw2
     }
