@@ -32,7 +32,10 @@ simulate {
 ";
 
 fn model() -> calc::Model {
-    let dir = std::env::temp_dir().join(format!("calc-state-space-{}", std::process::id()));
+    // One folder per call: the tests run in parallel and each removes its own.
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let dir = std::env::temp_dir().join(format!("calc-state-space-{}-{call}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("track.cal");
     std::fs::write(&file, MODEL).unwrap();

@@ -30,7 +30,10 @@ stage swing over t in 0 s .. 2 s step 10 ms {
 ";
 
 fn system() -> (calc::Model, StateSpace) {
-    let dir = std::env::temp_dir().join(format!("calc-ss-jac-{}", std::process::id()));
+    // One folder per call: the tests run in parallel and each removes its own.
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let dir = std::env::temp_dir().join(format!("calc-ss-jac-{}-{call}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("pendulum.cal");
     std::fs::write(&file, MODEL).unwrap();

@@ -388,10 +388,8 @@ pub fn jacobian_table(
     };
     let t0 = ss.time(0);
     let dt = if steps > 1 { ss.time(1) - t0 } else { 1.0 };
-    let mut wanted: Vec<usize> = times
-        .iter()
-        .map(|t| (((t - t0) / dt).round().max(0.0) as usize).min(steps.saturating_sub(1)))
-        .collect();
+    let mut wanted: Vec<usize> =
+        times.iter().map(|t| (((t - t0) / dt).round().max(0.0) as usize).min(steps.saturating_sub(1))).collect();
     if wanted.is_empty() {
         wanted.push(0);
     }

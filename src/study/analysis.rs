@@ -182,14 +182,7 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
     let null = info.null();
     let cov = info.covariance();
     // An unknown is determined when no unobservable direction moves it.
-    let bounds = |info: &Info, cov: &[f64]| {
-        (0..n)
-            .map(|k| {
-                let moved = (info.rank..n).any(|j| info.v[k * n + j].abs() > 1e-2);
-                (!moved).then(|| cov[k * n + k].max(0.0).sqrt())
-            })
-            .collect::<Vec<_>>()
-    };
+    let bounds = |info: &Info, cov: &[f64]| bounds(info, cov, n);
     let crlb = bounds(&info, &cov);
     let has_priors = free.iter().any(|s| model.slots[*s].prior_sigma.is_some());
     let (rank_with_priors, crlb_with_priors) = if has_priors {
@@ -201,17 +194,7 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
         (info.rank, crlb.clone())
     };
     let priors_from = stage.prior_from.iter().map(|s| model.stages[*s].name.clone()).collect();
-    let mut correlated = Vec::new();
-    for i in 0..n {
-        for j in i + 1..n {
-            if let (Some(_), Some(_)) = (crlb[i], crlb[j]) {
-                let rho = cov[i * n + j] / (cov[i * n + i] * cov[j * n + j]).sqrt();
-                if rho.abs() > 0.9 {
-                    correlated.push((i, j, rho));
-                }
-            }
-        }
-    }
+    let correlated = correlated(&crlb, &cov, n);
     // Held parameters the residuals read: could the stage estimate them?
     let probe = Problem::new(model, si, &(0..model.slots.len()).collect::<Vec<_>>(), &point)?;
     let read: Vec<Slot> = probe.reads_params();
@@ -272,6 +255,32 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
     })
 }
 
+/// The bound of each unknown: none where an unobservable direction moves it.
+fn bounds(info: &Info, cov: &[f64], n: usize) -> Vec<Option<f64>> {
+    (0..n)
+        .map(|k| {
+            let moved = (info.rank..n).any(|j| info.v[k * n + j].abs() > 1e-2);
+            (!moved).then(|| cov[k * n + k].max(0.0).sqrt())
+        })
+        .collect()
+}
+
+/// Pairs of bounded unknowns correlated beyond 0.9.
+fn correlated(crlb: &[Option<f64>], cov: &[f64], n: usize) -> Vec<(usize, usize, f64)> {
+    let mut out = Vec::new();
+    for i in 0..n {
+        for j in i + 1..n {
+            if let (Some(_), Some(_)) = (crlb[i], crlb[j]) {
+                let rho = cov[i * n + j] / (cov[i * n + i] * cov[j * n + j]).sqrt();
+                if rho.abs() > 0.9 {
+                    out.push((i, j, rho));
+                }
+            }
+        }
+    }
+    out
+}
+
 /// A state-space stage: the information the filter's run gives about the
 /// estimated parameters ([`crate::engine::filtered::information`]), with
 /// and without their declared priors.
@@ -282,14 +291,7 @@ fn analyze_states(model: &Model, si: usize, point: &[f64], truth: &[f64]) -> Res
     let (r, rows, observations) = crate::engine::filtered::information(model, si, point, truth)?;
     let info = Info::new(&r, n).ok_or_else(|| Diagnostic::bug("the SVD of the information failed"))?;
     let cov = info.covariance();
-    let bounds = |info: &Info, cov: &[f64]| {
-        (0..n)
-            .map(|k| {
-                let moved = (info.rank..n).any(|j| info.v[k * n + j].abs() > 1e-2);
-                (!moved).then(|| cov[k * n + k].max(0.0).sqrt())
-            })
-            .collect::<Vec<_>>()
-    };
+    let bounds = |info: &Info, cov: &[f64]| bounds(info, cov, n);
     let crlb = bounds(&info, &cov);
     let has_priors = free.iter().any(|s| model.slots[*s].prior_sigma.is_some());
     let (rank_with_priors, crlb_with_priors) = if has_priors {
@@ -310,17 +312,7 @@ fn analyze_states(model: &Model, si: usize, point: &[f64], truth: &[f64]) -> Res
     } else {
         (info.rank, crlb.clone())
     };
-    let mut correlated = Vec::new();
-    for i in 0..n {
-        for j in i + 1..n {
-            if let (Some(_), Some(_)) = (crlb[i], crlb[j]) {
-                let rho = cov[i * n + j] / (cov[i * n + i] * cov[j * n + j]).sqrt();
-                if rho.abs() > 0.9 {
-                    correlated.push((i, j, rho));
-                }
-            }
-        }
-    }
+    let correlated = correlated(&crlb, &cov, n);
     let smax = info.s.first().copied().unwrap_or(0.0);
     let smin = info.s.get(info.rank.saturating_sub(1)).copied().unwrap_or(0.0);
     let total_time = match &stage.source {
