@@ -205,6 +205,15 @@ fn analyze_bounds_and_plot_draws_the_states() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let svg = std::fs::read_to_string(dir.join("plots/track_states.svg")).unwrap();
     assert!(svg.contains("smoothed") && svg.contains("truth") && svg.contains("sigma"));
+    // The HTML report shows the same states, not residuals.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_calc"))
+        .args(["report", "track.cal", "--out", "report.html"])
+        .current_dir(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let html = std::fs::read_to_string(dir.join("report.html")).unwrap();
+    assert!(html.contains("<h3>States</h3>") && !html.contains("<h3>Residuals</h3>"));
     std::fs::remove_dir_all(&dir).ok();
 }
 

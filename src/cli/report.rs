@@ -73,10 +73,19 @@ pub fn run(args: ReportArgs) -> i32 {
                 ..Default::default()
             }
         } else {
-            match calc::study::residuals::stage_residuals(&model, &result, sr.stage)
-                .and_then(|t| calc::out::plot::render(&model, &t))
-            {
-                Ok(svgs) => StagePlots { svgs: svgs.into_iter().map(|s| s.text).collect(), note: None },
+            // A state-space stage shows its states over time (its residuals
+            // are the filter's innovations, which the fit verdict tests).
+            let drawn = match &sr.trajectory {
+                Some(t) => calc::out::plot::states(&model, sr.stage, t).map(|s| vec![s]),
+                None => calc::study::residuals::stage_residuals(&model, &result, sr.stage)
+                    .and_then(|t| calc::out::plot::render(&model, &t)),
+            };
+            match drawn {
+                Ok(svgs) => StagePlots {
+                    svgs: svgs.into_iter().map(|s| s.text).collect(),
+                    note: None,
+                    states: sr.trajectory.is_some(),
+                },
                 Err(d) if d.is_error() && matches!(d.kind, calc::base::diagnostic::Kind::Data) => {
                     StagePlots { note: Some(d.message.clone()), ..Default::default() }
                 }

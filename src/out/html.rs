@@ -27,6 +27,8 @@ pub struct StagePlots {
     pub svgs: Vec<String>,
     /// Shown instead of (or under) the plots.
     pub note: Option<String>,
+    /// The plots are a state-space stage's states, not residuals.
+    pub states: bool,
 }
 
 /// `text` with `& < > " '` written as character references: safe in
@@ -286,7 +288,7 @@ fn stage(h: &mut String, k: usize, s: &StageReport, plots: Option<&StagePlots>) 
     }
     if let Some(p) = plots {
         if !p.svgs.is_empty() {
-            h.push_str("<h3>Residuals</h3>\n");
+            h.push_str(if p.states { "<h3>States</h3>\n" } else { "<h3>Residuals</h3>\n" });
         }
         for svg in &p.svgs {
             h.push_str("<figure>\n");
