@@ -296,6 +296,14 @@ fn determined(prior: &[f64], post: &[f64], np: usize, rank_tol: f64) -> (usize, 
     (rank, null)
 }
 
+/// Stage `si` on noise-free data simulated at `truth`, `free` estimated
+/// from `point`: what `calc analyze` and `calc jacobian` look at.
+fn noise_free(model: &Model, si: usize, free: &[Slot], point: &[f64], truth: &[f64]) -> Result<StateSpace, Diagnostic> {
+    let stream = Stream { seed: 0, stage: 0, trial: 0, pass: 0 };
+    let sim = Simulator::new(model, si, truth, stream, false)?;
+    StateSpace::new(model, si, free, point, &[], Samples::Simulated(Box::new(sim)))
+}
+
 /// What a state-space stage's run tells about its estimated parameters:
 /// the filter run on noise-free data simulated at `truth`, the parameters
 /// started at their values in `point` with a diffuse `init_sigma` and the
@@ -316,9 +324,7 @@ pub fn information(
     };
     settings.smoother = 0;
     let free = stage.estimate.clone();
-    let stream = Stream { seed: 0, stage: 0, trial: 0, pass: 0 };
-    let sim = Simulator::new(model, si, truth, stream, false)?;
-    let mut ss = StateSpace::new(model, si, &free, point, &[], Samples::Simulated(Box::new(sim)))?;
+    let mut ss = noise_free(model, si, &free, point, truth)?;
     let (ns, np) = (ss.states.len(), free.len());
     let n = ns + np;
     let (z0, mut p0) = start(model, stage, &[], &ss.states, &free, point, settings.init_sigma.max(1.0))?;
@@ -371,9 +377,7 @@ pub fn jacobian_table(
     use ekf::System;
     let stage = &model.stages[si];
     let free = stage.estimate.clone();
-    let stream = Stream { seed: 0, stage: 0, trial: 0, pass: 0 };
-    let sim = Simulator::new(model, si, truth, stream, false)?;
-    let mut ss = StateSpace::new(model, si, &free, point, &[], Samples::Simulated(Box::new(sim)))?;
+    let mut ss = noise_free(model, si, &free, point, truth)?;
     let (ns, n, steps) = (ss.n_states(), ss.n_states() + free.len(), ss.n_steps());
     let z_slots: Vec<Slot> = ss.states.iter().chain(&free).copied().collect();
     let unit = |s: &Slot| format!("{:#}", model.groups[model.slots[*s].group].dim);

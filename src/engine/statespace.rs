@@ -189,7 +189,7 @@ fn equations(stage: &Stage) -> Vec<Expr> {
 }
 
 /// The process-noise variance of every state per step of `dt`.
-fn process_variances(model: &Model, stage: &Stage, dt: f64) -> Vec<f64> {
+fn process_variances(stage: &Stage, dt: f64) -> Vec<f64> {
     let d = stage.dynamics.as_ref().expect("a state-space stage");
     let mut q = Vec::new();
     for s in &d.states {
@@ -199,7 +199,6 @@ fn process_variances(model: &Model, stage: &Stage, dt: f64) -> Vec<f64> {
                 NoiseForm::PerStep => v * v,
             });
         }
-        let _ = model;
     }
     q
 }
@@ -290,7 +289,7 @@ impl StateSpace {
             h,
             h_data,
             groups,
-            q: process_variances(model, stage, step),
+            q: process_variances(stage, step),
             samples,
             row: Row::default(),
             t: start,
@@ -487,7 +486,8 @@ impl System for StateSpace {
                     }
                 }
             }
-            let Some(l) = cholesky(&cov, g.len) else {
+            let mut l = Vec::new();
+            if !crate::engine::problem::cholesky(&cov, g.len, &mut l) {
                 return Err(Diagnostic::error(
                     Kind::Data,
                     format!("observation `{}` has no noise to weight it by (row `{label}`)", g.name),
@@ -495,7 +495,7 @@ impl System for StateSpace {
                 .with_help(
                     "declare `noise SIGMA at RATE` on the measured channel, or `sigma EXPR` on the observation",
                 ));
-            };
+            }
             // Whiten: L^-1 r and L^-1 H (forward substitution).
             let base = r.len();
             for i in 0..g.len {
@@ -535,26 +535,6 @@ impl System for StateSpace {
         }
         Ok(())
     }
-}
-
-/// Lower Cholesky factor of a small symmetric matrix; `None` unless
-/// positive definite and finite.
-fn cholesky(a: &[f64], n: usize) -> Option<Vec<f64>> {
-    let mut l = vec![0.0; n * n];
-    for i in 0..n {
-        for j in 0..=i {
-            let s: f64 = a[i * n + j] - (0..j).map(|k| l[i * n + k] * l[j * n + k]).sum::<f64>();
-            if i == j {
-                if s.is_nan() || s <= 0.0 || !s.is_finite() {
-                    return None;
-                }
-                l[i * n + i] = s.sqrt();
-            } else {
-                l[i * n + j] = s / l[j * n + j];
-            }
-        }
-    }
-    Some(l)
 }
 
 /// The simulated experiment of a state-space stage, one step at a time.
@@ -657,7 +637,7 @@ impl Simulator {
             measured,
             f,
             x,
-            q: process_variances(model, stage, step),
+            q: process_variances(stage, step),
             sigma: row_sigmas(model, stage, step),
             width: layout.width,
             n_controls: model.controls.len(),
