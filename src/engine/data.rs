@@ -502,6 +502,9 @@ pub fn noise_free_rows(
              from the recorded data",
         )),
         StageSource::Schedule { .. } => simulate_schedule(model, stage, &spec),
+        StageSource::Recording { .. } => {
+            Err(Diagnostic::bug(format!("stage `{}` on a recording has states; it has no rows of its own", stage.name)))
+        }
         StageSource::Time { start, step, .. } => {
             let mut series = SimulatedSeries::new(model, stage, &spec)?;
             let ts: Vec<f64> = match times {

@@ -13,7 +13,9 @@ use crate::base::settings::SolverSpec;
 use crate::engine::data::Table;
 use crate::engine::problem::GroupSums;
 use crate::engine::solve::{SolveReport, Status, ekf};
-use crate::engine::statespace::{Samples, Simulator, StateSpace};
+use crate::engine::recording::Samples as RecordedSamples;
+use crate::engine::statespace::{Recorded, Samples, Simulator, StateSpace};
+use std::sync::Arc;
 use crate::engine::verdict::{self, Verdict};
 use crate::lang::ir::Slot;
 use crate::lang::model::Model;
@@ -42,6 +44,9 @@ pub struct Inputs<'a> {
     pub trial: u64,
     /// A data file's rows instead of simulation.
     pub data: Option<&'a Table>,
+    /// A stage on a recording: its samples, and the noise-free ones where
+    /// the recording is simulated (for the true states).
+    pub recording: Option<(Arc<RecordedSamples>, Option<Arc<RecordedSamples>>)>,
     pub keep_rows: bool,
     pub noise_free: bool,
 }
@@ -91,10 +96,16 @@ pub fn run_stage(
     let estimates: Vec<(usize, Slot, f64)> =
         results.iter().flat_map(|r| (0..model.slots.len()).map(move |s| (r.stage, s, r.values[s]))).collect();
     let stream = Stream { seed: inputs.seed, stage: stage.stream.unwrap_or(si) as u64, trial: inputs.trial, pass: 0 };
-    let simulated = inputs.data.is_none();
-    let samples = match inputs.data {
-        Some(t) => Samples::Table(t.clone()),
-        None => {
+    let simulated = match &inputs.recording {
+        Some((_, clean)) => clean.is_some(),
+        None => inputs.data.is_none(),
+    };
+    let samples = match (inputs.data, &inputs.recording) {
+        (_, Some((samples, clean))) => {
+            Samples::Recording(Box::new(Recorded::new(model, si, samples.clone(), clean.clone())?))
+        }
+        (Some(t), None) => Samples::Table(t.clone()),
+        (None, None) => {
             let sim = Simulator::new(model, si, &model.simulate.truth, stream, !inputs.noise_free)?;
             Samples::Simulated(Box::new(sim))
         }
@@ -299,6 +310,23 @@ fn determined(prior: &[f64], post: &[f64], np: usize, rank_tol: f64) -> (usize, 
 /// Stage `si` on noise-free data simulated at `truth`, `free` estimated
 /// from `point`: what `calc analyze` and `calc jacobian` look at.
 fn noise_free(model: &Model, si: usize, free: &[Slot], point: &[f64], truth: &[f64]) -> Result<StateSpace, Diagnostic> {
+    if let crate::lang::model::StageSource::Recording { recording } = model.stages[si].source {
+        let rec = &model.recordings[recording];
+        if rec.motion.is_none() {
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!(
+                    "stage `{}` runs on recording `{}`, which is read from a file: there is nothing to simulate noise-free",
+                    model.stages[si].name, rec.name
+                ),
+            )
+            .at(rec.span, "read from a file")
+            .with_help("`calc run` reports the stage's sigmas and what it does not determine from the recorded data"));
+        }
+        let clean = Arc::new(crate::engine::motion::simulate(model, recording, truth, None)?);
+        let rec = Recorded::new(model, si, clean.clone(), Some(clean))?;
+        return StateSpace::new(model, si, free, point, &[], Samples::Recording(Box::new(rec)));
+    }
     let stream = Stream { seed: 0, stage: 0, trial: 0, pass: 0 };
     let sim = Simulator::new(model, si, truth, stream, false)?;
     StateSpace::new(model, si, free, point, &[], Samples::Simulated(Box::new(sim)))

@@ -22,7 +22,7 @@ use std::f64::consts::TAU;
 
 /// The noise of channel `c` in a simulated recording: the model's
 /// `simulate` block, else the channel's declaration.
-fn recording_noise(model: &Model, c: usize) -> Option<&Noise> {
+pub(crate) fn recording_noise(model: &Model, c: usize) -> Option<&Noise> {
     model.simulate.noise.iter().find(|(k, _)| *k == c).map(|(_, n)| n).or(model.channels[c].noise.as_ref())
 }
 

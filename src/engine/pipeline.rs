@@ -167,6 +167,8 @@ pub struct Runner<'m> {
     /// What the simulated recordings among `samples` were simulated for:
     /// (seed, trial, noise-free).
     simulated: HashMap<usize, (u64, u64, bool)>,
+    /// Noise-free simulated recordings, for the true states of stages on them.
+    clean: HashMap<usize, Arc<Samples>>,
 }
 
 impl<'m> Runner<'m> {
@@ -178,6 +180,7 @@ impl<'m> Runner<'m> {
             samples: HashMap::new(),
             candidates: HashMap::new(),
             simulated: HashMap::new(),
+            clean: HashMap::new(),
         }
     }
 
@@ -236,6 +239,17 @@ impl<'m> Runner<'m> {
                 self.candidates.remove(&k);
             }
         }
+        Ok(s)
+    }
+
+    /// A simulated recording's noise-free samples at the truth (the same
+    /// for every trial), made once.
+    fn clean_samples(&mut self, r: usize) -> Result<Arc<Samples>, Diagnostic> {
+        if let Some(s) = self.clean.get(&r) {
+            return Ok(s.clone());
+        }
+        let s = Arc::new(crate::engine::motion::simulate(self.model, r, &self.model.simulate.truth, None)?);
+        self.clean.insert(r, s.clone());
         Ok(s)
     }
 
@@ -456,6 +470,9 @@ impl<'m> Runner<'m> {
                             Box::new(crate::engine::data::noise_free_rows(model, stage, &values, None)?)
                         }
                         (None, StageSource::Intervals { .. }) => unreachable!("handled above"),
+                        (None, StageSource::Recording { .. }) => {
+                            return Err(Diagnostic::bug("a stage on a recording without states"));
+                        }
                     };
                     if opts.keep_rows {
                         // Before the solve: the rows will be kept after it.
@@ -598,13 +615,41 @@ impl<'m> Runner<'m> {
         let model = self.model;
         let stage = &model.stages[si];
         let data = opts.data.get(&si).and_then(|f| f.first());
+        let recording = match stage.source {
+            StageSource::Recording { recording: r } => {
+                if data.is_some() {
+                    return Err(Diagnostic::error(
+                        Kind::Data,
+                        format!("stage `{}` reads recording `{}`; it takes no data file", stage.name, model.recordings[r].name),
+                    )
+                    .with_help(format!("give the recording a file: `--recording {}=FILE`", model.recordings[r].name)));
+                }
+                let samples = self.samples(r, opts)?;
+                let simulated = model.recordings[r].motion.is_some() && !opts.recordings.contains_key(&r);
+                let clean = if !simulated {
+                    None
+                } else if opts.noise_free {
+                    Some(samples.clone())
+                } else {
+                    Some(self.clean_samples(r)?)
+                };
+                Some((samples, clean))
+            }
+            _ => None,
+        };
         if opts.keep_rows {
-            keepable(stage, data.map(|t| t.rows.len()).unwrap_or(crate::engine::data::sample_count(stage) as usize))?;
+            let n = match (&recording, data) {
+                (Some((s, _)), _) => s.len,
+                (None, Some(t)) => t.rows.len(),
+                (None, None) => crate::engine::data::sample_count(stage) as usize,
+            };
+            keepable(stage, n)?;
         }
         let inputs = Inputs {
             seed: opts.seed.unwrap_or(model.simulate.seed),
             trial: opts.trial,
             data,
+            recording,
             keep_rows: opts.keep_rows,
             noise_free: opts.noise_free,
         };

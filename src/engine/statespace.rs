@@ -25,6 +25,8 @@
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::noise::Stream;
 use crate::engine::data::{ChannelLayout, Row, Table, fmt_time, row_sigmas, stage_env, stage_expr};
+use crate::engine::recording::Samples as RecordedSamples;
+use std::sync::Arc;
 use crate::engine::solve::ekf::System;
 use crate::engine::tape::Tape;
 use crate::engine::tape::jac::{Plan, Workspace};
@@ -115,11 +117,12 @@ struct ObsGroup {
     sigma: Option<(usize, usize)>,
 }
 
-/// The samples of a state-space stage: simulated step by step, or rows of a
-/// data file.
+/// The samples of a state-space stage: simulated step by step, rows of a
+/// data file, or a recording's samples.
 pub enum Samples {
     Simulated(Box<Simulator>),
     Table(Table),
+    Recording(Box<Recorded>),
 }
 
 /// A compiled state-space stage and its samples.
@@ -137,10 +140,14 @@ pub struct StateSpace {
     /// Layout index of each data column of `h`'s Jacobian (after `z`).
     h_data: Vec<usize>,
     groups: Vec<ObsGroup>,
-    q: Vec<f64>,
+    noise: Vec<(f64, f64)>,
     samples: Samples,
     row: Row,
     t: f64,
+    /// The length of the step from the current row, and on a recording
+    /// the data at its end (the data are interpolated between).
+    step_dt: f64,
+    next: Option<Vec<f64>>,
     /// Kept rows (`calc simulate`), when asked for.
     pub kept: Option<Table>,
     /// Per observation group, the sum of squared raw residuals at the
@@ -188,19 +195,228 @@ fn equations(stage: &Stage) -> Vec<Expr> {
     d.states.iter().map(|s| stage_expr(stage, &s.equation)).collect()
 }
 
-/// The process-noise variance of every state per step of `dt`.
-fn process_variances(stage: &Stage, dt: f64) -> Vec<f64> {
+/// The process noise of every state: variance per second (a density) and
+/// per step; a step of `dt` adds `dt * a + b`.
+fn process_noise(stage: &Stage) -> Vec<(f64, f64)> {
     let d = stage.dynamics.as_ref().expect("a state-space stage");
     let mut q = Vec::new();
     for s in &d.states {
         for v in &s.noise {
             q.push(match s.noise_form {
-                NoiseForm::Density => v * v * dt,
-                NoiseForm::PerStep => v * v,
+                NoiseForm::Density => (v * v, 0.0),
+                NoiseForm::PerStep => (0.0, v * v),
             });
         }
     }
     q
+}
+
+/// The process-noise variance of every state for a step of `dt`.
+fn variances(noise: &[(f64, f64)], dt: f64, q: &mut [f64]) {
+    for (q, (a, b)) in q.iter_mut().zip(noise) {
+        *q = a * dt + b;
+    }
+}
+
+/// The step of `d/dt` equations by the classical Runge-Kutta scheme, values
+/// only: `f` reads the states (its only columns) and the data of each
+/// stage (`data[0]` at the start, `data[1]` half-way, `data[2]` at the end).
+fn rk4_value(f: &mut Compiled, x: &[f64], t: f64, dt: f64, data: [&[f64]; 3], next: &mut [f64]) {
+    let ns = x.len();
+    let mut acc = vec![0.0; ns];
+    let mut xs = x.to_vec();
+    for (c, (w, h)) in [(1.0, 0.0), (2.0, 0.5), (2.0, 0.5), (1.0, 1.0)].iter().enumerate() {
+        f.value(&xs, &[], t + h * dt, data[[0, 1, 1, 2][c]]);
+        for (a, k) in acc.iter_mut().zip(&f.out) {
+            *a += w * k;
+        }
+        if c < 3 {
+            let hn = if c == 2 { 1.0 } else { 0.5 };
+            for i in 0..ns {
+                xs[i] = x[i] + hn * dt * f.out[i];
+            }
+        }
+    }
+    for i in 0..ns {
+        next[i] = x[i] + dt / 6.0 * acc[i];
+    }
+}
+
+/// The transition's tape at the true parameters, reading the states.
+fn truth_transition(model: &Model, stage: &Stage, states: &[Slot], truth: &[f64]) -> Result<Compiled, Diagnostic> {
+    let layout = ChannelLayout::new(model);
+    let env = stage_env(model, stage);
+    let tv = truth.to_vec();
+    let st = states.to_vec();
+    let known = move |i: Input| match i {
+        Input::Param(s) if !st.contains(&s) => tv.get(s).copied(),
+        _ => None,
+    };
+    let cols: Vec<Input> = states.iter().map(|s| Input::Param(*s)).collect();
+    let eqs = equations(stage);
+    let tape = Tape::compile(env.env(), &eqs.iter().collect::<Vec<_>>(), &known)?;
+    let src = sources(&tape, states, &layout, &[]);
+    Ok(Compiled::new(tape, &cols, src))
+}
+
+/// A recording's samples as a state-space stage reads them: one step per
+/// sample, the data a step integrates interpolated linearly between its
+/// two samples (all of them are known), and, for a simulated recording,
+/// the true states: the equations integrated at the true parameters over
+/// the noise-free samples from the states' declared start.
+pub struct Recorded {
+    samples: Arc<RecordedSamples>,
+    /// (channel's position in the samples, component, layout index).
+    map: Vec<(usize, usize, usize)>,
+    sigma: Vec<f64>,
+    width: usize,
+    n_controls: usize,
+    truth: Option<RecordedTruth>,
+}
+
+struct RecordedTruth {
+    clean: Arc<RecordedSamples>,
+    f: Compiled,
+    kind: DynamicsKind,
+    x: Vec<f64>,
+    /// `ns` per step so far.
+    states: Vec<f64>,
+}
+
+impl Recorded {
+    /// `clean`: the noise-free samples of a simulated recording, for the
+    /// true states.
+    pub fn new(
+        model: &Model,
+        si: usize,
+        samples: Arc<RecordedSamples>,
+        clean: Option<Arc<RecordedSamples>>,
+    ) -> Result<Recorded, Diagnostic> {
+        let stage = &model.stages[si];
+        let StageSource::Recording { recording } = stage.source else {
+            return Err(Diagnostic::bug("recorded samples for a stage not on a recording"));
+        };
+        let rec = &model.recordings[recording];
+        let layout = ChannelLayout::new(model);
+        let mut map = Vec::new();
+        let mut sigma = vec![f64::NAN; layout.width];
+        for c in &stage.channels {
+            let Some(pos) = samples.channels.iter().position(|(k, _)| k == c) else {
+                return Err(Diagnostic::error(
+                    Kind::Data,
+                    format!("stage `{}` reads `{}`, which recording `{}` does not hold", stage.name, model.channels[*c].name, rec.name),
+                )
+                .with_help(format!("add `data {} = COLUMNS` to the recording", model.channels[*c].name)));
+            };
+            let s = crate::engine::motion::recording_noise(model, *c).map_or(f64::NAN, |nz| samples.sample_sigma(nz));
+            for k in 0..model.channels[*c].len() {
+                map.push((pos, k, layout.offsets[*c] + k));
+                sigma[layout.offsets[*c] + k] = s;
+            }
+        }
+        if samples.len < 2 {
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!("recording `{}` has {} sample(s); states need at least two", rec.name, samples.len),
+            ));
+        }
+        if samples.time.is_none() && samples.dt.is_none() {
+            return Err(Diagnostic::error(
+                Kind::Data,
+                format!("recording `{}` has no times: states evolve over time", rec.name),
+            )
+            .at(rec.span, "declared here")
+            .with_help("give it a time column (`time COLUMN UNIT`) or a sample rate (`rate R`)"));
+        }
+        let mut out = Recorded {
+            samples,
+            map,
+            sigma,
+            width: layout.width,
+            n_controls: model.controls.len(),
+            truth: None,
+        };
+        if let Some(clean) = clean {
+            let dynamics = stage.dynamics.as_ref().ok_or_else(|| Diagnostic::bug("states without dynamics"))?;
+            let states: Vec<Slot> = dynamics.slots(model).collect();
+            let x = states.iter().map(|s| model.simulate.truth[*s]).collect();
+            out.truth = Some(RecordedTruth {
+                f: truth_transition(model, stage, &states, &model.simulate.truth)?,
+                clean,
+                kind: dynamics.kind,
+                x,
+                states: Vec::new(),
+            });
+        }
+        Ok(out)
+    }
+
+    pub fn len(&self) -> usize {
+        self.samples.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.samples.len == 0
+    }
+
+    /// The time of sample `k`, in seconds.
+    pub fn time(&self, k: usize) -> f64 {
+        match (&self.samples.time, self.samples.dt) {
+            (Some(t), _) => t[k],
+            (None, Some(dt)) => k as f64 * dt,
+            (None, None) => k as f64,
+        }
+    }
+
+    /// Sample `k`'s data, by layout index (NaN where not read).
+    fn data(samples: &RecordedSamples, map: &[(usize, usize, usize)], k: usize, data: &mut Vec<f64>, width: usize) {
+        data.clear();
+        data.resize(width, f64::NAN);
+        for (pos, comp, i) in map {
+            data[*i] = samples.channels[*pos].1[*comp][k];
+        }
+    }
+
+    /// Row `k`, and the data at the end of its step (sample `k + 1`).
+    fn fill(&mut self, k: usize, row: &mut Row, next: &mut Vec<f64>) -> Result<(), Diagnostic> {
+        row.time = self.time(k);
+        row.controls.clear();
+        row.controls.resize(self.n_controls, f64::NAN);
+        Self::data(&self.samples, &self.map, k, &mut row.data, self.width);
+        row.sigma.clone_from(&self.sigma);
+        if k + 1 < self.samples.len {
+            Self::data(&self.samples, &self.map, k + 1, next, self.width);
+        }
+        let (t0, t1) = (self.time(k), if k + 1 < self.samples.len { self.time(k + 1) } else { f64::NAN });
+        if let Some(tr) = &mut self.truth {
+            // The truth at step k; then on to k + 1 over the clean samples.
+            tr.states.extend_from_slice(&tr.x);
+            if k + 1 < self.samples.len {
+                let (mut a, mut b) = (Vec::new(), Vec::new());
+                Self::data(&tr.clean, &self.map, k, &mut a, self.width);
+                Self::data(&tr.clean, &self.map, k + 1, &mut b, self.width);
+                let mut next_x = vec![0.0; tr.x.len()];
+                match tr.kind {
+                    DynamicsKind::Discrete => {
+                        tr.f.value(&tr.x, &[], t0, &a);
+                        next_x.copy_from_slice(&tr.f.out);
+                    }
+                    DynamicsKind::Continuous => {
+                        let mid: Vec<f64> = a.iter().zip(&b).map(|(x, y)| 0.5 * (x + y)).collect();
+                        rk4_value(&mut tr.f, &tr.x, t0, t1 - t0, [&a, &mid, &b], &mut next_x);
+                    }
+                }
+                if next_x.iter().any(|v| !v.is_finite()) {
+                    return Err(Diagnostic::error(
+                        Kind::Data,
+                        format!("the true states are not finite at t = {t1} s"),
+                    ));
+                }
+                tr.x = next_x;
+            }
+        }
+        Ok(())
+    }
 }
 
 impl StateSpace {
@@ -217,8 +433,10 @@ impl StateSpace {
         let stage = &model.stages[si];
         let dynamics =
             stage.dynamics.as_ref().ok_or_else(|| Diagnostic::bug("StateSpace on a stage without states"))?;
-        let StageSource::Time { start, step, .. } = stage.source else {
-            return Err(Diagnostic::bug("a state-space stage without a time span"));
+        let (start, step) = match (&stage.source, &samples) {
+            (StageSource::Time { start, step, .. }, _) => (*start, *step),
+            (StageSource::Recording { .. }, Samples::Recording(r)) => (r.time(0), r.time(1) - r.time(0)),
+            _ => return Err(Diagnostic::bug("a state-space stage without a time span")),
         };
         let states: Vec<Slot> = dynamics.slots(model).collect();
         let mut z_slots = states.clone();
@@ -276,7 +494,9 @@ impl StateSpace {
         let n_steps = match &samples {
             Samples::Simulated(s) => s.n_steps,
             Samples::Table(t) => t.rows.len(),
+            Samples::Recording(r) => r.len(),
         };
+        let next = matches!(samples, Samples::Recording(_)).then(Vec::new);
         Ok(StateSpace {
             states,
             free: free.to_vec(),
@@ -289,10 +509,12 @@ impl StateSpace {
             h,
             h_data,
             groups,
-            q: process_variances(stage, step),
+            noise: process_noise(stage),
             samples,
             row: Row::default(),
             t: start,
+            step_dt: step,
+            next,
             kept: None,
             raw2: vec![0.0; n_groups],
             stage_name: stage.name.clone(),
@@ -331,6 +553,7 @@ impl StateSpace {
         match &self.samples {
             Samples::Simulated(s) => Some(&s.truth),
             Samples::Table(_) => None,
+            Samples::Recording(r) => r.truth.as_ref().map(|t| t.states.as_slice()),
         }
     }
 
@@ -339,6 +562,7 @@ impl StateSpace {
         match &self.samples {
             Samples::Table(t) => t.rows[k].time,
             Samples::Simulated(_) => self.start + k as f64 * self.dt,
+            Samples::Recording(r) => r.time(k),
         }
     }
 
@@ -347,8 +571,17 @@ impl StateSpace {
     fn step(&mut self, z: &[f64], x: &mut [f64], phi: &mut [f64]) {
         let ns = self.states.len();
         let n = z.len();
-        let (t, dt) = (self.t, self.dt);
+        let (t, dt) = (self.t, self.step_dt);
         let data = std::mem::take(&mut self.row.data);
+        // The data at the stages' times: held, or (a recording) linear
+        // between the step's two samples.
+        let (mid, end) = match &self.next {
+            Some(b) if b.len() == data.len() => {
+                (data.iter().zip(b).map(|(x, y)| 0.5 * (x + y)).collect::<Vec<f64>>(), b.clone())
+            }
+            _ => (data.clone(), data.clone()),
+        };
+        let at = [&data, &mid, &mid, &end];
         match self.kind {
             DynamicsKind::Discrete => {
                 self.f.eval(z, &self.point, t, &data);
@@ -367,7 +600,7 @@ impl StateSpace {
                 let mut zs = z.to_vec();
                 let mut ds = d1.clone();
                 for (c, (w, h)) in [(1.0, 0.0), (2.0, 0.5), (2.0, 0.5), (1.0, 1.0)].iter().enumerate() {
-                    self.f.eval(&zs, &self.point, t + h * dt, &data);
+                    self.f.eval(&zs, &self.point, t + h * dt, at[c]);
                     // dk = Jx ds + [0 | Jp].
                     let (k, jac) = (&self.f.out, &self.f.jac);
                     let mut dk = vec![0.0; ns * n];
@@ -429,8 +662,13 @@ impl System for StateSpace {
         match &mut self.samples {
             Samples::Simulated(s) => s.fill(k, &mut self.row)?,
             Samples::Table(t) => self.row.clone_from(&t.rows[k]),
+            Samples::Recording(r) => {
+                let next = self.next.get_or_insert_with(Vec::new);
+                r.fill(k, &mut self.row, next)?;
+            }
         }
         self.t = self.row.time;
+        self.step_dt = if k + 1 < self.n_steps { self.time(k + 1) - self.t } else { self.dt };
         if let Some(kept) = &mut self.kept {
             kept.labels.push(fmt_time(self.row.time));
             kept.rows.push(self.row.clone());
@@ -526,7 +764,7 @@ impl System for StateSpace {
 
     fn propagate(&mut self, z: &[f64], x: &mut [f64], phi: &mut [f64], q: &mut [f64]) -> Result<(), Diagnostic> {
         self.step(z, x, phi);
-        q.copy_from_slice(&self.q);
+        variances(&self.noise, self.step_dt, q);
         if x.iter().chain(phi.iter()).any(|v| !v.is_finite()) {
             return Err(Diagnostic::error(
                 Kind::Solver,
@@ -613,7 +851,7 @@ impl Simulator {
         }
         let channels = if modelled.0.is_empty() { None } else { Some((compile(&modelled.0)?, modelled.1)) };
         let measured = if measured.0.is_empty() { None } else { Some((compile(&measured.0)?, measured.1)) };
-        let f = compile(&equations(stage))?;
+        let f = truth_transition(model, stage, &states, truth)?;
         // The true initial state: declared, else drawn from what the filter
         // is told about it.
         let x = states
@@ -637,7 +875,11 @@ impl Simulator {
             measured,
             f,
             x,
-            q: process_variances(stage, step),
+            q: {
+                let mut q = vec![0.0; states.len()];
+                variances(&process_noise(stage), step, &mut q);
+                q
+            },
             sigma: row_sigmas(model, stage, step),
             width: layout.width,
             n_controls: model.controls.len(),
@@ -687,23 +929,8 @@ impl Simulator {
                 next.copy_from_slice(&self.f.out);
             }
             DynamicsKind::Continuous => {
-                let mut acc = vec![0.0; ns];
-                let mut xs = x.clone();
-                for (c, (w, h)) in [(1.0, 0.0), (2.0, 0.5), (2.0, 0.5), (1.0, 1.0)].iter().enumerate() {
-                    self.f.value(&xs, &[], t + h * self.dt, &row.data);
-                    for (a, k) in acc.iter_mut().zip(&self.f.out) {
-                        *a += w * k;
-                    }
-                    if c < 3 {
-                        let hn = if c == 2 { 1.0 } else { 0.5 };
-                        for i in 0..ns {
-                            xs[i] = x[i] + hn * self.dt * self.f.out[i];
-                        }
-                    }
-                }
-                for i in 0..ns {
-                    next[i] = x[i] + self.dt / 6.0 * acc[i];
-                }
+                let d = &row.data;
+                rk4_value(&mut self.f, &x, t, self.dt, [d, d, d], &mut next);
             }
         }
         if self.noisy {

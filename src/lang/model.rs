@@ -352,6 +352,8 @@ pub enum StageSource {
     Intervals { set: usize, rows: IntervalRows },
     /// A time series: samples at `start + k * step` up to `end`.
     Time { start: f64, end: f64, step: f64 },
+    /// Every sample of a recording, in order (a stage with states).
+    Recording { recording: usize },
     /// No data of its own: observations read earlier stages' estimates.
     Estimates,
 }
@@ -368,8 +370,9 @@ pub enum IntervalRows {
 }
 
 impl StageSource {
+    /// A time series: declared (`over`) or a recording's samples.
     pub fn is_time(&self) -> bool {
-        matches!(self, StageSource::Time { .. })
+        matches!(self, StageSource::Time { .. } | StageSource::Recording { .. })
     }
 }
 

@@ -232,7 +232,7 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
             model.schedules[*schedule].rows.iter().map(|r| dwell.or(r.dwell).unwrap_or(0.0)).sum()
         }
         StageSource::Time { start, end, .. } => end - start,
-        StageSource::Estimates | StageSource::Intervals { .. } => 0.0,
+        StageSource::Estimates | StageSource::Intervals { .. } | StageSource::Recording { .. } => 0.0,
     };
     Ok(StageAnalysis {
         stage: stage.name.clone(),

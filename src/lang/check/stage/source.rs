@@ -13,6 +13,11 @@ impl Checker<'_> {
             {
                 self.on_intervals(dr, name, dwell.as_ref(), take.as_ref(), *pairs)
             }
+            Some(ast::StageSource::Schedule { name, dwell, take, pairs })
+                if self.recording_names.contains_key(&name.name) =>
+            {
+                self.on_recording(dr, name, dwell.as_ref(), take.as_ref(), *pairs)
+            }
             Some(ast::StageSource::Schedule { name, dwell, take, pairs }) => {
                 if let Some(span) = pairs {
                     let d = Diagnostic::error(Kind::Stage, "`pairs` needs an interval set")
@@ -77,6 +82,27 @@ impl Checker<'_> {
                 dr.source_failed = true;
             }
         }
+    }
+
+    /// `on RECORDING`: every sample of a recording, a time series for
+    /// states to evolve over (checked with the states).
+    fn on_recording(
+        &mut self,
+        dr: &mut Draft,
+        name: &ast::Ident,
+        dwell: Option<&ast::Expr>,
+        take: Option<&(i64, Span)>,
+        pairs: Option<Span>,
+    ) {
+        let (r, _) = self.recording_names[&name.name];
+        let extra = dwell.map(|d| (d.span, "dwell")).or(take.map(|t| (t.1, "take"))).or(pairs.map(|p| (p, "pairs")));
+        if let Some((span, what)) = extra {
+            let d = Diagnostic::error(Kind::Stage, format!("`{what}` does not apply to a recording's samples"))
+                .at(span, "not on a recording")
+                .with_note("a stage on a recording reads every sample in order; `dwell`, `take` and `pairs` belong to schedules and interval sets");
+            self.err(d);
+        }
+        dr.st.source = StageSource::Recording { recording: r };
     }
 
     /// `on SCHEDULE [dwell T]`.
@@ -169,7 +195,15 @@ impl Checker<'_> {
         // The data of a channel is produced by its model: its controls must
         // have values too (not on intervals: their data are recorded, or
         // simulated with the recording).
-        let recorded = matches!(st.source, StageSource::Intervals { .. });
+        let recorded = matches!(st.source, StageSource::Intervals { .. } | StageSource::Recording { .. });
+        let fed: Option<(String, Vec<usize>)> = match st.source {
+            StageSource::Recording { recording } => self
+                .recordings
+                .get(recording)
+                .and_then(|r| r.as_ref())
+                .map(|r| (r.name.clone(), r.data.iter().map(|(c, _)| *c).collect())),
+            _ => None,
+        };
         {
             let env = self.env();
             for c in channels.iter().filter(|_| !recorded) {
@@ -245,6 +279,17 @@ impl Checker<'_> {
                     )
                     .at(s.name.span, "a row is a pair of intervals and the motion between them")
                     .with_help(format!("say which samples: `mean({name} in prev)`, `mean({name} in next)`"));
+                    self.err(d);
+                }
+                Input::Channel(c, _) if fed.as_ref().is_some_and(|(_, f)| !f.contains(c)) => {
+                    let name = self.channels[*c].name.clone();
+                    let rec = fed.as_ref().map(|(r, _)| r.clone()).unwrap_or_default();
+                    let d = Diagnostic::error(
+                        Kind::Stage,
+                        format!("stage `{}` reads `{name}`, which recording `{rec}` does not feed", s.name.name),
+                    )
+                    .at(s.name.span, format!("on `{rec}`"))
+                    .with_help(format!("add `data {name} = COLUMNS` to recording `{rec}`"));
                     self.err(d);
                 }
                 Input::Channel(c, _) if estimates_only => {

@@ -75,6 +75,12 @@ impl<'a> Checker<'a> {
     pub(super) fn settle_states(&mut self, s: &ast::StageDecl, dr: &mut Draft) {
         let uses_ekf = dr.st.solver.kind() == SolverKind::Ekf;
         if !dr.states.any() {
+            if let StageSource::Recording { .. } = dr.st.source {
+                let d = Diagnostic::error(Kind::Stage, "a stage on a recording's samples filters states, and this stage declares none")
+                    .at(s.name.span, "every sample is a step of the filter")
+                    .with_help("declare `state x = ...` with `d/dt x = ...`, or cut the recording into intervals (`intervals NAME in RECORDING ...`) and put the stage on them");
+                self.err(d);
+            }
             if uses_ekf {
                 let d = Diagnostic::error(Kind::Stage, "`solve ekf` filters states, and this stage declares none")
                     .at(dr.solve_seen.unwrap_or(s.name.span), "ekf")
@@ -87,11 +93,13 @@ impl<'a> Checker<'a> {
         }
         let first = dr.states.states.first().map(|x| x.2).or(dr.states.equations.first().map(|e| e.3));
         let here = first.unwrap_or(s.name.span);
-        if !matches!(dr.st.source, StageSource::Time { .. }) && !dr.source_failed {
+        if !dr.st.source.is_time() && !dr.source_failed {
             let d = Diagnostic::error(Kind::Stage, "states evolve over a time series")
                 .at(here, "a state")
                 .with_label(s.name.span, "this stage has no `over t in A .. B step DT`")
-                .with_help("write the stage as `stage NAME over t in 0 s .. 1 h step 10 ms { ... }`");
+                .with_help(
+                    "write the stage as `stage NAME over t in 0 s .. 1 h step 10 ms { ... }`, or on a recording's samples: `stage NAME on RECORDING { ... }`",
+                );
             self.err(d);
         }
         if !uses_ekf {
