@@ -332,20 +332,27 @@ fn noise_free(model: &Model, si: usize, free: &[Slot], point: &[f64], truth: &[f
     StateSpace::new(model, si, free, point, &[], Samples::Simulated(Box::new(sim)))
 }
 
-/// What a state-space stage's run tells about its estimated parameters:
-/// the filter run on noise-free data simulated at `truth`, the parameters
-/// started at their values in `point` with a diffuse `init_sigma` and the
-/// states at their declared start; the information is the final inverse
-/// covariance minus the diffuse start's, returned as a square-root factor
-/// (`R' R` is the information, `R` n x n, row-major), with the steps and
-/// the scalar observations of the run. The states' initial uncertainty is
-/// part of the model, so it stays in.
-pub fn information(
-    model: &Model,
-    si: usize,
-    point: &[f64],
-    truth: &[f64],
-) -> Result<(Vec<f64>, usize, usize), Diagnostic> {
+/// What a state-space stage's run tells about its estimated parameters.
+pub struct Information {
+    /// A square-root factor of the information: `R' R`, `R` np x np,
+    /// row-major.
+    pub r: Vec<f64>,
+    pub steps: usize,
+    /// Scalar observations.
+    pub observations: usize,
+    /// The run's length, in seconds.
+    pub seconds: f64,
+}
+
+/// The filter run on noise-free data simulated at `truth`, the parameters
+/// started at their values in `point`, diffuse, and the states at their
+/// declared start; the information is the final inverse covariance minus
+/// the diffuse start's. Diffuse is a thousand times each parameter's
+/// declared prior (else `init_sigma`): on the parameter's own scale, so
+/// that a start of 1e3 in SI does not swamp a bias of 1e-6 rad/s in the
+/// rounding. The states' initial uncertainty is part of the model, so it
+/// stays in.
+pub fn information(model: &Model, si: usize, point: &[f64], truth: &[f64]) -> Result<Information, Diagnostic> {
     let stage = &model.stages[si];
     let SolverSpec::Ekf(mut settings) = stage.solver else {
         return Err(Diagnostic::bug("information of a stage without `solve ekf`"));
@@ -355,25 +362,32 @@ pub fn information(
     let mut ss = noise_free(model, si, &free, point, truth)?;
     let (ns, np) = (ss.states.len(), free.len());
     let n = ns + np;
-    let (z0, mut p0) = start(model, stage, &[], &ss.states, &free, point, settings.init_sigma.max(1.0))?;
-    let diffuse = settings.init_sigma.max(1.0).powi(2);
+    let init = settings.init_sigma.max(1.0);
+    let (z0, mut p0) = start(model, stage, &[], &ss.states, &free, point, init)?;
+    let diffuse: Vec<f64> = free.iter().map(|s| model.slots[*s].prior_sigma.map_or(init, |p| 1e3 * p)).collect();
     for k in ns..n {
         for j in 0..n {
             p0[k * n + j] = 0.0;
             p0[j * n + k] = 0.0;
         }
-        p0[k * n + k] = diffuse;
+        p0[k * n + k] = diffuse[k - ns].powi(2);
     }
     let steps = ekf::System::n_steps(&ss);
     let n_groups = ss.n_groups();
     let out = ekf::run(&mut ss, &z0, &p0, n_groups, &settings)?;
     let observations = out.nis.iter().map(|g| g.1).sum();
-    // In the diffuse start's whitened coordinates the covariance `M = P /
-    // d` has eigenvalue 1 where the data say nothing and `1 / l - 1` is the
-    // data's information elsewhere: decided there, to the precision of `M`
-    // (the information itself, as `P^-1 - 1 / d`, would leave only the
-    // square root of the rounding to tell a null direction by).
-    let m = DMatrix::from_row_slice(np, np, &block(&out.p, n, ns)) / diffuse;
+    // In the diffuse start's whitened coordinates the covariance `M = D^-1
+    // P D^-1` has eigenvalue 1 where the data say nothing and `1 / l - 1`
+    // is the data's information elsewhere: decided there, to the
+    // precision of `M` (the information itself, as `P^-1 - D^-2`, would
+    // leave only the square root of the rounding to tell a null direction
+    // by).
+    let mut m = DMatrix::from_row_slice(np, np, &block(&out.p, n, ns));
+    for i in 0..np {
+        for j in 0..np {
+            m[(i, j)] /= diffuse[i] * diffuse[j];
+        }
+    }
     let eig = ((&m + m.transpose()) * 0.5).symmetric_eigen();
     let gain: Vec<f64> = eig.eigenvalues.iter().map(|l| (1.0 / l.max(f64::MIN_POSITIVE) - 1.0).max(0.0)).collect();
     let max = gain.iter().cloned().fold(0.0, f64::max);
@@ -382,12 +396,13 @@ pub fn information(
         if !(max > 0.0 && gain[k] > settings.rank_tol * max) {
             continue;
         }
-        let s = (gain[k] / diffuse).sqrt();
+        let s = gain[k].sqrt();
         for j in 0..np {
-            r[k * np + j] = s * eig.eigenvectors[(j, k)];
+            r[k * np + j] = s * eig.eigenvectors[(j, k)] / diffuse[j];
         }
     }
-    Ok((r, steps, observations))
+    let seconds = if steps > 1 { ss.time(steps - 1) - ss.time(0) } else { 0.0 };
+    Ok(Information { r, steps, observations, seconds })
 }
 
 /// `calc jacobian` of a state-space stage: at the steps nearest `times`

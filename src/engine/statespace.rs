@@ -145,9 +145,9 @@ pub struct StateSpace {
     row: Row,
     t: f64,
     /// The length of the step from the current row, and on a recording
-    /// the data at its end (the data are interpolated between).
+    /// the data half-way through it and at its end.
     step_dt: f64,
-    next: Option<Vec<f64>>,
+    next: Option<(Vec<f64>, Vec<f64>)>,
     /// Kept rows (`calc simulate`), when asked for.
     pub kept: Option<Table>,
     /// Per observation group, the sum of squared raw residuals at the
@@ -260,8 +260,9 @@ fn truth_transition(model: &Model, stage: &Stage, states: &[Slot], truth: &[f64]
 }
 
 /// A recording's samples as a state-space stage reads them: one step per
-/// sample, the data a step integrates interpolated linearly between its
-/// two samples (all of them are known), and, for a simulated recording,
+/// sample, the data a step integrates at its two samples and, half-way,
+/// the cubic through the four samples around (all of them are known), and,
+/// for a simulated recording,
 /// the true states: the equations integrated at the true parameters over
 /// the noise-free samples from the states' declared start.
 pub struct Recorded {
@@ -377,23 +378,44 @@ impl Recorded {
         }
     }
 
-    /// Row `k`, and the data at the end of its step (sample `k + 1`).
-    fn fill(&mut self, k: usize, row: &mut Row, next: &mut Vec<f64>) -> Result<(), Diagnostic> {
+    /// The data half-way through step `k` (from sample `k` to `k + 1`):
+    /// the cubic through samples `k - 1` to `k + 2`, `(-a + 9 b + 9 c - d)
+    /// / 16` (error of order `dt^4`: a vector turning by `w dt` a step
+    /// keeps its length, where the chord of linear interpolation is short
+    /// by `(w dt)^2 / 8`); linear at the first and last steps.
+    fn midpoint(samples: &RecordedSamples, map: &[(usize, usize, usize)], k: usize, mid: &mut Vec<f64>, width: usize) {
+        mid.clear();
+        mid.resize(width, f64::NAN);
+        let n = samples.len;
+        for (pos, comp, i) in map {
+            let col = &samples.channels[*pos].1[*comp];
+            mid[*i] = if k >= 1 && k + 2 < n {
+                (9.0 * (col[k] + col[k + 1]) - col[k - 1] - col[k + 2]) / 16.0
+            } else {
+                0.5 * (col[k] + col[k + 1])
+            };
+        }
+    }
+
+    /// Row `k`, and the data half-way through its step and at its end.
+    fn fill(&mut self, k: usize, row: &mut Row, next: &mut (Vec<f64>, Vec<f64>)) -> Result<(), Diagnostic> {
         row.time = self.time(k);
         row.controls.clear();
         row.controls.resize(self.n_controls, f64::NAN);
         Self::data(&self.samples, &self.map, k, &mut row.data, self.width);
         row.sigma.clone_from(&self.sigma);
         if k + 1 < self.samples.len {
-            Self::data(&self.samples, &self.map, k + 1, next, self.width);
+            Self::midpoint(&self.samples, &self.map, k, &mut next.0, self.width);
+            Self::data(&self.samples, &self.map, k + 1, &mut next.1, self.width);
         }
         let (t0, t1) = (self.time(k), if k + 1 < self.samples.len { self.time(k + 1) } else { f64::NAN });
         if let Some(tr) = &mut self.truth {
             // The truth at step k; then on to k + 1 over the clean samples.
             tr.states.extend_from_slice(&tr.x);
             if k + 1 < self.samples.len {
-                let (mut a, mut b) = (Vec::new(), Vec::new());
+                let (mut a, mut mid, mut b) = (Vec::new(), Vec::new(), Vec::new());
                 Self::data(&tr.clean, &self.map, k, &mut a, self.width);
+                Self::midpoint(&tr.clean, &self.map, k, &mut mid, self.width);
                 Self::data(&tr.clean, &self.map, k + 1, &mut b, self.width);
                 let mut next_x = vec![0.0; tr.x.len()];
                 match tr.kind {
@@ -402,7 +424,6 @@ impl Recorded {
                         next_x.copy_from_slice(&tr.f.out);
                     }
                     DynamicsKind::Continuous => {
-                        let mid: Vec<f64> = a.iter().zip(&b).map(|(x, y)| 0.5 * (x + y)).collect();
                         rk4_value(&mut tr.f, &tr.x, t0, t1 - t0, [&a, &mid, &b], &mut next_x);
                     }
                 }
@@ -496,7 +517,7 @@ impl StateSpace {
             Samples::Table(t) => t.rows.len(),
             Samples::Recording(r) => r.len(),
         };
-        let next = matches!(samples, Samples::Recording(_)).then(Vec::new);
+        let next = matches!(samples, Samples::Recording(_)).then(Default::default);
         Ok(StateSpace {
             states,
             free: free.to_vec(),
@@ -573,12 +594,10 @@ impl StateSpace {
         let n = z.len();
         let (t, dt) = (self.t, self.step_dt);
         let data = std::mem::take(&mut self.row.data);
-        // The data at the stages' times: held, or (a recording) linear
-        // between the step's two samples.
+        // The data at the stages' times: held, or (a recording) the
+        // step's samples and the cubic half-way between them.
         let (mid, end) = match &self.next {
-            Some(b) if b.len() == data.len() => {
-                (data.iter().zip(b).map(|(x, y)| 0.5 * (x + y)).collect::<Vec<f64>>(), b.clone())
-            }
+            Some((m, b)) if b.len() == data.len() => (m.clone(), b.clone()),
             _ => (data.clone(), data.clone()),
         };
         let at = [&data, &mid, &mid, &end];
@@ -663,7 +682,7 @@ impl System for StateSpace {
             Samples::Simulated(s) => s.fill(k, &mut self.row)?,
             Samples::Table(t) => self.row.clone_from(&t.rows[k]),
             Samples::Recording(r) => {
-                let next = self.next.get_or_insert_with(Vec::new);
+                let next = self.next.get_or_insert_with(Default::default);
                 r.fill(k, &mut self.row, next)?;
             }
         }

@@ -288,7 +288,8 @@ fn analyze_states(model: &Model, si: usize, point: &[f64], truth: &[f64]) -> Res
     let stage = &model.stages[si];
     let free = stage.estimate.clone();
     let n = free.len();
-    let (r, rows, observations) = crate::engine::filtered::information(model, si, point, truth)?;
+    let crate::engine::filtered::Information { r, steps: rows, observations, seconds } =
+        crate::engine::filtered::information(model, si, point, truth)?;
     let info = Info::new(&r, n).ok_or_else(|| Diagnostic::bug("the SVD of the information failed"))?;
     let cov = info.covariance();
     let bounds = |info: &Info, cov: &[f64]| bounds(info, cov, n);
@@ -315,10 +316,7 @@ fn analyze_states(model: &Model, si: usize, point: &[f64], truth: &[f64]) -> Res
     let correlated = correlated(&crlb, &cov, n);
     let smax = info.s.first().copied().unwrap_or(0.0);
     let smin = info.s.get(info.rank.saturating_sub(1)).copied().unwrap_or(0.0);
-    let total_time = match &stage.source {
-        StageSource::Time { start, end, .. } => end - start,
-        _ => 0.0,
-    };
+    let total_time = seconds;
     Ok(StageAnalysis {
         stage: stage.name.clone(),
         free,
