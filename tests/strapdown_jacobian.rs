@@ -40,7 +40,15 @@ fn point(m: &calc::Model, ss: &StateSpace, k: usize, d: &[f64]) -> Vec<f64> {
     let truth = ss.truth().unwrap();
     let mut z: Vec<f64> = truth[k * ns..(k + 1) * ns].to_vec();
     z.extend(ss.free.iter().map(|s| m.simulate.truth[*s]));
-    let scale = |i: usize| if i < 4 { 1e-3 } else if i < ns { 0.01 } else { m.slots[ss.free[i - ns]].prior_sigma.unwrap() };
+    let scale = |i: usize| {
+        if i < 4 {
+            1e-3
+        } else if i < ns {
+            0.01
+        } else {
+            m.slots[ss.free[i - ns]].prior_sigma.unwrap()
+        }
+    };
     for (i, v) in z.iter_mut().enumerate() {
         *v += d[i] * scale(i);
     }

@@ -146,11 +146,15 @@ pub(super) fn read_recordings(
     let end = last.map(|l| l + 1).unwrap_or(model.stages.len());
     let mut used: Vec<usize> = Vec::new();
     for st in &model.stages[..end] {
-        if let calc::lang::model::StageSource::Intervals { set, .. } = st.source {
-            let r = model.intervals[set].recording;
-            if !used.contains(&r) {
-                used.push(r);
-            }
+        let read = match st.source {
+            calc::lang::model::StageSource::Intervals { set, .. } => Some(model.intervals[set].recording),
+            calc::lang::model::StageSource::Recording { recording } => Some(recording),
+            _ => None,
+        };
+        if let Some(r) = read
+            && !used.contains(&r)
+        {
+            used.push(r);
         }
     }
     used.sort_unstable();

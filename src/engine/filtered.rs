@@ -12,14 +12,14 @@ use crate::base::noise::Stream;
 use crate::base::settings::SolverSpec;
 use crate::engine::data::Table;
 use crate::engine::problem::GroupSums;
-use crate::engine::solve::{SolveReport, Status, ekf};
 use crate::engine::recording::Samples as RecordedSamples;
+use crate::engine::solve::{SolveReport, Status, ekf};
 use crate::engine::statespace::{Recorded, Samples, Simulator, StateSpace};
-use std::sync::Arc;
 use crate::engine::verdict::{self, Verdict};
 use crate::lang::ir::Slot;
 use crate::lang::model::Model;
 use nalgebra::DMatrix;
+use std::sync::Arc;
 
 /// The states of a state-space stage at every step: estimate and standard
 /// deviation (smoothed, or filtered), and the truth where simulated.

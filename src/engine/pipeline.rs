@@ -620,7 +620,10 @@ impl<'m> Runner<'m> {
                 if data.is_some() {
                     return Err(Diagnostic::error(
                         Kind::Data,
-                        format!("stage `{}` reads recording `{}`; it takes no data file", stage.name, model.recordings[r].name),
+                        format!(
+                            "stage `{}` reads recording `{}`; it takes no data file",
+                            stage.name, model.recordings[r].name
+                        ),
                     )
                     .with_help(format!("give the recording a file: `--recording {}=FILE`", model.recordings[r].name)));
                 }

@@ -26,12 +26,12 @@ use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::noise::Stream;
 use crate::engine::data::{ChannelLayout, Row, Table, fmt_time, row_sigmas, stage_env, stage_expr};
 use crate::engine::recording::Samples as RecordedSamples;
-use std::sync::Arc;
 use crate::engine::solve::ekf::System;
 use crate::engine::tape::Tape;
 use crate::engine::tape::jac::{Plan, Workspace};
 use crate::lang::ir::{BinOp, Expr, Input, Slot};
 use crate::lang::model::{DynamicsKind, Model, NoiseForm, Stage, StageSource};
+use std::sync::Arc;
 
 /// Component offsets of the noise streams, beside the channels' (which
 /// use the layout's indices): process noise and the initial state.
@@ -305,7 +305,10 @@ impl Recorded {
             let Some(pos) = samples.channels.iter().position(|(k, _)| k == c) else {
                 return Err(Diagnostic::error(
                     Kind::Data,
-                    format!("stage `{}` reads `{}`, which recording `{}` does not hold", stage.name, model.channels[*c].name, rec.name),
+                    format!(
+                        "stage `{}` reads `{}`, which recording `{}` does not hold",
+                        stage.name, model.channels[*c].name, rec.name
+                    ),
                 )
                 .with_help(format!("add `data {} = COLUMNS` to the recording", model.channels[*c].name)));
             };
@@ -329,14 +332,8 @@ impl Recorded {
             .at(rec.span, "declared here")
             .with_help("give it a time column (`time COLUMN UNIT`) or a sample rate (`rate R`)"));
         }
-        let mut out = Recorded {
-            samples,
-            map,
-            sigma,
-            width: layout.width,
-            n_controls: model.controls.len(),
-            truth: None,
-        };
+        let mut out =
+            Recorded { samples, map, sigma, width: layout.width, n_controls: model.controls.len(), truth: None };
         if let Some(clean) = clean {
             let dynamics = stage.dynamics.as_ref().ok_or_else(|| Diagnostic::bug("states without dynamics"))?;
             let states: Vec<Slot> = dynamics.slots(model).collect();
@@ -428,10 +425,7 @@ impl Recorded {
                     }
                 }
                 if next_x.iter().any(|v| !v.is_finite()) {
-                    return Err(Diagnostic::error(
-                        Kind::Data,
-                        format!("the true states are not finite at t = {t1} s"),
-                    ));
+                    return Err(Diagnostic::error(Kind::Data, format!("the true states are not finite at t = {t1} s")));
                 }
                 tr.x = next_x;
             }

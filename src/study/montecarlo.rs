@@ -97,6 +97,7 @@ pub fn run_part(model: &Model, opts: &McOptions, shard: Shard) -> Result<McPart,
     // Every trial would see the same recorded samples: nothing to repeat.
     let recorded = |s: &&crate::lang::model::Stage| match s.source {
         StageSource::Intervals { set, .. } => model.recordings[model.intervals[set].recording].motion.is_none(),
+        StageSource::Recording { recording } => model.recordings[recording].motion.is_none(),
         _ => false,
     };
     if let Some(st) = model.stages.iter().take(last + 1).find(recorded) {
