@@ -105,8 +105,13 @@ fn check_model(name: &str, m: &Model, noise: &[f64], tfrac: f64) -> Result<(), T
     for (si, st) in m.stages.iter().enumerate() {
         // Stages on the intervals of a recording (here a simulated one)
         // take their rows from its samples through aggregates: their
-        // derivatives are checked in tests/motion.rs.
-        if matches!(st.source, calc::lang::model::StageSource::Intervals { .. }) {
+        // derivatives are checked in tests/motion.rs. Stages on every
+        // sample of one have states: the transition's and the
+        // observations' in tests/strapdown_jacobian.rs.
+        if matches!(
+            st.source,
+            calc::lang::model::StageSource::Intervals { .. } | calc::lang::model::StageSource::Recording { .. }
+        ) {
             continue;
         }
         let times: Option<Vec<f64>> = match st.source {

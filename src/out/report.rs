@@ -849,5 +849,18 @@ pub fn render_mc(mc: &McReport) -> String {
              estimates,\n  against the stage's covariance before `consider`\n",
         );
     }
+    for c in &mc.consistency {
+        out.push_str(&format!(
+            "stage {}: NEES {} on average over {} trials of {} estimates (chi2 {} on {} dof, p = {}: {})\n",
+            c.stage,
+            g(c.mean, 4),
+            c.trials,
+            c.parameters,
+            g(c.chi2, 5),
+            c.dof,
+            g(c.p, 2),
+            if c.p >= 0.05 { "the covariance holds" } else if c.mean > c.parameters as f64 { "the errors exceed the covariance" } else { "the covariance is pessimistic" }
+        ));
+    }
     out
 }

@@ -21,7 +21,7 @@ pub const MAX_BLOCKS: usize = 256;
 pub const PART_FORMAT: &str = "calc mc part";
 
 /// The version of the part format; [`merge`] refuses others.
-pub const PART_VERSION: u32 = 1;
+pub const PART_VERSION: u32 = 2;
 
 /// Trials per block: `trials / MAX_BLOCKS` rounded up, so a run has at
 /// most [`MAX_BLOCKS`] blocks. It depends on nothing but `trials`, so
@@ -217,6 +217,53 @@ impl Sums {
     }
 }
 
+/// The normalised estimation error squared of one stage, `e' P^-1 e` with
+/// `e` the error of its estimates against the truth and `P` the trial's
+/// covariance, summed over the trials that have both.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NeesSums {
+    #[serde(with = "bits")]
+    pub sum: f64,
+    pub trials: usize,
+    /// The stage's estimated unknowns.
+    pub dof: usize,
+}
+
+impl Default for NeesSums {
+    fn default() -> NeesSums {
+        NeesSums { sum: -0.0, trials: 0, dof: 0 }
+    }
+}
+
+impl NeesSums {
+    pub fn add(&mut self, nees: f64, dof: usize) {
+        self.sum += nees;
+        self.trials += 1;
+        self.dof = dof;
+    }
+
+    fn combine(&mut self, b: &NeesSums) {
+        self.sum += b.sum;
+        self.trials += b.trials;
+        self.dof = self.dof.max(b.dof);
+    }
+}
+
+/// Whether a stage's covariance holds over the trials, jointly: the mean
+/// NEES is the number of its unknowns if it does, and the sum over
+/// `trials` is chi-square on `trials * parameters` degrees of freedom.
+#[derive(Debug, Clone, Serialize)]
+pub struct StageNees {
+    pub stage: String,
+    pub parameters: usize,
+    pub trials: usize,
+    pub mean: f64,
+    pub chi2: f64,
+    pub dof: usize,
+    /// Two-sided: the chance of a sum this far from its mean, either way.
+    pub p: f64,
+}
+
 /// One block's trials reduced: counts, and sums per unknown in the order
 /// of [`McPart::params`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -227,6 +274,8 @@ pub struct Block {
     /// Trials that stopped at a stage that fits poorly.
     pub poor_fit: usize,
     pub sums: Vec<Sums>,
+    /// Per stage, in the order of [`McPart::stages`].
+    pub nees: Vec<NeesSums>,
 }
 
 /// What one shard of a Monte Carlo run found: the file of `calc mc
@@ -304,6 +353,9 @@ pub struct McReport {
     /// With a right noise model, about `p_min` per stage and trial.
     pub poor_fit: usize,
     pub params: Vec<McParam>,
+    /// Per stage with a truth for every estimate: the joint test of its
+    /// covariance.
+    pub consistency: Vec<StageNees>,
 }
 
 impl McPart {
@@ -402,6 +454,7 @@ pub fn merge(parts: &[(String, McPart)]) -> Result<McReport, Diagnostic> {
     sorted.sort_by_key(|p| p.shard.index);
     let p0 = sorted[0];
     let mut total = vec![Sums::default(); p0.params.len()];
+    let mut nees = vec![NeesSums::default(); p0.stages.len()];
     let (mut good, mut poor_fit) = (0, 0);
     for b in sorted.iter().flat_map(|p| &p.blocks) {
         good += b.good;
@@ -409,9 +462,38 @@ pub fn merge(parts: &[(String, McPart)]) -> Result<McReport, Diagnostic> {
         for (t, s) in total.iter_mut().zip(&b.sums) {
             t.combine(s);
         }
+        for (t, s) in nees.iter_mut().zip(&b.nees) {
+            t.combine(s);
+        }
     }
     let params = p0.params.iter().zip(&total).map(|(plan, acc)| finish(plan, acc, good)).collect();
-    Ok(McReport { model: p0.model.clone(), trials: p0.trials, failed: p0.trials - good - poor_fit, poor_fit, params })
+    let consistency = p0
+        .stages
+        .iter()
+        .zip(&nees)
+        .filter(|(_, n)| n.trials > 0 && n.dof > 0)
+        .map(|(stage, n)| {
+            let dof = n.trials * n.dof;
+            let (lo, hi) = (crate::base::special::chi2_cdf(n.sum, dof), crate::base::special::chi2_sf(n.sum, dof));
+            StageNees {
+                stage: stage.clone(),
+                parameters: n.dof,
+                trials: n.trials,
+                mean: n.sum / n.trials as f64,
+                chi2: n.sum,
+                dof,
+                p: (2.0 * lo.min(hi)).min(1.0),
+            }
+        })
+        .collect();
+    Ok(McReport {
+        model: p0.model.clone(),
+        trials: p0.trials,
+        failed: p0.trials - good - poor_fit,
+        poor_fit,
+        params,
+        consistency,
+    })
 }
 
 /// The statistics of one unknown from its sums over the `good` trials.
@@ -492,7 +574,7 @@ mod tests {
             block_trials: 1,
             shard: Shard { index: usize::MAX - 1, count: usize::MAX },
             params: vec![],
-            blocks: vec![Block { index: 0, good: usize::MAX, poor_fit: usize::MAX, sums: vec![] }],
+            blocks: vec![Block { index: 0, good: usize::MAX, poor_fit: usize::MAX, sums: vec![], nees: vec![] }],
         };
         assert!(merge(&[("a".into(), part.clone())]).is_err());
         part.shard = Shard { index: 0, count: 1 };

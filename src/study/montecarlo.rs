@@ -19,12 +19,12 @@ use crate::engine::pipeline::{Options, RunResult, Runner, StageResult};
 use crate::lang::ir::Slot;
 use crate::lang::model::{Model, StageSource};
 use crate::study::mc_reduce::{
-    Block, McPart, PART_FORMAT, PART_VERSION, ParamPlan, Shard, Sums, block_len, block_trials, n_blocks,
+    Block, McPart, NeesSums, PART_FORMAT, PART_VERSION, ParamPlan, Shard, Sums, block_len, block_trials, n_blocks,
 };
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
-pub use crate::study::mc_reduce::{McParam, McReport, TargetKind, merge};
+pub use crate::study::mc_reduce::{McParam, McReport, StageNees, TargetKind, merge};
 
 pub struct McOptions<'a> {
     pub trials: usize,
@@ -52,6 +52,24 @@ struct StageTrial {
     target: Option<Vec<f64>>,
     sigmas: Vec<f64>,
     truth: Vec<Option<f64>>,
+    /// `e' P^-1 e` against the truth, where every estimate has one and the
+    /// stage a covariance.
+    nees: Option<f64>,
+}
+
+/// The normalised estimation error squared of `values` against `truth`
+/// under `cov` (Cholesky; `None` if it is not positive definite).
+fn nees(values: &[f64], truth: &[Option<f64>], cov: Option<&crate::base::matrix::Matrix>) -> Option<f64> {
+    let cov = cov?;
+    let n = values.len();
+    if n == 0 || cov.rows() != n {
+        return None;
+    }
+    let e: Vec<f64> = values.iter().zip(truth).map(|(v, t)| t.map(|t| v - t)).collect::<Option<_>>()?;
+    let p = nalgebra::DMatrix::from_row_slice(n, n, cov.as_slice());
+    let ch = p.cholesky()?;
+    let x = ch.solve(&nalgebra::DVector::from_vec(e.clone()));
+    Some(e.iter().zip(x.iter()).map(|(a, b)| a * b).sum())
 }
 
 fn summarise(r: &RunResult, n_stages: usize) -> Trial {
@@ -60,11 +78,16 @@ fn summarise(r: &RunResult, n_stages: usize) -> Trial {
     let stages = r
         .stages
         .iter()
-        .map(|s| StageTrial {
-            values: s.free.iter().map(|f| s.values[*f]).collect(),
-            target: s.target.as_ref().map(|t| s.free.iter().map(|f| t[*f]).collect()),
-            sigmas: s.free.iter().map(|f| s.sigma(*f).unwrap_or(f64::NAN)).collect(),
-            truth: s.free.iter().map(|f| s.truth.as_ref().and_then(|t| t[*f])).collect(),
+        .map(|s| {
+            let values: Vec<f64> = s.free.iter().map(|f| s.values[*f]).collect();
+            let truth: Vec<Option<f64>> = s.free.iter().map(|f| s.truth.as_ref().and_then(|t| t[*f])).collect();
+            StageTrial {
+                nees: nees(&values, &truth, s.covariance.as_ref()),
+                target: s.target.as_ref().map(|t| s.free.iter().map(|f| t[*f]).collect()),
+                sigmas: s.free.iter().map(|f| s.sigma(*f).unwrap_or(f64::NAN)).collect(),
+                values,
+                truth,
+            }
         })
         .collect();
     Trial { ok, poor, stages }
@@ -186,7 +209,7 @@ pub fn run_part(model: &Model, opts: &McOptions, shard: Shard) -> Result<McPart,
         };
         for b in batch {
             let range = block_trials(opts.trials, b);
-            blocks.push(reduce(b, &done[range.start - trials.start..range.end - trials.start], &plans));
+            blocks.push(reduce(b, &done[range.start - trials.start..range.end - trials.start], &plans, n_stages));
         }
     }
     Ok(McPart {
@@ -209,8 +232,9 @@ pub fn run_part(model: &Model, opts: &McOptions, shard: Shard) -> Result<McPart,
 const BATCH: usize = 1024;
 
 /// One block's trials added up in trial order.
-fn reduce(index: usize, trials: &[Trial], plans: &[ParamPlan]) -> Block {
+fn reduce(index: usize, trials: &[Trial], plans: &[ParamPlan], n_stages: usize) -> Block {
     let mut sums = vec![Sums::default(); plans.len()];
+    let mut stage_nees = vec![NeesSums::default(); n_stages];
     let (mut good, mut poor_fit) = (0, 0);
     for t in trials {
         if t.poor {
@@ -224,8 +248,13 @@ fn reduce(index: usize, trials: &[Trial], plans: &[ParamPlan]) -> Block {
         for ((acc, plan), (st, j)) in sums.iter_mut().zip(plans).zip(per_param) {
             acc.add(plan, st.values[j], st.sigmas[j], st.truth[j], st.target.as_ref().map(|t| t[j]));
         }
+        for (acc, st) in stage_nees.iter_mut().zip(&t.stages) {
+            if let Some(n) = st.nees {
+                acc.add(n, st.values.len());
+            }
+        }
     }
-    Block { index, good, poor_fit, sums }
+    Block { index, good, poor_fit, sums, nees: stage_nees }
 }
 
 /// What the statistics of unknown `s` need from the noise-free run.
