@@ -137,3 +137,25 @@ fn one_axis_names_what_it_cannot_determine() {
     assert_eq!(out.status.code(), Some(3), "{stdout}");
     assert!(stdout.contains("not observable:") && stdout.contains("    ka[x]\n"), "{stdout}");
 }
+
+/// The filter's covariance of the 21 coefficients holds over Monte Carlo
+/// trials: the sum of `e' P^-1 e` over 24 trials is chi-square on 504
+/// degrees of freedom (its standard deviation 6 % of its mean, so a
+/// covariance 10 % too small or too large shows at about 3 sigma), and
+/// the mean of each coefficient's error is within 4 standard errors of
+/// zero. `calc mc --trials 200` gives the per-coefficient efficiencies the
+/// model's header quotes.
+#[test]
+fn the_covariance_holds_over_trials() {
+    let m = load(REFERENCE);
+    let opts = calc::study::montecarlo::McOptions { trials: 24, seed: None, threads: None, last: None, progress: None };
+    let r = calc::study::montecarlo::monte_carlo(&m, &opts).unwrap();
+    assert_eq!(r.failed + r.poor_fit, 0);
+    let c = &r.consistency[0];
+    assert_eq!((c.parameters, c.trials, c.dof), (21, 24, 504));
+    assert!(c.p > 0.001, "NEES {} on average over {} trials of 21: p = {}", c.mean, c.trials, c.p);
+    for p in &r.params {
+        let (bias, rms) = (p.bias.unwrap(), p.rms.unwrap());
+        assert!(bias.abs() < 4.0 * rms / (24f64).sqrt(), "{}: bias {bias:e}, RMS {rms:e}", p.name);
+    }
+}

@@ -590,11 +590,11 @@ impl StateSpace {
         let data = std::mem::take(&mut self.row.data);
         // The data at the stages' times: held, or (a recording) the
         // step's samples and the cubic half-way between them.
-        let (mid, end) = match &self.next {
-            Some((m, b)) if b.len() == data.len() => (m.clone(), b.clone()),
-            _ => (data.clone(), data.clone()),
+        let (mid, end): (&[f64], &[f64]) = match &self.next {
+            Some((m, b)) if b.len() == data.len() => (m, b),
+            _ => (&data, &data),
         };
-        let at = [&data, &mid, &mid, &end];
+        let at = [&data[..], mid, mid, end];
         match self.kind {
             DynamicsKind::Discrete => {
                 self.f.eval(z, &self.point, t, &data);
