@@ -3,9 +3,11 @@
 //! observations' `H`, checked against central finite differences at random
 //! points and snapshot at one step.
 
+mod common;
 use calc::base::noise::Stream;
 use calc::engine::solve::ekf::System;
 use calc::engine::statespace::{Samples, Simulator, StateSpace};
+use common::linearise;
 use proptest::prelude::*;
 
 /// A damped pendulum whose damping and length are estimated, seen through
@@ -45,17 +47,6 @@ fn system() -> (calc::Model, StateSpace) {
     let point = m.initial_values();
     let ss = StateSpace::new(&m, 0, &free, &point, &[], Samples::Simulated(Box::new(sim))).unwrap();
     (m, ss)
-}
-
-/// `[A B]` and `H` at `z`, after step `k` is read.
-fn linearise(ss: &mut StateSpace, z: &[f64]) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
-    let ns = ss.n_states();
-    let n = z.len();
-    let (mut x, mut phi, mut q) = (vec![0.0; ns], vec![0.0; ns * n], vec![0.0; ns]);
-    ss.propagate(z, &mut x, &mut phi, &mut q).unwrap();
-    let (mut r, mut h, mut g) = (Vec::new(), Vec::new(), Vec::new());
-    ss.observe(z, false, &mut r, &mut h, &mut g).unwrap();
-    (x, phi, r, h)
 }
 
 proptest! {

@@ -5,8 +5,10 @@
 //! against central differences at random points of the recording, and an
 //! insta snapshot at one step.
 
+mod common;
 use calc::engine::solve::ekf::System;
 use calc::engine::statespace::{Recorded, Samples, StateSpace};
+use common::linearise;
 use proptest::prelude::*;
 use std::sync::Arc;
 
@@ -19,17 +21,6 @@ fn system() -> (calc::Model, StateSpace) {
     let truth = m.truth_values();
     let ss = StateSpace::new(&m, 0, &free, &truth, &[], Samples::Recording(Box::new(rec))).unwrap();
     (m, ss)
-}
-
-/// `[A B]` and `H` at `z` for the step last read.
-fn linearise(ss: &mut StateSpace, z: &[f64]) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
-    let ns = ss.n_states();
-    let n = z.len();
-    let (mut x, mut phi, mut q) = (vec![0.0; ns], vec![0.0; ns * n], vec![0.0; ns]);
-    ss.propagate(z, &mut x, &mut phi, &mut q).unwrap();
-    let (mut r, mut h, mut g) = (Vec::new(), Vec::new(), Vec::new());
-    ss.observe(z, false, &mut r, &mut h, &mut g).unwrap();
-    (x, phi, r, h)
 }
 
 /// The state and parameters at step `k`: the true states there, the

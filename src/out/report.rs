@@ -859,7 +859,13 @@ pub fn render_mc(mc: &McReport) -> String {
             g(c.chi2, 5),
             c.dof,
             g(c.p, 2),
-            if c.p >= 0.05 { "the covariance holds" } else if c.mean > c.parameters as f64 { "the errors exceed the covariance" } else { "the covariance is pessimistic" }
+            if c.p >= 0.05 {
+                "the covariance holds"
+            } else if c.mean > c.parameters as f64 {
+                "the errors exceed the covariance"
+            } else {
+                "the covariance is pessimistic"
+            }
         ));
     }
     out

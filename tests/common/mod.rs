@@ -138,3 +138,16 @@ impl Drop for Scratch {
         let _ = std::fs::remove_file(&self.0);
     }
 }
+
+/// The transition `[A B]` and the whitened observations' `H` of a
+/// state-space stage at `z`, for the step last read: `(x, [A B], r, H)`.
+pub fn linearise(ss: &mut calc::engine::statespace::StateSpace, z: &[f64]) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>) {
+    use calc::engine::solve::ekf::System;
+    let ns = ss.n_states();
+    let n = z.len();
+    let (mut x, mut phi, mut q) = (vec![0.0; ns], vec![0.0; ns * n], vec![0.0; ns]);
+    ss.propagate(z, &mut x, &mut phi, &mut q).unwrap();
+    let (mut r, mut h, mut g) = (Vec::new(), Vec::new(), Vec::new());
+    ss.observe(z, false, &mut r, &mut h, &mut g).unwrap();
+    (x, phi, r, h)
+}
