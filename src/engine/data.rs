@@ -10,6 +10,7 @@
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::noise::Stream;
 use crate::engine::tape::Tape;
+use crate::engine::tape::jac::{Plan, Workspace};
 use crate::lang::ir::{Expr, Input, OwnedEnv, Substitution, Val, shared};
 use crate::lang::model::{Model, Noise, Samples, Stage, StageSource};
 
@@ -371,8 +372,14 @@ pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &
 }
 
 /// A time-series stage's samples, computed on demand.
+///
+/// Samples on the grid are computed [`SIM_BATCH`] at a time in the tape's
+/// vector lanes ([`Plan::eval_batch`] with no free inputs, whose values
+/// equal [`Tape::eval_f64`]'s bit for bit), since rows are read in order.
 pub struct SimulatedSeries {
     tape: Tape,
+    plan: Plan,
+    ws: Workspace,
     layout: ChannelLayout,
     channels: Vec<(usize, usize)>,
     noise: Vec<f64>,
@@ -382,10 +389,15 @@ pub struct SimulatedSeries {
     step: f64,
     n: u64,
     nc: usize,
-    regs: Vec<f64>,
     inputs: Vec<f64>,
     out: Vec<f64>,
+    /// Channel values of the samples `cached.start..cached.end`.
+    cached: std::ops::Range<usize>,
+    cache: Vec<f64>,
 }
+
+/// Samples simulated together.
+const SIM_BATCH: usize = 256;
 
 impl SimulatedSeries {
     pub fn new(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<SimulatedSeries, Diagnostic> {
@@ -402,9 +414,10 @@ impl SimulatedSeries {
         let sig = row_sigmas(model, stage, step);
         let channels = stage.channels.iter().map(|c| (*c, model.channels[*c].len())).collect();
         let n_out = tape.n_outputs();
-        let n_in = tape.inputs.len();
         Ok(SimulatedSeries {
+            plan: Plan::new(&tape, &[]),
             tape,
+            ws: Workspace::default(),
             layout,
             channels,
             noise: sig,
@@ -414,10 +427,20 @@ impl SimulatedSeries {
             step,
             n: sample_count(stage),
             nc: model.controls.len(),
-            regs: Vec::new(),
-            inputs: vec![0.0; n_in],
+            inputs: Vec::new(),
             out: vec![0.0; n_out],
+            cached: 0..0,
+            cache: Vec::new(),
         })
+    }
+
+    /// The tape's inputs at time `t` (only the time is an input of a
+    /// simulated series; the others do not occur).
+    fn push_inputs(tape: &Tape, t: f64, inputs: &mut Vec<f64>) {
+        inputs.extend(tape.inputs.iter().map(|i| match i {
+            Input::Time => t,
+            _ => f64::NAN,
+        }));
     }
 }
 
@@ -431,8 +454,21 @@ impl RowSource for SimulatedSeries {
     }
 
     fn fill(&mut self, k: usize, row: &mut Row) {
+        if !self.cached.contains(&k) {
+            let end = (k + SIM_BATCH).min(self.len()).max(k + 1);
+            self.inputs.clear();
+            for j in k..end {
+                Self::push_inputs(&self.tape, self.start + j as f64 * self.step, &mut self.inputs);
+            }
+            let no = self.out.len();
+            self.cache.resize((end - k) * no, 0.0);
+            self.plan.eval_batch(&mut self.ws, &self.inputs, end - k, &mut self.cache, &mut []);
+            self.cached = k..end;
+        }
+        let no = self.out.len();
+        let o = (k - self.cached.start) * no;
         let t = self.start + k as f64 * self.step;
-        self.fill_at(k, t, row);
+        self.emit(k, t, &self.cache[o..o + no], row);
     }
 }
 
@@ -440,13 +476,14 @@ impl SimulatedSeries {
     /// Sample `k`'s noise at time `t` (off the grid for noise-free
     /// evaluation at chosen times).
     pub fn fill_at(&mut self, k: usize, t: f64, row: &mut Row) {
-        for (j, i) in self.tape.inputs.iter().enumerate() {
-            self.inputs[j] = match i {
-                Input::Time => t,
-                _ => f64::NAN,
-            };
-        }
-        self.tape.eval_f64(&self.inputs, &mut self.regs, &mut self.out);
+        self.inputs.clear();
+        Self::push_inputs(&self.tape, t, &mut self.inputs);
+        self.plan.eval_batch(&mut self.ws, &self.inputs, 1, &mut self.out, &mut []);
+        self.emit(k, t, &self.out, row);
+    }
+
+    /// The row of sample `k` at time `t` from its noise-free channel values.
+    fn emit(&self, k: usize, t: f64, values: &[f64], row: &mut Row) {
         row.controls.clear();
         row.controls.resize(self.nc, f64::NAN);
         row.time = t;
@@ -459,7 +496,7 @@ impl SimulatedSeries {
         for (c, n) in &self.channels {
             for j in 0..*n {
                 let idx = self.layout.offsets[*c] + j;
-                let mut v = self.out[o + j];
+                let mut v = values[o + j];
                 if self.noisy && self.noise[idx].is_finite() {
                     let z = match pair {
                         Some((p, z)) if p == idx / 2 => z,

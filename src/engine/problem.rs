@@ -303,6 +303,20 @@ impl Problem {
         let est_cov = estimate_covariance(&self.est_cols, &self.estimate_cov);
         let n_out = self.tape.n_outputs();
         let total = rows.len();
+        // Inputs that are the same in every row, looked up once.
+        let fixed: Vec<Option<f64>> = self
+            .tape
+            .inputs
+            .iter()
+            .map(|i| match *i {
+                Input::Param(s) => Some(point[s]),
+                Input::Estimate(st, s) => {
+                    Some(self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s]))
+                }
+                Input::Sigma(_) => Some(f64::NAN),
+                _ => None,
+            })
+            .collect();
         let mut start = 0;
         while start < total {
             // Rows are evaluated BATCH at a time (the tape evaluator runs
@@ -314,19 +328,18 @@ impl Problem {
             self.inputs.clear();
             for (k, row) in self.batch[..m].iter_mut().enumerate() {
                 rows.fill(start + k, row);
-                for i in &self.tape.inputs {
-                    self.inputs.push(match *i {
-                        Input::Param(s) => point[s],
-                        Input::Control(c) => row.controls.get(c).copied().unwrap_or(f64::NAN),
-                        Input::Channel(c, k) => row.data.get(self.layout.offsets[c] + k).copied().unwrap_or(f64::NAN),
-                        Input::Time => row.time,
-                        Input::Estimate(st, s) => {
-                            self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s])
+                for (i, f) in self.tape.inputs.iter().zip(&fixed) {
+                    self.inputs.push(match (*i, *f) {
+                        (_, Some(v)) => v,
+                        (Input::Control(c), _) => row.controls.get(c).copied().unwrap_or(f64::NAN),
+                        (Input::Channel(c, k), _) => {
+                            row.data.get(self.layout.offsets[c] + k).copied().unwrap_or(f64::NAN)
                         }
-                        Input::Sigma(_) => f64::NAN,
-                        Input::Aggregate(a, j) => {
+                        (Input::Time, _) => row.time,
+                        (Input::Aggregate(a, j), _) => {
                             self.aggregator.as_ref().map_or(f64::NAN, |ag| ag.value(a, start + k, j))
                         }
+                        (Input::Param(_) | Input::Estimate(..) | Input::Sigma(_), None) => f64::NAN,
                     });
                 }
             }

@@ -125,19 +125,16 @@ impl Info {
     }
 }
 
-/// The whitened information factor of `stage` with `free` unknowns.
+/// The whitened information factor of `stage` with `free` unknowns, from
+/// one pass over its rows.
 fn factor(
     model: &Model,
     si: usize,
     free: &[Slot],
     point: &[f64],
     rows: &mut dyn RowSource,
-    with_priors: bool,
 ) -> Result<(Vec<f64>, usize), Diagnostic> {
     let mut p = Problem::new(model, si, free, point)?;
-    if with_priors {
-        p.add_declared_priors(model);
-    }
     let n = free.len();
     let mut acc = Accumulator::new(n);
     let x: Vec<f64> = free.iter().map(|s| point[*s]).collect();
@@ -148,6 +145,28 @@ fn factor(
     })?;
     let f = acc.finish();
     Ok((f.r, f.rows))
+}
+
+/// The factor of the information of the columns `cols` of a problem whose
+/// whole information factor (`n x n`) is `r`, with `extra` rows (priors)
+/// over those columns appended. The information of a subset of columns is
+/// the same sub-block of `J'J = R'R` whichever other columns were free, so
+/// one pass over the data serves every subset (a held parameter's column
+/// does not depend on which others are held).
+fn sub_factor(r: &[f64], n: usize, cols: &[usize], extra: &[Vec<f64>]) -> Vec<f64> {
+    let k = cols.len();
+    let mut acc = Accumulator::new(k);
+    let mut row = vec![0.0; k];
+    for i in 0..n {
+        for (j, c) in cols.iter().enumerate() {
+            row[j] = r[i * n + c];
+        }
+        acc.push(&row, 0.0);
+    }
+    for e in extra {
+        acc.push(e, 0.0);
+    }
+    acc.finish().r
 }
 
 /// Analyses one stage.
@@ -177,7 +196,16 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
     };
     let free = stage.estimate.clone();
     let n = free.len();
-    let (r, m) = factor(model, si, &free, &point, rows.as_mut(), false)?;
+    // Held parameters the residuals read: could the stage estimate them?
+    // One pass over the data with them free as well gives the information
+    // of every subset the analysis asks about.
+    let probe = Problem::new(model, si, &(0..model.slots.len()).collect::<Vec<_>>(), &point)?;
+    let read: Vec<Slot> = probe.reads_params();
+    let held_read: Vec<Slot> = read.iter().copied().filter(|s| !free.contains(s)).collect();
+    let all: Vec<Slot> = free.iter().chain(&held_read).copied().collect();
+    let (r_all, m) = factor(model, si, &all, &point, rows.as_mut())?;
+    let own: Vec<usize> = (0..n).collect();
+    let r = sub_factor(&r_all, all.len(), &own, &[]);
     let info = Info::new(&r, n).ok_or_else(|| Diagnostic::bug("the SVD of the information failed"))?;
     let null = info.null();
     let cov = info.covariance();
@@ -186,7 +214,16 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
     let crlb = bounds(&info, &cov);
     let has_priors = free.iter().any(|s| model.slots[*s].prior_sigma.is_some());
     let (rank_with_priors, crlb_with_priors) = if has_priors {
-        let (rp, _) = factor(model, si, &free, &point, rows.as_mut(), true)?;
+        // The declared priors (`param ... prior SIGMA`): one row `1/SIGMA`
+        // on each unknown that has one.
+        let priors: Vec<Vec<f64>> = free
+            .iter()
+            .enumerate()
+            .filter_map(|(k, s)| {
+                model.slots[*s].prior_sigma.map(|sig| (0..n).map(|j| if j == k { 1.0 / sig } else { 0.0 }).collect())
+            })
+            .collect();
+        let rp = sub_factor(&r_all, all.len(), &own, &priors);
         let ip = Info::new(&rp, n).ok_or_else(|| Diagnostic::bug("the SVD of the information failed"))?;
         let cp = ip.covariance();
         (ip.rank, bounds(&ip, &cp))
@@ -195,14 +232,10 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
     };
     let priors_from = stage.prior_from.iter().map(|s| model.stages[*s].name.clone()).collect();
     let correlated = correlated(&crlb, &cov, n);
-    // Held parameters the residuals read: could the stage estimate them?
-    let probe = Problem::new(model, si, &(0..model.slots.len()).collect::<Vec<_>>(), &point)?;
-    let read: Vec<Slot> = probe.reads_params();
     let mut held = Vec::new();
-    for s in read.iter().copied().filter(|s| !free.contains(s)) {
-        let mut f2 = free.clone();
-        f2.push(s);
-        let (r2, _) = factor(model, si, &f2, &point, rows.as_mut(), false)?;
+    for (h, s) in held_read.iter().copied().enumerate() {
+        let cols: Vec<usize> = (0..n).chain([n + h]).collect();
+        let r2 = sub_factor(&r_all, all.len(), &cols, &[]);
         let Some(i2) = Info::new(&r2, n + 1) else { continue };
         let estimable = i2.rank == info.rank + 1;
         let trades_with = (!estimable).then(|| {
