@@ -754,12 +754,21 @@ fn finite(wr: &[f64], wj: &[f64]) -> bool {
 /// Solves `L Y = B` in place for `B` with `cols` columns (row-major).
 fn forward_solve(l: &[f64], n: usize, b: &mut [f64], cols: usize) {
     for i in 0..n {
-        for c in 0..cols {
-            let mut s = b[i * cols + c];
-            for k in 0..i {
-                s -= l[i * n + k] * b[k * cols + c];
+        let (done, rest) = b.split_at_mut(i * cols);
+        let bi = &mut rest[..cols];
+        // Row by row over the columns (vectorised); the zeros of `l` (a
+        // diagonal covariance has only zeros off the diagonal) skipped.
+        for k in 0..i {
+            let lik = l[i * n + k];
+            if lik != 0.0 {
+                for (x, y) in bi.iter_mut().zip(&done[k * cols..(k + 1) * cols]) {
+                    *x -= lik * y;
+                }
             }
-            b[i * cols + c] = s / l[i * n + i];
+        }
+        let d = l[i * n + i];
+        for x in bi.iter_mut() {
+            *x /= d;
         }
     }
 }

@@ -304,13 +304,25 @@ impl Triangular {
         if (0..n).any(|i| !(r[i * n + i].is_finite() && r[i * n + i] != 0.0)) {
             return None;
         }
-        // Solve R X = I column by column (X upper triangular).
+        // Solve R X = I row by row from the bottom (X upper triangular):
+        // row i of X is (e_i - sum_k>i r_ik X_k) / r_ii, whole rows at a
+        // time so that the sums run along contiguous memory.
         let mut rinv = vec![0.0; n * n];
-        for j in 0..n {
-            rinv[j * n + j] = 1.0 / r[j * n + j];
-            for i in (0..j).rev() {
-                let s: f64 = (i + 1..=j).map(|k| r[i * n + k] * rinv[k * n + j]).sum();
-                rinv[i * n + j] = -s / r[i * n + i];
+        for i in (0..n).rev() {
+            let (head, below) = rinv.split_at_mut((i + 1) * n);
+            let xi = &mut head[i * n..];
+            for k in i + 1..n {
+                let rik = r[i * n + k];
+                if rik != 0.0 {
+                    for (x, y) in xi[k..].iter_mut().zip(&below[(k - i - 1) * n + k..(k - i) * n]) {
+                        *x -= rik * y;
+                    }
+                }
+            }
+            let d = r[i * n + i];
+            xi[i] = 1.0 / d;
+            for x in xi[i + 1..].iter_mut() {
+                *x /= d;
             }
         }
         let t = Triangular { n, rinv };
