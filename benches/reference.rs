@@ -3,10 +3,12 @@
 //!
 //! * `reference/run` (`calc run`) and `reference/analyze` (`calc analyze`:
 //!   the Cramer-Rao analysis of every stage at the truth);
-//! * `time_series/attitude_stage`: the attitude stage alone (48 h at 1 Hz,
-//!   172,801 samples simulated, whitened and factored in one streaming
-//!   pass per iteration), beside `time_series/memory_pass`, one pass over
-//!   the same number of samples of its two channels held in memory;
+//! * `time_series/system_level`: the run up to the attitude stage, whose
+//!   time is that of the two system-level stages on 48 h at 1 Hz (172,801
+//!   samples simulated, whitened and factored in one streaming pass per
+//!   iteration; the device-level stages before them take about 1%),
+//!   beside `time_series/memory_pass`, one pass over as many samples of
+//!   four values held in memory;
 //! * `mc_reference/2_threads`: Monte Carlo trials of the whole three-stage
 //!   method (throughput in trials/s).
 //!
@@ -46,11 +48,10 @@ fn bench(c: &mut Criterion) {
     g.finish();
     ratio::report("reference", "analyze", "run");
 
-    // The attitude stage from the initial values (it reads no estimate).
     let att = model.stage("attitude").expect("a stage `attitude`");
-    let one = Options { first: Some(att), last: Some(att), ..Options::default() };
-    let r = run(&model, &one).expect("the attitude stage runs");
-    let rows = r.stages[0].n_rows;
+    let one = Options { last: Some(att), ..Options::default() };
+    let r = run(&model, &one).expect("the system-level stages run");
+    let rows = r.stages.last().expect("stages ran").n_rows;
     assert_eq!(rows, 172_801, "48 h at 1 Hz, both ends");
     // The samples' two channels (a 3-vector and time) as a pass over
     // memory would read them.
@@ -58,7 +59,7 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("time_series");
     g.sample_size(10);
     g.throughput(Throughput::Elements(rows as u64));
-    g.bench_function("attitude_stage", |b| b.iter(|| black_box(run(&model, &one).expect("runs"))));
+    g.bench_function("system_level", |b| b.iter(|| black_box(run(&model, &one).expect("runs"))));
     g.bench_function("memory_pass", |b| {
         b.iter(|| {
             let mut acc = [0.0; 4];
@@ -71,7 +72,7 @@ fn bench(c: &mut Criterion) {
         })
     });
     g.finish();
-    ratio::report("time_series", "attitude_stage", "memory_pass");
+    ratio::report("time_series", "system_level", "memory_pass");
 
     const TRIALS: usize = 4;
     let mut g = c.benchmark_group("mc_reference");

@@ -31,15 +31,19 @@ pub fn analyze(file: &std::path::Path, stage: Option<&str>, point: Point, format
             .collect(),
     };
     let mut reports = Vec::new();
-    for si in stages {
+    let busy = super::Busy::start(&model.name);
+    for (k, si) in stages.iter().copied().enumerate() {
+        busy.say(format!("analysing stage {} ({} of {})", model.stages[si].name, k + 1, stages.len()));
         match analyze_stage(&model, si, at(point)) {
             Ok(a) => reports.push(AnalysisReport::new(&model, &a)),
             Err(d) => {
+                drop(busy);
                 eprint!("{}", d.render(&sources));
                 return super::error_code(&d);
             }
         }
     }
+    drop(busy);
     match format {
         Format::Json => super::out(
             &(serde_json::to_string_pretty(&serde_json::json!({ "model": model.name, "stages": reports }))

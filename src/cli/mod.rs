@@ -407,6 +407,60 @@ pub fn summary(diags: &[calc::Diagnostic]) -> String {
     format!("{n} error{} found", if n == 1 { "" } else { "s" })
 }
 
+/// Progress for a person watching a long command: a spinner on stderr
+/// with the model, the stage running and the time so far; nothing at all
+/// when stderr is not a terminal (a script or a pipe). Cleared when dropped.
+pub(crate) struct Busy(Option<indicatif::ProgressBar>);
+
+impl Busy {
+    pub(crate) fn start(what: &str) -> Busy {
+        use std::io::IsTerminal;
+        Busy(std::io::stderr().is_terminal().then(|| {
+            let b = indicatif::ProgressBar::new_spinner();
+            b.set_style(
+                indicatif::ProgressStyle::with_template("{spinner} {msg} ({elapsed})")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+            );
+            b.set_message(what.to_string());
+            b.enable_steady_tick(std::time::Duration::from_millis(120));
+            b
+        }))
+    }
+
+    /// Shows `msg` in place of what it showed.
+    pub(crate) fn say(&self, msg: String) {
+        if let Some(b) = &self.0 {
+            b.set_message(msg);
+        }
+    }
+
+    /// Runs the pipeline, naming each stage as it starts.
+    pub(crate) fn run(
+        self,
+        model: &calc::Model,
+        opts: &mut calc::engine::pipeline::Options,
+    ) -> Result<calc::engine::pipeline::RunResult, calc::Diagnostic> {
+        if let Some(b) = self.0.clone() {
+            let names: Vec<String> = model.stages.iter().map(|s| s.name.clone()).collect();
+            let n = names.len();
+            opts.on_stage = calc::engine::pipeline::OnStage(Some(std::sync::Arc::new(move |si: usize| {
+                b.set_message(format!("stage {} ({} of {n})", names[si], si + 1));
+            })));
+        }
+        let r = calc::engine::pipeline::run(model, opts);
+        opts.on_stage = calc::engine::pipeline::OnStage::default();
+        r
+    }
+}
+
+impl Drop for Busy {
+    fn drop(&mut self) {
+        if let Some(b) = &self.0 {
+            b.finish_and_clear();
+        }
+    }
+}
+
 /// Refuses to write `out` over a file the command reads (the model, its
 /// imports, data, recordings, the calibration file): nothing the user had
 /// is lost to a slip such as `--save m.cal`. A file that does not exist yet

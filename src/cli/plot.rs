@@ -52,9 +52,9 @@ pub fn run(args: PlotArgs) -> i32 {
     // after the run and reduced for drawing as they come.
     let stage = &model.stages[si];
     let series = stage.source.is_time() && stage.sets.is_empty() && stage.dynamics.is_none() && !data.contains_key(&si);
-    let opts =
+    let mut opts =
         Options { seed: args.inputs.seed, last: Some(si), keep_rows: !series, data, recordings, ..Options::default() };
-    let result = match super::run::run_to(&model, &sources, &opts, si) {
+    let result = match super::run::run_to(&model, &sources, &mut opts, si) {
         Ok(r) => r,
         Err(c) => return c,
     };

@@ -51,8 +51,8 @@ pub fn run(args: ReportArgs) -> i32 {
             return exit::USAGE;
         }
     };
-    let opts = Options { seed: args.inputs.seed, keep_rows: true, data, recordings, ..Options::default() };
-    let result = match run_warned(&model, &sources, &opts, &mut warnings, args.inputs.deny_warnings) {
+    let mut opts = Options { seed: args.inputs.seed, keep_rows: true, data, recordings, ..Options::default() };
+    let result = match run_warned(&model, &sources, &mut opts, &mut warnings, args.inputs.deny_warnings) {
         Ok(r) => r,
         Err(c) => return c,
     };

@@ -243,7 +243,7 @@ pub fn run(args: RunArgs) -> i32 {
             return c;
         }
     }
-    let result = match run_warned(&model, &sources, &opts, &mut warnings, args.inputs.deny_warnings) {
+    let result = match run_warned(&model, &sources, &mut opts, &mut warnings, args.inputs.deny_warnings) {
         Ok(r) => r,
         Err(c) => return c,
     };
@@ -331,8 +331,13 @@ pub(super) fn failure(model: &Model, s: &pipeline::StageResult) -> String {
 
 /// Runs the stages up to `si` (`opts.last`), printing what stops it:
 /// the run, whose last stage result is `si`'s.
-pub(super) fn run_to(model: &Model, sources: &Sources, opts: &Options, si: usize) -> Result<pipeline::RunResult, i32> {
-    let result = pipeline::run(model, opts).map_err(|d| {
+pub(super) fn run_to(
+    model: &Model,
+    sources: &Sources,
+    opts: &mut Options,
+    si: usize,
+) -> Result<pipeline::RunResult, i32> {
+    let result = super::Busy::start(&model.name).run(model, opts).map_err(|d| {
         eprint!("{}", d.render(sources));
         super::error_code(&d)
     })?;
@@ -381,8 +386,8 @@ pub fn simulate(
     // not kept: its samples are made again and written as they come.
     let series =
         model.stages[si].source.is_time() && model.stages[si].sets.is_empty() && model.stages[si].dynamics.is_none();
-    let opts = Options { seed, last: Some(si), keep_rows: !series, ..Options::default() };
-    let result = match run_to(&model, &sources, &opts, si) {
+    let mut opts = Options { seed, last: Some(si), keep_rows: !series, ..Options::default() };
+    let result = match run_to(&model, &sources, &mut opts, si) {
         Ok(r) => r,
         Err(c) => return c,
     };
@@ -440,11 +445,11 @@ fn simulate_recording(model: &Model, sources: &Sources, name: &str, seed: Option
 pub(super) fn run_warned(
     model: &Model,
     sources: &Sources,
-    opts: &Options,
+    opts: &mut Options,
     warnings: &mut Vec<calc::Diagnostic>,
     deny: bool,
 ) -> Result<calc::engine::pipeline::RunResult, i32> {
-    let result = match pipeline::run(model, opts) {
+    let result = match super::Busy::start(&model.name).run(model, opts) {
         Ok(r) => r,
         Err(d) => {
             eprint!("{}", d.render(sources));

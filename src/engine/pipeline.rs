@@ -53,6 +53,18 @@ pub struct Options {
     /// offsets): what they would estimate given what came before
     /// ([`StageResult::target`]; `calc mc` compares with it).
     pub targets: Vec<usize>,
+    /// Told the index of each stage as it starts (a progress display).
+    pub on_stage: OnStage,
+}
+
+/// A callback told each stage as it starts; none by default.
+#[derive(Clone, Default)]
+pub struct OnStage(pub Option<Arc<dyn Fn(usize) + Send + Sync>>);
+
+impl std::fmt::Debug for OnStage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() { "OnStage(Some)" } else { "OnStage(None)" })
+    }
 }
 
 /// Which intervals a stage on a detected interval set used: the threshold
@@ -158,6 +170,8 @@ pub fn run(model: &Model, opts: &Options) -> Result<RunResult, Diagnostic> {
 pub struct Runner<'m> {
     model: &'m Model,
     problems: HashMap<usize, Problem>,
+    /// By stage, its problem with the considered parameters free too.
+    considering: HashMap<usize, Problem>,
     /// Channel tapes by stage and the control offsets they bake in.
     tapes: Vec<(usize, Vec<u64>, Tape)>,
     /// Recordings read by this runner (those `Options` did not supply).
@@ -176,6 +190,7 @@ impl<'m> Runner<'m> {
         Runner {
             model,
             problems: HashMap::new(),
+            considering: HashMap::new(),
             tapes: Vec::new(),
             samples: HashMap::new(),
             candidates: HashMap::new(),
@@ -340,6 +355,9 @@ impl<'m> Runner<'m> {
         let last = opts.last.unwrap_or(model.stages.len() - 1);
         warnings.extend(crate::engine::plausible::angles(model, opts.first.unwrap_or(0), last));
         for si in opts.first.unwrap_or(0)..=last.min(model.stages.len() - 1) {
+            if let Some(f) = &opts.on_stage.0 {
+                f(si);
+            }
             let before = opts.targets.contains(&si).then(|| (offsets.clone(), truth_shift.clone()));
             let mut r = self.run_stage(si, opts, &results, &mut offsets, &mut truth_shift, &mut warnings)?;
             if let Some((mut off, mut shift)) = before
@@ -850,9 +868,18 @@ impl<'m> Runner<'m> {
         // J' J_c over the data at the estimate.
         let mut ext: Vec<Slot> = ctx.free.to_vec();
         ext.extend(&stage.consider);
-        let mut problem = Problem::new(model, ctx.si, &ext, values)?;
+        // Compiled once per stage, like the stage's own problem.
+        let estimate_cov = self.problems.get(&ctx.si).map(|q| q.estimate_cov.clone()).unwrap_or_default();
+        let mut problem = match self.considering.remove(&ctx.si) {
+            Some(mut p) => {
+                p.set_point(values);
+                p
+            }
+            None => Problem::new(model, ctx.si, &ext, values)?,
+        };
         problem.estimates = ctx.estimates.to_vec();
-        problem.estimate_cov = self.problems.get(&ctx.si).map(|q| q.estimate_cov.clone()).unwrap_or_default();
+        problem.estimate_cov = estimate_cov;
+        problem.aggregator = None;
         if let StageSource::Intervals { set, rows: kind } = stage.source {
             let samples = self.set_samples(set, opts)?;
             let cands = self.interval_candidates(set, &samples)?;
@@ -896,6 +923,7 @@ impl<'m> Runner<'m> {
                 }
             }
         })?;
+        self.considering.insert(ctx.si, problem);
         // With `sigma auto` C carries the variance factor, which the
         // unit-weight B does not.
         let unscale = report.variance_factor.map_or(1.0, |f| if f > 0.0 { 1.0 / f } else { 1.0 });

@@ -234,6 +234,20 @@ pub fn svd(a: &[f64], m: usize, n: usize) -> Option<(Vec<f64>, Vec<f64>, Vec<f64
     Some((uu, s, vv))
 }
 
+/// The singular values of a row-major m x n matrix, in decreasing order:
+/// [`svd`] without its vectors. `None` as for [`svd`].
+pub fn singular_values(a: &[f64], m: usize, n: usize) -> Option<Vec<f64>> {
+    if m == 0 || n == 0 {
+        return Some(Vec::new());
+    }
+    if a.iter().any(|x| !x.is_finite()) {
+        return None;
+    }
+    let svd = DMatrix::from_row_slice(m, n, a).try_svd(false, false, f64::EPSILON, 100 * (m + n) * m.min(n))?;
+    let s: Vec<f64> = svd.singular_values.iter().copied().collect();
+    s.iter().all(|x| x.is_finite()).then_some(s)
+}
+
 /// `A' A` of a row-major m x n matrix.
 pub fn gram(a: &[f64], m: usize, n: usize) -> Vec<f64> {
     let mut g = vec![0.0; n * n];

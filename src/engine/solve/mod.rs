@@ -148,7 +148,7 @@ pub fn data_alone(
     let r = accumulate(p, rows, x);
     p.priors = priors;
     let (f, sums) = r?;
-    Ok((Analysis::new(&f.r, n, n, rank_tol).map(|a| a.rank).unwrap_or(0), sums))
+    Ok((Analysis::rank(&f.r, n, rank_tol).unwrap_or(0), sums))
 }
 
 /// [`accumulate`] at a trial point: `None` where the model is not finite
@@ -189,6 +189,26 @@ pub(crate) struct Analysis {
 
 impl Analysis {
     pub fn new(r: &[f64], m: usize, n: usize, rank_tol: f64) -> Option<Analysis> {
+        let (d, sq, rows) = Self::scaled(r, m, n);
+        let (u, s, v) = svd(&sq, rows, n)?;
+        let rank = Self::count(&s, rank_tol);
+        Some(Analysis { n, d, u, s, v, rank })
+    }
+
+    /// The rank [`Analysis::new`] finds in the n x n factor `r`, without
+    /// the singular vectors: the triangular certificate where it holds,
+    /// else the singular values alone (a third of the SVD's work).
+    pub fn rank(r: &[f64], n: usize, rank_tol: f64) -> Option<usize> {
+        if Triangular::new(r, n, rank_tol).is_some() {
+            return Some(n);
+        }
+        let (_, sq, rows) = Self::scaled(r, n, n);
+        Some(Self::count(&linalg::singular_values(&sq, rows, n)?, rank_tol))
+    }
+
+    /// The column norms of `r` and `r` with its columns scaled to unit
+    /// norm, padded to square so that V is complete (n x n).
+    fn scaled(r: &[f64], m: usize, n: usize) -> (Vec<f64>, Vec<f64>, usize) {
         let mut d = vec![0.0; n];
         for i in 0..m {
             for k in 0..n {
@@ -196,15 +216,17 @@ impl Analysis {
             }
         }
         let d: Vec<f64> = d.iter().map(|x| if *x > 0.0 { x.sqrt() } else { 1.0 }).collect();
-        let scaled: Vec<f64> = (0..m * n).map(|i| r[i] / d[i % n]).collect();
-        // Pad to square so that V is complete (n x n).
         let rows = m.max(n);
         let mut sq = vec![0.0; rows * n];
-        sq[..m * n].copy_from_slice(&scaled);
-        let (u, s, v) = svd(&sq, rows, n)?;
+        for (i, v) in sq[..m * n].iter_mut().enumerate() {
+            *v = r[i] / d[i % n];
+        }
+        (d, sq, rows)
+    }
+
+    fn count(s: &[f64], rank_tol: f64) -> usize {
         let smax = s.first().copied().unwrap_or(0.0);
-        let rank = s.iter().filter(|x| **x > rank_tol * smax && **x > 0.0).count();
-        Some(Analysis { n, d, u, s, v, rank })
+        s.iter().filter(|x| **x > rank_tol * smax && **x > 0.0).count()
     }
 
     /// Unobservable directions in SI coordinates, each of unit scaled norm.
@@ -446,6 +468,20 @@ pub(crate) fn stopped(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The rank without the singular vectors is the rank with them: full
+    /// (the certificate), one short (a zero row and a repeated column:
+    /// first principles), and two short.
+    #[test]
+    fn rank_alone_is_the_analysis_rank() {
+        let full = [2.0, 0.5, -1.0, 0.0, 1.5, 0.25, 0.0, 0.0, 0.75];
+        let one_short = [1.0, 2.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0];
+        let two_short = [1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        for (r, want) in [(&full, 3), (&one_short, 2), (&two_short, 1)] {
+            assert_eq!(Analysis::new(r, 3, 3, 1e-9).expect("svd").rank, want);
+            assert_eq!(Analysis::rank(r, 3, 1e-9), Some(want));
+        }
+    }
 
     /// On a full-rank factor the back-substitution path and the SVD path
     /// are the same linear algebra: equal steps and variances.
