@@ -312,6 +312,9 @@ pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &
     let mut regs = Vec::new();
     let mut out = vec![0.0; tape.n_outputs()];
     let mut row_index = 0u64;
+    let mut inputs = Vec::with_capacity(tape.inputs.len());
+    table.rows.reserve(total as usize);
+    table.labels.reserve(total as usize);
     for r in &sched.rows {
         let dwell = dwell.or(r.dwell);
         let mut ctl = vec![f64::NAN; nc];
@@ -320,14 +323,11 @@ pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &
         }
         // The data are taken where the controls physically are: nominal
         // plus the offsets `repeat ... adjust` applied.
-        let inputs: Vec<f64> = tape
-            .inputs
-            .iter()
-            .map(|i| match i {
-                Input::Control(c) => ctl[*c] + spec.offsets.get(*c).copied().unwrap_or(0.0),
-                _ => f64::NAN,
-            })
-            .collect();
+        inputs.clear();
+        inputs.extend(tape.inputs.iter().map(|i| match i {
+            Input::Control(c) => ctl[*c] + spec.offsets.get(*c).copied().unwrap_or(0.0),
+            _ => f64::NAN,
+        }));
         tape.eval_f64(&inputs, &mut regs, &mut out);
         let reps = reps_of(dwell);
         let per_row = match (mode, dwell) {
@@ -343,7 +343,7 @@ pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &
         }
         for rep in 0..reps {
             let mut row = Row {
-                controls: ctl.clone(),
+                controls: if rep + 1 == reps { std::mem::take(&mut ctl) } else { ctl.clone() },
                 time: 0.0,
                 data: vec![f64::NAN; layout.width],
                 sigma: vec![f64::NAN; layout.width],

@@ -385,16 +385,19 @@ impl<'m> Runner<'m> {
         Ok(RunResult { stages: results, warnings })
     }
 
-    fn tape(&mut self, si: usize, offsets: &[f64]) -> Result<Tape, Diagnostic> {
+    fn tape(&mut self, si: usize, offsets: &[f64]) -> Result<&Tape, Diagnostic> {
         let model = self.model;
         let stage = &model.stages[si];
         let key: Vec<u64> = tape_offsets(model, stage, offsets).iter().map(|o| o.to_bits()).collect();
-        if let Some((_, _, t)) = self.tapes.iter().find(|(s, k, _)| *s == si && *k == key) {
-            return Ok(t.clone());
-        }
-        let t = channel_tape(model, stage, &model.simulate.truth, offsets)?;
-        self.tapes.push((si, key, t.clone()));
-        Ok(t)
+        let k = match self.tapes.iter().position(|(s, k, _)| *s == si && *k == key) {
+            Some(k) => k,
+            None => {
+                let t = channel_tape(model, stage, &model.simulate.truth, offsets)?;
+                self.tapes.push((si, key, t));
+                self.tapes.len() - 1
+            }
+        };
+        Ok(&self.tapes[k].2)
     }
 
     fn run_stage(
@@ -478,10 +481,10 @@ impl<'m> Runner<'m> {
                         },
                         (None, StageSource::Schedule { .. }) => {
                             let tape = self.tape(si, offsets)?;
-                            Box::new(simulate_schedule_with(model, stage, &tape, &spec)?)
+                            Box::new(simulate_schedule_with(model, stage, tape, &spec)?)
                         }
                         (None, StageSource::Time { .. }) => {
-                            let tape = self.tape(si, offsets)?;
+                            let tape = self.tape(si, offsets)?.clone();
                             Box::new(SimulatedSeries::with_tape(model, stage, tape, &spec)?)
                         }
                         (None, StageSource::Estimates) => {
