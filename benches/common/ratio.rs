@@ -1,10 +1,14 @@
 //! The ratio of two benchmarks' mean times, from the estimates criterion
-//! saved in this run (absent under `--test`, which runs each once).
+//! saved in this run (none under `--test`, which runs each once and
+//! leaves the saved ones of an earlier run in place).
 
 use std::path::Path;
 
 /// Prints `a / b` of group `group`.
 pub fn report(group: &str, a: &str, b: &str) {
+    if std::env::args().any(|a| a == "--test") {
+        return;
+    }
     let target = std::env::var_os("CARGO_TARGET_DIR")
         .map(std::path::PathBuf::from)
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("target"));
