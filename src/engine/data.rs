@@ -262,16 +262,39 @@ fn samples_mode(model: &Model, stage: &Stage) -> Samples {
 /// 727 MB in `calc plot` (issue 14), so this is about 400 MB.
 pub const MAX_KEPT_ROWS: u64 = 1_000_000;
 
+/// A channel tape ready to simulate with: the tape, and its batched plan
+/// without free inputs (values only, equal to [`Tape::eval_f64`]'s bit for
+/// bit) with the plan's workspace. Made once, used for every trial.
+#[derive(Debug)]
+pub struct SimTape {
+    pub tape: Tape,
+    plan: Plan,
+    ws: Workspace,
+}
+
+impl SimTape {
+    pub fn new(tape: Tape) -> SimTape {
+        let plan = Plan::new(&tape, &[]);
+        SimTape { tape, plan, ws: Workspace::default() }
+    }
+}
+
 /// Simulates the rows of a schedule stage (one per position, or one per
 /// sample with `samples kept`), at most [`MAX_KEPT_ROWS`].
 pub fn simulate_schedule(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<Table, Diagnostic> {
-    let tape = channel_tape(model, stage, &spec.truth, &spec.offsets)?;
-    simulate_schedule_with(model, stage, &tape, spec)
+    let mut sim = SimTape::new(channel_tape(model, stage, &spec.truth, &spec.offsets)?);
+    simulate_schedule_with(model, stage, &mut sim, spec)
 }
 
 /// [`simulate_schedule`] with the channel tape compiled already (see
 /// [`channel_tape`]).
-pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &SimSpec) -> Result<Table, Diagnostic> {
+pub fn simulate_schedule_with(
+    model: &Model,
+    stage: &Stage,
+    sim: &mut SimTape,
+    spec: &SimSpec,
+) -> Result<Table, Diagnostic> {
+    let tape = &sim.tape;
     let StageSource::Schedule { schedule, dwell } = &stage.source else {
         return Err(Diagnostic::bug("simulate_schedule on a stage without a schedule"));
     };
@@ -309,26 +332,34 @@ pub fn simulate_schedule_with(model: &Model, stage: &Stage, tape: &Tape, spec: &
         .with_help("shorten the dwell times, lower the channels' rates, or simulate `samples averaged`"));
     }
     let mut table = Table::default();
-    let mut regs = Vec::new();
-    let mut out = vec![0.0; tape.n_outputs()];
     let mut row_index = 0u64;
-    let mut inputs = Vec::with_capacity(tape.inputs.len());
     table.rows.reserve(total as usize);
     table.labels.reserve(total as usize);
-    for r in &sched.rows {
-        let dwell = dwell.or(r.dwell);
+    let controls = |r: &crate::lang::model::ScheduleRow| {
         let mut ctl = vec![f64::NAN; nc];
         for (k, c) in sched.columns.iter().enumerate() {
             ctl[*c] = r.values[k];
         }
-        // The data are taken where the controls physically are: nominal
-        // plus the offsets `repeat ... adjust` applied.
-        inputs.clear();
+        ctl
+    };
+    // The noise-free values of every position at once, in vector lanes.
+    // The data are taken where the controls physically are: nominal plus
+    // the offsets `repeat ... adjust` applied.
+    let no = tape.n_outputs();
+    let mut inputs = Vec::with_capacity(sched.rows.len() * tape.inputs.len());
+    for r in &sched.rows {
+        let ctl = controls(r);
         inputs.extend(tape.inputs.iter().map(|i| match i {
             Input::Control(c) => ctl[*c] + spec.offsets.get(*c).copied().unwrap_or(0.0),
             _ => f64::NAN,
         }));
-        tape.eval_f64(&inputs, &mut regs, &mut out);
+    }
+    let mut values = vec![0.0; sched.rows.len() * no];
+    sim.plan.eval_batch(&mut sim.ws, &inputs, sched.rows.len(), &mut values, &mut []);
+    for (ri, r) in sched.rows.iter().enumerate() {
+        let dwell = dwell.or(r.dwell);
+        let mut ctl = controls(r);
+        let out = &values[ri * no..(ri + 1) * no];
         let reps = reps_of(dwell);
         let per_row = match (mode, dwell) {
             (Samples::Averaged, Some(d)) => d,

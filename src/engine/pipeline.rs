@@ -12,13 +12,12 @@ use crate::base::matrix::Matrix;
 use crate::base::noise::Stream;
 use crate::engine::aggregate::{AggregateValues, Aggregator};
 use crate::engine::data::{
-    RowSource, SimSpec, SimulatedSeries, Table, channel_tape, simulate_schedule_with, tape_offsets,
+    RowSource, SimSpec, SimTape, SimulatedSeries, Table, channel_tape, simulate_schedule_with, tape_offsets,
 };
 use crate::engine::jacobian::stage_point;
 use crate::engine::problem::{Prior, Problem};
 use crate::engine::recording::{Candidate, Interval, Samples};
 use crate::engine::solve::{self, SolveInput, SolveReport, Status};
-use crate::engine::tape::Tape;
 use crate::engine::verdict::{self, Fit, Unslipped, Verdict};
 use crate::lang::ir::interp::{F64, Interp};
 use crate::lang::ir::{Expr, Input, Slot};
@@ -173,7 +172,7 @@ pub struct Runner<'m> {
     /// By stage, its problem with the considered parameters free too.
     considering: HashMap<usize, Problem>,
     /// Channel tapes by stage and the control offsets they bake in.
-    tapes: Vec<(usize, Vec<u64>, Tape)>,
+    tapes: Vec<(usize, Vec<u64>, SimTape)>,
     /// Recordings read by this runner (those `Options` did not supply).
     samples: crate::engine::recording::Loaded,
     /// Interval candidates by interval set.
@@ -385,7 +384,7 @@ impl<'m> Runner<'m> {
         Ok(RunResult { stages: results, warnings })
     }
 
-    fn tape(&mut self, si: usize, offsets: &[f64]) -> Result<&Tape, Diagnostic> {
+    fn tape(&mut self, si: usize, offsets: &[f64]) -> Result<&mut SimTape, Diagnostic> {
         let model = self.model;
         let stage = &model.stages[si];
         let key: Vec<u64> = tape_offsets(model, stage, offsets).iter().map(|o| o.to_bits()).collect();
@@ -393,11 +392,11 @@ impl<'m> Runner<'m> {
             Some(k) => k,
             None => {
                 let t = channel_tape(model, stage, &model.simulate.truth, offsets)?;
-                self.tapes.push((si, key, t));
+                self.tapes.push((si, key, SimTape::new(t)));
                 self.tapes.len() - 1
             }
         };
-        Ok(&self.tapes[k].2)
+        Ok(&mut self.tapes[k].2)
     }
 
     fn run_stage(
@@ -484,7 +483,7 @@ impl<'m> Runner<'m> {
                             Box::new(simulate_schedule_with(model, stage, tape, &spec)?)
                         }
                         (None, StageSource::Time { .. }) => {
-                            let tape = self.tape(si, offsets)?.clone();
+                            let tape = self.tape(si, offsets)?.tape.clone();
                             Box::new(SimulatedSeries::with_tape(model, stage, tape, &spec)?)
                         }
                         (None, StageSource::Estimates) => {
