@@ -12,8 +12,10 @@
 //!
 //! Groups: `coarse_trial/calc` (`Runner::run`, one compiled runner reused
 //! across trials as `calc mc` does) and `coarse_trial/hand_written`; the
-//! ratio of their mean times is printed after the group. Setup asserts that
-//! both reach the same estimates and sigmas on the same data.
+//! ratio of their mean times is printed after the group, and the ratio
+//! measured with the two in alternation (robust to a shared machine's
+//! drift). Setup asserts that both reach the same estimates and sigmas on
+//! the same data.
 //!
 //! `cargo bench --bench coarse_trial`
 
@@ -187,6 +189,21 @@ fn bench(c: &mut Criterion) {
     });
     g.finish();
     ratio::report("coarse_trial", "calc", "hand_written");
+    let (mut ka, mut kb) = (1_000_000u64, 1_000_000u64);
+    ratio::interleaved(
+        "coarse_trial: calc / hand_written",
+        &mut || {
+            ka += 1;
+            black_box(runner.run(&Options { trial: ka, ..Options::default() }).expect("runs"));
+        },
+        &mut || {
+            kb += 1;
+            black_box(hand_trial(&setup, kb));
+        },
+        41,
+        200,
+        400,
+    );
 }
 
 criterion_group!(benches, bench);

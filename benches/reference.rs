@@ -47,6 +47,20 @@ fn bench(c: &mut Criterion) {
     });
     g.finish();
     ratio::report("reference", "analyze", "run");
+    ratio::interleaved(
+        "reference: analyze / run",
+        &mut || {
+            for si in &analysed {
+                black_box(analyze_stage(&model, *si, At::Truth).expect("analyses"));
+            }
+        },
+        &mut || {
+            black_box(run(&model, &Options::default()).expect("runs"));
+        },
+        9,
+        1,
+        1,
+    );
 
     let att = model.stage("attitude").expect("a stage `attitude`");
     let one = Options { last: Some(att), ..Options::default() };

@@ -33,3 +33,31 @@ fn show(ns: f64) -> String {
         format!("{:.3} s", ns / 1e9)
     }
 }
+
+/// The ratio of `a`'s time to `b`'s measured in alternation: `rounds`
+/// rounds of `reps_a` calls of `a` then `reps_b` calls of `b`, the median of
+/// the per-round ratios printed. On a shared machine whose speed drifts
+/// over seconds, criterion's two estimates are taken minutes apart; this
+/// ratio is not moved by the drift.
+pub fn interleaved(what: &str, a: &mut dyn FnMut(), b: &mut dyn FnMut(), rounds: usize, reps_a: usize, reps_b: usize) {
+    if std::env::args().any(|a| a == "--test") {
+        return;
+    }
+    let time = |f: &mut dyn FnMut(), reps: usize| {
+        let t = std::time::Instant::now();
+        for _ in 0..reps {
+            f();
+        }
+        t.elapsed().as_secs_f64() / reps as f64
+    };
+    let mut ratios: Vec<f64> = (0..rounds)
+        .map(|_| {
+            let ta = time(a, reps_a);
+            time(b, reps_b) / ta
+        })
+        .map(|r| 1.0 / r)
+        .collect();
+    ratios.sort_by(f64::total_cmp);
+    let (lo, mid, hi) = (ratios[rounds / 4], ratios[rounds / 2], ratios[3 * rounds / 4]);
+    eprintln!("{what}: {mid:.2} in alternation (median of {rounds} rounds; quartiles {lo:.2} to {hi:.2})");
+}
