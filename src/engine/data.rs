@@ -404,7 +404,7 @@ pub fn simulate_schedule_with(
 
 /// A time-series stage's samples, computed on demand.
 ///
-/// Samples on the grid are computed [`SIM_BATCH`] at a time in the tape's
+/// Samples on the grid are computed `SIM_BATCH` (256) at a time in the tape's
 /// vector lanes ([`Plan::eval_batch`] with no free inputs, whose values
 /// equal [`Tape::eval_f64`]'s bit for bit), since rows are read in order.
 pub struct SimulatedSeries {
