@@ -101,3 +101,23 @@ fn simulate_then_run_with_data_equals_the_built_in_simulation() {
         }
     }
 }
+
+/// `Options::on_stage` is told every stage that runs, in order, once each
+/// (a progress display's view of the run), and does not change its result.
+#[test]
+fn the_stage_callback_sees_each_stage_once_in_order() {
+    use std::sync::{Arc, Mutex};
+    let m = common::reference();
+    let seen = Arc::new(Mutex::new(Vec::new()));
+    let log = seen.clone();
+    let on_stage = calc::engine::pipeline::OnStage(Some(Arc::new(move |si| log.lock().unwrap().push(si))));
+    let last = m.stage("fine");
+    let with = run(&m, &Options { last, on_stage, ..Options::default() }).expect("runs");
+    let without = run(&m, &Options { last, ..Options::default() }).expect("runs");
+    let stages: Vec<usize> = with.stages.iter().map(|s| s.stage).collect();
+    assert_eq!(*seen.lock().unwrap(), stages);
+    assert_eq!(stages, (0..=last.unwrap()).collect::<Vec<_>>());
+    for (a, b) in with.stages.iter().zip(&without.stages) {
+        assert!(a.values.iter().zip(&b.values).all(|(x, y)| x.to_bits() == y.to_bits()));
+    }
+}
