@@ -137,6 +137,11 @@ fn physics_separation_has_rank_4_and_names_what_it_determines() {
     assert_eq!((sep.rank, sep.unknowns), (6, 8));
     let unobs: Vec<&str> = sep.unobservable.iter().map(|u| u.text.as_str()).collect();
     assert_eq!(unobs, vec!["grad[x] + 0.3211 dbeta[xy]", "grad[y] - 0.3211 dbeta[yx]"], "{unobs:?}");
+    // What the gauge resolved is unobservable, not "poorly determined"
+    // (whose inflation, the inverse of a singular correlation matrix, would
+    // be whatever rounding leaves).
+    let poor: Vec<&str> = sep.poorly_determined.iter().map(|p| p.name.as_str()).collect();
+    assert!(poor.is_empty(), "{poor:?}");
     // What they determine: grad_x/g - sinL dbeta_xy, grad_y/g + sinL
     // dbeta_yx, dbeta_zy and dbeta_zx (model-notes section 8), here in
     // display units (ug, arcsec): 0.3211 = (1 ug / g) / (sin 40 deg * 1 arcsec).

@@ -760,12 +760,18 @@ impl<'m> Runner<'m> {
         let data_rank = if problem.priors.is_empty() && kind != SolverKind::Qp && kind != SolverKind::Kalman {
             report.rank
         } else if report.x.iter().all(|x| x.is_finite()) {
-            let (rank, sums) = solve::data_alone(problem, rows, &report.x, stage.solver.rank_tol())?;
+            // A filter without priors keeps its own rank and needs only the
+            // sums at the estimate: no factor.
+            let (rank, sums) = if problem.priors.is_empty() && kind == SolverKind::Kalman {
+                (report.rank, solve::data_sums(problem, rows, &report.x)?)
+            } else {
+                solve::data_alone(problem, rows, &report.x, stage.solver.rank_tol())?
+            };
             if kind == SolverKind::Kalman && sums.len() == report.groups.len() {
                 let k = sums.len() - 1;
                 report.groups[..k].clone_from_slice(&sums[..k]);
             }
-            if problem.priors.is_empty() && kind == SolverKind::Kalman { report.rank } else { rank }
+            rank
         } else {
             0
         };

@@ -341,8 +341,12 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         .filter(|s| model.slots[**s].bounds.is_some_and(|(lo, hi)| !(lo..=hi).contains(&r.values[**s])))
         .map(|s| model.slots[*s].name.clone())
         .collect();
+    let null = readable_basis(&rep.null_space, &scales);
+    // What a gauge resolved is unobservable, not poorly determined.
+    let unobservable_params: Vec<bool> =
+        (0..names.len()).map(|k| null.iter().any(|v| v.get(k).is_some_and(|w| w.abs() > 1e-9))).collect();
     let (correlated, poorly_determined) = match &r.covariance {
-        Some(c) if meaningful => determination(c.as_slice(), &names),
+        Some(c) if meaningful => determination(c.as_slice(), &names, &unobservable_params),
         _ => (Vec::new(), Vec::new()),
     };
     // `solve none` evaluates its parameters where they are: nothing moved.
@@ -357,7 +361,7 @@ fn stage_report(model: &Model, r: &StageResult) -> StageReport {
         })
         .map(|s| model.slots[*s].name.clone())
         .collect();
-    let unobservable = readable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();
+    let unobservable = null.iter().map(|v| combination(v, &[], &names)).collect();
     let identifiable =
         identifiable_basis(&rep.null_space, &scales).iter().map(|v| combination(v, &[], &names)).collect();
     let data_groups = &rep.groups[..rep.groups.len().saturating_sub(1)];

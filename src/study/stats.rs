@@ -92,7 +92,15 @@ pub fn sensitivities(model: &Model) -> Option<(Vec<f64>, crate::base::units::Uni
 /// Correlated pairs and poorly determined estimates from a covariance.
 /// The inflation of estimate k is sqrt(C_kk (C^-1)_kk): how much larger its
 /// sigma is than if all the others were known. It does not depend on units.
-pub fn determination(cov: &[f64], names: &[String]) -> (Vec<Correlation>, Vec<PoorlyDetermined>) {
+/// Parameters marked in `unobservable` (in a direction the data do not
+/// see, which a gauge resolved) are left out of the poorly determined:
+/// their sigma is the gauge's, their inflation infinite or, after
+/// rounding, any large number.
+pub fn determination(
+    cov: &[f64],
+    names: &[String],
+    unobservable: &[bool],
+) -> (Vec<Correlation>, Vec<PoorlyDetermined>) {
     let n = names.len();
     if n == 0 || cov.len() != n * n {
         return (Vec::new(), Vec::new());
@@ -107,13 +115,17 @@ pub fn determination(cov: &[f64], names: &[String]) -> (Vec<Correlation>, Vec<Po
             }
         }
     }
-    // Invert the correlation matrix (better conditioned than the covariance
-    // when units differ by orders of magnitude): (R^-1)_kk = C_kk (C^-1)_kk.
-    let corr = nalgebra::DMatrix::from_fn(n, n, |i, j| if i == j { 1.0 } else { rho(i, j) });
+    // Invert the correlation matrix of the observable ones (better
+    // conditioned than the covariance when units differ by orders of
+    // magnitude): (R^-1)_kk = C_kk (C^-1)_kk.
+    let seen: Vec<usize> = (0..n).filter(|k| !unobservable.get(*k).copied().unwrap_or(false)).collect();
+    let m = seen.len();
+    let corr = nalgebra::DMatrix::from_fn(m, m, |i, j| if i == j { 1.0 } else { rho(seen[i], seen[j]) });
     let Some(inv) = corr.try_inverse() else { return (correlated, Vec::new()) };
-    let poorly = (0..n)
-        .filter_map(|k| {
-            let inflation = inv[(k, k)].max(0.0).sqrt();
+    let poorly = (0..m)
+        .filter_map(|i| {
+            let k = seen[i];
+            let inflation = inv[(i, i)].max(0.0).sqrt();
             if !inflation.is_finite() || inflation <= POOR_INFLATION {
                 return None;
             }
@@ -238,6 +250,29 @@ fn round_weight(x: f64) -> f64 {
 
 #[cfg(test)]
 mod tests {
+    /// A gauge-resolved pair (a = -b exactly: a singular block) and an
+    /// observable pair correlated at 0.999: only the second is poorly
+    /// determined, with the inflation 1 / sqrt(1 - 0.999^2) = 22.37 of a
+    /// 2 x 2 correlation matrix (first principles).
+    #[test]
+    fn the_unobservable_are_not_poorly_determined() {
+        let r = 0.999;
+        #[rustfmt::skip]
+        let cov = [
+            1.0, -1.0, 0.0, 0.0,
+            -1.0, 1.0, 0.0, 0.0,
+            0.0, 0.0, 4.0, 2.0 * r,
+            0.0, 0.0, 2.0 * r, 1.0,
+        ];
+        let names: Vec<String> = ["a", "b", "c", "d"].iter().map(|s| s.to_string()).collect();
+        let (correlated, poorly) = super::determination(&cov, &names, &[true, true, false, false]);
+        assert_eq!(correlated.len(), 2, "{correlated:?}");
+        let got: Vec<&str> = poorly.iter().map(|p| p.name.as_str()).collect();
+        assert_eq!(got, ["c", "d"]);
+        let want = 1.0 / (1.0 - r * r).sqrt();
+        assert!(poorly.iter().all(|p| (p.inflation - want).abs() < 1e-9 * want), "{poorly:?}");
+    }
+
     #[test]
     fn echelon_form_of_two_mixed_directions() {
         // Two null directions mixed: (gx + a dxy) and (gy - a dyx), a = 0.32.

@@ -151,6 +151,15 @@ pub fn data_alone(
     Ok((Analysis::rank(&f.r, n, rank_tol).unwrap_or(0), sums))
 }
 
+/// The group sums of the data alone at `x` ([`data_alone`] without the
+/// rank: no factor is formed), the problem's priors left out.
+pub fn data_sums(p: &mut Problem, rows: &mut dyn RowSource, x: &[f64]) -> Result<Vec<GroupSums>, Diagnostic> {
+    let priors = std::mem::take(&mut p.priors);
+    let r = p.evaluate(rows, x, &mut |_| {});
+    p.priors = priors;
+    r
+}
+
 /// [`accumulate`] at a trial point: `None` where the model is not finite
 /// there (a step to reject, not an error), the factor otherwise.
 pub(crate) fn accumulate_trial(
