@@ -277,6 +277,18 @@ impl SimTape {
         let plan = Plan::new(&tape, &[]);
         SimTape { tape, plan, ws: Workspace::default() }
     }
+
+    /// The values of `rows` rows of inputs (row-major) into `out`.
+    fn eval(&mut self, inputs: &[f64], rows: usize, out: &mut [f64]) {
+        self.plan.eval_batch(&mut self.ws, inputs, rows, out, &mut []);
+    }
+}
+
+/// A copy with a workspace of its own (the workspace is scratch).
+impl Clone for SimTape {
+    fn clone(&self) -> SimTape {
+        SimTape { tape: self.tape.clone(), plan: self.plan.clone(), ws: Workspace::default() }
+    }
 }
 
 /// Simulates the rows of a schedule stage (one per position, or one per
@@ -355,7 +367,7 @@ pub fn simulate_schedule_with(
         }));
     }
     let mut values = vec![0.0; sched.rows.len() * no];
-    sim.plan.eval_batch(&mut sim.ws, &inputs, sched.rows.len(), &mut values, &mut []);
+    sim.eval(&inputs, sched.rows.len(), &mut values);
     for (ri, r) in sched.rows.iter().enumerate() {
         let dwell = dwell.or(r.dwell);
         let mut ctl = controls(r);
@@ -408,9 +420,7 @@ pub fn simulate_schedule_with(
 /// vector lanes ([`Plan::eval_batch`] with no free inputs, whose values
 /// equal [`Tape::eval_f64`]'s bit for bit), since rows are read in order.
 pub struct SimulatedSeries {
-    tape: Tape,
-    plan: Plan,
-    ws: Workspace,
+    sim: SimTape,
     layout: ChannelLayout,
     channels: Vec<(usize, usize)>,
     noise: Vec<f64>,
@@ -433,22 +443,25 @@ const SIM_BATCH: usize = 256;
 impl SimulatedSeries {
     pub fn new(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<SimulatedSeries, Diagnostic> {
         let tape = channel_tape(model, stage, &spec.truth, &spec.offsets)?;
-        SimulatedSeries::with_tape(model, stage, tape, spec)
+        SimulatedSeries::with_tape(model, stage, SimTape::new(tape), spec)
     }
 
     /// With the channel tape compiled already (see [`channel_tape`]).
-    pub fn with_tape(model: &Model, stage: &Stage, tape: Tape, spec: &SimSpec) -> Result<SimulatedSeries, Diagnostic> {
+    pub fn with_tape(
+        model: &Model,
+        stage: &Stage,
+        sim: SimTape,
+        spec: &SimSpec,
+    ) -> Result<SimulatedSeries, Diagnostic> {
         let StageSource::Time { start, step, .. } = stage.source else {
             return Err(Diagnostic::bug("SimulatedSeries on a stage without a time span"));
         };
         let layout = ChannelLayout::new(model);
         let sig = row_sigmas(model, stage, step);
         let channels = stage.channels.iter().map(|c| (*c, model.channels[*c].len())).collect();
-        let n_out = tape.n_outputs();
+        let n_out = sim.tape.n_outputs();
         Ok(SimulatedSeries {
-            plan: Plan::new(&tape, &[]),
-            tape,
-            ws: Workspace::default(),
+            sim,
             layout,
             channels,
             noise: sig,
@@ -489,11 +502,11 @@ impl RowSource for SimulatedSeries {
             let end = (k + SIM_BATCH).min(self.len()).max(k + 1);
             self.inputs.clear();
             for j in k..end {
-                Self::push_inputs(&self.tape, self.start + j as f64 * self.step, &mut self.inputs);
+                Self::push_inputs(&self.sim.tape, self.start + j as f64 * self.step, &mut self.inputs);
             }
             let no = self.out.len();
             self.cache.resize((end - k) * no, 0.0);
-            self.plan.eval_batch(&mut self.ws, &self.inputs, end - k, &mut self.cache, &mut []);
+            self.sim.eval(&self.inputs, end - k, &mut self.cache);
             self.cached = k..end;
         }
         let no = self.out.len();
@@ -508,8 +521,8 @@ impl SimulatedSeries {
     /// evaluation at chosen times).
     pub fn fill_at(&mut self, k: usize, t: f64, row: &mut Row) {
         self.inputs.clear();
-        Self::push_inputs(&self.tape, t, &mut self.inputs);
-        self.plan.eval_batch(&mut self.ws, &self.inputs, 1, &mut self.out, &mut []);
+        Self::push_inputs(&self.sim.tape, t, &mut self.inputs);
+        self.sim.eval(&self.inputs, 1, &mut self.out);
         self.emit(k, t, &self.out, row);
     }
 

@@ -483,8 +483,8 @@ impl<'m> Runner<'m> {
                             Box::new(simulate_schedule_with(model, stage, tape, &spec)?)
                         }
                         (None, StageSource::Time { .. }) => {
-                            let tape = self.tape(si, offsets)?.tape.clone();
-                            Box::new(SimulatedSeries::with_tape(model, stage, tape, &spec)?)
+                            let sim = self.tape(si, offsets)?.clone();
+                            Box::new(SimulatedSeries::with_tape(model, stage, sim, &spec)?)
                         }
                         (None, StageSource::Estimates) => {
                             Box::new(crate::engine::data::noise_free_rows(model, stage, &values, None)?)

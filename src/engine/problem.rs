@@ -238,14 +238,10 @@ impl Problem {
     /// value) for the free parameters that have one.
     pub fn add_declared_priors(&mut self, model: &Model) {
         let n = self.free.len();
-        for (k, s) in self.free.iter().enumerate() {
-            if let Some(sig) = model.slots[*s].prior_sigma {
-                let mut row = vec![0.0; n];
-                row[k] = 1.0 / sig;
-                let mut x0 = vec![f64::NAN; n];
-                x0[k] = model.slots[*s].init;
-                self.priors.push(Prior { x0, sqrt_info: row, rows: 1 });
-            }
+        for (k, row) in declared_prior_rows(model, &self.free) {
+            let mut x0 = vec![f64::NAN; n];
+            x0[k] = model.slots[self.free[k]].init;
+            self.priors.push(Prior { x0, sqrt_info: row, rows: 1 });
         }
     }
 
@@ -657,6 +653,23 @@ impl Problem {
             sums.chi2 += v * v;
         }
     }
+}
+
+/// The square-root information rows of the declared priors (`param ...
+/// prior SIGMA`) over the unknowns `free`: one row `1/SIGMA` on each that
+/// has one, with its column.
+pub fn declared_prior_rows(model: &Model, free: &[Slot]) -> Vec<(usize, Vec<f64>)> {
+    let n = free.len();
+    free.iter()
+        .enumerate()
+        .filter_map(|(k, s)| {
+            model.slots[*s].prior_sigma.map(|sig| {
+                let mut row = vec![0.0; n];
+                row[k] = 1.0 / sig;
+                (k, row)
+            })
+        })
+        .collect()
 }
 
 /// Why an evaluation of the problem failed.

@@ -216,13 +216,8 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
     let (rank_with_priors, crlb_with_priors) = if has_priors {
         // The declared priors (`param ... prior SIGMA`): one row `1/SIGMA`
         // on each unknown that has one.
-        let priors: Vec<Vec<f64>> = free
-            .iter()
-            .enumerate()
-            .filter_map(|(k, s)| {
-                model.slots[*s].prior_sigma.map(|sig| (0..n).map(|j| if j == k { 1.0 / sig } else { 0.0 }).collect())
-            })
-            .collect();
+        let priors: Vec<Vec<f64>> =
+            crate::engine::problem::declared_prior_rows(model, &free).into_iter().map(|(_, row)| row).collect();
         let rp = sub_factor(&r_all, all.len(), &own, &priors);
         let ip = Info::new(&rp, n).ok_or_else(|| Diagnostic::bug("the SVD of the information failed"))?;
         let cp = ip.covariance();
