@@ -190,7 +190,11 @@ fn a_stage_measuring_what_an_earlier_one_left_is_compared_with_each_trials_targe
 fn the_rank_one_search_chooses_as_the_reference_search_does() {
     // `design` tries candidates by the determinant lemma, `design_reference`
     // by factoring each try again: the same steps, so the same rows, in
-    // both stages of the paper's model and for several K.
+    // both stages of the paper's model and for several K. Where one row
+    // leaves most of the subspace to the ridge (the fine stage at K = 1,
+    // log det -223), factoring again rounds the candidates' scores at 2e-11
+    // of their size, above the search's tie tolerance: there the two may
+    // pick different rows, but of the same score to that rounding.
     let m = common::model("models/space_stable_design.cal");
     let cand = m.schedules.iter().position(|s| s.name == "candidates").unwrap();
     for stage in ["coarse", "fine"] {
@@ -198,7 +202,12 @@ fn the_rank_one_search_chooses_as_the_reference_search_does() {
         for k in [1, 5, 18, 40] {
             let fast = calc::study::design::design(&m, si, cand, k).unwrap();
             let slow = calc::study::design::design_reference(&m, si, cand, k).unwrap();
-            assert_eq!(fast.labels, slow.labels, "{stage}, K = {k}");
+            let close = (fast.log_det - slow.log_det).abs() <= 1e-10 * slow.log_det.abs();
+            assert!(close, "{stage}, K = {k}: log det {} against {}", fast.log_det, slow.log_det);
+            if fast.labels != slow.labels {
+                assert!(slow.log_det < -200.0, "{stage}, K = {k}: a different choice where scores are resolved");
+                continue;
+            }
             assert_eq!(fast.log_det, slow.log_det, "{stage}, K = {k}");
             assert_eq!(fast.text, slow.text, "{stage}, K = {k}");
         }

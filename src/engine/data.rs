@@ -15,7 +15,7 @@ use crate::lang::ir::{Expr, Input, OwnedEnv, Substitution, Val, shared};
 use crate::lang::model::{Model, Noise, Samples, Stage, StageSource};
 
 /// One row.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Default, PartialEq)]
 pub struct Row {
     /// Control values the model uses, indexed by control (NaN where unset).
     pub controls: Vec<f64>,
@@ -25,6 +25,21 @@ pub struct Row {
     pub data: Vec<f64>,
     /// Standard deviation of each entry of `data` (NaN when unknown).
     pub sigma: Vec<f64>,
+}
+
+/// Written out so that `clone_from` reuses the vectors (the derived one
+/// allocates three per row read).
+impl Clone for Row {
+    fn clone(&self) -> Row {
+        Row { controls: self.controls.clone(), time: self.time, data: self.data.clone(), sigma: self.sigma.clone() }
+    }
+
+    fn clone_from(&mut self, source: &Row) {
+        self.controls.clone_from(&source.controls);
+        self.time = source.time;
+        self.data.clone_from(&source.data);
+        self.sigma.clone_from(&source.sigma);
+    }
 }
 
 /// A source of rows, read in order (possibly several times).

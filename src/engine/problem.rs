@@ -115,6 +115,8 @@ struct Scratch {
     comps: Vec<usize>,
     /// Residual components weighted jointly (groups without a sigma).
     joint: Vec<usize>,
+    /// The group of each.
+    joint_group: Vec<usize>,
     /// Which of them have noise of their own (see [`cholesky_semidefinite`]).
     keep: Vec<bool>,
     /// The largest variance in each one's observation.
@@ -299,19 +301,27 @@ impl Problem {
         let est_cov = estimate_covariance(&self.est_cols, &self.estimate_cov);
         let n_out = self.tape.n_outputs();
         let total = rows.len();
-        // Inputs that are the same in every row, looked up once.
-        let fixed: Vec<Option<f64>> = self
+        // Inputs that are the same in every row, looked up once: each row
+        // starts from this template and sets the others (`varying`).
+        let template: Vec<f64> = self
             .tape
             .inputs
             .iter()
             .map(|i| match *i {
-                Input::Param(s) => Some(point[s]),
+                Input::Param(s) => point[s],
                 Input::Estimate(st, s) => {
-                    Some(self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s]))
+                    self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s])
                 }
-                Input::Sigma(_) => Some(f64::NAN),
-                _ => None,
+                _ => f64::NAN,
             })
+            .collect();
+        let varying: Vec<(usize, Input)> = self
+            .tape
+            .inputs
+            .iter()
+            .enumerate()
+            .filter(|(_, i)| matches!(i, Input::Control(_) | Input::Channel(..) | Input::Time | Input::Aggregate(..)))
+            .map(|(k, i)| (k, *i))
             .collect();
         let mut start = 0;
         while start < total {
@@ -324,19 +334,18 @@ impl Problem {
             self.inputs.clear();
             for (k, row) in self.batch[..m].iter_mut().enumerate() {
                 rows.fill(start + k, row);
-                for (i, f) in self.tape.inputs.iter().zip(&fixed) {
-                    self.inputs.push(match (*i, *f) {
-                        (_, Some(v)) => v,
-                        (Input::Control(c), _) => row.controls.get(c).copied().unwrap_or(f64::NAN),
-                        (Input::Channel(c, k), _) => {
-                            row.data.get(self.layout.offsets[c] + k).copied().unwrap_or(f64::NAN)
-                        }
-                        (Input::Time, _) => row.time,
-                        (Input::Aggregate(a, j), _) => {
+                let base = self.inputs.len();
+                self.inputs.extend_from_slice(&template);
+                for (pos, i) in &varying {
+                    self.inputs[base + pos] = match *i {
+                        Input::Control(c) => row.controls.get(c).copied().unwrap_or(f64::NAN),
+                        Input::Channel(c, k) => row.data.get(self.layout.offsets[c] + k).copied().unwrap_or(f64::NAN),
+                        Input::Time => row.time,
+                        Input::Aggregate(a, j) => {
                             self.aggregator.as_ref().map_or(f64::NAN, |ag| ag.value(a, start + k, j))
                         }
-                        (Input::Param(_) | Input::Estimate(..) | Input::Sigma(_), None) => f64::NAN,
-                    });
+                        Input::Param(_) | Input::Estimate(..) | Input::Sigma(_) => f64::NAN,
+                    };
                 }
             }
             self.out.resize(m * n_out, 0.0);
@@ -383,9 +392,10 @@ impl Problem {
                     sink(WhiteRows { r: &self.wr, j: &self.wj });
                 }
                 if sc.joint.is_empty() {
-                    sc.joint.extend(
-                        self.groups.iter().filter(|g| g.sigma.is_none()).flat_map(|g| g.start..g.start + g.len),
-                    );
+                    for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_none()) {
+                        sc.joint.extend(g.start..g.start + g.len);
+                        sc.joint_group.extend(std::iter::repeat_n(gi, g.len));
+                    }
                 }
                 let joint = &sc.joint;
                 if joint.is_empty() {
@@ -421,55 +431,80 @@ impl Problem {
                 // Each component's yardstick: the largest variance in its
                 // observation (one unit).
                 sc.scale.clear();
-                for (a, ra) in joint.iter().enumerate() {
-                    let g = self.groups.iter().find(|g| (g.start..g.start + g.len).contains(ra));
+                for (a, ga) in sc.joint_group.iter().enumerate() {
                     let mut m: f64 = 0.0;
-                    for (b, rb) in joint.iter().enumerate() {
-                        if g.is_some_and(|g| (g.start..g.start + g.len).contains(rb)) {
+                    for (b, gb) in sc.joint_group.iter().enumerate() {
+                        if gb == ga {
                             m = m.max(cov[b * l + b]);
                         }
                     }
                     sc.scale.push(if m > 0.0 { m } else { cov[a * l + a] });
                 }
-                if !cholesky_semidefinite(cov, l, &sc.scale, &mut sc.chol, &mut sc.keep) {
+                let no_noise_here = || {
                     let name =
                         self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
-                    return Err(EvalError::Other(no_noise(&name, &rows.label(r))));
-                }
-                Self::whiten(
-                    joint,
-                    &sc.chol,
-                    out,
-                    jac,
-                    ncols,
-                    n,
-                    &mut self.wr,
-                    &mut self.wj,
-                    &mut GroupSums::default(),
-                );
-                // Components the others determine carry no noise of their
-                // own: they are left out (and not counted).
-                if sc.keep.iter().any(|k| !k) {
-                    let mut w = 0;
-                    for (k, keep) in sc.keep.iter().enumerate() {
-                        if *keep {
-                            self.wr[w] = self.wr[k];
-                            self.wj.copy_within(k * n..(k + 1) * n, w * n);
-                            w += 1;
+                    EvalError::Other(no_noise(&name, &rows.label(r)))
+                };
+                self.wr.clear();
+                self.wj.clear();
+                let diagonal = (0..l).all(|a| (0..a).all(|b| cov[a * l + b] == 0.0));
+                if diagonal {
+                    // Uncorrelated components (one data input each): the
+                    // factor is the square roots of the variances, and the
+                    // whitening a product with their reciprocals.
+                    sc.keep.clear();
+                    for (a, s) in (0..l).map(|a| (a, cov[a * l + a])) {
+                        let tol = DETERMINED * sc.scale[a];
+                        if !s.is_finite() || tol.is_nan() || tol <= 0.0 || s < -tol {
+                            return Err(no_noise_here());
+                        }
+                        sc.keep.push(s > tol);
+                        if s > tol {
+                            let (comp, w) = (joint[a], 1.0 / s.sqrt());
+                            self.wr.push(out[comp] * w);
+                            self.wj.extend(jac[comp * ncols..comp * ncols + n].iter().map(|v| v * w));
                         }
                     }
-                    self.wr.truncate(w);
-                    self.wj.truncate(w * n);
+                    if self.wr.is_empty() {
+                        return Err(no_noise_here());
+                    }
+                } else {
+                    if !cholesky_semidefinite(cov, l, &sc.scale, &mut sc.chol, &mut sc.keep) {
+                        return Err(no_noise_here());
+                    }
+                    Self::whiten(
+                        joint,
+                        &sc.chol,
+                        out,
+                        jac,
+                        ncols,
+                        n,
+                        &mut self.wr,
+                        &mut self.wj,
+                        &mut GroupSums::default(),
+                    );
+                    // Components the others determine carry no noise of
+                    // their own: they are left out (and not counted).
+                    if sc.keep.iter().any(|k| !k) {
+                        let mut w = 0;
+                        for (k, keep) in sc.keep.iter().enumerate() {
+                            if *keep {
+                                self.wr[w] = self.wr[k];
+                                self.wj.copy_within(k * n..(k + 1) * n, w * n);
+                                w += 1;
+                            }
+                        }
+                        self.wr.truncate(w);
+                        self.wj.truncate(w * n);
+                    }
                 }
                 // Per-group sums: each whitened component to the group it comes from.
-                let kept = joint.iter().zip(&sc.keep).filter(|(_, k)| **k).map(|(c, _)| c);
-                for (k, comp) in kept.enumerate() {
-                    if let Some(gi) = self.groups.iter().position(|g| (g.start..g.start + g.len).contains(comp)) {
-                        let raw = out[*comp];
-                        sums[gi].raw2 += raw * raw;
-                        sums[gi].chi2 += self.wr[k] * self.wr[k];
-                        sums[gi].count += 1;
-                    }
+                let kept = joint.iter().zip(&sc.joint_group).zip(&sc.keep).filter(|(_, k)| **k).map(|(c, _)| c);
+                for (k, (comp, gi)) in kept.enumerate() {
+                    let raw = out[*comp];
+                    sums[*gi].raw2 += raw * raw;
+                    sums[*gi].chi2 += self.wr[k] * self.wr[k];
+                    sums[*gi].count += 1;
                 }
                 if !finite(&self.wr, &self.wj) {
                     let first =
@@ -760,8 +795,12 @@ fn factor(a: &[f64], n: usize, scale: Option<&[f64]>, l: &mut Vec<f64>, keep: &m
     keep.iter().any(|k| *k) || n == 0
 }
 
+/// Whether every entry is finite: a count of the entries whose exponent is
+/// all ones (infinite or NaN), which vectorises where `all` would branch.
 fn finite(wr: &[f64], wj: &[f64]) -> bool {
-    wr.iter().chain(wj).all(|v| v.is_finite())
+    const EXP: u64 = 0x7ff0_0000_0000_0000;
+    let bad = |s: &[f64]| s.iter().map(|v| u32::from(v.to_bits() & EXP == EXP)).sum::<u32>();
+    bad(wr) + bad(wj) == 0
 }
 
 /// Solves `L Y = B` in place for `B` with `cols` columns (row-major).

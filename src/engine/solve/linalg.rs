@@ -144,15 +144,35 @@ impl Accumulator {
 /// opposite one). Written out because the generic strides of nalgebra's QR made it 3x slower at the
 /// sizes the solvers stream (54 x 15: 3.3 against 1.1 us).
 pub fn qr_r(m: usize, n: usize, a: impl Fn(usize, usize) -> f64) -> Vec<f64> {
-    let k = m.min(n);
-    if k == 0 {
-        return Vec::new();
-    }
     let mut c = vec![0.0; m * n];
     for j in 0..n {
         for (i, v) in c[j * m..(j + 1) * m].iter_mut().enumerate() {
             *v = a(i, j);
         }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, as just checked.
+        return unsafe { householder_avx2(&mut c, m, n) };
+    }
+    householder(&mut c, m, n)
+}
+
+/// [`householder`] compiled for AVX2: twice the vector width, and the same
+/// bits (no fused multiply-add: the operations and their order are those
+/// of the portable build).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn householder_avx2(c: &mut [f64], m: usize, n: usize) -> Vec<f64> {
+    householder(c, m, n)
+}
+
+/// The reflections of [`qr_r`] on the column-major `c` (overwritten).
+#[inline(always)]
+fn householder(c: &mut [f64], m: usize, n: usize) -> Vec<f64> {
+    let k = m.min(n);
+    if k == 0 {
+        return Vec::new();
     }
     let mut out = vec![0.0; k * n];
     for j in 0..k {
@@ -186,18 +206,103 @@ pub fn qr_r(m: usize, n: usize, a: impl Fn(usize, usize) -> f64) -> Vec<f64> {
     out
 }
 
-/// `a . b` in four interleaved sums (a fixed order: the same bits on
-/// every machine), which the compiler keeps in vector registers.
+/// `a . b` in eight interleaved sums (a fixed order: the same bits on
+/// every machine), which the compiler keeps in two vector registers (so
+/// that one addition's latency overlaps the next).
+#[inline(always)]
 fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0; 4];
-    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
-    let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    let mut acc = [0.0; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ta, tb) = (ca.remainder(), cb.remainder());
     for (x, y) in ca.zip(cb) {
-        for l in 0..4 {
+        for l in 0..8 {
             acc[l] += x[l] * y[l];
         }
     }
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+    // The tail into the same sums: no chain of dependent additions.
+    for (l, (x, y)) in ta.iter().zip(tb).enumerate() {
+        acc[l] += x * y;
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+}
+
+/// The rank that counting singular values above `tol` times the largest
+/// would give for the square n x n row-major `a` whose nonzero columns have
+/// unit norm, certified without the SVD; `None` where the certificate does
+/// not decide (then only the SVD can).
+///
+/// QR with column pivoting (Golub and Van Loan, 5.4.2) gives `A P = Q [R11
+/// R12; 0 R22]` with R11 k x k. Deleting columns lowers singular values, so
+/// `s_k(A) >= s_min(R11) >= 1 / |R11^-1|_F`, and `s_k+1(A) <= |R22|_F`;
+/// unit columns bound `1 <= s_max <= sqrt(n)`. So `|R22|_F <= tol/2` and
+/// `|R11^-1|_F < 1 / (2 tol sqrt(n))` prove rank k, with a factor two of
+/// room for the rounding of the factorisation.
+pub fn certified_rank(a: &[f64], n: usize, tol: f64) -> Option<usize> {
+    if a.len() != n * n || a.iter().any(|x| !x.is_finite()) {
+        return None;
+    }
+    // Column-major, so that columns are contiguous.
+    let mut c = vec![0.0; n * n];
+    for i in 0..n {
+        for j in 0..n {
+            c[j * n + i] = a[i * n + j];
+        }
+    }
+    for j in 0..n {
+        // Norms of the remaining columns below row j, exactly (no
+        // downdating: n is small).
+        let norms: Vec<f64> = (j..n).map(|k| dot(&c[k * n + j..(k + 1) * n], &c[k * n + j..(k + 1) * n])).collect();
+        let rest: f64 = norms.iter().sum();
+        if rest.sqrt() <= 0.5 * tol {
+            return (inverse_frobenius2(&c, n, j) * (2.0 * tol).powi(2) * (n as f64) < 1.0).then_some(j);
+        }
+        let p = j + (0..norms.len()).fold(0, |b, k| if norms[k] > norms[b] { k } else { b });
+        if p != j {
+            let (left, right) = c.split_at_mut(p * n);
+            left[j * n..(j + 1) * n].swap_with_slice(&mut right[..n]);
+        }
+        let (left, right) = c.split_at_mut((j + 1) * n);
+        let v = &mut left[j * n + j..];
+        let norm = norms[p - j].sqrt();
+        let x0 = v[0];
+        let alpha = if x0 > 0.0 { -norm } else { norm };
+        let v0 = x0 - alpha;
+        if v0 != 0.0 {
+            v[0] = v0;
+            let tau = -1.0 / (alpha * v0);
+            for col in right.chunks_exact_mut(n) {
+                let col = &mut col[j..];
+                let d = tau * dot(v, col);
+                for (x, vi) in col.iter_mut().zip(v.iter()) {
+                    *x -= d * vi;
+                }
+            }
+        }
+        v[0] = alpha;
+    }
+    // Full rank: the certificate of `Triangular` decides that.
+    None
+}
+
+/// `|R11^-1|_F^2` of the leading k x k upper triangle of the column-major
+/// n x n `c` (infinite where a pivot is zero).
+fn inverse_frobenius2(c: &[f64], n: usize, k: usize) -> f64 {
+    let r = |i: usize, j: usize| c[j * n + i];
+    let mut total = 0.0;
+    // Column l of R11^-1 by back-substitution of e_l.
+    let mut x = vec![0.0; k];
+    for l in 0..k {
+        x.iter_mut().for_each(|v| *v = 0.0);
+        for i in (0..=l).rev() {
+            let mut s = if i == l { 1.0 } else { 0.0 };
+            for (m, xm) in x.iter().enumerate().take(l + 1).skip(i + 1) {
+                s -= r(i, m) * xm;
+            }
+            x[i] = s / r(i, i);
+        }
+        total += x[..=l].iter().map(|v| v * v).sum::<f64>();
+    }
+    if total.is_finite() { total } else { f64::INFINITY }
 }
 
 /// Thin SVD `A = U S V'` of a row-major m x n matrix: (U m x k, S, V n x k),

@@ -206,12 +206,16 @@ impl Analysis {
 
     /// The rank [`Analysis::new`] finds in the n x n factor `r`, without
     /// the singular vectors: the triangular certificate where it holds,
-    /// else the singular values alone (a third of the SVD's work).
+    /// then that of a pivoted QR (`linalg::certified_rank`), else the
+    /// singular values alone (a third of the SVD's work).
     pub fn rank(r: &[f64], n: usize, rank_tol: f64) -> Option<usize> {
         if Triangular::new(r, n, rank_tol).is_some() {
             return Some(n);
         }
         let (_, sq, rows) = Self::scaled(r, n, n);
+        if let Some(k) = linalg::certified_rank(&sq, n, rank_tol) {
+            return Some(k);
+        }
         Some(Self::count(&linalg::singular_values(&sq, rows, n)?, rank_tol))
     }
 
@@ -350,10 +354,10 @@ impl Triangular {
                     }
                 }
             }
-            let d = r[i * n + i];
-            xi[i] = 1.0 / d;
+            let d = 1.0 / r[i * n + i];
+            xi[i] = d;
             for x in xi[i + 1..].iter_mut() {
-                *x /= d;
+                *x *= d;
             }
         }
         let t = Triangular { n, rinv };
@@ -490,6 +494,52 @@ mod tests {
             assert_eq!(Analysis::new(r, 3, 3, 1e-9).expect("svd").rank, want);
             assert_eq!(Analysis::rank(r, 3, 1e-9), Some(want));
         }
+    }
+
+    /// The pivoted-QR certificate agrees with the SVD on factors of known
+    /// rank (first principles: the triangular factor of a product of n x k
+    /// and k x n matrices has rank k), including ones a singular value
+    /// 1e-12 below the rest (certified) and 1e-9 (near the threshold: the
+    /// certificate declines and the SVD decides), and with columns of very
+    /// different scales (the count is in unit-column scaling).
+    #[test]
+    fn certified_rank_is_the_svd_rank() {
+        let lcg = |seed: u64, len: usize| -> Vec<f64> {
+            let mut x = seed;
+            (0..len)
+                .map(|_| {
+                    x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    (x >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+                })
+                .collect()
+        };
+        let n = 15;
+        let mut certified = 0;
+        for (seed, k, tiny) in [(1, 15, 0.0), (2, 13, 0.0), (3, 9, 0.0), (4, 1, 0.0), (5, 12, 1e-12), (6, 14, 1e-9)] {
+            let (b, c) = (lcg(seed, 2 * n * k), lcg(seed + 100, k * n));
+            let extra = lcg(seed + 200, 2 * n * n);
+            // A = B C + tiny E, 2n x n, columns scaled by 10^(j mod 5).
+            let a: Vec<f64> = (0..2 * n * n)
+                .map(|idx| {
+                    let (i, j) = (idx / n, idx % n);
+                    let bc: f64 = (0..k).map(|l| b[i * k + l] * c[l * n + j]).sum();
+                    (bc + tiny * extra[idx]) * 10f64.powi((j % 5) as i32)
+                })
+                .collect();
+            let r = qr_r(2 * n, n, |i, j| a[i * n + j]);
+            let want = Analysis::new(&r, n, n, 1e-9).expect("svd").rank;
+            assert_eq!(Analysis::rank(&r, n, 1e-9), Some(want), "seed {seed}");
+            if tiny == 0.0 || tiny == 1e-12 {
+                assert_eq!(want, k, "seed {seed}");
+            }
+            let (_, sq, _) = Analysis::scaled(&r, n, n);
+            if let Some(got) = linalg::certified_rank(&sq, n, 1e-9) {
+                assert_eq!(got, want, "seed {seed}");
+                certified += 1;
+            }
+        }
+        // The rank-deficient cases away from the threshold (and only those).
+        assert_eq!(certified, 4);
     }
 
     /// On a full-rank factor the back-substitution path and the SVD path

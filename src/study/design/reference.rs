@@ -4,6 +4,7 @@
 //! `O(n^3)` a try. Kept as the baseline the faster search is measured
 //! against (`benches/design.rs`) and compared with (`tests/analysis.rs`).
 
+use super::search::TIE;
 use super::{Criterion, log_det};
 use crate::base::diagnostic::Diagnostic;
 
@@ -27,7 +28,7 @@ pub(super) fn choose(crit: &Criterion, k: usize) -> Result<Vec<usize>, Diagnosti
     let mut f = crit.start();
     let mut scratch = Vec::new();
     while chosen.len() < k {
-        let best = (0..nc)
+        let scores: Vec<(f64, usize)> = (0..nc)
             .filter(|c| !is_chosen[*c])
             .map(|c| {
                 scratch.clear();
@@ -35,7 +36,12 @@ pub(super) fn choose(crit: &Criterion, k: usize) -> Result<Vec<usize>, Diagnosti
                 crit.add(&mut scratch, &scaled[c]);
                 (log_det(&scratch, &crit.basis, crit.n, crit.rank), c)
             })
-            .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
+            .collect();
+        // Ties as the fast search breaks them: the first candidate within
+        // `TIE` of the best (symmetric candidates differ by rounding only).
+        let top = scores.iter().map(|s| s.0).max_by(f64::total_cmp);
+        let near = |v: f64, best: f64| if best.is_finite() { v >= best - TIE } else { v.total_cmp(&best).is_eq() };
+        let best = top.and_then(|t| scores.iter().find(|s| near(s.0, t)).copied());
         match best {
             Some((_, c)) => {
                 chosen.push(c);

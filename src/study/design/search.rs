@@ -26,7 +26,7 @@ use nalgebra::DMatrix;
 /// comes first is taken: a greedy step does not hang on rounding where
 /// candidates are symmetric (most grids are), so the choice is the same on
 /// every machine and build.
-const TIE: f64 = 1e-10;
+pub(super) const TIE: f64 = 1e-10;
 
 /// The Cholesky factor of a design's information on the determinable
 /// subspace (`k x k`, lower, row-major) and its log-determinant.
