@@ -159,6 +159,7 @@ pub fn run_stage(
         groups,
         message,
         variance_factor: None,
+        data_rank: None,
     };
     let verdict = verdict::judge(stage, &report, rank);
     let mut report = report;

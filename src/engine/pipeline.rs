@@ -759,6 +759,8 @@ impl<'m> Runner<'m> {
         let kind = stage.solver.kind();
         let data_rank = if problem.priors.is_empty() && kind != SolverKind::Qp && kind != SolverKind::Kalman {
             report.rank
+        } else if let Some(rank) = report.data_rank {
+            rank
         } else if report.x.iter().all(|x| x.is_finite()) {
             // A filter without priors keeps its own rank and needs only the
             // sums at the estimate: no factor.
@@ -1164,6 +1166,7 @@ impl<'m> Runner<'m> {
             groups: vec![crate::engine::problem::GroupSums::default()],
             message: None,
             variance_factor: None,
+            data_rank: None,
         };
         let n_rows = cand.intervals.len();
         Ok(StageResult {

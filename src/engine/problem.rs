@@ -66,6 +66,8 @@ pub struct WhiteRows<'a> {
     pub r: &'a [f64],
     /// Row-major, `r.len()` by free parameters.
     pub j: &'a [f64],
+    /// A prior's rows (they come after every row of the data).
+    pub prior: bool,
 }
 
 /// The compiled problem of one stage.
@@ -389,7 +391,7 @@ impl Problem {
                     if !finite(&self.wr, &self.wj) {
                         return Err(EvalError::NotFinite(not_finite(&g.name, &rows.label(r))));
                     }
-                    sink(WhiteRows { r: &self.wr, j: &self.wj });
+                    sink(WhiteRows { r: &self.wr, j: &self.wj, prior: false });
                 }
                 if sc.joint.is_empty() {
                     for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_none()) {
@@ -511,7 +513,7 @@ impl Problem {
                         self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
                     return Err(EvalError::NotFinite(not_finite(&first, &rows.label(r))));
                 }
-                sink(WhiteRows { r: &self.wr, j: &self.wj });
+                sink(WhiteRows { r: &self.wr, j: &self.wj, prior: false });
             }
             start += m;
         }
@@ -530,7 +532,7 @@ impl Problem {
                 prior_sums.chi2 += v * v;
             }
             prior_sums.count += p.rows;
-            sink(WhiteRows { r: &r, j: &p.sqrt_info });
+            sink(WhiteRows { r: &r, j: &p.sqrt_info, prior: true });
         }
         Ok(sums)
     }

@@ -184,6 +184,7 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
         groups: sums,
         message,
         variance_factor: None,
+        data_rank: None,
     })
 }
 
@@ -279,7 +280,7 @@ impl Filter {
     fn finish(self) -> Factor {
         match self.acc {
             Some(acc) => acc.finish(),
-            None => Factor { n: self.n, r: self.r, z: self.z.iter().map(|v| -v).collect(), cost: 0.0, rows: 0 },
+            None => Factor { n: self.n, r: self.r, z: self.z.iter().map(|v| -v).collect(), cost: 0.0, rows: 0, data: None },
         }
     }
 }

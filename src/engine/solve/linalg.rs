@@ -24,6 +24,8 @@ pub struct Accumulator {
     pub cost: f64,
     /// Rows pushed.
     pub rows: usize,
+    /// The factor of the rows before [`Accumulator::mark_data_end`].
+    data: Option<Vec<f64>>,
 }
 
 const BLOCK: usize = 512;
@@ -38,11 +40,35 @@ pub struct Factor {
     pub z: Vec<f64>,
     pub cost: f64,
     pub rows: usize,
+    /// The n x n factor of the data's rows alone, where rows of priors
+    /// followed them.
+    pub data: Option<Vec<f64>>,
 }
 
 impl Accumulator {
     pub fn new(n: usize) -> Accumulator {
-        Accumulator { n, r: vec![0.0; (n + 1) * (n + 1)], buf: Vec::new(), buf_rows: 0, cost: 0.0, rows: 0 }
+        Accumulator { n, r: vec![0.0; (n + 1) * (n + 1)], buf: Vec::new(), buf_rows: 0, cost: 0.0, rows: 0, data: None }
+    }
+
+    /// The rows so far are the data's, the rest priors: the factor of the
+    /// data alone is kept (the fit test counts their rank), at the price of
+    /// factoring the rows pushed so far now.
+    /// Only the first call counts.
+    pub fn mark_data_end(&mut self) {
+        if self.data.is_none() {
+            self.flush();
+            self.data = Some(self.leading());
+        }
+    }
+
+    /// The n x n factor of the Jacobian columns, out of R.
+    fn leading(&self) -> Vec<f64> {
+        let (n, w) = (self.n, self.n + 1);
+        let mut r = vec![0.0; n * n];
+        for i in 0..n {
+            r[i * n..(i + 1) * n].copy_from_slice(&self.r[i * w..i * w + n]);
+        }
+        r
     }
 
     /// Adds one row: Jacobian entries `j` and residual `r`.
@@ -66,9 +92,11 @@ impl Accumulator {
             return;
         }
         let w = self.n + 1;
-        // A few rows (a schedule's positions, the tail of a long series):
-        // Givens rotations into R beat building a blocked QR.
-        if self.buf_rows < 2 * w {
+        // Until the first block is in, R is zero: leave its rows out.
+        let first = self.rows == self.buf_rows;
+        // A few rows into a factor already formed (the tail of a long
+        // series): Givens rotations into R beat building a blocked QR.
+        if !first && self.buf_rows < 2 * w {
             let buf = std::mem::take(&mut self.buf);
             for row in buf.chunks_exact(w) {
                 self.rotate_in(row);
@@ -78,12 +106,13 @@ impl Accumulator {
             self.buf_rows = 0;
             return;
         }
-        // Until the first block is in, R is zero: leave its rows out.
-        let top = if self.rows == self.buf_rows { 0 } else { w };
+        let top = if first { 0 } else { w };
         let m = top + self.buf_rows;
         let r = qr_r(m, w, |i, k| if i < top { self.r[i * w + k] } else { self.buf[(i - top) * w + k] });
-        // m >= 2w rows give the whole w x w factor.
-        self.r = r;
+        // Fewer rows than columns give the first rows of the factor; the
+        // rest stay zero.
+        self.r.fill(0.0);
+        self.r[..r.len()].copy_from_slice(&r);
         self.buf.clear();
         self.buf_rows = 0;
     }
@@ -124,15 +153,9 @@ impl Accumulator {
     pub fn finish(mut self) -> Factor {
         self.flush();
         let (n, w) = (self.n, self.n + 1);
-        let mut r = vec![0.0; n * n];
-        let mut z = vec![0.0; n];
-        for i in 0..n {
-            for k in 0..n {
-                r[i * n + k] = self.r[i * w + k];
-            }
-            z[i] = self.r[i * w + n];
-        }
-        Factor { n, r, z, cost: self.cost, rows: self.rows }
+        let r = self.leading();
+        let z = (0..n).map(|i| self.r[i * w + n]).collect();
+        Factor { n, r, z, cost: self.cost, rows: self.rows, data: self.data }
     }
 }
 
@@ -438,11 +461,13 @@ mod tests {
         assert!((x0 - 2.0).abs() < 1e-10 && (x1 - 3.0).abs() < 1e-10, "{x0} {x1}");
     }
 
-    /// Few rows take the Givens path: the normal equations of a 3-point
-    /// line fit (first principles) give intercept 1/6 and slope 1.5 for
-    /// y = (0, 2, 3) at t = (0, 1, 2); R'R must equal J'J.
+    /// The first rows, however few, are factored by Householder: the
+    /// normal equations of a 3-point line fit (first principles) give
+    /// intercept 1/6 and slope 1.5 for y = (0, 2, 3) at t = (0, 1, 2); R'R
+    /// must equal J'J. One row of two unknowns leaves the second row of R
+    /// zero.
     #[test]
-    fn givens_path_matches_the_normal_equations() {
+    fn first_rows_match_the_normal_equations() {
         let mut acc = Accumulator::new(2);
         for (t, y) in [(0.0, 0.0), (1.0, 2.0), (2.0, 3.0)] {
             acc.push(&[1.0, t], -y);
@@ -457,5 +482,34 @@ mod tests {
         }
         // The cost is that of the point the rows were taken at: 0 + 4 + 9.
         assert!((f.cost - 13.0).abs() < 1e-12);
+        let mut one = Accumulator::new(2);
+        one.push(&[3.0, 4.0], 1.0);
+        let f = one.finish();
+        assert_eq!(f.r[2..], [0.0, 0.0]);
+        for (got, want) in gram(&f.r, 2, 2).iter().zip([9.0, 12.0, 12.0, 16.0]) {
+            assert!((got - want).abs() < 1e-14);
+        }
+    }
+
+    /// A few rows after a full block take the Givens path: R'R equals J'J
+    /// summed directly (first principles) over a block of a line fit and
+    /// three more rows.
+    #[test]
+    fn givens_path_matches_the_normal_equations() {
+        let mut acc = Accumulator::new(2);
+        let rows: Vec<(f64, f64)> =
+            (0..BLOCK).map(|k| (k as f64 / 100.0, 1.0)).chain([(0.5, 2.0), (1.5, -1.0), (2.5, 0.0)]).collect();
+        let mut jtj = [0.0; 4];
+        for (t, y) in &rows {
+            acc.push(&[1.0, *t], -y);
+            jtj[0] += 1.0;
+            jtj[1] += t;
+            jtj[3] += t * t;
+        }
+        jtj[2] = jtj[1];
+        let f = acc.finish();
+        for (got, want) in gram(&f.r, 2, 2).iter().zip(jtj) {
+            assert!((got - want).abs() < 1e-12 * want.abs(), "{got} {want}");
+        }
     }
 }

@@ -133,6 +133,7 @@ pub fn solve(input: SolveInput, settings: LsqSettings) -> Result<SolveReport, Di
         }
     };
     let gauge_used = rank < n;
+    let data_rank = f.data.as_ref().map(|d| Analysis::rank(d, n, rank_tol).unwrap_or(0));
     Ok(SolveReport {
         status,
         x,
@@ -152,6 +153,7 @@ pub fn solve(input: SolveInput, settings: LsqSettings) -> Result<SolveReport, Di
             gauge_used.then(|| "unobservable directions resolved by the gauge (minimum norm)".to_string())
         },
         variance_factor: None,
+        data_rank,
     })
 }
 

@@ -92,6 +92,10 @@ pub struct SolveReport {
     /// `sigma auto`: the a-posteriori variance factor chi2 / (rows - rank)
     /// the covariance was multiplied by (set by the pipeline, not solvers).
     pub variance_factor: Option<f64>,
+    /// The rank of the data alone at `x`, priors left out, where the
+    /// solver formed it on the way (`lsq` with priors); else the fit test
+    /// evaluates the data once more.
+    pub data_rank: Option<usize>,
 }
 
 /// What a backend needs besides the problem.
@@ -127,6 +131,9 @@ pub(crate) fn accumulate(
     let n = p.n_free();
     let mut acc = Accumulator::new(n);
     let sums = p.evaluate(rows, x, &mut |w| {
+        if w.prior {
+            acc.mark_data_end();
+        }
         for (i, r) in w.r.iter().enumerate() {
             acc.push(&w.j[i * n..(i + 1) * n], *r);
         }
@@ -170,6 +177,9 @@ pub(crate) fn accumulate_trial(
     let n = p.n_free();
     let mut acc = Accumulator::new(n);
     let sums = p.try_evaluate(rows, x, &mut |w| {
+        if w.prior {
+            acc.mark_data_end();
+        }
         for (i, r) in w.r.iter().enumerate() {
             acc.push(&w.j[i * n..(i + 1) * n], *r);
         }
@@ -475,6 +485,7 @@ pub(crate) fn stopped(
         groups,
         message: Some(message),
         variance_factor: None,
+        data_rank: None,
     }
 }
 

@@ -43,5 +43,6 @@ pub fn solve(input: SolveInput, settings: NoneSettings) -> Result<SolveReport, D
         groups: sums,
         message: None,
         variance_factor: None,
+        data_rank: None,
     })
 }
