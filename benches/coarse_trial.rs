@@ -28,6 +28,10 @@ use nalgebra::{SMatrix, SVector};
 use std::hint::black_box;
 use std::path::Path;
 
+/// The allocator the `calc` binary uses, so that the figures are its own.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[path = "common/coarse.rs"]
 mod coarse;
 #[path = "common/ratio.rs"]

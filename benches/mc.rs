@@ -10,6 +10,10 @@ use calc::study::montecarlo::{McOptions, monte_carlo};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use std::path::Path;
 
+/// The allocator the `calc` binary uses, so that the figures are its own.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 const TRIALS: usize = 200;
 
 fn bench(c: &mut Criterion) {

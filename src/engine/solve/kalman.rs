@@ -280,7 +280,9 @@ impl Filter {
     fn finish(self) -> Factor {
         match self.acc {
             Some(acc) => acc.finish(),
-            None => Factor { n: self.n, r: self.r, z: self.z.iter().map(|v| -v).collect(), cost: 0.0, rows: 0, data: None },
+            None => {
+                Factor { n: self.n, r: self.r, z: self.z.iter().map(|v| -v).collect(), cost: 0.0, rows: 0, data: None }
+            }
         }
     }
 }
