@@ -179,6 +179,13 @@ pub fn run_part(model: &Model, opts: &McOptions, shard: Shard) -> Result<McPart,
     // are reduced each in trial order: memory does not grow with the
     // number of trials, and the sums are the same whatever the thread
     // count.
+    // One runner per worker thread, kept across batches: a runner caches
+    // the compiled problems and tapes, which rayon's `map_init` would
+    // compile again for every piece it splits the trials into. (A trial
+    // does not depend on which runner runs it.)
+    let workers = pool.as_ref().map_or_else(rayon::current_num_threads, |p| p.current_num_threads());
+    let runners: Vec<std::sync::Mutex<Runner>> =
+        (0..workers).map(|_| std::sync::Mutex::new(Runner::new(model))).collect();
     let mine = shard.blocks(n_blocks(opts.trials));
     let per_batch = (BATCH / block_len(opts.trials)).max(1);
     let mut blocks = Vec::with_capacity(mine.len());
@@ -191,16 +198,22 @@ pub fn run_part(model: &Model, opts: &McOptions, shard: Shard) -> Result<McPart,
             trials
                 .clone()
                 .into_par_iter()
-                .map_init(
-                    || Runner::new(model),
-                    |runner, k| {
-                        let r = runner.run(&Options { trial: k as u64 + 1, ..base.clone() });
-                        if let Some(p) = opts.progress {
-                            p();
-                        }
-                        r.map(|r| summarise(&r, n_stages))
-                    },
-                )
+                .map(|k| {
+                    let o = Options { trial: k as u64 + 1, ..base.clone() };
+                    // The thread's own runner; a fresh one should it be
+                    // busy (a thread that took up another trial while
+                    // waiting inside one).
+                    let mine =
+                        rayon::current_thread_index().and_then(|i| runners.get(i)).and_then(|m| m.try_lock().ok());
+                    let r = match mine {
+                        Some(mut runner) => runner.run(&o),
+                        None => Runner::new(model).run(&o),
+                    };
+                    if let Some(p) = opts.progress {
+                        p();
+                    }
+                    r.map(|r| summarise(&r, n_stages))
+                })
                 .collect()
         };
         let done = match &pool {
