@@ -56,17 +56,23 @@ simulate {
 }
 ";
 
-/// Peak live heap bytes during a run with `n` samples per stage.
-fn peak(n: usize) -> usize {
+/// Peak live heap bytes during a run with `n` samples per stage (every
+/// pass simulated again if `stream`), and its result.
+fn peak_of(n: usize, stream: bool) -> (usize, calc::engine::pipeline::RunResult) {
     let text = MODEL.replace("SPAN", &format!("{} s", n - 1));
     let l = calc::lang::loader::load_str("stream.cal", &text, std::path::Path::new("."));
     let m = l.result.expect("checks");
     let base = LIVE.load(Ordering::Relaxed);
     PEAK.store(base, Ordering::Relaxed);
-    let r = calc::engine::pipeline::run(&m, &calc::engine::pipeline::Options::default()).expect("runs");
+    let opts = calc::engine::pipeline::Options { stream_series: stream, ..Default::default() };
+    let r = calc::engine::pipeline::run(&m, &opts).expect("runs");
     assert!(r.ok());
     assert_eq!(r.stages[0].n_rows, n);
-    PEAK.load(Ordering::Relaxed) - base
+    (PEAK.load(Ordering::Relaxed) - base, r)
+}
+
+fn peak(n: usize) -> usize {
+    peak_of(n, true).0
 }
 
 #[test]
@@ -79,6 +85,35 @@ fn memory_does_not_grow_with_the_sample_count() {
     // A stored time series would need at least 200000 x 8 bytes more.
     eprintln!("peak live heap: {small} B for 20 000 samples, {large} B for 200 000");
     assert!(large < small + 100_000, "peak {small} B for 20 000 samples, {large} B for 200 000");
+}
+
+/// By default a series that fits in `KEPT_BYTES` keeps its first pass's
+/// samples for the later passes: the same results to the bit as
+/// simulating every pass again, for the memory of the samples (one
+/// component of 8 bytes each) and no more; a longer series is simulated on
+/// every pass, in the memory of a short one.
+#[test]
+fn a_series_kept_for_later_passes_gives_the_streamed_results_in_bounded_memory() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    peak(2_000);
+    let n = 200_000;
+    let (streamed, a) = peak_of(n, true);
+    let (kept, b) = peak_of(n, false);
+    for (x, y) in a.stages.iter().zip(&b.stages) {
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&x.values), bits(&y.values), "stage {}", x.stage);
+        let cov = |s: &calc::engine::pipeline::StageResult| s.report().covariance.clone().map(|c| bits(&c));
+        assert_eq!(cov(x), cov(y), "stage {}", x.stage);
+    }
+    eprintln!("peak live heap for {n} samples: {streamed} B streamed, {kept} B kept");
+    // The samples' 8 bytes each, give or take what is live at the two
+    // peaks besides them.
+    assert!(kept > streamed + 7 * n, "kept {kept} B, streamed {streamed} B");
+    assert!(kept < streamed + 8 * n + 200_000, "kept {kept} B, streamed {streamed} B");
+    let long = calc::engine::data::KEPT_BYTES / 8 + 1;
+    let (over, _) = peak_of(long, false);
+    let small = peak(20_000);
+    assert!(over < small + 100_000, "{over} B for {long} samples, {small} B for 20 000 streamed");
 }
 
 /// A recording of 10 columns of which the model reads one, at 100 Hz.
@@ -229,7 +264,7 @@ fn stream_peak(n: usize) -> usize {
     let si = m.stage("fit").unwrap();
     let base = LIVE.load(Ordering::Relaxed);
     PEAK.store(base, Ordering::Relaxed);
-    let opts = Options { last: Some(si), ..Options::default() };
+    let opts = Options { last: Some(si), stream_series: true, ..Options::default() };
     let r = run(&m, &opts).expect("runs");
     let mut series = calc::engine::replay::passes(&m, &r, si, &opts).unwrap().unwrap();
     calc::engine::datafile::write_series(&m, &m.stages[si], &mut series, &mut std::io::sink()).unwrap();

@@ -450,10 +450,20 @@ pub struct SimulatedSeries {
     /// Channel values of the samples `cached.start..cached.end`.
     cached: std::ops::Range<usize>,
     cache: Vec<f64>,
+    /// The measured components of the samples the first pass made, in
+    /// order, where the whole series fits in [`KEPT_BYTES`]: later passes
+    /// read them instead of simulating again (the same values).
+    kept: Vec<f64>,
+    keeping: bool,
 }
 
 /// Samples simulated together.
 const SIM_BATCH: usize = 256;
+
+/// The most a simulated series keeps of its samples for the passes after
+/// the first (8 MiB: 48 h of a triad at 1 Hz is 4.1 MB). Longer series are
+/// simulated again on every pass, so that memory does not grow with them.
+pub const KEPT_BYTES: usize = 8 << 20;
 
 impl SimulatedSeries {
     pub fn new(model: &Model, stage: &Stage, spec: &SimSpec) -> Result<SimulatedSeries, Diagnostic> {
@@ -475,6 +485,9 @@ impl SimulatedSeries {
         let sig = row_sigmas(model, stage, step);
         let channels = stage.channels.iter().map(|c| (*c, model.channels[*c].len())).collect();
         let n_out = sim.tape.n_outputs();
+        let n = sample_count(stage);
+        let width: usize = stage.channels.iter().map(|c| model.channels[*c].len()).sum();
+        let keeping = (n as usize).saturating_mul(width).saturating_mul(8) <= KEPT_BYTES;
         Ok(SimulatedSeries {
             sim,
             layout,
@@ -484,13 +497,21 @@ impl SimulatedSeries {
             noisy: spec.noisy,
             start,
             step,
-            n: sample_count(stage),
+            n,
             nc: model.controls.len(),
             inputs: Vec::new(),
             out: vec![0.0; n_out],
             cached: 0..0,
             cache: Vec::new(),
+            kept: Vec::new(),
+            keeping,
         })
+    }
+
+    /// Never keeps its samples: every pass simulates them again.
+    pub fn streaming(mut self) -> SimulatedSeries {
+        self.keeping = false;
+        self
     }
 
     /// The tape's inputs at time `t` (only the time is an input of a
@@ -513,6 +534,11 @@ impl RowSource for SimulatedSeries {
     }
 
     fn fill(&mut self, k: usize, row: &mut Row) {
+        let width: usize = self.channels.iter().map(|(_, n)| n).sum();
+        if (k + 1) * width <= self.kept.len() {
+            self.emit_kept(k, row, width);
+            return;
+        }
         if !self.cached.contains(&k) {
             let end = (k + SIM_BATCH).min(self.len()).max(k + 1);
             self.inputs.clear();
@@ -528,6 +554,18 @@ impl RowSource for SimulatedSeries {
         let o = (k - self.cached.start) * no;
         let t = self.start + k as f64 * self.step;
         self.emit(k, t, &self.cache[o..o + no], row);
+        // Kept only while the samples come in order from the first.
+        if self.keeping && self.kept.len() == k * width {
+            if k == 0 {
+                self.kept.reserve_exact(self.len() * width);
+            }
+            for (c, n) in &self.channels {
+                let o = self.layout.offsets[*c];
+                self.kept.extend_from_slice(&row.data[o..o + n]);
+            }
+        } else {
+            self.keeping = false;
+        }
     }
 }
 
@@ -539,6 +577,23 @@ impl SimulatedSeries {
         Self::push_inputs(&self.sim.tape, t, &mut self.inputs);
         self.sim.eval(&self.inputs, 1, &mut self.out);
         self.emit(k, t, &self.out, row);
+    }
+
+    /// The row of sample `k` from the components the first pass kept.
+    fn emit_kept(&self, k: usize, row: &mut Row, width: usize) {
+        row.controls.clear();
+        row.controls.resize(self.nc, f64::NAN);
+        row.time = self.start + k as f64 * self.step;
+        row.data.clear();
+        row.data.resize(self.layout.width, f64::NAN);
+        row.sigma.clone_from(&self.noise);
+        let mut v = self.kept[k * width..(k + 1) * width].iter();
+        for (c, n) in &self.channels {
+            let o = self.layout.offsets[*c];
+            for (d, x) in row.data[o..o + n].iter_mut().zip(&mut v) {
+                *d = *x;
+            }
+        }
     }
 
     /// The row of sample `k` at time `t` from its noise-free channel values.

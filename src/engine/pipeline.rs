@@ -54,6 +54,13 @@ pub struct Options {
     pub targets: Vec<usize>,
     /// Told the index of each stage as it starts (a progress display).
     pub on_stage: OnStage,
+    /// Simulate every pass over a time series again, never keeping its
+    /// samples: by default a series of at most
+    /// [`KEPT_BYTES`](crate::engine::data::KEPT_BYTES) keeps its first
+    /// pass's samples for the later passes (the same values, without
+    /// simulating them again); with this, the memory of a run does not
+    /// depend on the series' length at all.
+    pub stream_series: bool,
 }
 
 /// A callback told each stage as it starts; none by default.
@@ -484,7 +491,8 @@ impl<'m> Runner<'m> {
                         }
                         (None, StageSource::Time { .. }) => {
                             let sim = self.tape(si, offsets)?.clone();
-                            Box::new(SimulatedSeries::with_tape(model, stage, sim, &spec)?)
+                            let series = SimulatedSeries::with_tape(model, stage, sim, &spec)?;
+                            Box::new(if opts.stream_series { series.streaming() } else { series })
                         }
                         (None, StageSource::Estimates) => {
                             Box::new(crate::engine::data::noise_free_rows(model, stage, &values, None)?)

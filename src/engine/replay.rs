@@ -51,7 +51,8 @@ pub fn passes(
             offsets: offsets.clone(),
             noisy: !opts.noise_free,
         };
-        out.push(SimulatedSeries::new(model, stage, &spec)?);
+        // Each is read once: nothing to keep.
+        out.push(SimulatedSeries::new(model, stage, &spec)?.streaming());
         // A `repeat ... adjust` moves the controls for the next pass.
         for (c, amount) in &pass.adjust {
             offsets[*c] += amount;

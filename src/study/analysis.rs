@@ -190,7 +190,7 @@ pub fn analyze_stage(model: &Model, si: usize, at: At) -> Result<StageAnalysis, 
                 offsets: vec![0.0; model.controls.len()],
                 noisy: false,
             };
-            Box::new(SimulatedSeries::new(model, stage, &spec)?)
+            Box::new(SimulatedSeries::new(model, stage, &spec)?.streaming())
         }
         _ => Box::new(noise_free_rows(model, stage, &truth, None)?),
     };
