@@ -551,6 +551,33 @@ mod tests {
         }
         // The rank-deficient cases away from the threshold (and only those).
         assert_eq!(certified, 4);
+        // And over 300 more of every size up to 12, rank, gap and column
+        // scaling: whenever the certificate speaks, it says the SVD's rank.
+        let (mut spoke, mut total) = (0, 0);
+        for seed in 0..300u64 {
+            let n = 2 + (seed % 11) as usize;
+            let k = (seed / 11 % (n as u64 + 1)) as usize;
+            let tiny = [0.0, 1e-13, 1e-6][(seed % 3) as usize];
+            let (b, c, e) = (lcg(seed + 1000, 2 * n * k), lcg(seed + 2000, k * n), lcg(seed + 3000, 2 * n * n));
+            let scale = lcg(seed + 4000, n);
+            let a: Vec<f64> = (0..2 * n * n)
+                .map(|idx| {
+                    let (i, j) = (idx / n, idx % n);
+                    let bc: f64 = (0..k).map(|l| b[i * k + l] * c[l * n + j]).sum();
+                    (bc + tiny * e[idx]) * 10f64.powf(4.0 * scale[j])
+                })
+                .collect();
+            let r = qr_r(2 * n, n, |i, j| a[i * n + j]);
+            let want = Analysis::new(&r, n, n, 1e-9).expect("svd").rank;
+            assert_eq!(Analysis::rank(&r, n, 1e-9), Some(want), "seed {seed}");
+            let (_, sq, _) = Analysis::scaled(&r, n, n);
+            if let Some(got) = linalg::certified_rank(&sq, n, 1e-9) {
+                assert_eq!(got, want, "seed {seed}: n {n}, k {k}, gap {tiny}");
+                spoke += 1;
+            }
+            total += 1;
+        }
+        assert!(spoke > total / 3, "the certificate decided {spoke} of {total}");
     }
 
     /// On a full-rank factor the back-substitution path and the SVD path
