@@ -455,6 +455,8 @@ pub struct SimulatedSeries {
     /// read them instead of simulating again (the same values).
     kept: Vec<f64>,
     keeping: bool,
+    /// Measured components per sample (of the channels read).
+    width: usize,
 }
 
 /// Samples simulated together.
@@ -505,6 +507,7 @@ impl SimulatedSeries {
             cache: Vec::new(),
             kept: Vec::new(),
             keeping,
+            width,
         })
     }
 
@@ -534,9 +537,9 @@ impl RowSource for SimulatedSeries {
     }
 
     fn fill(&mut self, k: usize, row: &mut Row) {
-        let width: usize = self.channels.iter().map(|(_, n)| n).sum();
+        let width = self.width;
         if (k + 1) * width <= self.kept.len() {
-            self.emit_kept(k, row, width);
+            self.emit_kept(k, row);
             return;
         }
         if !self.cached.contains(&k) {
@@ -580,7 +583,8 @@ impl SimulatedSeries {
     }
 
     /// The row of sample `k` from the components the first pass kept.
-    fn emit_kept(&self, k: usize, row: &mut Row, width: usize) {
+    fn emit_kept(&self, k: usize, row: &mut Row) {
+        let width = self.width;
         row.controls.clear();
         row.controls.resize(self.nc, f64::NAN);
         row.time = self.start + k as f64 * self.step;

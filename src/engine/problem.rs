@@ -456,12 +456,11 @@ impl Problem {
                     // whitening a product with their reciprocals.
                     sc.keep.clear();
                     for (a, s) in (0..l).map(|a| (a, cov[a * l + a])) {
-                        let tol = DETERMINED * sc.scale[a];
-                        if !s.is_finite() || tol.is_nan() || tol <= 0.0 || s < -tol {
+                        let Some(kept) = semidefinite_pivot(s, sc.scale[a]) else {
                             return Err(no_noise_here());
-                        }
-                        sc.keep.push(s > tol);
-                        if s > tol {
+                        };
+                        sc.keep.push(kept);
+                        if kept {
                             let (comp, w) = (joint[a], 1.0 / s.sqrt());
                             self.wr.push(out[comp] * w);
                             self.wj.extend(jac[comp * ncols..comp * ncols + n].iter().map(|v| v * w));
@@ -778,16 +777,19 @@ fn factor(a: &[f64], n: usize, scale: Option<&[f64]>, l: &mut Vec<f64>, keep: &m
                 s -= l[i * n + k] * l[j * n + k];
             }
             if i == j {
-                let tol = scale.map_or(0.0, |sc| DETERMINED * sc[i]);
-                let bad_tol = scale.is_some() && (tol.is_nan() || tol <= 0.0);
-                if !s.is_finite() || bad_tol || s < -tol || (scale.is_none() && s <= 0.0) {
-                    return false;
-                }
-                if s <= tol {
+                let kept = match scale {
+                    Some(sc) => match semidefinite_pivot(s, sc[i]) {
+                        Some(kept) => kept,
+                        None => return false,
+                    },
+                    None if s.is_finite() && s > 0.0 => true,
+                    None => return false,
+                };
+                if kept {
+                    l[i * n + i] = s.sqrt();
+                } else {
                     keep[i] = false;
                     l[i * n + i] = 1.0;
-                } else {
-                    l[i * n + i] = s.sqrt();
                 }
             } else if keep[j] {
                 l[i * n + j] = s / l[j * n + j];
@@ -795,6 +797,15 @@ fn factor(a: &[f64], n: usize, scale: Option<&[f64]>, l: &mut Vec<f64>, keep: &m
         }
     }
     keep.iter().any(|k| *k) || n == 0
+}
+
+/// A pivot `s` of [`cholesky_semidefinite`] for a component whose
+/// observation's largest variance is `scale`: `Some(true)` to keep it,
+/// `Some(false)` where the others determine it (below `DETERMINED` times
+/// `scale`), `None` where the matrix is not positive semidefinite there.
+fn semidefinite_pivot(s: f64, scale: f64) -> Option<bool> {
+    let tol = DETERMINED * scale;
+    if !s.is_finite() || tol.is_nan() || tol <= 0.0 || s < -tol { None } else { Some(s > tol) }
 }
 
 /// Whether every entry is finite: a count of the entries whose exponent is

@@ -199,34 +199,42 @@ fn householder(c: &mut [f64], m: usize, n: usize) -> Vec<f64> {
     }
     let mut out = vec![0.0; k * n];
     for j in 0..k {
-        let (left, right) = c.split_at_mut((j + 1) * m);
-        let v = &mut left[j * m + j..];
-        let norm = dot(v, v).sqrt();
-        let x0 = v[0];
-        let alpha = if x0 > 0.0 { -norm } else { norm };
-        out[j * n + j] = alpha;
-        let v0 = x0 - alpha;
-        if norm == 0.0 || v0 == 0.0 {
-            // Nothing to annihilate: the column is zero below the diagonal.
-            out[j * n + j] = x0;
-            for (kk, col) in right.chunks_exact(m).enumerate() {
-                out[j * n + j + 1 + kk] = col[j];
-            }
-            continue;
-        }
-        v[0] = v0;
-        // H = I - tau v v' with v'v = -2 alpha v0.
-        let tau = -1.0 / (alpha * v0);
-        for (kk, col) in right.chunks_exact_mut(m).enumerate() {
-            let col = &mut col[j..];
-            let d = tau * dot(v, col);
-            for (x, vi) in col.iter_mut().zip(v.iter()) {
-                *x -= d * vi;
-            }
-            out[j * n + j + 1 + kk] = col[0];
+        let x0 = c[j * m + j];
+        // Where the column is zero below the diagonal, nothing is reflected.
+        out[j * n + j] = reflect(c, m, j).unwrap_or(x0);
+        for l in j + 1..n {
+            out[j * n + l] = c[l * m + j];
         }
     }
     out
+}
+
+/// Reflects column `j` of the column-major `c` (`m` rows) onto its
+/// diagonal and applies the reflection `H = I - tau v v'` to the columns
+/// after it (rows `j..`); the diagonal entry of R, `-sign(a_jj) |a_j|`, or
+/// `None` where the column is zero below the diagonal (nothing to do).
+#[inline(always)]
+fn reflect(c: &mut [f64], m: usize, j: usize) -> Option<f64> {
+    let (left, right) = c.split_at_mut((j + 1) * m);
+    let v = &mut left[j * m + j..];
+    let norm = dot(v, v).sqrt();
+    let x0 = v[0];
+    let alpha = if x0 > 0.0 { -norm } else { norm };
+    let v0 = x0 - alpha;
+    if norm == 0.0 || v0 == 0.0 {
+        return None;
+    }
+    v[0] = v0;
+    // v'v = -2 alpha v0.
+    let tau = -1.0 / (alpha * v0);
+    for col in right.chunks_exact_mut(m) {
+        let col = &mut col[j..];
+        let d = tau * dot(v, col);
+        for (x, vi) in col.iter_mut().zip(v.iter()) {
+            *x -= d * vi;
+        }
+    }
+    Some(alpha)
 }
 
 /// `a . b` in eight interleaved sums (a fixed order: the same bits on
@@ -284,24 +292,9 @@ pub fn certified_rank(a: &[f64], n: usize, tol: f64) -> Option<usize> {
             let (left, right) = c.split_at_mut(p * n);
             left[j * n..(j + 1) * n].swap_with_slice(&mut right[..n]);
         }
-        let (left, right) = c.split_at_mut((j + 1) * n);
-        let v = &mut left[j * n + j..];
-        let norm = norms[p - j].sqrt();
-        let x0 = v[0];
-        let alpha = if x0 > 0.0 { -norm } else { norm };
-        let v0 = x0 - alpha;
-        if v0 != 0.0 {
-            v[0] = v0;
-            let tau = -1.0 / (alpha * v0);
-            for col in right.chunks_exact_mut(n) {
-                let col = &mut col[j..];
-                let d = tau * dot(v, col);
-                for (x, vi) in col.iter_mut().zip(v.iter()) {
-                    *x -= d * vi;
-                }
-            }
+        if let Some(alpha) = reflect(&mut c, n, j) {
+            c[j * n + j] = alpha;
         }
-        v[0] = alpha;
     }
     // Full rank: the certificate of `Triangular` decides that.
     None
