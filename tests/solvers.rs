@@ -484,3 +484,68 @@ fn the_covariance_of_a_min_norm_gauge_is_that_of_its_choice() {
     let a = st.values[m.slot("a").unwrap()];
     assert!((a / (wa * 1e-3) - 1.0).abs() < 1e-9, "{a}");
 }
+
+/// The line fit's whitened and raw sums of squares at `(a, b)` (in ppm),
+/// from first principles.
+fn line_sums(a: f64, b: f64) -> (f64, f64) {
+    let u = [0.0, 1.0, 2.0, 3.0, 4.0];
+    let y = [1.1, 2.9, 5.2, 6.8, 9.1];
+    let chi2: f64 = u.iter().zip(&y).map(|(u, y)| (a + b * u - y).powi(2)).sum();
+    // sigma 1 ppm: the whitened residual is the residual in ppm; the raw one is in SI.
+    (chi2, chi2 * 1e-12)
+}
+
+#[test]
+fn an_affine_stage_is_solved_in_one_pass_with_its_sums_at_the_estimate() {
+    // `a + b u` is affine in the unknowns with fixed coefficients: one
+    // linearisation is the problem, so both backends take one pass, and
+    // the sums they report (which the fit test reads) are those at the
+    // estimate, as evaluating there gives them.
+    let (a, b, _, _) = line_answer();
+    let (chi2, raw2) = line_sums(a, b);
+    for solver in ["lsq", "kalman"] {
+        let m = model(&LINE.replace("SOLVER", solver));
+        let r = run_with(&m, "fit", LINE_DATA);
+        let s = &r.stages[0];
+        assert_eq!(s.status, Status::Converged, "{solver}");
+        assert_eq!(s.report().iterations, 1, "{solver}");
+        let g = &s.report().groups[0];
+        assert_eq!(g.count, 5);
+        assert!((g.chi2 / chi2 - 1.0).abs() < 1e-12, "{solver}: chi2 {} vs {chi2}", g.chi2);
+        assert!((g.raw2 / raw2 - 1.0).abs() < 1e-12, "{solver}: raw2 {} vs {raw2}", g.raw2);
+        assert_eq!(s.verdict().data_rank, 2, "{solver}");
+        assert!((s.values[m.slot("a").unwrap()] - a * 1e-6).abs() < 1e-15, "{solver}");
+    }
+}
+
+#[test]
+fn affinity_is_proven_only_for_fixed_coefficients() {
+    // Which stages the one-pass solve may take (`Problem::is_affine`): an
+    // unknown times a fixed control is affine; times a measured value, or
+    // inside a function, it is not (the weights or the Jacobian move with it).
+    let cases = [
+        ("a + b * u", true),
+        ("(a - 2 * b) / 4 + u", true),
+        ("a * exp(b)", false),
+        ("a * b", false),
+        ("sin(u) * a + b", true),
+        ("sin(a) + b", false),
+    ];
+    for (expr, affine) in cases {
+        let text = LINE.replace("SOLVER", "lsq").replace("= a + b * u", &format!("= {expr}"));
+        let m = model(&text);
+        let si = m.stage("fit").unwrap();
+        let free = [m.slot("a").unwrap(), m.slot("b").unwrap()];
+        let point: Vec<f64> = m.slots.iter().map(|s| s.init).collect();
+        let p = calc::engine::problem::Problem::new(&m, si, &free, &point).expect("compiles");
+        assert_eq!(p.is_affine(), affine, "{expr}");
+    }
+    // An unknown scaling the measured value: the induced weights move with it.
+    let text = LINE.replace("SOLVER", "lsq").replace("observe y", "observe scaled: b * y ~ a");
+    let m = model(&text);
+    let si = m.stage("fit").unwrap();
+    let free = [m.slot("a").unwrap(), m.slot("b").unwrap()];
+    let point: Vec<f64> = m.slots.iter().map(|s| s.init).collect();
+    let p = calc::engine::problem::Problem::new(&m, si, &free, &point).expect("compiles");
+    assert!(!p.is_affine());
+}

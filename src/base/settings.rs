@@ -314,8 +314,8 @@ pub struct KalmanSettings {
     /// least squares with the same prior.
     pub process_noise: f64,
     /// Maximum passes over the data, each re-linearising about the previous
-    /// pass's estimate (an iterated extended filter). Default 20: a linear
-    /// model takes two passes (the second confirms the first), a nonlinear
+    /// pass's estimate (an iterated extended filter). Default 20: a model
+    /// affine in its unknowns takes one pass (which is exact), a nonlinear
     /// calibration model a few more, and undamped Gauss-Newton converges
     /// quadratically once close, so a solve that still moves after 20 has
     /// a start too far away or a model the filter cannot linearise; 20

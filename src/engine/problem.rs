@@ -12,8 +12,8 @@
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::engine::aggregate::Aggregator;
 use crate::engine::data::{ChannelLayout, Row, RowSource, stage_env, stage_expr};
-use crate::engine::tape::Tape;
 use crate::engine::tape::jac::{Plan, Workspace};
+use crate::engine::tape::{Dependence, Tape};
 use crate::lang::ir::{Expr, Input, Slot};
 use crate::lang::model::{ConstraintKind, Model, Stage};
 
@@ -42,6 +42,22 @@ pub struct Prior {
     pub rows: usize,
 }
 
+impl Prior {
+    /// Its whitened residuals `A (x - x0)` at `x`.
+    pub fn residuals(&self, x: &[f64]) -> Vec<f64> {
+        let n = x.len();
+        let mut r = vec![0.0; self.rows];
+        for (i, ri) in r.iter_mut().enumerate() {
+            for ((a, xk), x0k) in self.sqrt_info[i * n..(i + 1) * n].iter().zip(x).zip(&self.x0) {
+                if *a != 0.0 {
+                    *ri += a * (xk - x0k);
+                }
+            }
+        }
+        r
+    }
+}
+
 /// A linear constraint on the free parameters: `a . x + c (== | <=) 0`.
 #[derive(Debug, Clone)]
 pub struct LinearConstraint {
@@ -68,6 +84,12 @@ pub struct WhiteRows<'a> {
     pub j: &'a [f64],
     /// A prior's rows (they come after every row of the data).
     pub prior: bool,
+    /// Each row's raw residual (SI, before whitening), its raw Jacobian
+    /// row-major like `j`, and the group it counts in: filled only by
+    /// [`Problem::evaluate_raw`], empty otherwise and for priors.
+    pub raw_r: &'a [f64],
+    pub raw_j: &'a [f64],
+    pub group: &'a [usize],
 }
 
 /// The compiled problem of one stage.
@@ -106,8 +128,36 @@ pub struct Problem {
     batch: Vec<Row>,
     wr: Vec<f64>,
     wj: Vec<f64>,
+    /// Whether every residual is affine in the unknowns with fixed
+    /// coefficients and every sigma free of them ([`Dependence`]).
+    affine: bool,
+    /// [`Problem::evaluate_raw`] is running: rows carry `raw` as well.
+    with_raw: bool,
+    raw: RawRows,
     /// Per-row scratch for the whitening (no allocation per row).
     scratch: Scratch,
+}
+
+/// The raw rows of one whitened block ([`WhiteRows::raw_r`]).
+#[derive(Debug, Clone, Default)]
+struct RawRows {
+    r: Vec<f64>,
+    j: Vec<f64>,
+    group: Vec<usize>,
+}
+
+impl RawRows {
+    fn clear(&mut self) {
+        self.r.clear();
+        self.j.clear();
+        self.group.clear();
+    }
+
+    fn push(&mut self, out: &[f64], jac: &[f64], comp: usize, ncols: usize, n: usize, group: usize) {
+        self.r.push(out[comp]);
+        self.j.extend_from_slice(&jac[comp * ncols..comp * ncols + n]);
+        self.group.push(group);
+    }
 }
 
 #[derive(Debug, Clone, Default)]
@@ -195,6 +245,7 @@ impl Problem {
             start += len;
         }
         let bounds = free.iter().map(|s| model.slots[*s].bounds).collect();
+        let affine = is_affine(&tape, free, tape.output_lens[..n_obs].iter().sum());
         let n_out = tape.n_outputs();
         let ncols = cols.len();
         let mut p = Problem {
@@ -220,6 +271,9 @@ impl Problem {
             batch: Vec::new(),
             wr: Vec::new(),
             wj: Vec::new(),
+            affine,
+            with_raw: false,
+            raw: RawRows::default(),
             scratch: Scratch::default(),
         };
         p.constraints = linear_constraints(model, stage, free, point)?;
@@ -236,6 +290,39 @@ impl Problem {
 
     pub fn n_free(&self) -> usize {
         self.free.len()
+    }
+
+    /// Whether the whitened residuals are affine in the unknowns with the
+    /// same Jacobian and weights at every point, so that one linearisation
+    /// is the whole problem: every residual affine in them with fixed
+    /// coefficients, every sigma free of them, and no aggregate (whose
+    /// intervals move with the unknowns).
+    pub fn is_affine(&self) -> bool {
+        self.affine && self.aggregator.is_none()
+    }
+
+    /// The priors' sums at `x` (the last entry of an evaluation's sums).
+    pub fn prior_sums(&self, x: &[f64]) -> GroupSums {
+        let mut s = GroupSums::default();
+        for p in &self.priors {
+            s.chi2 += p.residuals(x).iter().map(|v| v * v).sum::<f64>();
+            s.count += p.rows;
+        }
+        s
+    }
+
+    /// [`Problem::evaluate`] with each data row's raw residual, raw
+    /// Jacobian and group in [`WhiteRows`] as well.
+    pub fn evaluate_raw(
+        &mut self,
+        rows: &mut dyn RowSource,
+        x: &[f64],
+        sink: &mut dyn FnMut(WhiteRows),
+    ) -> Result<Vec<GroupSums>, Diagnostic> {
+        self.with_raw = true;
+        let r = self.evaluate(rows, x, sink);
+        self.with_raw = false;
+        r
     }
 
     /// Adds declared per-parameter priors (`prior SIGMA` at the initial
@@ -391,7 +478,21 @@ impl Problem {
                     if !finite(&self.wr, &self.wj) {
                         return Err(EvalError::NotFinite(not_finite(&g.name, &rows.label(r))));
                     }
-                    sink(WhiteRows { r: &self.wr, j: &self.wj, prior: false });
+                    self.raw.clear();
+                    if self.with_raw {
+                        for c in &sc.comps {
+                            self.raw.push(out, jac, *c, ncols, n, gi);
+                        }
+                    }
+                    let raw = &self.raw;
+                    sink(WhiteRows {
+                        r: &self.wr,
+                        j: &self.wj,
+                        prior: false,
+                        raw_r: &raw.r,
+                        raw_j: &raw.j,
+                        group: &raw.group,
+                    });
                 }
                 if sc.joint.is_empty() {
                     for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_none()) {
@@ -501,37 +602,42 @@ impl Problem {
                 }
                 // Per-group sums: each whitened component to the group it comes from.
                 let kept = joint.iter().zip(&sc.joint_group).zip(&sc.keep).filter(|(_, k)| **k).map(|(c, _)| c);
+                self.raw.clear();
                 for (k, (comp, gi)) in kept.enumerate() {
                     let raw = out[*comp];
                     sums[*gi].raw2 += raw * raw;
                     sums[*gi].chi2 += self.wr[k] * self.wr[k];
                     sums[*gi].count += 1;
+                    if self.with_raw {
+                        self.raw.push(out, jac, *comp, ncols, n, *gi);
+                    }
                 }
                 if !finite(&self.wr, &self.wj) {
                     let first =
                         self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
                     return Err(EvalError::NotFinite(not_finite(&first, &rows.label(r))));
                 }
-                sink(WhiteRows { r: &self.wr, j: &self.wj, prior: false });
+                let raw = &self.raw;
+                sink(WhiteRows {
+                    r: &self.wr,
+                    j: &self.wj,
+                    prior: false,
+                    raw_r: &raw.r,
+                    raw_j: &raw.j,
+                    group: &raw.group,
+                });
             }
             start += m;
         }
         // Priors.
         let prior_sums = sums.last_mut().expect("one slot for priors");
         for p in &self.priors {
-            let mut r = vec![0.0; p.rows];
-            for (i, ri) in r.iter_mut().enumerate() {
-                for ((a, xk), x0k) in p.sqrt_info[i * n..(i + 1) * n].iter().zip(x).zip(&p.x0) {
-                    if *a != 0.0 {
-                        *ri += a * (xk - x0k);
-                    }
-                }
-            }
+            let r = p.residuals(x);
             for v in &r {
                 prior_sums.chi2 += v * v;
             }
             prior_sums.count += p.rows;
-            sink(WhiteRows { r: &r, j: &p.sqrt_info, prior: true });
+            sink(WhiteRows { r: &r, j: &p.sqrt_info, prior: true, raw_r: &[], raw_j: &[], group: &[] });
         }
         Ok(sums)
     }
@@ -689,6 +795,24 @@ impl Problem {
             sums.chi2 += v * v;
         }
     }
+}
+
+/// Whether the tape's first `residuals` outputs are affine in the unknowns
+/// `free` with fixed coefficients and the rest (sigmas) free of them.
+fn is_affine(tape: &Tape, free: &[Slot], residuals: usize) -> bool {
+    let input: Vec<Dependence> = tape
+        .inputs
+        .iter()
+        .map(|i| match *i {
+            Input::Param(s) if free.contains(&s) => Dependence::Affine,
+            Input::Param(_) | Input::Control(_) | Input::Time | Input::Sigma(_) => Dependence::Fixed,
+            Input::Channel(..) | Input::Estimate(..) => Dependence::Noisy,
+            Input::Aggregate(..) => Dependence::Nonlinear,
+        })
+        .collect();
+    let out = tape.output_dependence(&input);
+    out[..residuals].iter().all(|d| *d <= Dependence::Affine)
+        && out[residuals..].iter().all(|d| *d <= Dependence::Noisy)
 }
 
 /// The square-root information rows of the declared priors (`param ...

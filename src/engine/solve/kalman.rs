@@ -12,9 +12,11 @@
 //! start) and filters for the step from there: an iterated extended filter,
 //! which without process noise is a Gauss-Newton iteration on the prior and
 //! the data. The passes have converged when one moves the estimate by no
-//! more than `tol_step` of its sigmas; a linear model takes two (the second
-//! confirms the first), and with no process noise its result is batch least
-//! squares with the same prior, which a test checks to 1e-9. When
+//! more than `tol_step` of its sigmas. A problem affine in its unknowns
+//! (`Problem::is_affine`) takes one pass, which is exact, and its sums at
+//! the estimate come from per-group factors of that pass; with no process
+//! noise its result is batch least squares with the same prior, which a
+//! test checks to 1e-9. When
 //! `iterations` passes end still moving, the solve ends `max_iterations`.
 //! References: Bierman, *Factorization Methods for
 //! Discrete Sequential Estimation*, 1977, ch. V-VI; Simon, *Optimal State
@@ -88,11 +90,16 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
     let mut factor = None;
     let mut status = Status::MaxIterations;
     let mut last_sigmas = f64::NAN;
+    // A problem affine in its unknowns is its own linearisation: one pass
+    // is the whole filter, and the sums at its estimate come from it.
+    let mut linear = problem.is_affine().then(|| Linear::new(problem, &x_lin));
+    let mut at_estimate = None;
     for _ in 0..passes {
         let mut filt = Filter::new(&prior_at(&x_lin), q, &pdiag);
         let mut data = Accumulator::new(n);
         let mut cost = 0.0;
-        sums = problem.evaluate(rows, &x_lin, &mut |w| {
+        let raw = linear.is_some();
+        let mut sink = |w: WhiteRows| {
             for (i, r) in w.r.iter().enumerate() {
                 let h = &w.j[i * n..(i + 1) * n];
                 data.push(h, *r);
@@ -100,7 +107,15 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
                 // The linearised row: h dx = -r.
                 filt.update(h, -r);
             }
-        })?;
+            if let Some(l) = &mut linear {
+                l.push(&w);
+            }
+        };
+        sums = if raw {
+            problem.evaluate_raw(rows, &x_lin, &mut sink)?
+        } else {
+            problem.evaluate(rows, &x_lin, &mut sink)?
+        };
         let f = filt.finish();
         let Some(step) = solve_upper(&f.r, &f.z, n) else {
             problem.priors = priors;
@@ -119,6 +134,11 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
         data_factor = Some(data.finish());
         factor = Some(f);
         last_sigmas = sig;
+        if let Some(l) = linear.take() {
+            at_estimate = Some(l.finish().at(problem, &x_lin));
+            status = Status::Converged;
+            break;
+        }
         if sig <= tol_step {
             status = Status::Converged;
             break;
@@ -133,7 +153,10 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
     // that converged, within `tol_step` of where the last pass evaluated
     // them; otherwise evaluated once more (where the model is not finite
     // there, those of the last pass).
-    if status != Status::Converged
+    let sums_at_estimate = at_estimate.is_some();
+    if let Some(s) = at_estimate.take() {
+        sums = s;
+    } else if status != Status::Converged
         && let Ok(s) = problem.evaluate(rows, &x, &mut |_| {})
     {
         sums = s;
@@ -152,6 +175,9 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
         }
     }
     let info = info.finish();
+    // With the sums at the estimate, the fit test needs only the data's
+    // own rank, which their factor gives.
+    let data_rank = sums_at_estimate.then(|| Analysis::rank(&df.r, n, rank_tol).unwrap_or(0));
     let Some(a) = Analysis::new(&info.r, n, n, rank_tol) else {
         return Ok(stopped(Status::NumericalError, x, None, sums, "the SVD of the information failed".into()));
     };
@@ -184,7 +210,7 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
         groups: sums,
         message,
         variance_factor: None,
-        data_rank: None,
+        data_rank,
     })
 }
 
@@ -280,9 +306,15 @@ impl Filter {
     fn finish(self) -> Factor {
         match self.acc {
             Some(acc) => acc.finish(),
-            None => {
-                Factor { n: self.n, r: self.r, z: self.z.iter().map(|v| -v).collect(), cost: 0.0, rows: 0, data: None }
-            }
+            None => Factor {
+                n: self.n,
+                r: self.r,
+                z: self.z.iter().map(|v| -v).collect(),
+                cost: 0.0,
+                rho: 0.0,
+                rows: 0,
+                data: None,
+            },
         }
     }
 }

@@ -39,10 +39,25 @@ pub struct Factor {
     pub r: Vec<f64>,
     pub z: Vec<f64>,
     pub cost: f64,
+    /// `rho`, the least residual norm: `|J x + r|^2 = |R x + z|^2 + rho^2`.
+    pub rho: f64,
     pub rows: usize,
     /// The n x n factor of the data's rows alone, where rows of priors
     /// followed them.
     pub data: Option<Vec<f64>>,
+}
+
+impl Factor {
+    /// `|J dx + r|^2` at the step `dx`, from the factor alone.
+    pub fn cost_at(&self, dx: &[f64]) -> f64 {
+        let n = self.n;
+        let mut c = self.rho * self.rho;
+        for i in 0..n {
+            let v: f64 = self.z[i] + (i..n).map(|k| self.r[i * n + k] * dx[k]).sum::<f64>();
+            c += v * v;
+        }
+        c
+    }
 }
 
 impl Accumulator {
@@ -155,7 +170,8 @@ impl Accumulator {
         let (n, w) = (self.n, self.n + 1);
         let r = self.leading();
         let z = (0..n).map(|i| self.r[i * w + n]).collect();
-        Factor { n, r, z, cost: self.cost, rows: self.rows, data: self.data }
+        let rho = self.r[n * w + n].abs();
+        Factor { n, r, z, cost: self.cost, rho, rows: self.rows, data: self.data }
     }
 }
 

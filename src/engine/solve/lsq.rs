@@ -10,7 +10,10 @@
 //! the gauge parameters) or stop the solve as rank deficient. A trial
 //! point where the model is not finite (a square root stepped below zero)
 //! is a rejected step, damped like one that raises the cost; only a start
-//! where it is not finite is an error.
+//! where it is not finite is an error. A problem affine in its unknowns
+//! (`Problem::is_affine`) is solved by its first, undamped step, which is
+//! exact; the group sums at the estimate come from per-group factors of the
+//! same pass instead of a second one (`solve::Linear`).
 //! Reference: Nocedal and Wright, *Numerical Optimization*, 2nd ed., 10.3.
 
 use super::*;
@@ -27,7 +30,15 @@ pub fn solve(input: SolveInput, settings: LsqSettings) -> Result<SolveReport, Di
     let LsqSettings { max_iter, tol_step, tol_cost, lambda: lambda0, rank_tol, p_min: _ } = settings;
     let n = problem.n_free();
     let mut x = x0;
-    let (mut f, mut sums) = accumulate(problem, rows, &x)?;
+    // A problem affine in its unknowns is its own linearisation: the first
+    // step is exact, and the sums at its end come from the same pass.
+    let (mut f, mut sums, linear) = if problem.is_affine() {
+        let (f, sums, linear) = accumulate_linear(problem, rows, &x)?;
+        (f, sums, Some(linear))
+    } else {
+        let (f, sums) = accumulate(problem, rows, &x)?;
+        (f, sums, None)
+    };
     let mut lin = match Triangular::new(&f.r, n, rank_tol) {
         Some(t) if f.rows >= n => Lin::Tri(t),
         _ => {
@@ -50,20 +61,34 @@ pub fn solve(input: SolveInput, settings: LsqSettings) -> Result<SolveReport, Di
     let mut status = Status::MaxIterations;
     let mut iterations = 0;
     let mut rejected = 0;
-    while iterations < max_iter {
-        let (step, sig) = match &lin {
-            Lin::Tri(t) => {
-                let step = t.step(&f.z);
-                let sig = sigmas_of(&step, &t.variances());
-                (step, sig)
-            }
-            Lin::Svd(a) => {
-                let mut step = a.step(&f.z, n, lambda);
-                min_norm_in_gauge(&mut step, &a.null_space(), &gauge, &scales);
-                let sig = a.step_sigmas(&step);
-                (step, sig)
-            }
-        };
+    let step_at = |lin: &Lin, f: &Factor, lambda: f64| match lin {
+        Lin::Tri(t) => {
+            let step = t.step(&f.z);
+            let sig = sigmas_of(&step, &t.variances());
+            (step, sig)
+        }
+        Lin::Svd(a) => {
+            let mut step = a.step(&f.z, n, lambda);
+            min_norm_in_gauge(&mut step, &a.null_space(), &gauge, &scales);
+            let sig = a.step_sigmas(&step);
+            (step, sig)
+        }
+    };
+    if let Some(linear) = &linear {
+        // The undamped step minimises the cost exactly (the damping only
+        // guards a linearisation that may not hold).
+        // A negligible one (a start at the minimum) is not taken, as below.
+        let (step, sig) = step_at(&lin, &f, 0.0);
+        if sig >= tol_step && predicted_decrease(&f, &step) > tol_cost * f.cost {
+            x = x.iter().zip(&step).map(|(a, b)| a + b).collect();
+            sums = linear.at(problem, &x);
+            trace.push(Iteration { cost: sums.iter().map(|s| s.chi2).sum(), step_sigmas: sig, lambda: 0.0 });
+            iterations = 1;
+        }
+        status = Status::Converged;
+    }
+    while linear.is_none() && iterations < max_iter {
+        let (step, sig) = step_at(&lin, &f, lambda);
         // Converged when the step from here is negligible, in sigmas or in
         // the cost it could gain: no need to evaluate the point it leads to.
         if (lambda == 0.0 && sig < tol_step) || predicted_decrease(&f, &step) <= tol_cost * f.cost {

@@ -24,7 +24,7 @@ pub mod qp;
 use crate::base::diagnostic::Diagnostic;
 use crate::base::settings::{KalmanSettings, LsqSettings, NoneSettings, QpSettings, SolverSpec};
 use crate::engine::data::RowSource;
-use crate::engine::problem::{EvalError, GroupSums, Problem};
+use crate::engine::problem::{EvalError, GroupSums, Problem, WhiteRows};
 use linalg::{Accumulator, Factor, qr_r, svd};
 use serde::Serialize;
 
@@ -139,6 +139,82 @@ pub(crate) fn accumulate(
         }
     })?;
     Ok((acc.finish(), sums))
+}
+
+/// One pass over a problem affine in its unknowns
+/// ([`Problem::is_affine`]): each data group's factors of its whitened and
+/// of its raw rows, from which its sums at any point follow without
+/// evaluating the rows again (`|R dx + z|^2 + rho^2`, stable where the
+/// sums of squares at the start are far larger than at the estimate).
+pub(crate) struct Linear {
+    x0: Vec<f64>,
+    groups: Vec<(Accumulator, Accumulator, usize)>,
+}
+
+impl Linear {
+    pub fn new(p: &Problem, x0: &[f64]) -> Linear {
+        let n = p.n_free();
+        let groups = (0..p.groups.len()).map(|_| (Accumulator::new(n), Accumulator::new(n), 0)).collect();
+        Linear { x0: x0.to_vec(), groups }
+    }
+
+    /// Takes a data block's rows (from [`Problem::evaluate_raw`]).
+    pub fn push(&mut self, w: &WhiteRows) {
+        let n = self.x0.len();
+        for (i, g) in w.group.iter().enumerate() {
+            let (white, raw, count) = &mut self.groups[*g];
+            white.push(&w.j[i * n..(i + 1) * n], w.r[i]);
+            raw.push(&w.raw_j[i * n..(i + 1) * n], w.raw_r[i]);
+            *count += 1;
+        }
+    }
+
+    pub fn finish(self) -> LinearSums {
+        let groups = self.groups.into_iter().map(|(w, r, c)| (w.finish(), r.finish(), c)).collect();
+        LinearSums { x0: self.x0, groups }
+    }
+}
+
+/// The finished [`Linear`].
+pub(crate) struct LinearSums {
+    x0: Vec<f64>,
+    groups: Vec<(Factor, Factor, usize)>,
+}
+
+impl LinearSums {
+    /// The group sums at `x` (priors last, from the problem's priors).
+    pub fn at(&self, p: &Problem, x: &[f64]) -> Vec<GroupSums> {
+        let dx: Vec<f64> = x.iter().zip(&self.x0).map(|(a, b)| a - b).collect();
+        let mut sums: Vec<GroupSums> = self
+            .groups
+            .iter()
+            .map(|(white, raw, count)| GroupSums { chi2: white.cost_at(&dx), raw2: raw.cost_at(&dx), count: *count })
+            .collect();
+        sums.push(p.prior_sums(x));
+        sums
+    }
+}
+
+/// [`accumulate`] with the per-group factors of [`Linear`].
+pub(crate) fn accumulate_linear(
+    p: &mut Problem,
+    rows: &mut dyn RowSource,
+    x: &[f64],
+) -> Result<(Factor, Vec<GroupSums>, LinearSums), Diagnostic> {
+    let n = p.n_free();
+    let mut acc = Accumulator::new(n);
+    let mut linear = Linear::new(p, x);
+    let sums = p.evaluate_raw(rows, x, &mut |w| {
+        if w.prior {
+            acc.mark_data_end();
+        } else {
+            linear.push(&w);
+        }
+        for (i, r) in w.r.iter().enumerate() {
+            acc.push(&w.j[i * n..(i + 1) * n], *r);
+        }
+    })?;
+    Ok((acc.finish(), sums, linear.finish()))
 }
 
 /// The data alone at `x`: the rank of their whitened Jacobian and their

@@ -6,9 +6,12 @@
 //! evaluated many times, once per data row, by the generic evaluator in
 //! [`eval`]; [`jac`] derives exact Jacobians from it with num-dual.
 
+mod dependence;
 pub mod eval;
 pub mod jac;
 mod lanes;
+
+pub use dependence::Dependence;
 
 use crate::base::diagnostic::Diagnostic;
 use crate::lang::ir::interp::{Emit, EvalError, Interp, apply1, apply2};
