@@ -92,7 +92,7 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
     let mut last_sigmas = f64::NAN;
     // A problem affine in its unknowns is its own linearisation: one pass
     // is the whole filter, and the sums at its estimate come from it.
-    let mut linear = problem.is_affine().then(|| Linear::new(problem, &x_lin));
+    let mut linear = problem.is_affine().then(|| Linear::new(problem, &x_lin, true));
     let mut at_estimate = None;
     for _ in 0..passes {
         let mut filt = Filter::new(&prior_at(&x_lin), q, &pdiag);
@@ -131,11 +131,14 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
         let sig = variances.as_ref().map(|v| sigmas_of(&step, v)).unwrap_or(f64::NAN);
         trace.push(Iteration { cost, step_sigmas: sig, lambda: 0.0 });
         x_lin = x_lin.iter().zip(&step).map(|(a, b)| a + b).collect();
-        data_factor = Some(data.finish());
+        let df = data.finish();
+        if let Some(l) = linear.take() {
+            at_estimate = Some(l.finish(Some(&df)).at(problem, &x_lin));
+        }
+        data_factor = Some(df);
         factor = Some(f);
         last_sigmas = sig;
-        if let Some(l) = linear.take() {
-            at_estimate = Some(l.finish().at(problem, &x_lin));
+        if at_estimate.is_some() {
             status = Status::Converged;
             break;
         }

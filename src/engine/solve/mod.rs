@@ -148,13 +148,20 @@ pub(crate) fn accumulate(
 /// sums of squares at the start are far larger than at the estimate).
 pub(crate) struct Linear {
     x0: Vec<f64>,
-    groups: Vec<(Accumulator, Accumulator, usize)>,
+    /// Per data group: its whitened rows' factor (`None` where the caller
+    /// has it: a single group's rows are the data's), its raw rows' factor
+    /// and count.
+    groups: Vec<(Option<Accumulator>, Accumulator, usize)>,
 }
 
 impl Linear {
-    pub fn new(p: &Problem, x0: &[f64]) -> Linear {
+    /// `shared`: the problem has one data group and the caller factors the
+    /// data's whitened rows alone, which are that group's
+    /// ([`Linear::finish`] takes that factor).
+    pub fn new(p: &Problem, x0: &[f64], shared: bool) -> Linear {
         let n = p.n_free();
-        let groups = (0..p.groups.len()).map(|_| (Accumulator::new(n), Accumulator::new(n), 0)).collect();
+        let own = !(shared && p.groups.len() == 1);
+        let groups = (0..p.groups.len()).map(|_| (own.then(|| Accumulator::new(n)), Accumulator::new(n), 0)).collect();
         Linear { x0: x0.to_vec(), groups }
     }
 
@@ -163,14 +170,25 @@ impl Linear {
         let n = self.x0.len();
         for (i, g) in w.group.iter().enumerate() {
             let (white, raw, count) = &mut self.groups[*g];
-            white.push(&w.j[i * n..(i + 1) * n], w.r[i]);
+            if let Some(white) = white {
+                white.push(&w.j[i * n..(i + 1) * n], w.r[i]);
+            }
             raw.push(&w.raw_j[i * n..(i + 1) * n], w.raw_r[i]);
             *count += 1;
         }
     }
 
-    pub fn finish(self) -> LinearSums {
-        let groups = self.groups.into_iter().map(|(w, r, c)| (w.finish(), r.finish(), c)).collect();
+    /// `data`: the factor of the data's whitened rows, where [`Linear::new`]
+    /// was told it is shared.
+    pub fn finish(self, data: Option<&Factor>) -> LinearSums {
+        let groups = self
+            .groups
+            .into_iter()
+            .map(|(w, r, c)| {
+                let white = w.map(Accumulator::finish).or_else(|| data.cloned());
+                (white, r.finish(), c)
+            })
+            .collect();
         LinearSums { x0: self.x0, groups }
     }
 }
@@ -178,7 +196,7 @@ impl Linear {
 /// The finished [`Linear`].
 pub(crate) struct LinearSums {
     x0: Vec<f64>,
-    groups: Vec<(Factor, Factor, usize)>,
+    groups: Vec<(Option<Factor>, Factor, usize)>,
 }
 
 impl LinearSums {
@@ -188,7 +206,11 @@ impl LinearSums {
         let mut sums: Vec<GroupSums> = self
             .groups
             .iter()
-            .map(|(white, raw, count)| GroupSums { chi2: white.cost_at(&dx), raw2: raw.cost_at(&dx), count: *count })
+            .map(|(white, raw, count)| GroupSums {
+                chi2: white.as_ref().map_or(f64::NAN, |w| w.cost_at(&dx)),
+                raw2: raw.cost_at(&dx),
+                count: *count,
+            })
             .collect();
         sums.push(p.prior_sums(x));
         sums
@@ -203,7 +225,9 @@ pub(crate) fn accumulate_linear(
 ) -> Result<(Factor, Vec<GroupSums>, LinearSums), Diagnostic> {
     let n = p.n_free();
     let mut acc = Accumulator::new(n);
-    let mut linear = Linear::new(p, x);
+    // Without priors, the factor is the data's.
+    let shared = p.priors.is_empty();
+    let mut linear = Linear::new(p, x, shared);
     let sums = p.evaluate_raw(rows, x, &mut |w| {
         if w.prior {
             acc.mark_data_end();
@@ -214,7 +238,9 @@ pub(crate) fn accumulate_linear(
             acc.push(&w.j[i * n..(i + 1) * n], *r);
         }
     })?;
-    Ok((acc.finish(), sums, linear.finish()))
+    let f = acc.finish();
+    let linear = linear.finish(shared.then_some(&f));
+    Ok((f, sums, linear))
 }
 
 /// The data alone at `x`: the rank of their whitened Jacobian and their
