@@ -485,12 +485,12 @@ fn the_covariance_of_a_min_norm_gauge_is_that_of_its_choice() {
     assert!((a / (wa * 1e-3) - 1.0).abs() < 1e-9, "{a}");
 }
 
-/// The line fit's whitened and raw sums of squares at `(a, b)` (in ppm),
-/// from first principles.
-fn line_sums(a: f64, b: f64) -> (f64, f64) {
+/// The line fit's whitened and raw sums of squares at `(a, b)` (in ppm)
+/// with the data offset by `dy` ppm, from first principles.
+fn line_sums(a: f64, b: f64, dy: f64) -> (f64, f64) {
     let u = [0.0, 1.0, 2.0, 3.0, 4.0];
     let y = [1.1, 2.9, 5.2, 6.8, 9.1];
-    let chi2: f64 = u.iter().zip(&y).map(|(u, y)| (a + b * u - y).powi(2)).sum();
+    let chi2: f64 = u.iter().zip(&y).map(|(u, y)| (a + b * u - (y + dy)).powi(2)).sum();
     // sigma 1 ppm: the whitened residual is the residual in ppm; the raw one is in SI.
     (chi2, chi2 * 1e-12)
 }
@@ -501,20 +501,38 @@ fn an_affine_stage_is_solved_in_one_pass_with_its_sums_at_the_estimate() {
     // linearisation is the problem, so both backends take one pass, and
     // the sums they report (which the fit test reads) are those at the
     // estimate, as evaluating there gives them.
+    // The offset data start the solve 1e4 sigma away: the sums there are
+    // 1e9 times those at the estimate, which the factors (unlike sums of
+    // squares expanded about the start) still give to 1e-9.
     let (a, b, _, _) = line_answer();
-    let (chi2, raw2) = line_sums(a, b);
-    for solver in ["lsq", "kalman"] {
-        let m = model(&LINE.replace("SOLVER", solver));
-        let r = run_with(&m, "fit", LINE_DATA);
-        let s = &r.stages[0];
-        assert_eq!(s.status, Status::Converged, "{solver}");
-        assert_eq!(s.report().iterations, 1, "{solver}");
-        let g = &s.report().groups[0];
-        assert_eq!(g.count, 5);
-        assert!((g.chi2 / chi2 - 1.0).abs() < 1e-12, "{solver}: chi2 {} vs {chi2}", g.chi2);
-        assert!((g.raw2 / raw2 - 1.0).abs() < 1e-12, "{solver}: raw2 {} vs {raw2}", g.raw2);
-        assert_eq!(s.verdict().data_rank, 2, "{solver}");
-        assert!((s.values[m.slot("a").unwrap()] - a * 1e-6).abs() < 1e-15, "{solver}");
+    for (dy, tol) in [(0.0, 1e-12), (1e4, 1e-9)] {
+        let (chi2, raw2) = line_sums(a + dy, b, dy);
+        let csv: String = LINE_DATA
+            .lines()
+            .enumerate()
+            .map(|(i, l)| {
+                let f: Vec<&str> = l.split(',').collect();
+                if i == 0 {
+                    format!("{l}\n")
+                } else {
+                    format!("{},{},{}\n", f[0], f[1], f[2].parse::<f64>().unwrap() + dy)
+                }
+            })
+            .collect();
+        for solver in ["lsq", "kalman"] {
+            let m = model(&LINE.replace("SOLVER", solver));
+            let r = run_with(&m, "fit", &csv);
+            let s = &r.stages[0];
+            assert_eq!(s.status, Status::Converged, "{solver}");
+            assert_eq!(s.report().iterations, 1, "{solver}");
+            let g = &s.report().groups[0];
+            assert_eq!(g.count, 5);
+            assert!((g.chi2 / chi2 - 1.0).abs() < tol, "{solver} dy {dy}: chi2 {} vs {chi2}", g.chi2);
+            assert!((g.raw2 / raw2 - 1.0).abs() < tol, "{solver} dy {dy}: raw2 {} vs {raw2}", g.raw2);
+            assert_eq!(s.verdict().data_rank, 2, "{solver}");
+            let rel = (s.values[m.slot("a").unwrap()] / ((a + dy) * 1e-6) - 1.0).abs();
+            assert!(rel < 1e-12, "{solver} dy {dy}: a off by {rel}");
+        }
     }
 }
 
