@@ -23,6 +23,7 @@
 //! Estimation*, 2006, ch. 6.
 
 use super::*;
+use crate::engine::problem::WhiteRows;
 
 pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport, Diagnostic> {
     let SolveInput { problem, rows, x0, spec: _, gauge, scales: _ } = input;
