@@ -492,7 +492,15 @@ impl<'m> Runner<'m> {
                         (None, StageSource::Time { .. }) => {
                             let sim = self.tape(si, offsets)?.clone();
                             let series = SimulatedSeries::with_tape(model, stage, sim, &spec)?;
-                            Box::new(if opts.stream_series { series.streaming() } else { series })
+                            // A stage that reads its rows once (one pass of an
+                            // affine problem, nothing after it) gains nothing
+                            // from keeping them: it would only copy them.
+                            use crate::base::settings::SolverKind;
+                            let once = stage.consider.is_empty()
+                                && !opts.keep_rows
+                                && matches!(stage.solver.kind(), SolverKind::Lsq | SolverKind::Kalman)
+                                && self.problems.get(&si).is_some_and(|p| p.is_affine());
+                            Box::new(if opts.stream_series || once { series.streaming() } else { series })
                         }
                         (None, StageSource::Estimates) => {
                             Box::new(crate::engine::data::noise_free_rows(model, stage, &values, None)?)
