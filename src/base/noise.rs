@@ -28,8 +28,17 @@ impl Stream {
     /// sine branch), so callers that walk components in order pay one
     /// logarithm and one `sin_cos` per two samples.
     pub fn pair(&self, row: u64, k: u64) -> [f64; 2] {
-        let key =
-            mix(mix(mix(mix(mix(self.seed ^ 0x9E37_79B9_7F4A_7C15) ^ self.stage) ^ self.trial) ^ self.pass) ^ row);
+        Self::pair_of(self.row_key(row), k)
+    }
+
+    /// The key of `row`, which every pair of the row derives from: a caller
+    /// drawing several pairs of one row computes it once.
+    pub fn row_key(&self, row: u64) -> u64 {
+        mix(mix(mix(mix(mix(self.seed ^ 0x9E37_79B9_7F4A_7C15) ^ self.stage) ^ self.trial) ^ self.pass) ^ row)
+    }
+
+    /// [`Stream::pair`] `k` of the row whose [`Stream::row_key`] is `key`.
+    pub fn pair_of(key: u64, k: u64) -> [f64; 2] {
         let a = mix(key ^ (2 * k + 1).wrapping_mul(0xD1B5_4A32_D192_ED03));
         let b = mix(a ^ 0x8CB9_2BA7_2F3D_8DD7);
         // Uniforms in (0, 1]: the top 53 bits, shifted off zero.

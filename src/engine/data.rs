@@ -611,6 +611,7 @@ impl SimulatedSeries {
         let mut o = 0;
         // Components come in pairs from one Box-Muller transform.
         let mut pair: Option<(usize, [f64; 2])> = None;
+        let key = self.stream.row_key(k as u64);
         for (c, n) in &self.channels {
             for j in 0..*n {
                 let idx = self.layout.offsets[*c] + j;
@@ -619,7 +620,7 @@ impl SimulatedSeries {
                     let z = match pair {
                         Some((p, z)) if p == idx / 2 => z,
                         _ => {
-                            let z = self.stream.pair(k as u64, (idx / 2) as u64);
+                            let z = Stream::pair_of(key, (idx / 2) as u64);
                             pair = Some((idx / 2, z));
                             z
                         }
