@@ -93,30 +93,45 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
     let mut last_sigmas = f64::NAN;
     // A problem affine in its unknowns is its own linearisation: one pass
     // is the whole filter, and the sums at its estimate come from it.
-    let mut linear = problem.is_affine().then(|| Linear::new(problem, &x_lin, true));
+    let mut linear = problem.is_affine().then(|| Linear::new(problem, &x_lin));
     let mut at_estimate = None;
     for _ in 0..passes {
         let mut filt = Filter::new(&prior_at(&x_lin), q, &pdiag);
         let mut data = Accumulator::new(n);
         let mut cost = 0.0;
-        let raw = linear.is_some();
+        // Without process noise the filter's rows are the data's factor
+        // after the prior: an affine pass forms that from the groups'.
+        let each_row = linear.is_none() || q > 0.0;
+        let affine = linear.is_some();
         let mut sink = |w: WhiteRows| {
             for (i, r) in w.r.iter().enumerate() {
                 let h = &w.j[i * n..(i + 1) * n];
-                data.push(h, *r);
                 cost += r * r;
-                // The linearised row: h dx = -r.
-                filt.update(h, -r);
+                if !affine {
+                    data.push(h, *r);
+                }
+                if each_row {
+                    // The linearised row: h dx = -r.
+                    filt.update(h, -r);
+                }
             }
             if let Some(l) = &mut linear {
                 l.push(&w);
             }
         };
-        sums = if raw {
+        sums = if affine {
             problem.evaluate_raw(rows, &x_lin, &mut sink)?
         } else {
             problem.evaluate(rows, &x_lin, &mut sink)?
         };
+        let lin = linear.take().map(Linear::finish);
+        let df = match &lin {
+            Some(l) => l.data().finish(),
+            None => data.finish(),
+        };
+        if !each_row {
+            filt.absorb(&df);
+        }
         let f = filt.finish();
         let Some(step) = solve_upper(&f.r, &f.z, n) else {
             problem.priors = priors;
@@ -132,9 +147,8 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
         let sig = variances.as_ref().map(|v| sigmas_of(&step, v)).unwrap_or(f64::NAN);
         trace.push(Iteration { cost, step_sigmas: sig, lambda: 0.0 });
         x_lin = x_lin.iter().zip(&step).map(|(a, b)| a + b).collect();
-        let df = data.finish();
-        if let Some(l) = linear.take() {
-            at_estimate = Some(l.finish(Some(&df)).at(problem, &x_lin));
+        if let Some(l) = lin {
+            at_estimate = Some(l.at(problem, &x_lin));
         }
         data_factor = Some(df);
         factor = Some(f);
@@ -247,6 +261,14 @@ impl Filter {
         }
         // Here z is the right-hand side of R x = z (the accumulator's -z).
         Filter { n, q, qs, acc: None, r: prior.r.clone(), z: prior.z.iter().map(|v| -v).collect() }
+    }
+
+    /// Measurement updates with every row a factor of whitened rows stands
+    /// for (without process noise only, where the order does not matter).
+    fn absorb(&mut self, f: &Factor) {
+        if let Some(acc) = &mut self.acc {
+            acc.absorb(f);
+        }
     }
 
     /// Measurement update with the whitened row `h x = y`.

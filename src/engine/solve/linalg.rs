@@ -86,6 +86,23 @@ impl Accumulator {
         r
     }
 
+    /// Adds the rows a finished factor stands for: the QR of stacked
+    /// factors is that of the stacked rows, so its rows `[R | z]` and
+    /// `[0 | rho]` are pushed, counted as the rows and cost it was made of.
+    pub fn absorb(&mut self, f: &Factor) {
+        let n = self.n;
+        let (rows, cost) = (self.rows, self.cost);
+        for i in 0..n {
+            self.push(&f.r[i * n..(i + 1) * n], f.z[i]);
+        }
+        let mut last = vec![0.0; n + 1];
+        last[n] = f.rho;
+        self.push(&last[..n], f.rho);
+        self.flush();
+        self.rows = rows + f.rows;
+        self.cost = cost + f.cost;
+    }
+
     /// Adds one row: Jacobian entries `j` and residual `r`.
     pub fn push(&mut self, j: &[f64], r: f64) {
         if self.buf.capacity() == 0 {
@@ -123,7 +140,20 @@ impl Accumulator {
         }
         let top = if first { 0 } else { w };
         let m = top + self.buf_rows;
-        let r = qr_r(m, w, |i, k| if i < top { self.r[i * w + k] } else { self.buf[(i - top) * w + k] });
+        // Column-major for the reflections, written row by row: one pass
+        // over the buffer instead of one per column.
+        let mut c = vec![0.0; m * w];
+        for i in 0..top {
+            for k in i..w {
+                c[k * m + i] = self.r[i * w + k];
+            }
+        }
+        for (i, row) in self.buf.chunks_exact(w).enumerate() {
+            for (k, v) in row.iter().enumerate() {
+                c[k * m + top + i] = *v;
+            }
+        }
+        let r = qr_r_cols(&mut c, m, w);
         // Fewer rows than columns give the first rows of the factor; the
         // rest stay zero.
         self.r.fill(0.0);
@@ -189,12 +219,17 @@ pub fn qr_r(m: usize, n: usize, a: impl Fn(usize, usize) -> f64) -> Vec<f64> {
             *v = a(i, j);
         }
     }
+    qr_r_cols(&mut c, m, n)
+}
+
+/// [`qr_r`] of the m x n matrix stored column-major in `c` (overwritten).
+pub fn qr_r_cols(c: &mut [f64], m: usize, n: usize) -> Vec<f64> {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2, as just checked.
-        return unsafe { householder_avx2(&mut c, m, n) };
+        return unsafe { householder_avx2(c, m, n) };
     }
-    householder(&mut c, m, n)
+    householder(c, m, n)
 }
 
 /// [`householder`] compiled for AVX2: twice the vector width, and the same

@@ -13,24 +13,19 @@ use crate::engine::problem::{GroupSums, Problem, WhiteRows};
 /// One pass over a problem affine in its unknowns
 /// ([`Problem::is_affine`]): each data group's factors of its whitened and
 /// of its raw rows, from which its sums at any point follow without
-/// evaluating the rows again (`|R dx + z|^2 + rho^2`, stable where the
-/// sums of squares at the start are far larger than at the estimate).
+/// evaluating the rows again, and the data's factor (that of the groups'
+/// factors stacked), so that no row is factored twice.
 pub(crate) struct Linear {
     x0: Vec<f64>,
-    /// Per data group: its whitened rows' factor (`None` where the caller
-    /// has it: a single group's rows are the data's), its raw rows' factor
-    /// and count.
-    groups: Vec<(Option<Accumulator>, Accumulator, usize)>,
+    /// Per data group: its whitened rows' factor, its raw rows' factor
+    /// and its count.
+    groups: Vec<(Accumulator, Accumulator, usize)>,
 }
 
 impl Linear {
-    /// `shared`: the problem has one data group and the caller factors the
-    /// data's whitened rows alone, which are that group's
-    /// ([`Linear::finish`] takes that factor).
-    pub fn new(p: &Problem, x0: &[f64], shared: bool) -> Linear {
+    pub fn new(p: &Problem, x0: &[f64]) -> Linear {
         let n = p.n_free();
-        let own = !(shared && p.groups.len() == 1);
-        let groups = (0..p.groups.len()).map(|_| (own.then(|| Accumulator::new(n)), Accumulator::new(n), 0)).collect();
+        let groups = (0..p.groups.len()).map(|_| (Accumulator::new(n), Accumulator::new(n), 0)).collect();
         Linear { x0: x0.to_vec(), groups }
     }
 
@@ -39,25 +34,14 @@ impl Linear {
         let n = self.x0.len();
         for (i, g) in w.group.iter().enumerate() {
             let (white, raw, count) = &mut self.groups[*g];
-            if let Some(white) = white {
-                white.push(&w.j[i * n..(i + 1) * n], w.r[i]);
-            }
+            white.push(&w.j[i * n..(i + 1) * n], w.r[i]);
             raw.push(&w.raw_j[i * n..(i + 1) * n], w.raw_r[i]);
             *count += 1;
         }
     }
 
-    /// `data`: the factor of the data's whitened rows, where [`Linear::new`]
-    /// was told it is shared.
-    pub fn finish(self, data: Option<&Factor>) -> LinearSums {
-        let groups = self
-            .groups
-            .into_iter()
-            .map(|(w, r, c)| {
-                let white = w.map(Accumulator::finish).or_else(|| data.cloned());
-                (white, r.finish(), c)
-            })
-            .collect();
+    pub fn finish(self) -> LinearSums {
+        let groups = self.groups.into_iter().map(|(w, r, c)| (w.finish(), r.finish(), c)).collect();
         LinearSums { x0: self.x0, groups }
     }
 }
@@ -65,7 +49,7 @@ impl Linear {
 /// The finished [`Linear`].
 pub(crate) struct LinearSums {
     x0: Vec<f64>,
-    groups: Vec<(Option<Factor>, Factor, usize)>,
+    groups: Vec<(Factor, Factor, usize)>,
 }
 
 impl LinearSums {
@@ -75,39 +59,48 @@ impl LinearSums {
         let mut sums: Vec<GroupSums> = self
             .groups
             .iter()
-            .map(|(white, raw, count)| GroupSums {
-                chi2: white.as_ref().map_or(f64::NAN, |w| w.cost_at(&dx)),
-                raw2: raw.cost_at(&dx),
-                count: *count,
-            })
+            .map(|(white, raw, count)| GroupSums { chi2: white.cost_at(&dx), raw2: raw.cost_at(&dx), count: *count })
             .collect();
         sums.push(p.prior_sums(x));
         sums
     }
+
+    /// An accumulator holding all the data's whitened rows, from the
+    /// groups' factors (the QR of stacked factors is that of the stacked
+    /// rows).
+    pub fn data(&self) -> Accumulator {
+        let mut acc = Accumulator::new(self.x0.len());
+        for (white, _, _) in &self.groups {
+            acc.absorb(white);
+        }
+        acc
+    }
 }
 
-/// [`super::accumulate`] with the per-group factors of [`Linear`].
+/// [`super::accumulate`] with the per-group factors of [`Linear`]: the
+/// data's factor from theirs, the priors' rows after it.
 pub(crate) fn accumulate_linear(
     p: &mut Problem,
     rows: &mut dyn RowSource,
     x: &[f64],
 ) -> Result<(Factor, Vec<GroupSums>, LinearSums), Diagnostic> {
     let n = p.n_free();
-    let mut acc = Accumulator::new(n);
-    // Without priors, the factor is the data's.
-    let shared = p.priors.is_empty();
-    let mut linear = Linear::new(p, x, shared);
+    let mut linear = Linear::new(p, x);
+    let mut priors: Vec<(Vec<f64>, f64)> = Vec::new();
     let sums = p.evaluate_raw(rows, x, &mut |w| {
         if w.prior {
-            acc.mark_data_end();
+            priors.extend(w.r.iter().enumerate().map(|(i, r)| (w.j[i * n..(i + 1) * n].to_vec(), *r)));
         } else {
             linear.push(&w);
         }
-        for (i, r) in w.r.iter().enumerate() {
-            acc.push(&w.j[i * n..(i + 1) * n], *r);
-        }
     })?;
-    let f = acc.finish();
-    let linear = linear.finish(shared.then_some(&f));
-    Ok((f, sums, linear))
+    let linear = linear.finish();
+    let mut acc = linear.data();
+    if !priors.is_empty() {
+        acc.mark_data_end();
+        for (j, r) in &priors {
+            acc.push(j, *r);
+        }
+    }
+    Ok((acc.finish(), sums, linear))
 }
