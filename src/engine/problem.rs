@@ -153,6 +153,11 @@ impl RawRows {
         self.group.clear();
     }
 
+    /// A data block: its whitened rows `r`, `j` with these raw ones.
+    fn with_white<'a>(&'a self, r: &'a [f64], j: &'a [f64]) -> WhiteRows<'a> {
+        WhiteRows { r, j, prior: false, raw_r: &self.r, raw_j: &self.j, group: &self.group }
+    }
+
     fn push(&mut self, out: &[f64], jac: &[f64], comp: usize, ncols: usize, n: usize, group: usize) {
         self.r.push(out[comp]);
         self.j.extend_from_slice(&jac[comp * ncols..comp * ncols + n]);
@@ -484,15 +489,7 @@ impl Problem {
                             self.raw.push(out, jac, *c, ncols, n, gi);
                         }
                     }
-                    let raw = &self.raw;
-                    sink(WhiteRows {
-                        r: &self.wr,
-                        j: &self.wj,
-                        prior: false,
-                        raw_r: &raw.r,
-                        raw_j: &raw.j,
-                        group: &raw.group,
-                    });
+                    sink(self.raw.with_white(&self.wr, &self.wj));
                 }
                 if sc.joint.is_empty() {
                     for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_none()) {
@@ -617,15 +614,7 @@ impl Problem {
                         self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
                     return Err(EvalError::NotFinite(not_finite(&first, &rows.label(r))));
                 }
-                let raw = &self.raw;
-                sink(WhiteRows {
-                    r: &self.wr,
-                    j: &self.wj,
-                    prior: false,
-                    raw_r: &raw.r,
-                    raw_j: &raw.j,
-                    group: &raw.group,
-                });
+                sink(self.raw.with_white(&self.wr, &self.wj));
             }
             start += m;
         }
