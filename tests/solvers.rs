@@ -567,3 +567,23 @@ fn affinity_is_proven_only_for_fixed_coefficients() {
     let p = calc::engine::problem::Problem::new(&m, si, &free, &point).expect("compiles");
     assert!(!p.is_affine());
 }
+
+#[test]
+fn an_affine_filter_with_process_noise_reports_its_sums_at_its_last_state() {
+    // With process noise the filter's estimate is its last state; one pass
+    // is exact for an affine model, and the sums it reports are those of
+    // every row at that state (first principles: `line_sums`).
+    let m = model(&LINE.replace("solve SOLVER", "solve kalman { process_noise = 0.01 }"));
+    let r = run_with(&m, "fit", LINE_DATA);
+    let s = &r.stages[0];
+    assert_eq!(s.status, Status::Converged);
+    assert_eq!(s.report().iterations, 1);
+    let (a, b) = (s.values[m.slot("a").unwrap()] * 1e6, s.values[m.slot("b").unwrap()] * 1e6);
+    let (chi2, raw2) = line_sums(a, b, 0.0);
+    let g = &s.report().groups[0];
+    assert!((g.chi2 / chi2 - 1.0).abs() < 1e-12, "chi2 {} vs {chi2}", g.chi2);
+    assert!((g.raw2 / raw2 - 1.0).abs() < 1e-12, "raw2 {} vs {raw2}", g.raw2);
+    // The random walk lets the last state differ from batch least squares.
+    let (la, _, _, _) = line_answer();
+    assert!((a - la).abs() > 1e-6, "{a} vs {la}");
+}

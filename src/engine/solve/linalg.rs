@@ -535,6 +535,43 @@ mod tests {
         }
     }
 
+    /// Stacked factors are the factor of the stacked rows (Q is
+    /// orthogonal: R'R and R'z and the least residual are J'J, J'r and the
+    /// least squares cost of all the rows; first principles): two groups
+    /// of 700 and 3 rows, absorbed, against all 703 pushed directly.
+    #[test]
+    fn absorbed_factors_are_the_factor_of_all_rows() {
+        let (n, m) = (4, 703);
+        let a = matrix(m, n + 1, 17);
+        let row = |i: usize| (&a[i * (n + 1)..i * (n + 1) + n], a[i * (n + 1) + n]);
+        let (mut direct, mut g1, mut g2) = (Accumulator::new(n), Accumulator::new(n), Accumulator::new(n));
+        for i in 0..m {
+            let (j, r) = row(i);
+            direct.push(j, r);
+            if i < 700 { g1.push(j, r) } else { g2.push(j, r) }
+        }
+        let mut stacked = Accumulator::new(n);
+        stacked.absorb(&g1.finish());
+        stacked.absorb(&g2.finish());
+        let (d, s) = (direct.finish(), stacked.finish());
+        assert_eq!((d.rows, s.rows), (m, m));
+        assert!((d.cost - s.cost).abs() < 1e-12 * d.cost);
+        assert!((d.rho - s.rho).abs() < 1e-12 * d.rho, "{} {}", d.rho, s.rho);
+        // [R | z], n x (n + 1): its Gram is [R'R R'z; z'R z'z].
+        let aug = |f: &Factor| -> Vec<f64> {
+            (0..n).flat_map(|i| f.r[i * n..(i + 1) * n].iter().chain([&f.z[i]])).copied().collect()
+        };
+        let (gd, gs) = (gram(&aug(&d), n, n + 1), gram(&aug(&s), n, n + 1));
+        for (x, y) in gd.iter().zip(&gs) {
+            assert!((x - y).abs() < 1e-10, "{x} {y}");
+        }
+        // The sum of squares at a step, from either.
+        let dx = [0.1, -0.2, 0.3, 0.05];
+        let want: f64 =
+            (0..m).map(|i| row(i)).map(|(j, r)| (r + j.iter().zip(&dx).map(|(a, b)| a * b).sum::<f64>()).powi(2)).sum();
+        assert!((d.cost_at(&dx) / want - 1.0).abs() < 1e-12 && (s.cost_at(&dx) / want - 1.0).abs() < 1e-12);
+    }
+
     /// A few rows after a full block take the Givens path: R'R equals J'J
     /// summed directly (first principles) over a block of a line fit and
     /// three more rows.
