@@ -568,7 +568,7 @@ mod tests {
         // The sum of squares at a step, from either.
         let dx = [0.1, -0.2, 0.3, 0.05];
         let want: f64 =
-            (0..m).map(|i| row(i)).map(|(j, r)| (r + j.iter().zip(&dx).map(|(a, b)| a * b).sum::<f64>()).powi(2)).sum();
+            (0..m).map(row).map(|(j, r)| (r + j.iter().zip(&dx).map(|(a, b)| a * b).sum::<f64>()).powi(2)).sum();
         assert!((d.cost_at(&dx) / want - 1.0).abs() < 1e-12 && (s.cost_at(&dx) / want - 1.0).abs() < 1e-12);
     }
 
