@@ -50,13 +50,18 @@ pub struct Factor {
 impl Factor {
     /// `|J dx + r|^2` at the step `dx`, from the factor alone.
     pub fn cost_at(&self, dx: &[f64]) -> f64 {
+        self.rho * self.rho + self.linearised_at(dx)
+    }
+
+    /// `|R dx + z|^2`: the part of the cost the step can change.
+    pub fn linearised_at(&self, dx: &[f64]) -> f64 {
         let n = self.n;
-        let mut c = self.rho * self.rho;
-        for i in 0..n {
-            let v: f64 = self.z[i] + (i..n).map(|k| self.r[i * n + k] * dx[k]).sum::<f64>();
-            c += v * v;
-        }
-        c
+        (0..n)
+            .map(|i| {
+                let v = self.z[i] + (i..n).map(|k| self.r[i * n + k] * dx[k]).sum::<f64>();
+                v * v
+            })
+            .sum()
     }
 }
 
@@ -95,9 +100,7 @@ impl Accumulator {
         for i in 0..n {
             self.push(&f.r[i * n..(i + 1) * n], f.z[i]);
         }
-        let mut last = vec![0.0; n + 1];
-        last[n] = f.rho;
-        self.push(&last[..n], f.rho);
+        self.push(&vec![0.0; n], f.rho);
         self.flush();
         self.rows = rows + f.rows;
         self.cost = cost + f.cost;

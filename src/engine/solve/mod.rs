@@ -414,14 +414,7 @@ impl Triangular {
 /// `|z|^2 - |R step + z|^2`. Below the cost's rounding level a solver has
 /// nothing left to gain, however large the step looks in sigmas.
 pub(crate) fn predicted_decrease(f: &Factor, step: &[f64]) -> f64 {
-    let n = f.n;
-    let after: f64 = (0..n)
-        .map(|i| {
-            let v = f.z[i] + (i..n).map(|k| f.r[i * n + k] * step[k]).sum::<f64>();
-            v * v
-        })
-        .sum();
-    f.z.iter().map(|v| v * v).sum::<f64>() - after
+    f.z.iter().map(|v| v * v).sum::<f64>() - f.linearised_at(step)
 }
 
 /// Largest |step_k| / sigma_k given the variances.
