@@ -34,7 +34,19 @@ impl Stream {
     /// The key of `row`, which every pair of the row derives from: a caller
     /// drawing several pairs of one row computes it once.
     pub fn row_key(&self, row: u64) -> u64 {
-        mix(mix(mix(mix(mix(self.seed ^ 0x9E37_79B9_7F4A_7C15) ^ self.stage) ^ self.trial) ^ self.pass) ^ row)
+        Self::row_key_of(self.key(), row)
+    }
+
+    /// The key of the stream, which every row's key derives from: a caller
+    /// drawing many rows computes it once.
+    pub fn key(&self) -> u64 {
+        mix(mix(mix(mix(self.seed ^ 0x9E37_79B9_7F4A_7C15) ^ self.stage) ^ self.trial) ^ self.pass)
+    }
+
+    /// [`Stream::row_key`] of `row` in the stream whose [`Stream::key`] is
+    /// `key`.
+    pub fn row_key_of(key: u64, row: u64) -> u64 {
+        mix(key ^ row)
     }
 
     /// [`Stream::pair`] `k` of the row whose [`Stream::row_key`] is `key`.

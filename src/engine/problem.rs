@@ -234,7 +234,8 @@ impl Problem {
             .filter_map(|i| if let Input::Aggregate(a, k) = i { Some((*a, *k)) } else { None })
             .collect();
         cols.extend(agg_cols.iter().map(|(a, k)| Input::Aggregate(*a, *k)));
-        let plan = Plan::new(&tape, &cols);
+        // Every row of one evaluation reads the same point and estimates.
+        let plan = Plan::new_shared(&tape, &cols, &|i| !varies_by_row(i));
         let mut groups = Vec::new();
         let mut start = 0;
         let mut sig_expr = n_obs;
@@ -395,12 +396,13 @@ impl Problem {
         let est_cov = estimate_covariance(&self.est_cols, &self.estimate_cov);
         let n_out = self.tape.n_outputs();
         let total = rows.len();
-        // Inputs that are the same in every row, looked up once: each row
-        // starts from this template and sets the others (`varying`).
-        let template: Vec<f64> = self
+        // Inputs that are the same in every row, looked up once and given to
+        // the plan once per batch; each row supplies the others (`varying`).
+        let shared: Vec<f64> = self
             .tape
             .inputs
             .iter()
+            .filter(|i| !varies_by_row(**i))
             .map(|i| match *i {
                 Input::Param(s) => point[s],
                 Input::Estimate(st, s) => {
@@ -409,14 +411,7 @@ impl Problem {
                 _ => f64::NAN,
             })
             .collect();
-        let varying: Vec<(usize, Input)> = self
-            .tape
-            .inputs
-            .iter()
-            .enumerate()
-            .filter(|(_, i)| matches!(i, Input::Control(_) | Input::Channel(..) | Input::Time | Input::Aggregate(..)))
-            .map(|(k, i)| (k, *i))
-            .collect();
+        let varying: Vec<Input> = self.tape.inputs.iter().copied().filter(|i| varies_by_row(*i)).collect();
         let mut start = 0;
         while start < total {
             // Rows are evaluated BATCH at a time (the tape evaluator runs
@@ -428,10 +423,8 @@ impl Problem {
             self.inputs.clear();
             for (k, row) in self.batch[..m].iter_mut().enumerate() {
                 rows.fill(start + k, row);
-                let base = self.inputs.len();
-                self.inputs.extend_from_slice(&template);
-                for (pos, i) in &varying {
-                    self.inputs[base + pos] = match *i {
+                for i in &varying {
+                    self.inputs.push(match *i {
                         Input::Control(c) => row.controls.get(c).copied().unwrap_or(f64::NAN),
                         Input::Channel(c, k) => row.data.get(self.layout.offsets[c] + k).copied().unwrap_or(f64::NAN),
                         Input::Time => row.time,
@@ -439,12 +432,12 @@ impl Problem {
                             self.aggregator.as_ref().map_or(f64::NAN, |ag| ag.value(a, start + k, j))
                         }
                         Input::Param(_) | Input::Estimate(..) | Input::Sigma(_) => f64::NAN,
-                    };
+                    });
                 }
             }
             self.out.resize(m * n_out, 0.0);
             self.jac.resize(m * n_out * ncols, 0.0);
-            self.plan.eval_batch(&mut self.ws, &self.inputs, m, &mut self.out, &mut self.jac);
+            self.plan.eval_rows(&mut self.ws, &shared, &self.inputs, m, &mut self.out, &mut self.jac);
             if let Some(ag) = &self.aggregator {
                 chain_aggregates(ag, &self.agg_cols, start, m, n_out, ncols, n, &mut self.jac);
             }
@@ -852,6 +845,13 @@ fn not_finite(group: &str, row: &str) -> Diagnostic {
 
 /// Rows evaluated together: enough to fill the evaluator's vector lanes.
 const BATCH: usize = 32;
+
+/// Whether an input of the residuals can differ from row to row (data,
+/// controls, time, aggregates) rather than being the same in every row of an
+/// evaluation (the point, earlier estimates).
+fn varies_by_row(i: Input) -> bool {
+    matches!(i, Input::Control(_) | Input::Channel(..) | Input::Time | Input::Aggregate(..))
+}
 
 /// Lower Cholesky factor of a small symmetric matrix into `l`; false when
 /// it is not positive definite.

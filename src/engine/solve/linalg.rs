@@ -20,6 +20,10 @@ pub struct Accumulator {
     r: Vec<f64>,
     buf: Vec<f64>,
     buf_rows: usize,
+    /// The column-major copy a flush reflects, kept between flushes (a new
+    /// zeroed one per block of 512 rows cost as much as a fifth of the
+    /// QR, most of it clearing memory).
+    cols: Vec<f64>,
     /// Sum of squared residuals.
     pub cost: f64,
     /// Rows pushed.
@@ -67,7 +71,7 @@ impl Factor {
 
 impl Accumulator {
     pub fn new(n: usize) -> Accumulator {
-        Accumulator { n, r: vec![0.0; (n + 1) * (n + 1)], buf: Vec::new(), buf_rows: 0, cost: 0.0, rows: 0, data: None }
+        Accumulator { n, r: vec![0.0; (n + 1) * (n + 1)], buf: Vec::new(), buf_rows: 0, cols: Vec::new(), cost: 0.0, rows: 0, data: None }
     }
 
     /// The rows so far are the data's, the rest priors: the factor of the
@@ -145,10 +149,13 @@ impl Accumulator {
         let m = top + self.buf_rows;
         // Column-major for the reflections, written row by row: one pass
         // over the buffer instead of one per column.
-        let mut c = vec![0.0; m * w];
+        // Every entry is written: the factor's rows with their zeros, then
+        // the block's.
+        let mut c = std::mem::take(&mut self.cols);
+        c.resize(m * w, 0.0);
         for i in 0..top {
-            for k in i..w {
-                c[k * m + i] = self.r[i * w + k];
+            for k in 0..w {
+                c[k * m + i] = if k < i { 0.0 } else { self.r[i * w + k] };
             }
         }
         for (i, row) in self.buf.chunks_exact(w).enumerate() {
@@ -156,7 +163,8 @@ impl Accumulator {
                 c[k * m + top + i] = *v;
             }
         }
-        let r = qr_r_cols(&mut c, m, w);
+        let r = qr_r_cols(&mut c[..m * w], m, w);
+        self.cols = c;
         // Fewer rows than columns give the first rows of the factor; the
         // rest stay zero.
         self.r.fill(0.0);

@@ -26,6 +26,15 @@
 //!   of the fine stage's). Passes are not merged into wider ones: with rows in
 //!   vector lanes (below) a merged pass saves nothing, it only adds the
 //!   union of the cones.
+//! * **Shared inputs.** A caller may say which inputs are the same in
+//!   every row of one call ([`Plan::new_shared`]: parameters and upstream
+//!   estimates, in a stage's residuals). A node that reads only those and
+//!   constants, and that no free input reaches, has the same value in every
+//!   row: it is computed once per call, in one block (the *prelude*), and
+//!   only the values rows read are copied into their lanes. The results are
+//!   those of every lane computing it, bit for bit (the same operations). In
+//!   the reference's time-series stages this is 40 % of the operations
+//!   (the compensation by held device-level estimates) and most inputs.
 //! * **Execution.** Both passes are compiled to programs in which nodes
 //!   of equal depth that use the same kernel form one batch, executed over
 //!   all rows at once (module `lanes`): interpretation costs once per
@@ -57,6 +66,17 @@ pub struct Plan {
     n_free: usize,
     n_partials: usize,
     n_tangents: usize,
+    /// The operations on shared inputs and constants alone, run once per
+    /// call in one block.
+    prelude: Program,
+    /// Value registers computed by the prelude (or shared inputs and
+    /// constants) that the row programs or the outputs read: copied into
+    /// every row's lanes.
+    frontier: Vec<u32>,
+    /// Positions in the tape's input list of the inputs supplied once per
+    /// call, and of those supplied per row.
+    shared_inputs: Vec<u32>,
+    row_inputs: Vec<u32>,
     values: Program,
     tangents: Program,
     /// (tangent register, position in a row's Jacobian) of every entry that
@@ -70,6 +90,10 @@ pub struct Plan {
 /// shrunk, so evaluation does not allocate once warm.
 #[derive(Debug, Default)]
 pub struct Workspace {
+    /// The prelude's registers, one block each.
+    shared: Vec<Block>,
+    /// [`Plan::eval_batch`]'s inputs split into shared and per-row ones.
+    split: (Vec<f64>, Vec<f64>),
     values: Vec<Block>,
     partials: Vec<Block>,
     tangents: Vec<Block>,
@@ -86,6 +110,14 @@ impl Plan {
     /// (columns in that order). Free inputs the tape does not read get zero
     /// columns.
     pub fn new(tape: &Tape, free: &[Input]) -> Plan {
+        Plan::new_shared(tape, free, &|_| false)
+    }
+
+    /// [`Plan::new`] for calls in which every row has the same value of each
+    /// input for which `shared` holds. Such an input is supplied once per
+    /// call ([`Plan::eval_rows`]); the nodes that read only those and
+    /// constants, and no free input, are computed once per call.
+    pub fn new_shared(tape: &Tape, free: &[Input], shared: &dyn Fn(Input) -> bool) -> Plan {
         let vreg = value_registers(tape);
         let consts = tape
             .nodes
@@ -109,16 +141,40 @@ impl Plan {
         let cones: Vec<Vec<bool>> = seeds.iter().map(|(node, _)| cone(tape, *node)).collect();
         let active: Vec<bool> = (0..tape.nodes.len()).map(|k| cones.iter().any(|c| c[k])).collect();
         let depth = depths(tape);
-        let values = value_pass(tape, &vreg, &active, &depth);
+        let is_shared: Vec<bool> = tape.inputs.iter().map(|i| shared(*i)).collect();
+        let uniform = uniform_nodes(tape, &is_shared);
+        let hoisted: Vec<bool> =
+            (0..tape.nodes.len()).map(|k| uniform[k] && !active[k] && operation(&tape.nodes[k]).is_some()).collect();
+        let values = value_pass(tape, &vreg, &active, &hoisted, &depth);
         let mut t = TangentPasses::new(Layout { tape, vreg: &vreg, slots: &values.slots, depth: &depth });
         for ((node, col), cone) in seeds.iter().zip(&cones) {
             t.add(*node, (*col, free.len()), cone);
         }
+        let outputs: Vec<u32> = tape.outputs.iter().map(|r| vreg[*r as usize]).collect();
+        let mut uniform_reg = vec![false; tape.nodes.len()];
+        for (k, u) in uniform.iter().enumerate() {
+            uniform_reg[vreg[k] as usize] = *u;
+        }
+        let mut frontier: Vec<u32> = values
+            .insts
+            .iter()
+            .chain(&t.insts)
+            .flat_map(|(_, kernel, a)| value_reads(*kernel, a))
+            .chain(outputs.iter().copied())
+            .filter(|r| uniform_reg[*r as usize])
+            .collect();
+        frontier.sort_unstable();
+        frontier.dedup();
+        let (shared_inputs, row_inputs) = (0..tape.inputs.len() as u32).partition(|i| is_shared[*i as usize]);
         Plan {
             n_values: tape.nodes.len(),
             n_inputs: tape.inputs.len(),
             consts,
-            outputs: tape.outputs.iter().map(|r| vreg[*r as usize]).collect(),
+            prelude: Program::new(&values.prelude),
+            frontier,
+            shared_inputs,
+            row_inputs,
+            outputs,
             n_free: free.len(),
             n_partials: values.n_partials,
             n_tangents: t.n_regs as usize,
@@ -168,14 +224,52 @@ impl Plan {
     /// entries of `jac` from `r * n_outputs * n_free`: stacked, `jac` is the
     /// `(rows * n_outputs) x n_free` Jacobian of all rows. Results equal
     /// those of [`Plan::eval`] row by row, bit for bit.
+    /// A plan with shared inputs ([`Plan::new_shared`]) reads them from the
+    /// first row.
     pub fn eval_batch(&self, ws: &mut Workspace, inputs: &[f64], rows: usize, out: &mut [f64], jac: &mut [f64]) {
-        let (ni, no, nj) = (self.n_inputs, self.outputs.len(), self.outputs.len() * self.n_free);
+        let ni = self.n_inputs;
         assert_eq!(inputs.len(), rows * ni, "inputs: rows x n_inputs");
+        if self.shared_inputs.is_empty() || rows == 0 {
+            return self.eval_rows(ws, &[], inputs, rows, out, jac);
+        }
+        let (mut shared, mut per_row) = std::mem::take(&mut ws.split);
+        shared.clear();
+        shared.extend(self.shared_inputs.iter().map(|i| inputs[*i as usize]));
+        per_row.clear();
+        for row in inputs.chunks_exact(ni) {
+            per_row.extend(self.row_inputs.iter().map(|i| row[*i as usize]));
+        }
+        self.eval_rows(ws, &shared, &per_row, rows, out, jac);
+        ws.split = (shared, per_row);
+    }
+
+    /// Number of inputs supplied once per call, and per row
+    /// ([`Plan::eval_rows`]).
+    pub fn n_shared_inputs(&self) -> (usize, usize) {
+        (self.shared_inputs.len(), self.row_inputs.len())
+    }
+
+    /// [`Plan::eval_batch`] with the shared inputs given once: `shared`
+    /// holds them and `inputs` each row's others, both in the order of the
+    /// tape's input list.
+    pub fn eval_rows(
+        &self,
+        ws: &mut Workspace,
+        shared: &[f64],
+        inputs: &[f64],
+        rows: usize,
+        out: &mut [f64],
+        jac: &mut [f64],
+    ) {
+        let (ni, no, nj) = (self.row_inputs.len(), self.outputs.len(), self.outputs.len() * self.n_free);
+        assert_eq!(shared.len(), self.shared_inputs.len(), "shared: one value per shared input");
+        assert_eq!(inputs.len(), rows * ni, "inputs: rows x per-row inputs");
         assert_eq!(out.len(), rows * no, "out: rows x n_outputs");
         assert_eq!(jac.len(), rows * nj, "jac: rows x n_outputs x n_free");
         if rows == 0 {
             return;
         }
+        self.prelude(ws, shared);
         let per = rows.div_ceil(rows.div_ceil(MAX_ROWS));
         for r in (0..rows).step_by(per) {
             let n = per.min(rows - r);
@@ -192,6 +286,20 @@ impl Plan {
                 _ => self.chunk::<MAX_BLOCKS>(ws, i, n, o, j),
             }
         }
+    }
+
+    /// Runs the prelude in one block: the shared inputs and constants, and
+    /// the operations on them alone.
+    fn prelude(&self, ws: &mut Workspace, shared: &[f64]) {
+        let file = grow::<1>(&mut ws.shared, self.n_values);
+        for (i, v) in self.shared_inputs.iter().zip(shared) {
+            file[*i as usize] = [Block([*v; B])];
+        }
+        for (r, c) in &self.consts {
+            file[*r as usize] = [Block([*c; B])];
+        }
+        let mut regs = Regs { values: file, partials: &mut [], tangents: &mut [] };
+        self.prelude.run(&mut regs, 1);
     }
 
     /// Evaluates `n` rows in registers of `NB` blocks, compiled for AVX2 if
@@ -232,9 +340,9 @@ impl Plan {
             partials: grow::<NB>(&mut ws.partials, self.n_partials),
             tangents: grow::<NB>(&mut ws.tangents, self.n_tangents),
         };
-        load_rows(&mut regs.values[..self.n_inputs], inputs, n);
-        for (r, c) in &self.consts {
-            regs.values[*r as usize] = [Block([*c; B]); NB];
+        load_rows(regs.values, &self.row_inputs, inputs, n);
+        for r in &self.frontier {
+            regs.values[*r as usize] = [ws.shared[*r as usize]; NB];
         }
         self.values.run(&mut regs, n);
         let no = self.outputs.len();
@@ -250,21 +358,46 @@ impl Plan {
     }
 }
 
-/// Loads the `n` rows of `inputs` (row-major, one value per register) into
-/// the lanes of `regs`; padding lanes repeat the last row.
+/// Loads the `n` rows of `inputs` (row-major, one value per entry of `at`)
+/// into the lanes of registers `at`; padding lanes repeat the last row.
 #[inline(always)]
-fn load_rows<const NB: usize>(regs: &mut [[Block; NB]], inputs: &[f64], n: usize) {
-    let ni = regs.len();
+fn load_rows<const NB: usize>(regs: &mut [[Block; NB]], at: &[u32], inputs: &[f64], n: usize) {
+    let ni = at.len();
     for k in 0..NB {
         let rows: [&[f64]; B] = std::array::from_fn(|l| &inputs[(k * B + l).min(n - 1) * ni..][..ni]);
-        for (i, r) in regs.iter_mut().enumerate() {
+        for (i, r) in at.iter().enumerate() {
             let mut block = [0.0; B];
             for (x, row) in block.iter_mut().zip(rows) {
                 *x = row[i];
             }
-            r[k] = Block(block);
+            regs[*r as usize][k] = Block(block);
         }
     }
+}
+
+/// The nodes whose value is the same in every row of a call: constants,
+/// shared inputs, and operations on those alone.
+fn uniform_nodes(tape: &Tape, shared: &[bool]) -> Vec<bool> {
+    let mut u = vec![false; tape.nodes.len()];
+    for (k, node) in tape.nodes.iter().enumerate() {
+        u[k] = match *node {
+            Node::Const(_) => true,
+            Node::Input(i) => shared[i as usize],
+            Node::Op1(_, a) => u[a as usize],
+            Node::Op2(_, a, b) => u[a as usize] && u[b as usize],
+        };
+    }
+    u
+}
+
+/// The value registers an instruction reads.
+fn value_reads(kernel: Kernel, a: &Args) -> impl Iterator<Item = u32> {
+    let regs = match kernel {
+        Kernel::Value(_) | Kernel::Partials(_) | Kernel::Dual(_) => [Some(a.a), Some(a.b)],
+        Kernel::SinCos | Kernel::SinCosPartials => [Some(a.a), None],
+        Kernel::Scale | Kernel::Sum => [None, None],
+    };
+    regs.into_iter().flatten()
 }
 
 /// `dst[l * stride] = src[l]` for the first `n` lanes of `src`.
@@ -360,6 +493,8 @@ fn operation(node: &Node) -> Option<(Code, u32, u32)> {
 /// store partials.
 struct ValuePass {
     insts: Vec<(u32, Kernel, Args)>,
+    /// The instructions of the hoisted nodes, for the prelude.
+    prelude: Vec<(u32, Kernel, Args)>,
     /// The partial slot of every node that stores partials: d / d a, then
     /// d / d b for a binary operation.
     slots: Vec<Option<u32>>,
@@ -367,8 +502,8 @@ struct ValuePass {
 }
 
 /// Plans the value pass over nodes of which `active` ones depend on a free
-/// input.
-fn value_pass(tape: &Tape, vreg: &[u32], active: &[bool], depth: &[u32]) -> ValuePass {
+/// input and `hoisted` ones go to the prelude.
+fn value_pass(tape: &Tape, vreg: &[u32], active: &[bool], hoisted: &[bool], depth: &[u32]) -> ValuePass {
     let n = tape.nodes.len();
     // Sine and cosine nodes of each operand (each is unique: the tape shares
     // common subexpressions).
@@ -382,9 +517,10 @@ fn value_pass(tape: &Tape, vreg: &[u32], active: &[bool], depth: &[u32]) -> Valu
     }
     let mut slots = vec![None; n];
     let mut n_slots = 0u32;
-    let mut insts = Vec::new();
+    let (mut insts, mut prelude) = (Vec::new(), Vec::new());
     for (k, node) in tape.nodes.iter().enumerate() {
         let Some((code, a, b)) = operation(node) else { continue };
+        let insts = if hoisted[k] { &mut prelude } else { &mut insts };
         let args = Args { out: vreg[k], a: vreg[a as usize], b: vreg[b as usize], p: n_slots, ..Args::default() };
         if let (Node::Op1(Op1::Sin | Op1::Cos, _), Some(sin), Some(cos)) =
             (node, sin_of[a as usize], cos_of[a as usize])
@@ -406,7 +542,7 @@ fn value_pass(tape: &Tape, vreg: &[u32], active: &[bool], depth: &[u32]) -> Valu
             insts.push((depth[k], Kernel::Value(code), args));
         }
     }
-    ValuePass { insts, slots, n_partials: n_slots as usize }
+    ValuePass { insts, prelude, slots, n_partials: n_slots as usize }
 }
 
 /// Where the tangent passes find a tape's nodes: value registers, partial
@@ -587,6 +723,44 @@ mod tests {
         }
     }
 
+    /// Inputs declared shared change nothing in the results: the tape with
+    /// `w` (never free) shared computes its sine, its quotient by it and its
+    /// constant outputs once per call, and gives every row what each row
+    /// computes on its own, bit for bit; a shared free input (`x`) is
+    /// still differentiated row by row.
+    #[test]
+    fn shared_inputs_give_what_every_row_computes() {
+        let tape = tape();
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for free in [vec![Input::Param(2), Input::Param(0), Input::Param(1)], vec![Input::Param(2)], vec![]] {
+            let plain = Plan::new(&tape, &free);
+            let shared = Plan::new_shared(&tape, &free, &|i| matches!(i, Input::Param(0) | Input::Param(3)));
+            assert_eq!(shared.n_shared_inputs(), (2, 2));
+            assert!(shared.prelude.n_batches() > 0, "sin w is computed once");
+            let (no, nj) = (plain.n_outputs(), plain.n_outputs() * plain.n_free());
+            let mut ws = Workspace::default();
+            for rows in [1, 3, 18, 33, 70] {
+                // x and w as in row 0 in every row; y and z vary.
+                let inputs: Vec<f64> = (0..rows)
+                    .flat_map(|r| {
+                        let (x0, x) = (row(0), row(r));
+                        [x0[0], x[1], x[2], x0[3]]
+                    })
+                    .collect();
+                let (mut out, mut jac) = (vec![0.0; rows * no], vec![0.0; rows * nj]);
+                let (mut out1, mut jac1) = (out.clone(), vec![f64::NAN; rows * nj]);
+                plain.eval_batch(&mut ws, &inputs, rows, &mut out, &mut jac);
+                shared.eval_batch(&mut ws, &inputs, rows, &mut out1, &mut jac1);
+                assert_eq!(bits(&out), bits(&out1), "{rows} rows: values");
+                assert_eq!(bits(&jac), bits(&jac1), "{rows} rows: Jacobian");
+                let per_row: Vec<f64> = inputs.chunks(4).flat_map(|r| [r[1], r[2]]).collect();
+                shared.eval_rows(&mut ws, &[row(0)[0], row(0)[3]], &per_row, rows, &mut out1, &mut jac1);
+                assert_eq!(bits(&out), bits(&out1), "{rows} rows: values given once");
+                assert_eq!(bits(&jac), bits(&jac1), "{rows} rows: Jacobian given once");
+            }
+        }
+    }
+
     /// Adding or subtracting passive values costs the tangent passes
     /// nothing: `(x + 0.5) - w` and `w + x` have tangent 1 with no tangent
     /// instruction, while `w - x` still negates (d/dx = -1, first
@@ -626,6 +800,7 @@ mod tests {
         let mut ws = Workspace::default();
         let (mut out, mut jac) = (vec![0.0; 18 * no], vec![0.0; 18 * nj]);
         let (mut out0, mut jac0) = (out.clone(), jac.clone());
+        plan.prelude(&mut ws, &[]);
         plan.chunk::<5>(&mut ws, &inputs, 18, &mut out, &mut jac);
         plan.chunk_in::<5>(&mut ws, &inputs, 18, &mut out0, &mut jac0);
         let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
