@@ -116,6 +116,69 @@ fn a_series_kept_for_later_passes_gives_the_streamed_results_in_bounded_memory()
     assert!(over < small + 100_000, "{over} B for {long} samples, {small} B for 20 000 streamed");
 }
 
+/// Two stages on one noise stream (`simulate { stream fit }`) with the same
+/// sensor model and grid read the same samples: the first keeps them (it
+/// would stream them, reading them once) and the second reads them instead
+/// of simulating them again. The results are those of simulating both, to
+/// the bit, and the memory that of one copy of the samples.
+#[test]
+fn stages_on_one_stream_simulate_it_once() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let n = 200_000;
+    let text = MODEL
+        .replace("SPAN", &format!("{} s", n - 1))
+        .replace("  solve lsq\n", "  solve lsq\n  simulate { stream fit }\n");
+    let l = calc::lang::loader::load_str("shared.cal", &text, std::path::Path::new("."));
+    let m = l.result.expect("checks");
+    // A runner that has run once, as in Monte Carlo: it knows that its
+    // stages are affine and read their samples once.
+    let mut runner = calc::engine::pipeline::Runner::new(&m);
+    let mut measure = |stream: bool| {
+        let opts = calc::engine::pipeline::Options { stream_series: stream, ..Default::default() };
+        runner.run(&opts).expect("runs");
+        let base = LIVE.load(Ordering::Relaxed);
+        PEAK.store(base, Ordering::Relaxed);
+        let r = runner.run(&opts).expect("runs");
+        assert!(r.ok());
+        (PEAK.load(Ordering::Relaxed) - base, r)
+    };
+    let (streamed, a) = measure(true);
+    let (shared, b) = measure(false);
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (x, y) in a.stages.iter().zip(&b.stages) {
+        assert_eq!(bits(&x.values), bits(&y.values), "stage {}", x.stage);
+        assert_eq!(x.verdict().chi2.to_bits(), y.verdict().chi2.to_bits(), "stage {}", x.stage);
+    }
+    // The same stream: both stages estimate from the same samples, so
+    // their estimates agree (a Kalman filter without process noise and
+    // least squares give the same solution to rounding).
+    for (x, y) in b.stages[0].values.iter().zip(&b.stages[1].values) {
+        assert!((x - y).abs() <= 1e-12, "{x} vs {y}");
+    }
+    eprintln!("peak live heap for {n} samples: {streamed} B streamed, {shared} B shared");
+    // What is shared is what determines the samples: the sensor model
+    // with its truth, the stream, the noise and the grid.
+    use calc::base::noise::Stream;
+    use calc::engine::data::{SimSpec, SimulatedSeries};
+    let key = |stage: &str, truth: f64, stream: u64, noisy: bool| {
+        let mut spec = SimSpec {
+            truth: m.simulate.truth.clone(),
+            stream: Stream { seed: 1, stage: stream, trial: 0, pass: 0 },
+            offsets: vec![0.0; m.controls.len()],
+            noisy,
+        };
+        spec.truth[0] = truth;
+        SimulatedSeries::new(&m, m.stage(stage).map(|s| &m.stages[s]).expect("stage"), &spec).expect("series").key()
+    };
+    let t = m.simulate.truth[0];
+    assert!(key("fit", t, 0, true) == key("again", t, 0, true), "the same samples");
+    assert!(key("fit", t, 0, true) != key("again", t + 1e-9, 0, true), "another truth");
+    assert!(key("fit", t, 0, true) != key("again", t, 1, true), "another stream");
+    assert!(key("fit", t, 0, true) != key("again", t, 0, false), "without noise");
+    assert!(shared > streamed + 7 * n, "shared {shared} B, streamed {streamed} B: the first stage kept nothing");
+    assert!(shared < streamed + 8 * n + 200_000, "shared {shared} B, streamed {streamed} B: more than one copy");
+}
+
 /// A recording of 10 columns of which the model reads one, at 100 Hz.
 const RECORDING: &str = "
 measure y : 1

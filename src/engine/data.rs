@@ -9,8 +9,8 @@
 
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::noise::Stream;
-use crate::engine::tape::Tape;
 use crate::engine::tape::jac::{Plan, Workspace};
+use crate::engine::tape::{Node, Tape};
 use crate::lang::ir::{Expr, Input, OwnedEnv, Substitution, Val, shared};
 use crate::lang::model::{Model, Noise, Samples, Stage, StageSource};
 
@@ -51,6 +51,13 @@ pub trait RowSource {
     fn label(&self, k: usize) -> String;
     /// Writes row `k` into `row` (whose vectors are reused).
     fn fill(&mut self, k: usize, row: &mut Row);
+    /// A simulated series read whole and in order: what determines its
+    /// samples, and their measured values (taken), for a later stage that
+    /// reads the same samples ([`SimulatedSeries::with_kept`]). `None` for
+    /// any other source.
+    fn kept_series(&mut self) -> Option<(SeriesKey, Vec<f64>)> {
+        None
+    }
 }
 
 /// Materialised rows.
@@ -440,6 +447,8 @@ pub struct SimulatedSeries {
     channels: Vec<(usize, usize)>,
     noise: Vec<f64>,
     stream: Stream,
+    /// The noise stream's [`Stream::key`].
+    stream_key: u64,
     noisy: bool,
     start: f64,
     step: f64,
@@ -457,6 +466,38 @@ pub struct SimulatedSeries {
     keeping: bool,
     /// Measured components per sample (of the channels read).
     width: usize,
+}
+
+/// What determines a simulated series' samples: the channel tape (with the
+/// truth and offsets it bakes in), the noise stream and whether it is
+/// used, the time grid, the channels and their noise. Two stages whose keys
+/// are equal read the same values (`simulate { stream ... }` with the same
+/// sensor model and grid).
+#[derive(Debug, Clone)]
+pub struct SeriesKey {
+    tape: Tape,
+    stream: Stream,
+    noisy: bool,
+    grid: (u64, u64, u64),
+    channels: Vec<(usize, usize)>,
+    noise: Vec<u64>,
+}
+
+impl PartialEq for SeriesKey {
+    fn eq(&self, o: &SeriesKey) -> bool {
+        // Constants by their bits: a signed zero or a NaN is not another.
+        let same_nodes = self.tape.nodes.len() == o.tape.nodes.len()
+            && self.tape.nodes.iter().zip(&o.tape.nodes).all(|(a, b)| match (a, b) {
+                (Node::Const(x), Node::Const(y)) => x.to_bits() == y.to_bits(),
+                _ => a == b,
+            });
+        same_nodes
+            && self.tape.inputs == o.tape.inputs
+            && self.tape.outputs == o.tape.outputs
+            && (self.stream, self.noisy, self.grid) == (o.stream, o.noisy, o.grid)
+            && self.channels == o.channels
+            && self.noise == o.noise
+    }
 }
 
 /// Samples simulated together.
@@ -496,6 +537,7 @@ impl SimulatedSeries {
             channels,
             noise: sig,
             stream: spec.stream,
+            stream_key: spec.stream.key(),
             noisy: spec.noisy,
             start,
             step,
@@ -517,6 +559,28 @@ impl SimulatedSeries {
         self
     }
 
+    /// What determines this series' samples (see [`SeriesKey`]).
+    pub fn key(&self) -> SeriesKey {
+        SeriesKey {
+            tape: self.sim.tape.clone(),
+            stream: self.stream,
+            noisy: self.noisy,
+            grid: (self.start.to_bits(), self.step.to_bits(), self.n),
+            channels: self.channels.clone(),
+            noise: self.noise.iter().map(|v| v.to_bits()).collect(),
+        }
+    }
+
+    /// Reads the measured values another stage's series of the same
+    /// [`SeriesKey`] kept ([`RowSource::kept_series`]) instead of simulating
+    /// them: the same values.
+    pub fn with_kept(mut self, kept: Vec<f64>) -> SimulatedSeries {
+        if kept.len() == self.len() * self.width {
+            self.kept = kept;
+        }
+        self
+    }
+
     /// The tape's inputs at time `t` (only the time is an input of a
     /// simulated series; the others do not occur).
     fn push_inputs(tape: &Tape, t: f64, inputs: &mut Vec<f64>) {
@@ -530,6 +594,12 @@ impl SimulatedSeries {
 impl RowSource for SimulatedSeries {
     fn len(&self) -> usize {
         self.n as usize
+    }
+
+    fn kept_series(&mut self) -> Option<(SeriesKey, Vec<f64>)> {
+        // Taken: a later read simulates the same values again.
+        let whole = self.kept.len() == self.len() * self.width && self.width > 0;
+        whole.then(|| (self.key(), std::mem::take(&mut self.kept)))
     }
 
     fn label(&self, k: usize) -> String {
@@ -611,7 +681,7 @@ impl SimulatedSeries {
         let mut o = 0;
         // Components come in pairs from one Box-Muller transform.
         let mut pair: Option<(usize, [f64; 2])> = None;
-        let key = self.stream.row_key(k as u64);
+        let key = Stream::row_key_of(self.stream_key, k as u64);
         for (c, n) in &self.channels {
             for j in 0..*n {
                 let idx = self.layout.offsets[*c] + j;

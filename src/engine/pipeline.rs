@@ -12,7 +12,7 @@ use crate::base::matrix::Matrix;
 use crate::base::noise::Stream;
 use crate::engine::aggregate::{AggregateValues, Aggregator};
 use crate::engine::data::{
-    RowSource, SimSpec, SimTape, SimulatedSeries, Table, channel_tape, simulate_schedule_with, tape_offsets,
+    RowSource, SeriesKey, SimSpec, SimTape, SimulatedSeries, Table, channel_tape, simulate_schedule_with, tape_offsets,
 };
 use crate::engine::jacobian::stage_point;
 use crate::engine::problem::{Prior, Problem};
@@ -189,6 +189,11 @@ pub struct Runner<'m> {
     simulated: HashMap<usize, (u64, u64, bool)>,
     /// Noise-free simulated recordings, for the true states of stages on them.
     clean: HashMap<usize, Arc<Samples>>,
+    /// The measured values of simulated series a later stage of the same
+    /// run reads too (`simulate { stream ... }`), kept whole: that stage
+    /// reads them instead of simulating the same samples again. Emptied at
+    /// the start of every run.
+    shared_series: Vec<(SeriesKey, Vec<f64>)>,
 }
 
 impl<'m> Runner<'m> {
@@ -202,6 +207,7 @@ impl<'m> Runner<'m> {
             candidates: HashMap::new(),
             simulated: HashMap::new(),
             clean: HashMap::new(),
+            shared_series: Vec::new(),
         }
     }
 
@@ -356,6 +362,7 @@ impl<'m> Runner<'m> {
         }
         let mut results: Vec<StageResult> = Vec::new();
         let mut warnings: Vec<Diagnostic> = Vec::new();
+        self.shared_series.clear();
         let mut offsets = vec![0.0; model.controls.len()];
         let mut truth_shift = vec![0.0; model.slots.len()];
         let last = opts.last.unwrap_or(model.stages.len() - 1);
@@ -449,6 +456,12 @@ impl<'m> Runner<'m> {
             warnings.extend(crate::engine::plausible::scale(model, stage, first, &values, offsets));
         }
         let max_passes = stage.repeat.as_ref().map(|r| r.max as usize).unwrap_or(1);
+        // A later time series on the same noise stream may read the same
+        // samples: keep them for it.
+        let stream_of = |j: usize| model.stages[j].stream.unwrap_or(j);
+        let shared_later = matches!(stage.source, StageSource::Time { .. })
+            && (si + 1..model.stages.len())
+                .any(|j| stream_of(j) == stream_of(si) && matches!(model.stages[j].source, StageSource::Time { .. }));
         let mut passes: Vec<Pass> = Vec::new();
         let mut status = Status::Converged;
         let mut covariance = None;
@@ -491,13 +504,24 @@ impl<'m> Runner<'m> {
                         }
                         (None, StageSource::Time { .. }) => {
                             let sim = self.tape(si, offsets)?.clone();
-                            let series = SimulatedSeries::with_tape(model, stage, sim, &spec)?;
+                            let mut series = SimulatedSeries::with_tape(model, stage, sim, &spec)?;
+                            let key = series.key();
+                            if let Some(at) = self.shared_series.iter().position(|(k, _)| *k == key) {
+                                // The last stage to read them takes them.
+                                let kept = match shared_later {
+                                    true => self.shared_series[at].1.clone(),
+                                    false => self.shared_series.swap_remove(at).1,
+                                };
+                                series = series.with_kept(kept);
+                            }
                             // A stage that reads its rows once (one pass of an
                             // affine problem, nothing after it) gains nothing
-                            // from keeping them: it would only copy them.
+                            // from keeping them: it would only copy them,
+                            // unless a later stage reads the same samples.
                             use crate::base::settings::SolverKind;
                             let once = stage.consider.is_empty()
                                 && !opts.keep_rows
+                                && !shared_later
                                 && matches!(stage.solver.kind(), SolverKind::Lsq | SolverKind::Kalman)
                                 && self.problems.get(&si).is_some_and(|p| p.is_affine());
                             Box::new(if opts.stream_series || once { series.streaming() } else { series })
@@ -546,6 +570,10 @@ impl<'m> Runner<'m> {
             status = report.status;
             covariance = report.covariance.clone().and_then(Matrix::square);
             let kept = if opts.keep_rows { Some(collect_rows(stage, rows.as_mut())?) } else { None };
+            if shared_later && let Some((key, kept)) = rows.kept_series() {
+                self.shared_series.retain(|(k, _)| *k != key);
+                self.shared_series.push((key, kept));
+            }
             let aggregates = match (opts.keep_rows, &choice_aggregates) {
                 (true, Some(a)) => Some(a.clone()),
                 _ => None,
