@@ -14,4 +14,5 @@ pub mod source;
 pub mod special;
 pub mod suggest;
 pub mod table;
+pub mod trig;
 pub mod units;

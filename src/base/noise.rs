@@ -57,7 +57,7 @@ impl Stream {
         let u1 = ((a >> 11) as f64 + 1.0) * (1.0 / 9_007_199_254_740_992.0);
         let u2 = (b >> 11) as f64 * (1.0 / 9_007_199_254_740_992.0);
         let r = (-2.0 * u1.ln()).sqrt();
-        let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+        let (s, c) = crate::base::trig::sin_cos(std::f64::consts::TAU * u2);
         [r * c, r * s]
     }
 }

@@ -71,7 +71,16 @@ impl Factor {
 
 impl Accumulator {
     pub fn new(n: usize) -> Accumulator {
-        Accumulator { n, r: vec![0.0; (n + 1) * (n + 1)], buf: Vec::new(), buf_rows: 0, cols: Vec::new(), cost: 0.0, rows: 0, data: None }
+        Accumulator {
+            n,
+            r: vec![0.0; (n + 1) * (n + 1)],
+            buf: Vec::new(),
+            buf_rows: 0,
+            cols: Vec::new(),
+            cost: 0.0,
+            rows: 0,
+            data: None,
+        }
     }
 
     /// The rows so far are the data's, the rest priors: the factor of the

@@ -24,8 +24,32 @@
 //! operations, so that the optimiser resolves the match once per
 //! instruction instead of once per row and vectorises the loop.
 
+use crate::base::trig;
 use crate::lang::ir::{Op1, Op2};
-use num_dual::DualNum;
+use num_dual::{Dual64, DualNum};
+
+/// The scalars the tapes evaluate on: `f64` for values and `Dual64` for
+/// derivatives, with calc's own sine and cosine ([`crate::base::trig`]),
+/// of which the dual's derivative parts are the cosine and the negated
+/// sine times its tangent, as num-dual's chain rule gives them.
+pub trait Scalar: DualNum<Primitive = f64> + Copy {
+    fn trig_sin_cos(self) -> (Self, Self);
+}
+
+impl Scalar for f64 {
+    #[inline(always)]
+    fn trig_sin_cos(self) -> (f64, f64) {
+        trig::sin_cos(self)
+    }
+}
+
+impl Scalar for Dual64 {
+    #[inline(always)]
+    fn trig_sin_cos(self) -> (Dual64, Dual64) {
+        let (s, c) = trig::sin_cos(self.re);
+        (Dual64::new(s, self.eps * c), Dual64::new(c, self.eps * -s))
+    }
+}
 
 /// An operation and which of its operands are active.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -43,7 +67,7 @@ pub enum Code {
 /// Evaluates one operation. Active operands are read from `x` and `y`,
 /// passive ones from `px` and `py`; the others are ignored.
 #[inline(always)]
-pub fn step<T: DualNum<Primitive = f64> + Copy>(code: Code, x: T, y: T, px: f64, py: f64) -> T {
+pub fn step<T: Scalar>(code: Code, x: T, y: T, px: f64, py: f64) -> T {
     match code {
         Code::U(op) => un(op, x),
         Code::AA(op) => aa(op, x, y),
@@ -55,8 +79,8 @@ pub fn step<T: DualNum<Primitive = f64> + Copy>(code: Code, x: T, y: T, px: f64,
 /// `(sin x, cos x)`: the same values as [`step`] with [`Op1::Sin`] and
 /// [`Op1::Cos`], from one evaluation.
 #[inline(always)]
-pub fn sin_cos<T: DualNum<Primitive = f64> + Copy>(x: T) -> (T, T) {
-    x.sin_cos()
+pub fn sin_cos<T: Scalar>(x: T) -> (T, T) {
+    x.trig_sin_cos()
 }
 
 /// Runs `$body` with `$c` bound to `$code`, where the common arithmetic
@@ -85,11 +109,11 @@ fn truth<T: DualNum<Primitive = f64>>(b: bool) -> T {
 }
 
 #[inline(always)]
-fn un<T: DualNum<Primitive = f64> + Copy>(op: Op1, x: T) -> T {
+fn un<T: Scalar>(op: Op1, x: T) -> T {
     match op {
         Op1::Neg => -x,
-        Op1::Sin => x.sin(),
-        Op1::Cos => x.cos(),
+        Op1::Sin => x.trig_sin_cos().0,
+        Op1::Cos => x.trig_sin_cos().1,
         Op1::Tan => x.tan(),
         Op1::Asin => x.asin(),
         Op1::Acos => x.acos(),
@@ -109,12 +133,12 @@ fn un<T: DualNum<Primitive = f64> + Copy>(op: Op1, x: T) -> T {
 /// `f64::min` and `f64::max` return (the other one if one is NaN), so that
 /// values agree with `apply2`.
 #[inline(always)]
-fn pick<T: DualNum<Primitive = f64> + Copy>(first: bool, x: T, y: T) -> T {
+fn pick<T: Scalar>(first: bool, x: T, y: T) -> T {
     if first { x } else { y }
 }
 
 #[inline(always)]
-fn aa<T: DualNum<Primitive = f64> + Copy>(op: Op2, x: T, y: T) -> T {
+fn aa<T: Scalar>(op: Op2, x: T, y: T) -> T {
     match op {
         Op2::Add => x + y,
         Op2::Sub => x - y,
@@ -129,7 +153,7 @@ fn aa<T: DualNum<Primitive = f64> + Copy>(op: Op2, x: T, y: T) -> T {
 }
 
 #[inline(always)]
-fn ap<T: DualNum<Primitive = f64> + Copy>(op: Op2, x: T, y: f64) -> T {
+fn ap<T: Scalar>(op: Op2, x: T, y: f64) -> T {
     match op {
         Op2::Add => x + y,
         Op2::Sub => x - y,
@@ -143,7 +167,7 @@ fn ap<T: DualNum<Primitive = f64> + Copy>(op: Op2, x: T, y: f64) -> T {
 }
 
 #[inline(always)]
-fn pa<T: DualNum<Primitive = f64> + Copy>(op: Op2, x: f64, y: T) -> T {
+fn pa<T: Scalar>(op: Op2, x: f64, y: T) -> T {
     match op {
         Op2::Add => y + x,
         Op2::Sub => -y + x,

@@ -10,7 +10,8 @@
 //! same operations in the same order as a single row would: results do not
 //! depend on how many rows are evaluated together.
 
-use super::eval::{Code, sin_cos, specialize, step};
+use super::eval::{Code, specialize, step};
+use crate::base::trig;
 use num_dual::Dual64;
 
 /// Lanes per block (one AVX register, two SSE registers).
@@ -125,8 +126,8 @@ impl Program {
             match *kernel {
                 Kernel::Value(code) => specialize!(code, c => value(c, args, regs.values)),
                 Kernel::Partials(code) => partials(code, args, regs, n),
-                Kernel::SinCos => sines(args, regs, n, false),
-                Kernel::SinCosPartials => sines(args, regs, n, true),
+                Kernel::SinCos => sines(args, regs, false),
+                Kernel::SinCosPartials => sines(args, regs, true),
                 Kernel::Dual(code) => specialize!(code, c => dual(c, args, regs)),
                 Kernel::Scale => scale(args, regs),
                 Kernel::Sum => sum(args, regs),
@@ -209,25 +210,22 @@ fn partials<const NB: usize>(code: Code, args: &[Args], regs: &mut Regs<NB>, n: 
 /// values are then the real parts of the duals (bitwise the `f64` ones: unit
 /// test in `eval`).
 #[inline(always)]
-fn sines<const NB: usize>(args: &[Args], regs: &mut Regs<NB>, n: usize, derive: bool) {
+fn sines<const NB: usize>(args: &[Args], regs: &mut Regs<NB>, derive: bool) {
     for a in args {
         let (x, s, c) = sin_cos_regs(regs.values, a);
+        // Whole blocks: padding lanes hold the last row's operand, so they
+        // get its values.
+        for i in 0..NB {
+            trig::sin_cos_lanes(&x[i].0, &mut s[i].0, &mut c[i].0);
+        }
         if derive {
+            // What `sin_cos` of a dual seeded with 1 gives: (cos, -sin).
             let (ds, dc) = regs.partials[a.p as usize..].split_at_mut(1);
-            let (ds, dc) = (&mut ds[0], &mut dc[0]);
-            for l in 0..n {
-                let (sd, cd) = sin_cos(Dual64::new(x[l / B][l % B], 1.0));
-                (*lane(s, l), *lane(c, l), *lane(ds, l), *lane(dc, l)) = (sd.re, cd.re, sd.eps, cd.eps);
-            }
-            pad(ds, n);
-            pad(dc, n);
-        } else {
-            for l in 0..n {
-                (*lane(s, l), *lane(c, l)) = sin_cos(x[l / B][l % B]);
+            for i in 0..NB {
+                ds[0][i] = c[i];
+                dc[0][i] = Block(s[i].0.map(|v| -v));
             }
         }
-        pad(s, n);
-        pad(c, n);
     }
 }
 

@@ -597,8 +597,8 @@ pub struct F64<F: FnMut(Input) -> Option<f64>> {
 pub fn apply1(op: Op1, a: f64) -> f64 {
     match op {
         Op1::Neg => -a,
-        Op1::Sin => a.sin(),
-        Op1::Cos => a.cos(),
+        Op1::Sin => crate::base::trig::sin(a),
+        Op1::Cos => crate::base::trig::cos(a),
         Op1::Tan => a.tan(),
         Op1::Asin => a.asin(),
         Op1::Acos => a.acos(),
