@@ -51,14 +51,27 @@ impl Stream {
 
     /// [`Stream::pair`] `k` of the row whose [`Stream::row_key`] is `key`.
     pub fn pair_of(key: u64, k: u64) -> [f64; 2] {
-        let a = mix(key ^ (2 * k + 1).wrapping_mul(0xD1B5_4A32_D192_ED03));
-        let b = mix(a ^ 0x8CB9_2BA7_2F3D_8DD7);
-        // Uniforms in (0, 1]: the top 53 bits, shifted off zero.
-        let u1 = ((a >> 11) as f64 + 1.0) * (1.0 / 9_007_199_254_740_992.0);
-        let u2 = (b >> 11) as f64 * (1.0 / 9_007_199_254_740_992.0);
-        let r = (-2.0 * u1.ln()).sqrt();
-        let (s, c) = crate::base::trig::sin_cos(std::f64::consts::TAU * u2);
-        [r * c, r * s]
+        Self::pairs_of(&[key], k)[0]
+    }
+
+    /// [`Stream::pair_of`] `k` of `N` rows at once (the same values): the
+    /// rows' transforms are independent, so their sines and cosines are
+    /// computed in vector lanes and their chains of arithmetic overlap.
+    #[inline]
+    pub fn pairs_of<const N: usize>(keys: &[u64; N], k: u64) -> [[f64; 2]; N] {
+        let (mut r, mut angle) = ([0.0; N], [0.0; N]);
+        for l in 0..N {
+            let a = mix(keys[l] ^ (2 * k + 1).wrapping_mul(0xD1B5_4A32_D192_ED03));
+            let b = mix(a ^ 0x8CB9_2BA7_2F3D_8DD7);
+            // Uniforms in (0, 1]: the top 53 bits, shifted off zero.
+            let u1 = ((a >> 11) as f64 + 1.0) * (1.0 / 9_007_199_254_740_992.0);
+            let u2 = (b >> 11) as f64 * (1.0 / 9_007_199_254_740_992.0);
+            r[l] = (-2.0 * u1.ln()).sqrt();
+            angle[l] = std::f64::consts::TAU * u2;
+        }
+        let (mut s, mut c) = ([0.0; N], [0.0; N]);
+        crate::base::trig::sin_cos_lanes(&angle, &mut s, &mut c);
+        std::array::from_fn(|l| [r[l] * c[l], r[l] * s[l]])
     }
 }
 
@@ -117,5 +130,23 @@ mod tests {
         let n = n as f64;
         assert!((c / n).abs() < 0.011);
         assert!((v1 / n - 1.0).abs() < 0.016);
+    }
+
+    /// Rows drawn four at a time get what each row gets alone, bit for bit,
+    /// and the stream's key gives every row's key.
+    #[test]
+    fn rows_drawn_together_get_their_own_values() {
+        let s = Stream { seed: 11, stage: 2, trial: 7, pass: 1 };
+        for row in (0..4000).step_by(4) {
+            let keys: [u64; 4] = std::array::from_fn(|l| Stream::row_key_of(s.key(), row + l as u64));
+            assert_eq!(keys[0], s.row_key(row));
+            for k in 0..3 {
+                let together = Stream::pairs_of(&keys, k);
+                for (l, z) in together.iter().enumerate() {
+                    let alone = s.pair(row + l as u64, k);
+                    assert_eq!(z.map(f64::to_bits), alone.map(f64::to_bits), "row {row} + {l}, pair {k}");
+                }
+            }
+        }
     }
 }

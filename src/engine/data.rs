@@ -456,9 +456,14 @@ pub struct SimulatedSeries {
     nc: usize,
     inputs: Vec<f64>,
     out: Vec<f64>,
-    /// Channel values of the samples `cached.start..cached.end`.
+    /// Channel values of the samples `cached.start..cached.end`, and their
+    /// noise: `pairs` normal pairs per sample (`Stream::pair_of` of pair
+    /// `p` at `p`; the pairs of noisy components in `noisy_pairs`).
     cached: std::ops::Range<usize>,
     cache: Vec<f64>,
+    normals: Vec<[f64; 2]>,
+    pairs: usize,
+    noisy_pairs: Vec<u64>,
     /// The measured components of the samples the first pass made, in
     /// order, where the whole series fits in [`KEPT_BYTES`]: later passes
     /// read them instead of simulating again (the same values).
@@ -531,6 +536,16 @@ impl SimulatedSeries {
         let n = sample_count(stage);
         let width: usize = stage.channels.iter().map(|c| model.channels[*c].len()).sum();
         let keeping = (n as usize).saturating_mul(width).saturating_mul(8) <= KEPT_BYTES;
+        let mut noisy_pairs: Vec<u64> = stage
+            .channels
+            .iter()
+            .flat_map(|c| (0..model.channels[*c].len()).map(|j| layout.offsets[*c] + j))
+            .filter(|idx| sig[*idx].is_finite())
+            .map(|idx| (idx / 2) as u64)
+            .collect();
+        noisy_pairs.sort_unstable();
+        noisy_pairs.dedup();
+        let pairs = layout.width.div_ceil(2);
         Ok(SimulatedSeries {
             sim,
             layout,
@@ -547,6 +562,9 @@ impl SimulatedSeries {
             out: vec![0.0; n_out],
             cached: 0..0,
             cache: Vec::new(),
+            normals: Vec::new(),
+            pairs,
+            noisy_pairs,
             kept: Vec::new(),
             keeping,
             width,
@@ -621,12 +639,15 @@ impl RowSource for SimulatedSeries {
             let no = self.out.len();
             self.cache.resize((end - k) * no, 0.0);
             self.sim.eval(&self.inputs, end - k, &mut self.cache);
+            self.draw(k..end);
             self.cached = k..end;
         }
         let no = self.out.len();
         let o = (k - self.cached.start) * no;
         let t = self.start + k as f64 * self.step;
-        self.emit(k, t, &self.cache[o..o + no], row);
+        let np = self.pairs;
+        let z = &self.normals[(k - self.cached.start) * np..][..np];
+        self.emit(t, &self.cache[o..o + no], z, row);
         // Kept only while the samples come in order from the first.
         if self.keeping && self.kept.len() == k * width {
             if k == 0 {
@@ -649,7 +670,33 @@ impl SimulatedSeries {
         self.inputs.clear();
         Self::push_inputs(&self.sim.tape, t, &mut self.inputs);
         self.sim.eval(&self.inputs, 1, &mut self.out);
-        self.emit(k, t, &self.out, row);
+        let mut z = vec![[0.0; 2]; self.pairs];
+        let key = Stream::row_key_of(self.stream_key, k as u64);
+        for p in &self.noisy_pairs {
+            z[*p as usize] = Stream::pair_of(key, *p);
+        }
+        self.emit(t, &self.out, &z, row);
+    }
+
+    /// The normals of samples `rows` into `normals`, four samples at a time.
+    fn draw(&mut self, rows: std::ops::Range<usize>) {
+        let np = self.pairs;
+        self.normals.clear();
+        self.normals.resize(rows.len() * np, [0.0; 2]);
+        if !self.noisy {
+            return;
+        }
+        let last = rows.end - 1;
+        for j0 in rows.clone().step_by(4) {
+            let keys: [u64; 4] =
+                std::array::from_fn(|l| Stream::row_key_of(self.stream_key, (j0 + l).min(last) as u64));
+            for p in &self.noisy_pairs {
+                let z = Stream::pairs_of(&keys, *p);
+                for (l, z) in z.iter().enumerate().take(rows.end - j0) {
+                    self.normals[(j0 - rows.start + l) * np + *p as usize] = *z;
+                }
+            }
+        }
     }
 
     /// The row of sample `k` from the components the first pass kept.
@@ -670,8 +717,9 @@ impl SimulatedSeries {
         }
     }
 
-    /// The row of sample `k` at time `t` from its noise-free channel values.
-    fn emit(&self, k: usize, t: f64, values: &[f64], row: &mut Row) {
+    /// The row at time `t` from its noise-free channel values and its
+    /// normals (pair `p` at `z[p]`).
+    fn emit(&self, t: f64, values: &[f64], z: &[[f64; 2]], row: &mut Row) {
         row.controls.clear();
         row.controls.resize(self.nc, f64::NAN);
         row.time = t;
@@ -680,22 +728,12 @@ impl SimulatedSeries {
         row.sigma.clone_from(&self.noise);
         let mut o = 0;
         // Components come in pairs from one Box-Muller transform.
-        let mut pair: Option<(usize, [f64; 2])> = None;
-        let key = Stream::row_key_of(self.stream_key, k as u64);
         for (c, n) in &self.channels {
             for j in 0..*n {
                 let idx = self.layout.offsets[*c] + j;
                 let mut v = values[o + j];
                 if self.noisy && self.noise[idx].is_finite() {
-                    let z = match pair {
-                        Some((p, z)) if p == idx / 2 => z,
-                        _ => {
-                            let z = Stream::pair_of(key, (idx / 2) as u64);
-                            pair = Some((idx / 2, z));
-                            z
-                        }
-                    };
-                    v += self.noise[idx] * z[idx % 2];
+                    v += self.noise[idx] * z[idx / 2][idx % 2];
                 }
                 row.data[idx] = v;
             }
