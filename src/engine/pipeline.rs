@@ -192,9 +192,13 @@ pub struct Runner<'m> {
     /// The measured values of simulated series a later stage of the same
     /// run reads too (`simulate { stream ... }`), kept whole: that stage
     /// reads them instead of simulating the same samples again. Emptied at
-    /// the start of every run.
+    /// the start of every run; at most [`SHARED_SERIES`].
     shared_series: Vec<(SeriesKey, Vec<f64>)>,
 }
+
+/// The most series a runner keeps for later stages (each at most
+/// [`crate::engine::data::KEPT_BYTES`]).
+const SHARED_SERIES: usize = 2;
 
 impl<'m> Runner<'m> {
     pub fn new(model: &'m Model) -> Runner<'m> {
@@ -572,6 +576,12 @@ impl<'m> Runner<'m> {
             let kept = if opts.keep_rows { Some(collect_rows(stage, rows.as_mut())?) } else { None };
             if shared_later && let Some((key, kept)) = rows.kept_series() {
                 self.shared_series.retain(|(k, _)| *k != key);
+                // At most two (a stage's noisy samples and those of its
+                // noise-free target, for the next stage's two runs): memory
+                // stays bounded whatever `repeat` makes of the passes.
+                if self.shared_series.len() == SHARED_SERIES {
+                    self.shared_series.remove(0);
+                }
                 self.shared_series.push((key, kept));
             }
             let aggregates = match (opts.keep_rows, &choice_aggregates) {

@@ -843,8 +843,10 @@ fn not_finite(group: &str, row: &str) -> Diagnostic {
         .with_note("the residual or its derivative is NaN or infinite at the current estimates")
 }
 
-/// Rows evaluated together: enough to fill the evaluator's vector lanes.
-const BATCH: usize = 32;
+/// Rows evaluated together: four of the evaluator's chunks of vector
+/// lanes, so that the nodes on shared inputs (computed once per call) cost
+/// little beside them.
+const BATCH: usize = 128;
 
 /// Whether an input of the residuals can differ from row to row (data,
 /// controls, time, aggregates) rather than being the same in every row of an
