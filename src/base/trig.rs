@@ -3,9 +3,9 @@
 //! their derivatives and the noise generator.
 //!
 //! Why not the platform's `sin_cos`: it is one call per value, which took a
-//! fifth of a long time series' run (the Earth-rate angle of every sample,
-//! in the simulation and in the observations, and the Box-Muller angle of
-//! its noise). Here [`sin_cos_lanes`] computes a block of values with
+//! fifth of a long time series' run (a time-dependent angle of every
+//! sample, in the simulation and in the observations, and the Box-Muller
+//! angle of its noise). Here [`sin_cos_lanes`] computes a block of values with
 //! straight-line arithmetic that the compiler vectorises, and gives each
 //! lane what [`sin_cos`] gives it alone, bit for bit.
 //!
@@ -164,8 +164,8 @@ mod tests {
             let x = k as f64 * std::f64::consts::FRAC_PI_4;
             v.extend([x, f64::from_bits(x.to_bits() + 1), f64::from_bits(x.to_bits().wrapping_sub(1))]);
         }
-        // A spread over the fast range, both signs, and the Earth-rate
-        // angles of 48 h at 100 Hz.
+        // A spread over the fast range, both signs, and a slowly growing
+        // angle sampled densely (a turn in 24 h, 48 h at 100 Hz).
         let mut u: u64 = 0x9E37_79B9_7F4A_7C15;
         for _ in 0..200_000 {
             u ^= u << 13;
@@ -175,7 +175,7 @@ mod tests {
             let e = ((u & 63) as i32) - 40;
             v.push((m * 2.0 - 1.0) * 2f64.powi(e.min(20)));
         }
-        v.extend((0..100_000).map(|k| 7.292115e-5 * 0.01 * (k as f64 * 172.8)));
+        v.extend((0..100_000).map(|k| std::f64::consts::TAU / 86_400.0 * (k as f64 * 1.728)));
         v
     }
 

@@ -509,8 +509,16 @@ impl<'m> Runner<'m> {
                         (None, StageSource::Time { .. }) => {
                             let sim = self.tape(si, offsets)?.clone();
                             let mut series = SimulatedSeries::with_tape(model, stage, sim, &spec)?;
-                            let key = series.key();
-                            if let Some(at) = self.shared_series.iter().position(|(k, _)| *k == key) {
+                            // The key (a copy of the channel tape) only where
+                            // something was kept.
+                            let at = match self.shared_series.is_empty() {
+                                true => None,
+                                false => {
+                                    let key = series.key();
+                                    self.shared_series.iter().position(|(k, _)| *k == key)
+                                }
+                            };
+                            if let Some(at) = at {
                                 // The last stage to read them takes them.
                                 let kept = match shared_later {
                                     true => self.shared_series[at].1.clone(),
