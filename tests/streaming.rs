@@ -149,6 +149,19 @@ fn stages_on_one_stream_simulate_it_once() {
         assert_eq!(bits(&x.values), bits(&y.values), "stage {}", x.stage);
         assert_eq!(x.verdict().chi2.to_bits(), y.verdict().chi2.to_bits(), "stage {}", x.stage);
     }
+    // With noise-free targets (as in Monte Carlo), the targets read the
+    // noisy run's values before their noise: the same targets as
+    // simulating them again.
+    let mut targets = |stream: bool| {
+        let opts = calc::engine::pipeline::Options { stream_series: stream, targets: vec![0, 1], ..Default::default() };
+        runner.run(&opts).expect("runs")
+    };
+    let (a, b) = (targets(true), targets(false));
+    for (x, y) in a.stages.iter().zip(&b.stages) {
+        assert_eq!(bits(&x.values), bits(&y.values), "stage {}", x.stage);
+        let (tx, ty) = (x.target.as_ref().expect("a target"), y.target.as_ref().expect("a target"));
+        assert_eq!(bits(tx), bits(ty), "stage {}'s target", x.stage);
+    }
     // The same stream: both stages estimate from the same samples, so
     // their estimates agree (a Kalman filter without process noise and
     // least squares give the same solution to rounding).
@@ -177,6 +190,51 @@ fn stages_on_one_stream_simulate_it_once() {
     assert!(key("fit", t, 0, true) != key("again", t, 0, false), "without noise");
     assert!(shared > streamed + 7 * n, "shared {shared} B, streamed {streamed} B: the first stage kept nothing");
     assert!(shared < streamed + 8 * n + 200_000, "shared {shared} B, streamed {streamed} B: more than one copy");
+}
+
+/// A noisy series asked to keep its noise-free values hands them over
+/// under the noise-free series' key, equal bit for bit to what that series
+/// simulates (the noise is added to them).
+#[test]
+fn a_noisy_series_keeps_the_noise_free_values_it_adds_noise_to() {
+    use calc::base::noise::Stream;
+    use calc::engine::data::{Row, RowSource, SimSpec, SimulatedSeries};
+    let text = MODEL.replace("SPAN", "999 s");
+    let l = calc::lang::loader::load_str("clean.cal", &text, std::path::Path::new("."));
+    let m = l.result.expect("checks");
+    let stage = &m.stages[0];
+    let spec = |noisy: bool| SimSpec {
+        truth: m.simulate.truth.clone(),
+        stream: Stream { seed: 7, stage: 0, trial: 3, pass: 0 },
+        offsets: vec![0.0; m.controls.len()],
+        noisy,
+    };
+    let read = |s: &mut SimulatedSeries| {
+        let mut row = Row::default();
+        (0..s.len())
+            .flat_map(|k| {
+                s.fill(k, &mut row);
+                row.data.clone()
+            })
+            .collect::<Vec<f64>>()
+    };
+    let mut noisy = SimulatedSeries::new(&m, stage, &spec(true)).expect("series").streaming().keeping_clean();
+    let mut clean = SimulatedSeries::new(&m, stage, &spec(false)).expect("series");
+    let noisy_rows = read(&mut noisy);
+    let clean_rows = read(&mut clean);
+    assert_ne!(noisy_rows, clean_rows, "the noise is there");
+    let kept = noisy.kept_series();
+    assert_eq!(kept.len(), 1, "streamed: only the noise-free values are kept");
+    let (key, values) = &kept[0];
+    assert!(*key == clean.key() && !key.is_noisy());
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(values), bits(&clean_rows));
+    // Read out of order, nothing is kept.
+    let mut shuffled = SimulatedSeries::new(&m, stage, &spec(true)).expect("series").keeping_clean();
+    let mut row = Row::default();
+    shuffled.fill(5, &mut row);
+    shuffled.fill(0, &mut row);
+    assert!(shuffled.kept_series().is_empty());
 }
 
 /// A recording of 10 columns of which the model reads one, at 100 Hz.

@@ -53,10 +53,12 @@ pub trait RowSource {
     fn fill(&mut self, k: usize, row: &mut Row);
     /// A simulated series read whole and in order: what determines its
     /// samples, and their measured values (taken), for a later stage that
-    /// reads the same samples ([`SimulatedSeries::with_kept`]). `None` for
+    /// reads the same samples ([`SimulatedSeries::with_kept`]); and, where
+    /// it was asked to keep them too ([`SimulatedSeries::keeping_clean`]),
+    /// its noise-free values under the noise-free series' key. Empty for
     /// any other source.
-    fn kept_series(&mut self) -> Option<(SeriesKey, Vec<f64>)> {
-        None
+    fn kept_series(&mut self) -> Vec<(SeriesKey, Vec<f64>)> {
+        Vec::new()
     }
 }
 
@@ -469,6 +471,11 @@ pub struct SimulatedSeries {
     /// read them instead of simulating again (the same values).
     kept: Vec<f64>,
     keeping: bool,
+    /// The same components before the noise is added, where a noise-free
+    /// run of the same series follows (its target): the values it would
+    /// simulate, since the noise is added to them.
+    clean: Vec<f64>,
+    keeping_clean: bool,
     /// Measured components per sample (of the channels read).
     width: usize,
 }
@@ -486,6 +493,13 @@ pub struct SeriesKey {
     grid: (u64, u64, u64),
     channels: Vec<(usize, usize)>,
     noise: Vec<u64>,
+}
+
+impl SeriesKey {
+    /// Whether the samples carry simulated noise.
+    pub fn is_noisy(&self) -> bool {
+        self.noisy
+    }
 }
 
 impl PartialEq for SeriesKey {
@@ -567,6 +581,8 @@ impl SimulatedSeries {
             noisy_pairs,
             kept: Vec::new(),
             keeping,
+            clean: Vec::new(),
+            keeping_clean: false,
             width,
         })
     }
@@ -577,12 +593,26 @@ impl SimulatedSeries {
         self
     }
 
+    /// Keeps the noise-free values too, where the series is noisy and fits
+    /// in [`KEPT_BYTES`] (even if [`streaming`](Self::streaming)): a
+    /// noise-free run of the same series reads them instead of simulating
+    /// them.
+    pub fn keeping_clean(mut self) -> SimulatedSeries {
+        let fits = (self.n as usize).saturating_mul(self.width).saturating_mul(8) <= KEPT_BYTES;
+        self.keeping_clean = self.noisy && fits && self.kept.is_empty();
+        self
+    }
+
     /// What determines this series' samples (see [`SeriesKey`]).
     pub fn key(&self) -> SeriesKey {
+        self.key_as(self.noisy)
+    }
+
+    fn key_as(&self, noisy: bool) -> SeriesKey {
         SeriesKey {
             tape: self.sim.tape.clone(),
             stream: self.stream,
-            noisy: self.noisy,
+            noisy,
             grid: (self.start.to_bits(), self.step.to_bits(), self.n),
             channels: self.channels.clone(),
             noise: self.noise.iter().map(|v| v.to_bits()).collect(),
@@ -614,10 +644,18 @@ impl RowSource for SimulatedSeries {
         self.n as usize
     }
 
-    fn kept_series(&mut self) -> Option<(SeriesKey, Vec<f64>)> {
+    fn kept_series(&mut self) -> Vec<(SeriesKey, Vec<f64>)> {
         // Taken: a later read simulates the same values again.
-        let whole = self.kept.len() == self.len() * self.width && self.width > 0;
-        whole.then(|| (self.key(), std::mem::take(&mut self.kept)))
+        let full = self.len() * self.width;
+        let whole = |v: &Vec<f64>| v.len() == full && full > 0;
+        let mut out = Vec::new();
+        if whole(&self.kept) {
+            out.push((self.key(), std::mem::take(&mut self.kept)));
+        }
+        if whole(&self.clean) {
+            out.push((self.key_as(false), std::mem::take(&mut self.clean)));
+        }
+        out
     }
 
     fn label(&self, k: usize) -> String {
@@ -659,6 +697,20 @@ impl RowSource for SimulatedSeries {
             }
         } else {
             self.keeping = false;
+        }
+        if self.keeping_clean && self.clean.len() == k * width {
+            if k == 0 {
+                self.clean.reserve_exact(self.len() * width);
+            }
+            // The values `emit` adds the noise to, in the kept order.
+            let values = &self.cache[o..o + no];
+            let mut at = 0;
+            for (_, n) in &self.channels {
+                self.clean.extend_from_slice(&values[at..at + n]);
+                at += n;
+            }
+        } else {
+            self.keeping_clean = false;
         }
     }
 }

@@ -466,6 +466,8 @@ impl<'m> Runner<'m> {
         let shared_later = matches!(stage.source, StageSource::Time { .. })
             && (si + 1..model.stages.len())
                 .any(|j| stream_of(j) == stream_of(si) && matches!(model.stages[j].source, StageSource::Time { .. }));
+        // A noise-free run of this stage (its target) follows this one.
+        let target_follows = !opts.noise_free && opts.targets.contains(&si);
         let mut passes: Vec<Pass> = Vec::new();
         let mut status = Status::Converged;
         let mut covariance = None;
@@ -536,7 +538,11 @@ impl<'m> Runner<'m> {
                                 && !shared_later
                                 && matches!(stage.solver.kind(), SolverKind::Lsq | SolverKind::Kalman)
                                 && self.problems.get(&si).is_some_and(|p| p.is_affine());
-                            Box::new(if opts.stream_series || once { series.streaming() } else { series })
+                            let series = if opts.stream_series || once { series.streaming() } else { series };
+                            // The noise-free target that follows simulates the
+                            // values the noise is added to: keep them for it.
+                            let clean = target_follows && !opts.stream_series;
+                            Box::new(if clean { series.keeping_clean() } else { series })
                         }
                         (None, StageSource::Estimates) => {
                             Box::new(crate::engine::data::noise_free_rows(model, stage, &values, None)?)
@@ -582,15 +588,19 @@ impl<'m> Runner<'m> {
             status = report.status;
             covariance = report.covariance.clone().and_then(Matrix::square);
             let kept = if opts.keep_rows { Some(collect_rows(stage, rows.as_mut())?) } else { None };
-            if shared_later && let Some((key, kept)) = rows.kept_series() {
-                self.shared_series.retain(|(k, _)| *k != key);
-                // At most two (a stage's noisy samples and those of its
-                // noise-free target, for the next stage's two runs): memory
-                // stays bounded whatever `repeat` makes of the passes.
-                if self.shared_series.len() == SHARED_SERIES {
-                    self.shared_series.remove(0);
+            if shared_later || target_follows {
+                // The noisy samples only for a later stage.
+                for (key, kept) in rows.kept_series().into_iter().filter(|(k, _)| shared_later || !k.is_noisy()) {
+                    self.shared_series.retain(|(k, _)| *k != key);
+                    // At most two (a stage's noisy samples and those of its
+                    // noise-free target, for the next stage's two runs):
+                    // memory stays bounded whatever `repeat` makes of the
+                    // passes.
+                    if self.shared_series.len() == SHARED_SERIES {
+                        self.shared_series.remove(0);
+                    }
+                    self.shared_series.push((key, kept));
                 }
-                self.shared_series.push((key, kept));
             }
             let aggregates = match (opts.keep_rows, &choice_aggregates) {
                 (true, Some(a)) => Some(a.clone()),
