@@ -29,6 +29,48 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[path = "common/ratio.rs"]
 mod ratio;
 
+#[path = "common/harmonics.rs"]
+mod harmonics;
+
+/// The hand-written harmonics pass's inputs from calc's run of the stages
+/// before it: the held device-level estimates and the controls' offsets.
+fn hand_written_setup(
+    model: &calc::lang::model::Model,
+    r: &calc::engine::pipeline::RunResult,
+    si: usize,
+) -> (harmonics::Setup, harmonics::Sensor, harmonics::Sensor) {
+    let constant = |name: &str| match model.consts.iter().find(|c| c.name == name).map(|c| &c.value) {
+        Some(calc::lang::ir::Val::Scalar(v)) => *v,
+        _ => panic!("a scalar constant {name}"),
+    };
+    let stage = &model.stages[si];
+    let calc::lang::model::StageSource::Time { step, .. } = stage.source else { panic!("a time series") };
+    let harm = r.stages.iter().find(|s| s.stage == si).expect("the stage ran");
+    let truth = model.truth_values();
+    assert_eq!(calc::engine::data::ChannelLayout::new(model).width, 3, "one triad: noise pairs 0 and 1");
+    let nz = calc::engine::data::effective_noise(model, stage, 0).expect("the triad's noise");
+    let theta = |k: usize| truth[model.slot(&format!("theta0[{k}]")).expect("theta0")];
+    let setup = harmonics::Setup {
+        g: constant("g"),
+        w_ie: constant("w_ie"),
+        lat: constant("lat"),
+        theta0: [theta(1), theta(2), theta(3)],
+        offsets: [harm.offsets[0], harm.offsets[1], harm.offsets[2]],
+        samples: harm.n_rows,
+        step,
+        sigma: nz.sigma / (nz.rate * step).max(1.0).sqrt(),
+        stream: calc::base::noise::Stream {
+            seed: model.simulate.seed,
+            stage: stage.stream.unwrap_or(si) as u64,
+            trial: 0,
+            pass: 0,
+        },
+    };
+    // The stage starts from the values the stages before it left.
+    let before = &r.stages[r.stages.iter().position(|s| s.stage == si).expect("ran") - 1];
+    (setup, harmonics::Sensor::of(model, &truth), harmonics::Sensor::of(model, &before.values))
+}
+
 fn bench(c: &mut Criterion) {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/space_stable_18pos.cal");
     let model = match calc::lang::loader::load(&path).result {
@@ -91,6 +133,44 @@ fn bench(c: &mut Criterion) {
     });
     g.finish();
     ratio::report("time_series", "system_level", "memory_pass");
+
+    // The harmonics stage beside the same stage written out by hand (the
+    // arithmetic it needs, nothing generic): the time-series path's limit.
+    let hs = model.stage("harmonics").expect("a stage `harmonics`");
+    let upto = Options { last: Some(hs), ..Options::default() };
+    let r = run(&model, &upto).expect("runs");
+    let (setup, truth, held) = hand_written_setup(&model, &r, hs);
+    let ours = r.stages.last().expect("ran");
+    let (x, _) = harmonics::solve(&setup, &truth, &held);
+    let cov = ours.covariance.as_ref().expect("a covariance");
+    for (k, s) in ours.free.iter().enumerate() {
+        let sigma = cov[(k, k)].sqrt();
+        assert!(
+            (x[k] - ours.values[*s]).abs() <= 1e-6 * sigma,
+            "coefficient {k}: by hand {} against calc {} (sigma {sigma})",
+            x[k],
+            ours.values[*s]
+        );
+    }
+    let mut g = c.benchmark_group("harmonics");
+    g.sample_size(10);
+    g.throughput(Throughput::Elements(setup.samples as u64));
+    g.bench_function("calc", |b| b.iter(|| black_box(run(&model, &upto).expect("runs"))));
+    g.bench_function("hand_written", |b| b.iter(|| black_box(harmonics::solve(&setup, &truth, &held))));
+    g.finish();
+    ratio::report("harmonics", "calc", "hand_written");
+    ratio::interleaved(
+        "harmonics: calc / hand-written",
+        &mut || {
+            black_box(run(&model, &upto).expect("runs"));
+        },
+        &mut || {
+            black_box(harmonics::solve(&setup, &truth, &held));
+        },
+        9,
+        1,
+        1,
+    );
 
     const TRIALS: usize = 4;
     let mut g = c.benchmark_group("mc_reference");
