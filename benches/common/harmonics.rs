@@ -126,7 +126,7 @@ pub fn solve(s: &Setup, truth: &Sensor, held: &Sensor) -> ([f64; 5], f64) {
         let w = 1.0 / var.sqrt();
         let ph = s.w_ie * t;
         let (sw, cw) = sin_cos(ph);
-        let (s2w, c2w) = sin_cos((2.0 * ph));
+        let (s2w, c2w) = sin_cos(2.0 * ph);
         let h = [1.0, cl * cw, cl * sw, cl * cl * c2w, cl * cl * s2w];
         // residual z - H x at x = 0, Jacobian -H, whitened.
         acc.push(&h.map(|x| -x * w), z * w);
@@ -135,11 +135,9 @@ pub fn solve(s: &Setup, truth: &Sensor, held: &Sensor) -> ([f64; 5], f64) {
     // R x + z = 0, back substitution.
     let mut x = [0.0; 5];
     for i in (0..5).rev() {
-        let mut sum = -f.z[i];
-        for j in i + 1..5 {
-            sum -= f.r[i * 5 + j] * x[j];
-        }
-        x[i] = sum / f.r[i * 5 + i];
+        let row = &f.r[i * 5..(i + 1) * 5];
+        let sum: f64 = row[i + 1..].iter().zip(&x[i + 1..]).map(|(r, v)| r * v).sum();
+        x[i] = (-f.z[i] - sum) / row[i];
     }
     (x, f.cost)
 }
