@@ -173,3 +173,25 @@ fn a_thread_count_out_of_range_is_refused_before_any_thread_starts() {
     let o = calc(&["mc", TILT, "--trials", "2", "--threads", "1024"]);
     assert_eq!(o.status.code(), Some(0), "the largest allowed runs: {}", err(&o));
 }
+
+/// A model without stages (docs/examples/expressions.cal checks only its
+/// expressions): every command that runs stages says there are none, with
+/// a non-zero exit, instead of panicking (`mc` did) or printing nothing
+/// (`analyze` did).
+#[test]
+fn commands_on_a_model_without_stages_say_so() {
+    let m = "docs/examples/expressions.cal";
+    let cases: [(&[&str], &str); 3] = [
+        (&["run", m], "the model declares no stage to run"),
+        (&["mc", m, "--trials", "3"], "the model declares no stage to run"),
+        (&["analyze", m], "the model declares no stage to analyse"),
+    ];
+    for (args, says) in cases {
+        let o = calc(args);
+        let e = err(&o);
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {e}");
+        assert!(e.contains(says), "{args:?}: {e}");
+        assert!(!e.contains("panicked"), "{args:?}: {e}");
+        assert!(out(&o).is_empty(), "{args:?} printed {}", out(&o));
+    }
+}

@@ -30,6 +30,16 @@ pub fn analyze(file: &std::path::Path, stage: Option<&str>, point: Point, format
             .filter(|i| !matches!(model.stages[*i].source, calc::lang::model::StageSource::Estimates))
             .collect(),
     };
+    if stages.is_empty() {
+        // Nothing to analyse is not an empty success (as `calc run` says).
+        let what = match model.stages.is_empty() {
+            true => "the model declares no stage to analyse",
+            false => "every stage of the model reads earlier stages' estimates: no data to analyse",
+        };
+        let d = calc::Diagnostic::error(calc::base::diagnostic::Kind::Stage, what);
+        eprint!("{}", d.render(&sources));
+        return super::error_code(&d);
+    }
     let mut reports = Vec::new();
     let busy = super::Busy::start(&model.name);
     for (k, si) in stages.iter().copied().enumerate() {

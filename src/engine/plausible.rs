@@ -34,7 +34,8 @@ const UNEXPLAINED: f64 = 0.01;
 pub fn angles(model: &Model, first: usize, last: usize) -> Vec<Diagnostic> {
     let mut out = Vec::new();
     let mut seen: Vec<usize> = Vec::new();
-    let stages = first..=last.min(model.stages.len().saturating_sub(1));
+    // Empty for a model without stages.
+    let stages = first..last.saturating_add(1).min(model.stages.len());
     for si in stages.clone() {
         let StageSource::Schedule { schedule, .. } = model.stages[si].source else { continue };
         if seen.contains(&schedule) {

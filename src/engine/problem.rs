@@ -172,8 +172,9 @@ struct Scratch {
     comps: Vec<usize>,
     /// Residual components weighted jointly (groups without a sigma).
     joint: Vec<usize>,
-    /// The group of each.
+    /// The group of each, and where that group's components are in `joint`.
     joint_group: Vec<usize>,
+    joint_span: Vec<std::ops::Range<usize>>,
     /// Which of them have noise of their own (see [`cholesky_semidefinite`]).
     keep: Vec<bool>,
     /// The largest variance in each one's observation.
@@ -486,8 +487,10 @@ impl Problem {
                 }
                 if sc.joint.is_empty() {
                     for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_none()) {
+                        let at = sc.joint.len();
                         sc.joint.extend(g.start..g.start + g.len);
                         sc.joint_group.extend(std::iter::repeat_n(gi, g.len));
+                        sc.joint_span.extend(std::iter::repeat_n(at..at + g.len, g.len));
                     }
                 }
                 let joint = &sc.joint;
@@ -524,13 +527,8 @@ impl Problem {
                 // Each component's yardstick: the largest variance in its
                 // observation (one unit).
                 sc.scale.clear();
-                for (a, ga) in sc.joint_group.iter().enumerate() {
-                    let mut m: f64 = 0.0;
-                    for (b, gb) in sc.joint_group.iter().enumerate() {
-                        if gb == ga {
-                            m = m.max(cov[b * l + b]);
-                        }
-                    }
+                for (a, span) in sc.joint_span.iter().enumerate() {
+                    let m = span.clone().fold(0.0f64, |m, b| m.max(cov[b * l + b]));
                     sc.scale.push(if m > 0.0 { m } else { cov[a * l + a] });
                 }
                 let no_noise_here = || {
