@@ -196,3 +196,24 @@ fn reference_models_check_clean() {
     }
     assert!(failures.is_empty(), "reference models have diagnostics:\n{}", failures.join("\n"));
 }
+
+/// A time span that fails its check has no samples: that is its own error,
+/// not also "reads measured ... but has no data" (whose "no schedule or
+/// time span" would mislead, coming first).
+#[test]
+fn a_failed_time_span_is_one_error_not_two() {
+    for (set, says) in [("span=0 h", "the time span must end after it starts"), ("dt=1e-7 s", "more than 2e9 samples")]
+    {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_calc"))
+            .args(["run", "models/space_stable_18pos.cal", "--set", set])
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .output()
+            .expect("calc runs");
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{set}: {e}");
+        // One for each of the two time-series stages.
+        assert_eq!(e.matches(says).count(), 2, "{set}: {e}");
+        assert!(e.contains("2 errors found"), "{set}: {e}");
+        assert!(!e.contains("has no data"), "{set}: {e}");
+    }
+}

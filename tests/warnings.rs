@@ -196,3 +196,25 @@ fn data_in_g_against_a_model_in_m_s2_with_free_scale_factors_is_caught() {
     let d = run_coarse(&f, &["--deny-warnings"]);
     assert_eq!(d.status.code(), Some(5), "{}", stderr(&d));
 }
+
+/// `--set lat=40` for `const lat = 40 deg` is 40 rad (a unit slip the
+/// declaration's unit gives away); `--set "lat=40 deg"`, a bare value
+/// within a turn (0.7 rad), and a bare value for a constant declared
+/// without an angle unit are not warned about.
+#[test]
+fn a_bare_set_of_an_angle_constant_beyond_a_turn_is_warned_about() {
+    let stages = ["--stage", "coarse"];
+    let o = calc(&[&["mc", REF, "--trials", "1"][..], &stages, &["--set", "lat=40"]].concat());
+    let e = stderr(&o);
+    assert_eq!(warnings_in(&e), 1, "{e}");
+    assert!(e.contains("angle `lat` is 40 rad, beyond a turn"), "{e}");
+    assert!(e.contains("--set lat:1:1"), "located at the --set value: {e}");
+    assert!(e.contains("declared in an angle unit"), "{e}");
+    assert!(e.contains("`--set \"lat=40 deg\"`"), "{e}");
+    let strict = calc(&[&["mc", REF, "--trials", "1"][..], &stages, &["--set", "lat=40", "--deny-warnings"]].concat());
+    assert_eq!(strict.status.code(), Some(5), "{}", stderr(&strict));
+    for set in ["lat=40 deg", "lat=0.7", "dt=100 s"] {
+        let o = calc(&[&["mc", REF, "--trials", "1"][..], &stages, &["--set", set]].concat());
+        assert_eq!(warnings_in(&stderr(&o)), 0, "{set}: {}", stderr(&o));
+    }
+}

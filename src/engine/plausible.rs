@@ -55,6 +55,14 @@ pub fn angles(model: &Model, first: usize, last: usize) -> Vec<Diagnostic> {
             }
         }
     }
+    // Constants declared in an angle unit and set without one.
+    for c in &model.consts {
+        let (Some(set), Some(v)) = (c.bare_angle_set, c.value.as_scalar()) else { continue };
+        if v.abs() > TAU {
+            let fix = format!("give the unit, such as `--set \"{}={} deg\"`", c.name, g(v, 6));
+            out.push(beyond_turn(&c.name, v, Some(&fix), Some(set)).with_label(c.span, "declared in an angle unit"));
+        }
+    }
     for grp in &model.groups {
         if !units::is_angle(&grp.show.text) || grp.stage.is_some_and(|st| !stages.contains(&st)) {
             continue;

@@ -94,6 +94,11 @@ pub struct ConstDef {
     pub value: Val<f64>,
     pub dim: Dim,
     pub span: Span,
+    /// Where `--set` gave a bare number to a constant declared as a number
+    /// in an angle unit (`const lat = 40 deg`, `--set lat=40`): a value
+    /// beyond a turn is then most likely degrees given as radians (see
+    /// [`crate::engine::plausible`]).
+    pub bare_angle_set: Option<Span>,
 }
 
 #[derive(Debug, Clone)]

@@ -382,9 +382,22 @@ impl<'a> Checker<'a> {
                 .iter()
                 .zip(&self.consts)
                 .filter_map(|(d, c)| match c {
-                    Lazy::Done(Some((v, dim))) => {
-                        Some(ConstDef { name: d.name.name.clone(), value: v.clone(), dim: *dim, span: d.span })
-                    }
+                    Lazy::Done(Some((v, dim))) => Some(ConstDef {
+                        name: d.name.name.clone(),
+                        value: v.clone(),
+                        dim: *dim,
+                        span: d.span,
+                        bare_angle_set: self
+                            .overrides
+                            .iter()
+                            .find(|(n, _)| n.name == d.name.name)
+                            .filter(|(_, e)| literal_unit(e).is_none())
+                            .filter(|_| {
+                                literal_unit(&d.value)
+                                    .is_some_and(|u| crate::base::units::is_angle(self.sources.snippet(u.span)))
+                            })
+                            .map(|(_, e)| e.span),
+                    }),
                     _ => None,
                 })
                 .collect(),
@@ -653,5 +666,14 @@ fn placeholder_stage(name: &ast::Ident) -> Stage {
         sigma_auto: false,
         dynamics: None,
         span: name.span,
+    }
+}
+
+/// The unit of a number or vector literal, negated or not.
+fn literal_unit(e: &ast::Expr) -> Option<&ast::UnitExpr> {
+    match &e.kind {
+        ast::ExprKind::Number { unit, .. } | ast::ExprKind::Vector { unit, .. } => unit.as_ref(),
+        ast::ExprKind::Unary { expr, .. } => literal_unit(expr),
+        _ => None,
     }
 }

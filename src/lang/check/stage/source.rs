@@ -153,14 +153,18 @@ impl Checker<'_> {
         let h = self.positive_time(step, "the time step");
         dr.source_failed = a.is_none() || b.is_none() || h.is_none();
         if let (Some(a), Some(b), Some(h)) = (a, b, h) {
+            // A span that fails has no samples, which is not news:
+            // `source_failed` keeps "no data" from following it.
             if b <= a {
                 let d = Diagnostic::error(Kind::Value, "the time span must end after it starts")
                     .at(end.span, "not after the start");
                 self.err(d);
+                dr.source_failed = true;
             } else if (b - a) / h > 2e9 {
                 let d = Diagnostic::error(Kind::Value, "more than 2e9 samples")
                     .at(step.span, "step too small for this span");
                 self.err(d);
+                dr.source_failed = true;
             } else {
                 dr.st.source = StageSource::Time { start: a, end: b, step: h };
             }
