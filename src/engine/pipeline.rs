@@ -986,21 +986,20 @@ impl<'m> Runner<'m> {
         let mut v = vec![0.0; m];
         let mut rr = 0.0;
         problem.evaluate(rows, &x, &mut |wr| {
-            for i in 0..wr.r.len() {
-                let row = &wr.j[i * w..(i + 1) * w];
-                for j in 0..n {
-                    if row[j] != 0.0 {
-                        for k in 0..m {
-                            b[j * m + k] += row[j] * row[n + k];
+            for (row, r) in wr.j.chunks_exact(w).zip(wr.r) {
+                let (jx, c) = row.split_at(n);
+                for (bj, xj) in b.chunks_exact_mut(m).zip(jx) {
+                    if *xj != 0.0 {
+                        for (bk, ck) in bj.iter_mut().zip(c) {
+                            *bk += xj * ck;
                         }
                     }
                 }
-                let (c, r) = (&row[n..], wr.r[i]);
                 rr += r * r;
-                for a in 0..m {
-                    v[a] += c[a] * r;
-                    for k in 0..m {
-                        g0[a * m + k] += c[a] * c[k];
+                for ((va, ga), ca) in v.iter_mut().zip(g0.chunks_exact_mut(m)).zip(c) {
+                    *va += ca * r;
+                    for (gk, ck) in ga.iter_mut().zip(c) {
+                        *gk += ca * ck;
                     }
                 }
             }
