@@ -439,3 +439,39 @@ fn ambiguous_or_non_finite_flags_are_refused() {
         assert!(stderr(&o).contains("bad time"), "{}", stderr(&o));
     }
 }
+
+/// Too few rows for the unknowns: the table says in words how many
+/// combinations the design leaves undetermined (3 rows of one residual
+/// each determine at most 3 of 4 unknowns: first principles), and the JSON
+/// gives the design's rank beside the candidates'.
+#[test]
+fn design_says_when_its_rows_leave_unknowns_undetermined() {
+    let model_text = "control k : 1
+param r[a, b, c, d] = 0
+measure T : 1 = r[a] + r[b] * k + r[c] * k^2 + r[d] * k^3 noise 0.1 at 1 Hz
+schedule cands (k) dwell 1 s {
+  p: 1
+  q: 2
+  u: 3
+  v: 4
+  w: 5
+}
+stage S on cands {
+  observe T
+  estimate r
+  solve lsq
+}
+";
+    let model = Scratch::new("design_short.cal", model_text);
+    let o = calc(&["design", model.path(), "--stage", "S", "--candidates", "cands", "--choose", "3"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.contains("rank 3 of 4: these 3 rows leave 1 combination(s) of the unknowns undetermined"), "{out}");
+    let o =
+        calc(&["design", model.path(), "--stage", "S", "--candidates", "cands", "--choose", "3", "--format", "json"]);
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    assert_eq!((j["rank"].as_u64(), j["design_rank"].as_u64()), (Some(4), Some(3)), "{j}");
+    // Four rows determine the cubic: nothing to say.
+    let o = calc(&["design", model.path(), "--stage", "S", "--candidates", "cands", "--choose", "4"]);
+    assert!(!stdout(&o).contains("undetermined"), "{}", stdout(&o));
+}

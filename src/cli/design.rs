@@ -43,7 +43,25 @@ pub fn run(file: &Path, stage: &str, candidates: &str, k: usize, format: Format)
                 })
                 .collect();
             let header = vec!["parameter".to_string(), "CRLB".into(), "unit".into()];
-            super::out(&format!("{}\n{}", d.text, table(&header, &rows)));
+            let n = st.estimate.len();
+            // Said in words, not only by the "unobservable" cells.
+            let short = if d.design_rank < d.rank {
+                format!(
+                    "\nrank {} of {n}: these {k} rows leave {} combination(s) of the unknowns undetermined \
+                     that the candidates determine; choose more rows\n",
+                    d.design_rank,
+                    d.rank - d.design_rank
+                )
+            } else if d.rank < n {
+                format!(
+                    "\nrank {} of {n}: not even all the candidates together determine every unknown \
+                     (`calc analyze` of a stage on them names what is left)\n",
+                    d.rank
+                )
+            } else {
+                String::new()
+            };
+            super::out(&format!("{}\n{}{short}", d.text, table(&header, &rows)));
         }
     }
     exit::OK

@@ -34,7 +34,12 @@ pub struct Design {
     pub labels: Vec<String>,
     /// log det of the information on the determinable subspace.
     pub log_det: f64,
+    /// The rank of all the candidates' information (the determinable
+    /// subspace the score is taken on).
     pub rank: usize,
+    /// The rank of the chosen rows' information: below the number of
+    /// unknowns, the design leaves combinations of them undetermined.
+    pub design_rank: usize,
     /// Cramer-Rao bound (SI) of each unknown under the design.
     pub crlb: Vec<Option<f64>>,
     /// The chosen schedule as `.cal` text.
@@ -266,7 +271,7 @@ fn design_with(model: &Model, si: usize, cand: usize, k: usize, search: Search) 
             *a += b;
         }
     }
-    let crlb = bounds(&f, n);
+    let (crlb, design_rank) = bounds(&f, n);
     let sched = &model.schedules[cand];
     let stage = &model.stages[si];
     let labels: Vec<String> = chosen.iter().map(|c| sched.rows[*c].label.clone()).collect();
@@ -278,17 +283,19 @@ fn design_with(model: &Model, si: usize, cand: usize, k: usize, search: Search) 
         labels,
         log_det: current,
         rank,
+        design_rank,
         crlb,
         text,
     })
 }
 
-fn bounds(f: &[f64], n: usize) -> Vec<Option<f64>> {
+/// The bound of each unknown under information `f`, and its rank.
+fn bounds(f: &[f64], n: usize) -> (Vec<Option<f64>>, usize) {
     let d: Vec<f64> = (0..n).map(|i| f[i * n + i].sqrt().max(f64::MIN_POSITIVE)).collect();
     let s_: Vec<f64> = (0..n * n).map(|i| f[i] / (d[i / n] * d[i % n])).collect();
-    let Some((_, s, v)) = svd(&s_, n, n) else { return vec![None; n] };
+    let Some((_, s, v)) = svd(&s_, n, n) else { return (vec![None; n], 0) };
     let rank = s.iter().filter(|x| **x > 1e-9 * s[0]).count();
-    (0..n)
+    let crlb = (0..n)
         .map(|k| {
             if (rank..n).any(|j| v[k * n + j].abs() > 1e-2) {
                 return None;
@@ -296,7 +303,8 @@ fn bounds(f: &[f64], n: usize) -> Vec<Option<f64>> {
             let var: f64 = (0..rank).map(|j| v[k * n + j] * v[k * n + j] / s[j]).sum();
             Some(var.sqrt() / d[k])
         })
-        .collect()
+        .collect();
+    (crlb, rank)
 }
 
 fn schedule_text(model: &Model, cand: usize, chosen: &[usize], stage: &str, k: usize, score: f64) -> String {
