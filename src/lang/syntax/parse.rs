@@ -82,7 +82,7 @@ pub fn parse(file: FileId, text: &str) -> (File, Vec<Diagnostic>) {
             Err(e) => {
                 let (d, err_at) = syntax_error(file, text, pos, &e);
                 diags.push(d);
-                match resync(text, err_at) {
+                match resync(text, pos, err_at) {
                     Some(next) => pos = next,
                     None => break,
                 }
@@ -146,14 +146,22 @@ fn skip_trivia(text: &str, mut pos: usize) -> usize {
     pos
 }
 
-/// The start of the first line after `from` that begins, unindented, with a
-/// top-level keyword.
-fn resync(text: &str, from: usize) -> Option<usize> {
-    let mut line_start = text[from.min(text.len())..].find('\n').map(|i| from + i + 1)?;
+/// Where to parse again after an item starting at `item` failed at `from`:
+/// the line of `from` itself when the failure is its first word and that
+/// is an unindented top-level keyword (the item before ended early, as in
+/// `param a = 0 show` followed by the next declaration, which has errors
+/// of its own to report), else the start of the first line after `from`
+/// that begins, unindented, with a top-level keyword.
+fn resync(text: &str, item: usize, from: usize) -> Option<usize> {
+    let from = from.min(text.len());
+    let own = text[..from].rfind('\n').map_or(0, |i| i + 1);
+    if own == from && own > item && starts_with_keyword(&text[own..]) {
+        return Some(own);
+    }
+    let mut line_start = text[from..].find('\n').map(|i| from + i + 1)?;
     while line_start < text.len() {
         let line = &text[line_start..];
-        let word: String = line.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
-        if ITEM_KEYWORDS.contains(&word.as_str()) {
+        if starts_with_keyword(line) {
             return Some(line_start);
         }
         line_start = match line.find('\n') {
@@ -162,4 +170,10 @@ fn resync(text: &str, from: usize) -> Option<usize> {
         };
     }
     None
+}
+
+/// Whether `line` begins, unindented, with a top-level keyword.
+fn starts_with_keyword(line: &str) -> bool {
+    let word: String = line.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
+    ITEM_KEYWORDS.contains(&word.as_str())
 }

@@ -205,7 +205,13 @@ impl<'a> Checker<'a> {
         }
         // A state-space stage estimates its states; its parameters may all
         // be known.
-        if dr.st.estimate.is_empty() && dr.st.dynamics.is_none() {
+        // An `estimate` of names only broken text declared is a consequence
+        // of that text's error, not news.
+        let poisoned = s.items.iter().any(|it| match it {
+            ast::StageItem::Estimate(refs, _) => refs.iter().any(|r| self.poisoned.contains(&r.name.name)),
+            _ => false,
+        });
+        if dr.st.estimate.is_empty() && dr.st.dynamics.is_none() && !poisoned {
             let d = Diagnostic::error(Kind::Stage, format!("stage `{}` estimates nothing", s.name.name))
                 .at(s.name.span, "no `estimate` line")
                 .with_help("add `estimate p, q` with the parameters to solve for");
