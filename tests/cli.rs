@@ -386,6 +386,18 @@ fn set_overrides_a_constant() {
         "{}",
         stderr(&bad)
     );
+    // A value in another unit gets no unit to copy; a bare number gets the
+    // declaration's (`const coarse_dwell = 20 s`, `const span = 48 h`).
+    assert!(!stderr(&bad).contains("give the unit"), "{}", stderr(&bad));
+    for (set, help) in [
+        ("coarse_dwell=80", "--set \"coarse_dwell=80 s\""),
+        ("span=24", "--set \"span=24 h\""),
+        ("g=9.8", "--set \"g=9.8 m/s^2\""),
+    ] {
+        let bad = calc(&["run", REF, "--set", set]);
+        assert_eq!(bad.status.code(), Some(1), "{set}");
+        assert!(stderr(&bad).contains(&format!("help: give the unit, such as `{help}`")), "{}", stderr(&bad));
+    }
 }
 
 #[test]

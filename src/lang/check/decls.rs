@@ -92,12 +92,23 @@ impl<'a> Checker<'a> {
                         if dv.shape() != nv.shape() || (!nt.fits(dd) && !dt.zero) {
                             // A bare `0` fits any unit: only its shape binds.
                             let want = if dt.zero { dt.shape.to_string() } else { dt.describe() };
-                            let d = Diagnostic::error(
+                            let mut d = Diagnostic::error(
                                 Kind::Unit,
                                 format!("`--set {}` must be {want}, like its declaration", decl.name.name),
                             )
                             .at(e.span, nt.describe().to_string())
                             .with_label(decl.value.span, "declared here");
+                            // A bare number for a value declared with a unit:
+                            // the fix is the declaration's unit.
+                            if let (None, Some(u)) = (literal_unit(&e), literal_unit(&decl.value))
+                                && dv.shape() == nv.shape()
+                            {
+                                let (value, unit) = (self.sources.snippet(e.span), self.sources.snippet(u.span));
+                                d = d.with_help(format!(
+                                    "give the unit, such as `--set \"{}={value} {unit}\"`",
+                                    decl.name.name
+                                ));
+                            }
                             self.err(d);
                             None
                         } else {

@@ -670,7 +670,7 @@ fn placeholder_stage(name: &ast::Ident) -> Stage {
 }
 
 /// The unit of a number or vector literal, negated or not.
-fn literal_unit(e: &ast::Expr) -> Option<&ast::UnitExpr> {
+pub(super) fn literal_unit(e: &ast::Expr) -> Option<&ast::UnitExpr> {
     match &e.kind {
         ast::ExprKind::Number { unit, .. } | ast::ExprKind::Vector { unit, .. } => unit.as_ref(),
         ast::ExprKind::Unary { expr, .. } => literal_unit(expr),
