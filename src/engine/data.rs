@@ -549,7 +549,7 @@ impl SimulatedSeries {
         let n_out = sim.tape.n_outputs();
         let n = sample_count(stage);
         let width: usize = stage.channels.iter().map(|c| model.channels[*c].len()).sum();
-        let keeping = (n as usize).saturating_mul(width).saturating_mul(8) <= KEPT_BYTES;
+        let keeping = fits_kept(n, width);
         let mut noisy_pairs: Vec<u64> = stage
             .channels
             .iter()
@@ -598,8 +598,7 @@ impl SimulatedSeries {
     /// noise-free run of the same series reads them instead of simulating
     /// them.
     pub fn keeping_clean(mut self) -> SimulatedSeries {
-        let fits = (self.n as usize).saturating_mul(self.width).saturating_mul(8) <= KEPT_BYTES;
-        self.keeping_clean = self.noisy && fits && self.kept.is_empty();
+        self.keeping_clean = self.noisy && fits_kept(self.n, self.width) && self.kept.is_empty();
         self
     }
 
@@ -686,33 +685,40 @@ impl RowSource for SimulatedSeries {
         let np = self.pairs;
         let z = &self.normals[(k - self.cached.start) * np..][..np];
         self.emit(t, &self.cache[o..o + no], z, row);
-        // Kept only while the samples come in order from the first.
-        if self.keeping && self.kept.len() == k * width {
-            if k == 0 {
-                self.kept.reserve_exact(self.len() * width);
-            }
-            for (c, n) in &self.channels {
-                let o = self.layout.offsets[*c];
-                self.kept.extend_from_slice(&row.data[o..o + n]);
-            }
-        } else {
-            self.keeping = false;
-        }
-        if self.keeping_clean && self.clean.len() == k * width {
-            if k == 0 {
-                self.clean.reserve_exact(self.len() * width);
-            }
-            // The values `emit` adds the noise to, in the kept order.
-            let values = &self.cache[o..o + no];
-            let mut at = 0;
-            for (_, n) in &self.channels {
-                self.clean.extend_from_slice(&values[at..at + n]);
-                at += n;
-            }
-        } else {
-            self.keeping_clean = false;
-        }
+        let len = self.len();
+        let measured = self.channels.iter().map(|(c, n)| &row.data[self.layout.offsets[*c]..][..*n]);
+        keep_sample(&mut self.kept, &mut self.keeping, k, width, len, measured);
+        // The values `emit` adds the noise to: the channels' in order.
+        keep_sample(&mut self.clean, &mut self.keeping_clean, k, width, len, [&self.cache[o..o + width]]);
     }
+}
+
+/// Appends sample `k`'s `parts` (`width` values) to `into` of a series of
+/// `len` samples, while the samples come in order from the first; else
+/// stops keeping (`on`).
+fn keep_sample<'a>(
+    into: &mut Vec<f64>,
+    on: &mut bool,
+    k: usize,
+    width: usize,
+    len: usize,
+    parts: impl IntoIterator<Item = &'a [f64]>,
+) {
+    if *on && into.len() == k * width {
+        if k == 0 {
+            into.reserve_exact(len * width);
+        }
+        for p in parts {
+            into.extend_from_slice(p);
+        }
+    } else {
+        *on = false;
+    }
+}
+
+/// Whether `n` samples of `width` values fit in [`KEPT_BYTES`].
+fn fits_kept(n: u64, width: usize) -> bool {
+    (n as usize).saturating_mul(width).saturating_mul(8) <= KEPT_BYTES
 }
 
 impl SimulatedSeries {

@@ -521,12 +521,9 @@ impl<'m> Runner<'m> {
                                 }
                             };
                             if let Some(at) = at {
-                                // The last stage to read them takes them.
-                                let kept = match shared_later {
-                                    true => self.shared_series[at].1.clone(),
-                                    false => self.shared_series.swap_remove(at).1,
-                                };
-                                series = series.with_kept(kept);
+                                // Taken, not copied: a stage that shares them
+                                // later hands them back after its pass.
+                                series = series.with_kept(self.shared_series.swap_remove(at).1);
                             }
                             // A stage that reads its rows once (one pass of an
                             // affine problem, nothing after it) gains nothing
