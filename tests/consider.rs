@@ -114,3 +114,34 @@ fn without_the_prior_the_same_misfit_is_a_poor_fit() {
     let r = calc::run(&m, &opts).unwrap();
     assert_eq!(r.report().stages[0].fit.result, "poor");
 }
+
+#[test]
+fn a_stage_nonlinear_in_its_unknowns_carries_the_same_uncertainty() {
+    // Gauss-Newton takes the considered columns from its own last pass
+    // over the rows (an affine stage evaluates them apart): the same
+    // first principles as above with a^2 for a. Noise-free, a^2 = mean(y) =
+    // 4 + 0.5 * 2, so a = sqrt(5); the residuals and chi2 = 5000 are
+    // unchanged, and J_a = 2a / sigma spans the same direction as before,
+    // so the considered chi2 is the same 0.9998. var(a) = sigma^2 / (3 (2a)^2)
+    // and da/dc = -mean(u) / (2a) = -1 / a: var(a) = 1e-4 / 60 + 0.25 / 5.
+    let text = DECLARED.replace("= a + c * u", "= a * a + c * u").replace("param a = 0", "param a = 1");
+    let s = common::Scratch::new("consider-nonlinear.cal", &text);
+    let m = calc::load(s.path()).unwrap();
+    let opts = calc::Options { noise_free: true, ..calc::Options::default() };
+    let r = calc::run(&m, &opts).unwrap();
+    let st = r.stage("held").unwrap();
+    assert!(r.raw().stages[0].report().iterations > 1, "solved by iterating");
+    let a = st.estimates()[0].value_si;
+    assert!((a - 5f64.sqrt()).abs() < 1e-9, "{a}");
+    let fit = &r.report().stages[0].fit;
+    assert!((fit.chi2 - 5000.0).abs() < 1e-6, "{}", fit.chi2);
+    let want = 0.25 * 2e4 * 4.0 / (2e4 + 4.0);
+    // The misfit (chi2 5000 without noise) stops the iteration by its cost
+    // (relative decrease below 1e-12) with a^2 a few 1e-9 from 5, which
+    // moves J_c' r by 6 (5 - a^2) of itself: hence 1e-7.
+    let got = fit.chi2_considered.expect("considered");
+    assert!((got - want).abs() < 1e-7 * want, "{got} vs {want}");
+    let sigma = st.estimates()[0].sigma_si.unwrap();
+    let carried = (1e-4f64 / 60.0 + 0.25 / 5.0).sqrt();
+    assert!((sigma / carried - 1.0).abs() < 1e-9, "{sigma} vs {carried}");
+}

@@ -160,6 +160,7 @@ pub fn run_stage(
         message,
         variance_factor: None,
         data_rank: None,
+        carried: None,
     };
     let verdict = verdict::judge(stage, &report, rank);
     let mut report = report;

@@ -786,7 +786,15 @@ impl<'m> Runner<'m> {
         let model = self.model;
         let stage = &model.stages[ctx.si];
         if let std::collections::hash_map::Entry::Vacant(e) = self.problems.entry(ctx.si) {
-            e.insert(Problem::new(model, ctx.si, ctx.free, values)?);
+            // With `consider`, the rows carry the considered parameters'
+            // columns: the solve's last pass gives what `consider` needs
+            // (not through the aggregates of intervals, which it evaluates
+            // apart).
+            let carry = match stage.source {
+                StageSource::Intervals { .. } => &[][..],
+                _ => &stage.consider[..],
+            };
+            e.insert(Problem::carrying(model, ctx.si, ctx.free, carry, values)?);
         }
         let problem = self.problems.get_mut(&ctx.si).expect("just inserted");
         problem.set_point(values);
@@ -901,7 +909,6 @@ impl<'m> Runner<'m> {
         let model = self.model;
         let stage = &model.stages[ctx.si];
         let (n, m) = (ctx.free.len(), stage.consider.len());
-        let Some(cov) = report.covariance.as_mut() else { return Err(Diagnostic::bug("consider without covariance")) };
         // P: as declared, else by the stage that estimated each slot last.
         let mut p = vec![0.0; m * m];
         let carried = |s: &Slot| {
@@ -944,6 +951,47 @@ impl<'m> Runner<'m> {
                 },
             }
         }
+        // B = J_x' J_c, and for the fit test G0 = J_c' J_c, v = J_c' r, over
+        // the data at the estimate: from the solve's last pass where it
+        // gave them, else by a pass of their own.
+        let sums = match report.carried.take().filter(|c| c.n == n && c.m == m).map(|c| c.sums()) {
+            Some(s) if s.b_cols.iter().chain(&s.g).chain(&s.v).all(|v| v.is_finite()) => s,
+            _ => self.considered_sums(ctx, rows, values, opts)?,
+        };
+        let Some(cov) = report.covariance.as_mut() else { return Err(Diagnostic::bug("consider without covariance")) };
+        // With `sigma auto` C carries the variance factor, which the
+        // unit-weight B does not.
+        let unscale = report.variance_factor.map_or(1.0, |f| if f > 0.0 { 1.0 / f } else { 1.0 });
+        use nalgebra::{DMatrix, DVector};
+        let c = DMatrix::from_row_slice(n, n, cov);
+        let bm = DMatrix::from_column_slice(n, m, &sums.b_cols);
+        let pm = DMatrix::from_row_slice(m, m, &p);
+        let g0 = DMatrix::from_row_slice(m, m, &sums.g);
+        let chi2 = considered_chi2(&c * unscale, &bm, g0, &DVector::from_vec(sums.v), sums.rr, &pm);
+        // S = -C B (n by m), then C += S P S'.
+        let sens = &c * &bm * -unscale;
+        let added = &sens * &pm * sens.transpose();
+        for i in 0..n {
+            for j in 0..n {
+                cov[i * n + j] += added[(i, j)];
+            }
+        }
+        Ok((chi2, added.transpose().as_slice().to_vec()))
+    }
+
+    /// The sums `consider` needs ([`crate::engine::solve::Carried`]) by a
+    /// pass of their own over `rows` at `values`, the stage's unknowns and
+    /// its considered parameters free.
+    fn considered_sums(
+        &mut self,
+        ctx: &SolveCtx,
+        rows: &mut dyn RowSource,
+        values: &[f64],
+        opts: &Options,
+    ) -> Result<crate::engine::solve::CarriedSums, Diagnostic> {
+        let model = self.model;
+        let stage = &model.stages[ctx.si];
+        let (n, m) = (ctx.free.len(), stage.consider.len());
         // J' J_c over the data at the estimate.
         let mut ext: Vec<Slot> = ctx.free.to_vec();
         ext.extend(&stage.consider);
@@ -977,49 +1025,15 @@ impl<'m> Runner<'m> {
         }
         let x: Vec<f64> = ext.iter().map(|s| values[*s]).collect();
         let w = n + m;
-        // B = J_x' J_c, and for the fit test G0 = J_c' J_c, v = J_c' r.
-        let mut b = vec![0.0; n * m];
-        let mut g0 = vec![0.0; m * m];
-        let mut v = vec![0.0; m];
-        let mut rr = 0.0;
+        let mut sums = crate::engine::solve::Carried::new(n, m);
         problem.evaluate(rows, &x, &mut |wr| {
             for (row, r) in wr.j.chunks_exact(w).zip(wr.r) {
                 let (jx, c) = row.split_at(n);
-                for (bj, xj) in b.chunks_exact_mut(m).zip(jx) {
-                    if *xj != 0.0 {
-                        for (bk, ck) in bj.iter_mut().zip(c) {
-                            *bk += xj * ck;
-                        }
-                    }
-                }
-                rr += r * r;
-                for ((va, ga), ca) in v.iter_mut().zip(g0.chunks_exact_mut(m)).zip(c) {
-                    *va += ca * r;
-                    for (gk, ck) in ga.iter_mut().zip(c) {
-                        *gk += ca * ck;
-                    }
-                }
+                sums.add_rows(jx, c, std::slice::from_ref(r));
             }
         })?;
         self.considering.insert(ctx.si, problem);
-        // With `sigma auto` C carries the variance factor, which the
-        // unit-weight B does not.
-        let unscale = report.variance_factor.map_or(1.0, |f| if f > 0.0 { 1.0 / f } else { 1.0 });
-        use nalgebra::{DMatrix, DVector};
-        let c = DMatrix::from_row_slice(n, n, cov);
-        let bm = DMatrix::from_row_slice(n, m, &b);
-        let pm = DMatrix::from_row_slice(m, m, &p);
-        let chi2 =
-            considered_chi2(&c * unscale, &bm, DMatrix::from_row_slice(m, m, &g0), &DVector::from_vec(v), rr, &pm);
-        // S = -C B (n by m), then C += S P S'.
-        let sens = &c * &bm * -unscale;
-        let added = &sens * &pm * sens.transpose();
-        for i in 0..n {
-            for j in 0..n {
-                cov[i * n + j] += added[(i, j)];
-            }
-        }
-        Ok((chi2, added.transpose().as_slice().to_vec()))
+        Ok(sums.sums())
     }
 
     /// A stage on an interval set: one solve per candidate cutting of the
@@ -1235,6 +1249,7 @@ impl<'m> Runner<'m> {
             message: None,
             variance_factor: None,
             data_rank: None,
+            carried: None,
         };
         let n_rows = cand.intervals.len();
         Ok(StageResult {

@@ -82,6 +82,9 @@ pub struct WhiteRows<'a> {
     pub r: &'a [f64],
     /// Row-major, `r.len()` by free parameters.
     pub j: &'a [f64],
+    /// Row-major, `r.len()` by the parameters the problem carries
+    /// ([`Problem::carrying`]): empty where it carries none, and for priors.
+    pub c: &'a [f64],
     /// A prior's rows (they come after every row of the data).
     pub prior: bool,
     /// Each row's raw residual (SI, before whitening), its raw Jacobian
@@ -95,6 +98,9 @@ pub struct WhiteRows<'a> {
 /// The compiled problem of one stage.
 pub struct Problem {
     pub free: Vec<Slot>,
+    /// Parameters held at their values in `point` whose derivative columns
+    /// the whitened rows carry beside the unknowns' ([`WhiteRows::c`]).
+    carry: Vec<Slot>,
     /// Values of every slot (the free ones are overwritten by `x`).
     pub point: Vec<f64>,
     pub groups: Vec<Group>,
@@ -128,6 +134,7 @@ pub struct Problem {
     batch: Vec<Row>,
     wr: Vec<f64>,
     wj: Vec<f64>,
+    wc: Vec<f64>,
     /// Whether every residual is affine in the unknowns with fixed
     /// coefficients and every sigma free of them ([`Dependence`]).
     affine: bool,
@@ -153,9 +160,9 @@ impl RawRows {
         self.group.clear();
     }
 
-    /// A data block: its whitened rows `r`, `j` with these raw ones.
-    fn with_white<'a>(&'a self, r: &'a [f64], j: &'a [f64]) -> WhiteRows<'a> {
-        WhiteRows { r, j, prior: false, raw_r: &self.r, raw_j: &self.j, group: &self.group }
+    /// A data block: its whitened rows `r`, `j`, `c` with these raw ones.
+    fn with_white<'a>(&'a self, r: &'a [f64], j: &'a [f64], c: &'a [f64]) -> WhiteRows<'a> {
+        WhiteRows { r, j, c, prior: false, raw_r: &self.r, raw_j: &self.j, group: &self.group }
     }
 
     fn push(&mut self, out: &[f64], jac: &[f64], comp: usize, ncols: usize, n: usize, group: usize) {
@@ -185,6 +192,19 @@ impl Problem {
     /// Compiles `stage` with `free` as the unknowns; other parameters are
     /// held at their values in `point`.
     pub fn new(model: &Model, stage_idx: usize, free: &[Slot], point: &[f64]) -> Result<Problem, Diagnostic> {
+        Self::carrying(model, stage_idx, free, &[], point)
+    }
+
+    /// [`Problem::new`], its whitened rows carrying the derivatives by the
+    /// held parameters `carry` as well: what a `consider` analysis needs of
+    /// the rows, from the solve's own evaluations.
+    pub fn carrying(
+        model: &Model,
+        stage_idx: usize,
+        free: &[Slot],
+        carry: &[Slot],
+        point: &[f64],
+    ) -> Result<Problem, Diagnostic> {
         let stage = &model.stages[stage_idx];
         let env = stage_env(model, stage);
         let mut exprs: Vec<Expr> = stage.observations.iter().map(|o| stage_expr(stage, &o.residual)).collect();
@@ -198,7 +218,7 @@ impl Problem {
         // Fold what can never change: parameters declared `fixed` and the
         // stage's fixed values. Every other parameter stays an input, so
         // that one compiled problem serves every pass and every trial.
-        let free_v = free.to_vec();
+        let free_v: Vec<Slot> = free.iter().chain(carry).copied().collect();
         let constants: Vec<(Slot, f64)> = (0..model.slots.len())
             .filter(|s| !free_v.contains(s))
             .filter_map(|s| {
@@ -221,7 +241,7 @@ impl Problem {
                 _ => 0,
             })
             .collect();
-        let mut cols: Vec<Input> = free.iter().map(|s| Input::Param(*s)).collect();
+        let mut cols: Vec<Input> = free.iter().chain(carry).map(|s| Input::Param(*s)).collect();
         cols.extend(&data_inputs);
         let est_inputs: Vec<Input> = tape.inputs.iter().copied().filter(|i| matches!(i, Input::Estimate(..))).collect();
         let est_cols: Vec<(usize, Slot)> = est_inputs
@@ -257,6 +277,7 @@ impl Problem {
         let ncols = cols.len();
         let mut p = Problem {
             free: free.to_vec(),
+            carry: carry.to_vec(),
             point: point.to_vec(),
             groups,
             priors: Vec::new(),
@@ -278,6 +299,7 @@ impl Problem {
             batch: Vec::new(),
             wr: Vec::new(),
             wj: Vec::new(),
+            wc: Vec::new(),
             affine,
             with_raw: false,
             raw: RawRows::default(),
@@ -297,6 +319,11 @@ impl Problem {
 
     pub fn n_free(&self) -> usize {
         self.free.len()
+    }
+
+    /// The number of carried parameters ([`Problem::carrying`]).
+    pub fn n_carried(&self) -> usize {
+        self.carry.len()
     }
 
     /// Whether the whitened residuals are affine in the unknowns with the
@@ -389,7 +416,10 @@ impl Problem {
         let mut sums = vec![GroupSums::default(); self.groups.len() + 1];
         let nd = self.data_cols.len();
         let ne = self.est_cols.len();
-        let ncols = n + nd + ne + self.agg_cols.len();
+        // The plan's columns: the unknowns, the carried parameters, the
+        // data, the estimates, the aggregates.
+        let nx = n + self.carry.len();
+        let ncols = nx + nd + ne + self.agg_cols.len();
         if let Some(ag) = &mut self.aggregator {
             ag.update(x)?;
         }
@@ -474,6 +504,7 @@ impl Problem {
                         return Err(EvalError::Other(no_noise(&g.name, &rows.label(r))));
                     }
                     Self::whiten(&sc.comps, &sc.chol, out, jac, ncols, n, &mut self.wr, &mut self.wj, &mut sums[gi]);
+                    whiten_carried(&sc.comps, &sc.chol, jac, ncols, n..nx, &mut self.wc);
                     if !finite(&self.wr, &self.wj) {
                         return Err(EvalError::NotFinite(not_finite(&g.name, &rows.label(r))));
                     }
@@ -483,7 +514,7 @@ impl Problem {
                             self.raw.push(out, jac, *c, ncols, n, gi);
                         }
                     }
-                    sink(self.raw.with_white(&self.wr, &self.wj));
+                    sink(self.raw.with_white(&self.wr, &self.wj, &self.wc));
                 }
                 if sc.joint.is_empty() {
                     for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_none()) {
@@ -501,12 +532,12 @@ impl Problem {
                 let cov = &mut sc.cov;
                 cov.clear();
                 cov.resize(l * l, 0.0);
-                let first_agg = n + nd + ne;
+                let first_agg = nx + nd + ne;
                 for (a, ra) in joint.iter().enumerate() {
                     for (b, rb) in joint.iter().enumerate().take(a + 1) {
                         let mut c = induced_covariance(
-                            &jac[ra * ncols + n..ra * ncols + n + nd + ne],
-                            &jac[rb * ncols + n..rb * ncols + n + nd + ne],
+                            &jac[ra * ncols + nx..ra * ncols + nx + nd + ne],
+                            &jac[rb * ncols + nx..rb * ncols + nx + nd + ne],
                             &self.data_cols,
                             &row.sigma,
                             &est_cov,
@@ -538,6 +569,7 @@ impl Problem {
                 };
                 self.wr.clear();
                 self.wj.clear();
+                self.wc.clear();
                 let diagonal = (0..l).all(|a| (0..a).all(|b| cov[a * l + b] == 0.0));
                 if diagonal {
                     // Uncorrelated components (one data input each): the
@@ -553,6 +585,7 @@ impl Problem {
                             let (comp, w) = (joint[a], 1.0 / s.sqrt());
                             self.wr.push(out[comp] * w);
                             self.wj.extend(jac[comp * ncols..comp * ncols + n].iter().map(|v| v * w));
+                            self.wc.extend(jac[comp * ncols + n..comp * ncols + nx].iter().map(|v| v * w));
                         }
                     }
                     if self.wr.is_empty() {
@@ -573,19 +606,22 @@ impl Problem {
                         &mut self.wj,
                         &mut GroupSums::default(),
                     );
+                    whiten_carried(joint, &sc.chol, jac, ncols, n..nx, &mut self.wc);
                     // Components the others determine carry no noise of
                     // their own: they are left out (and not counted).
                     if sc.keep.iter().any(|k| !k) {
-                        let mut w = 0;
+                        let (mut w, m) = (0, nx - n);
                         for (k, keep) in sc.keep.iter().enumerate() {
                             if *keep {
                                 self.wr[w] = self.wr[k];
                                 self.wj.copy_within(k * n..(k + 1) * n, w * n);
+                                self.wc.copy_within(k * m..(k + 1) * m, w * m);
                                 w += 1;
                             }
                         }
                         self.wr.truncate(w);
                         self.wj.truncate(w * n);
+                        self.wc.truncate(w * m);
                     }
                 }
                 // Per-group sums: each whitened component to the group it comes from.
@@ -605,7 +641,7 @@ impl Problem {
                         self.groups.iter().find(|g| g.sigma.is_none()).map(|g| g.name.clone()).unwrap_or_default();
                     return Err(EvalError::NotFinite(not_finite(&first, &rows.label(r))));
                 }
-                sink(self.raw.with_white(&self.wr, &self.wj));
+                sink(self.raw.with_white(&self.wr, &self.wj, &self.wc));
             }
             start += m;
         }
@@ -617,10 +653,31 @@ impl Problem {
                 prior_sums.chi2 += v * v;
             }
             prior_sums.count += p.rows;
-            sink(WhiteRows { r: &r, j: &p.sqrt_info, prior: true, raw_r: &[], raw_j: &[], group: &[] });
+            sink(WhiteRows { r: &r, j: &p.sqrt_info, c: &[], prior: true, raw_r: &[], raw_j: &[], group: &[] });
         }
         Ok(sums)
     }
+}
+
+/// The carried columns `cols` of components `comps` of a row's Jacobian,
+/// whitened by the factor `chol` of their covariance, into `wc`.
+fn whiten_carried(
+    comps: &[usize],
+    chol: &[f64],
+    jac: &[f64],
+    ncols: usize,
+    cols: std::ops::Range<usize>,
+    wc: &mut Vec<f64>,
+) {
+    wc.clear();
+    if cols.is_empty() {
+        return;
+    }
+    let m = cols.len();
+    for c in comps {
+        wc.extend_from_slice(&jac[c * ncols + cols.start..c * ncols + cols.end]);
+    }
+    forward_solve(chol, comps.len(), wc, m);
 }
 
 /// Adds to the free columns of a batch's Jacobian what the observations

@@ -229,6 +229,7 @@ pub fn solve(input: SolveInput, settings: KalmanSettings) -> Result<SolveReport,
         message,
         variance_factor: None,
         data_rank,
+        carried: None,
     })
 }
 
@@ -340,6 +341,7 @@ impl Filter {
                 rho: 0.0,
                 rows: 0,
                 data: None,
+                carried: None,
             },
         }
     }

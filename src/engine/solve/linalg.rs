@@ -49,6 +49,123 @@ pub struct Factor {
     /// The n x n factor of the data's rows alone, where rows of priors
     /// followed them.
     pub data: Option<Vec<f64>>,
+    /// The data rows' sums over the columns their problem carries beside
+    /// the unknowns, where it carries any.
+    pub carried: Option<Carried>,
+}
+
+/// Sums over rows `[j | c | r]` of the columns `c` carried beside the
+/// Jacobian `j` (derivatives by parameters held, not estimated): `B = J' C`,
+/// `G = C' C`, `v = C' r` and `r' r`. A consider analysis needs no more of
+/// the rows, so the solve's own pass over them gives it.
+///
+/// Rows are kept and summed only when the sums are asked for (or when
+/// they would take more than [`Carried::KEPT`] doubles), in the order they
+/// came: a solve makes them at every point it evaluates and uses those of
+/// the last point it accepts.
+#[derive(Debug, Clone)]
+pub struct Carried {
+    pub n: usize,
+    pub m: usize,
+    /// Rows `[j | c | r]` not yet summed.
+    kept: Vec<f64>,
+    /// `B`, m x n row-major (`B'`: one carried column's products a row).
+    bt: Vec<f64>,
+    /// `G`, m x m row-major.
+    g: Vec<f64>,
+    v: Vec<f64>,
+    rr: f64,
+}
+
+/// The sums of [`Carried`], added up.
+#[derive(Debug, Clone)]
+pub struct CarriedSums {
+    /// `B = J' C`, n x m, column-major (a carried column's products in a row).
+    pub b_cols: Vec<f64>,
+    /// `G = C' C`, m x m row-major.
+    pub g: Vec<f64>,
+    /// `v = C' r`.
+    pub v: Vec<f64>,
+    pub rr: f64,
+}
+
+impl Carried {
+    /// Rows kept before they are summed: 1 MB.
+    const KEPT: usize = 1 << 17;
+
+    pub fn new(n: usize, m: usize) -> Carried {
+        Carried {
+            n,
+            m,
+            kept: Vec::with_capacity(64 * (n + m + 1)),
+            bt: vec![0.0; m * n],
+            g: vec![0.0; m * m],
+            v: vec![0.0; m],
+            rr: 0.0,
+        }
+    }
+
+    /// Adds rows: their Jacobian `j` (rows x n), carried columns `c`
+    /// (rows x m) and residuals `r`, row-major.
+    pub fn add_rows(&mut self, j: &[f64], c: &[f64], r: &[f64]) {
+        let (n, m) = (self.n, self.m);
+        for ((j, c), r) in j.chunks_exact(n).zip(c.chunks_exact(m)).zip(r) {
+            self.kept.extend_from_slice(j);
+            self.kept.extend_from_slice(c);
+            self.kept.push(*r);
+        }
+        if self.kept.len() > Self::KEPT {
+            self.sum_kept();
+        }
+    }
+
+    /// The sums over every row added.
+    pub fn sums(mut self) -> CarriedSums {
+        self.sum_kept();
+        CarriedSums { b_cols: self.bt, g: self.g, v: self.v, rr: self.rr }
+    }
+
+    fn sum_kept(&mut self) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, as just checked.
+            return unsafe { self.sum_kept_avx2() };
+        }
+        self.sum_kept_portable()
+    }
+
+    /// [`Carried::sum_kept`] compiled for AVX2, with the same bits (no fused
+    /// multiply-add), as [`householder_avx2`].
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn sum_kept_avx2(&mut self) {
+        self.sum_kept_portable()
+    }
+
+    #[inline(always)]
+    fn sum_kept_portable(&mut self) {
+        let (n, m) = (self.n, self.m);
+        let kept = std::mem::take(&mut self.kept);
+        for row in kept.chunks_exact(n + m + 1) {
+            let (j, rest) = row.split_at(n);
+            let (c, r) = rest.split_at(m);
+            let r = r[0];
+            for (bk, ck) in self.bt.chunks_exact_mut(n).zip(c) {
+                for (b, x) in bk.iter_mut().zip(j) {
+                    *b += x * ck;
+                }
+            }
+            self.rr += r * r;
+            for ((va, ga), ca) in self.v.iter_mut().zip(self.g.chunks_exact_mut(m)).zip(c) {
+                *va += ca * r;
+                for (gk, ck) in ga.iter_mut().zip(c) {
+                    *gk += ca * ck;
+                }
+            }
+        }
+        self.kept = kept;
+        self.kept.clear();
+    }
 }
 
 impl Factor {
@@ -221,7 +338,7 @@ impl Accumulator {
         let r = self.leading();
         let z = (0..n).map(|i| self.r[i * w + n]).collect();
         let rho = self.r[n * w + n].abs();
-        Factor { n, r, z, cost: self.cost, rho, rows: self.rows, data: self.data }
+        Factor { n, r, z, cost: self.cost, rho, rows: self.rows, data: self.data, carried: None }
     }
 }
 

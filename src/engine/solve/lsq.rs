@@ -179,6 +179,9 @@ pub fn solve(input: SolveInput, settings: LsqSettings) -> Result<SolveReport, Di
         },
         variance_factor: None,
         data_rank,
+        // The factor is that of `x`, unless the affine problem stepped
+        // from it without another pass.
+        carried: if linear.is_none() { f.carried } else { None },
     })
 }
 

@@ -25,8 +25,9 @@ pub mod qp;
 use crate::base::diagnostic::Diagnostic;
 use crate::base::settings::{KalmanSettings, LsqSettings, NoneSettings, QpSettings, SolverSpec};
 use crate::engine::data::RowSource;
-use crate::engine::problem::{EvalError, GroupSums, Problem};
+use crate::engine::problem::{EvalError, GroupSums, Problem, WhiteRows};
 use linalg::{Accumulator, Factor, qr_r, svd};
+pub use linalg::{Carried, CarriedSums};
 pub(crate) use linear::{Linear, accumulate_linear};
 use serde::Serialize;
 
@@ -98,6 +99,10 @@ pub struct SolveReport {
     /// solver formed it on the way (`lsq` with priors); else the fit test
     /// evaluates the data once more.
     pub data_rank: Option<usize>,
+    /// The sums of the problem's carried columns at `x`, where the solver
+    /// evaluated the rows there last (`lsq`'s accepted point).
+    #[serde(skip)]
+    pub carried: Option<Carried>,
 }
 
 /// What a backend needs besides the problem.
@@ -131,16 +136,32 @@ pub(crate) fn accumulate(
     x: &[f64],
 ) -> Result<(Factor, Vec<GroupSums>), Diagnostic> {
     let n = p.n_free();
-    let mut acc = Accumulator::new(n);
-    let sums = p.evaluate(rows, x, &mut |w| {
-        if w.prior {
-            acc.mark_data_end();
-        }
-        for (i, r) in w.r.iter().enumerate() {
-            acc.push(&w.j[i * n..(i + 1) * n], *r);
-        }
-    })?;
-    Ok((acc.finish(), sums))
+    let (mut acc, mut carried) = (Accumulator::new(n), carried_sums(p));
+    let sums = p.evaluate(rows, x, &mut |w| push_rows(&mut acc, carried.as_mut(), &w, n))?;
+    Ok((finish(acc, carried), sums))
+}
+
+/// Pushes a block of whitened rows into the factor, and the data's rows
+/// into the sums of the problem's carried columns.
+fn push_rows(acc: &mut Accumulator, carried: Option<&mut Carried>, w: &WhiteRows, n: usize) {
+    if w.prior {
+        acc.mark_data_end();
+    }
+    for (i, r) in w.r.iter().enumerate() {
+        acc.push(&w.j[i * n..(i + 1) * n], *r);
+    }
+    if let Some(c) = carried.filter(|_| !w.prior) {
+        c.add_rows(w.j, w.c, w.r);
+    }
+}
+
+/// Empty sums for the columns `p` carries, if it carries any.
+fn carried_sums(p: &Problem) -> Option<Carried> {
+    (p.n_carried() > 0).then(|| Carried::new(p.n_free(), p.n_carried()))
+}
+
+fn finish(acc: Accumulator, carried: Option<Carried>) -> Factor {
+    Factor { carried, ..acc.finish() }
 }
 
 /// The data alone at `x`: the rank of their whitened Jacobian and their
@@ -177,17 +198,10 @@ pub(crate) fn accumulate_trial(
     x: &[f64],
 ) -> Result<Option<(Factor, Vec<GroupSums>)>, Diagnostic> {
     let n = p.n_free();
-    let mut acc = Accumulator::new(n);
-    let sums = p.try_evaluate(rows, x, &mut |w| {
-        if w.prior {
-            acc.mark_data_end();
-        }
-        for (i, r) in w.r.iter().enumerate() {
-            acc.push(&w.j[i * n..(i + 1) * n], *r);
-        }
-    });
+    let (mut acc, mut carried) = (Accumulator::new(n), carried_sums(p));
+    let sums = p.try_evaluate(rows, x, &mut |w| push_rows(&mut acc, carried.as_mut(), &w, n));
     match sums {
-        Ok(sums) => Ok(Some((acc.finish(), sums))),
+        Ok(sums) => Ok(Some((finish(acc, carried), sums))),
         Err(EvalError::NotFinite(_)) => Ok(None),
         Err(EvalError::Other(d)) => Err(d),
     }
@@ -481,6 +495,7 @@ pub(crate) fn stopped(
         message: Some(message),
         variance_factor: None,
         data_rank: None,
+        carried: None,
     }
 }
 

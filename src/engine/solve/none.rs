@@ -44,5 +44,6 @@ pub fn solve(input: SolveInput, settings: NoneSettings) -> Result<SolveReport, D
         message: None,
         variance_factor: None,
         data_rank: None,
+        carried: None,
     })
 }

@@ -137,6 +137,7 @@ pub fn solve(input: SolveInput, settings: QpSettings) -> Result<SolveReport, Dia
         }),
         variance_factor: None,
         data_rank: None,
+        carried: None,
     })
 }
 
