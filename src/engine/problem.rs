@@ -412,6 +412,37 @@ impl Problem {
         point: &[f64],
         sink: &mut dyn FnMut(WhiteRows),
     ) -> Result<Vec<GroupSums>, EvalError> {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, as just checked.
+            return unsafe { self.evaluate_at_avx2(rows, x, point, sink) };
+        }
+        self.evaluate_at_portable(rows, x, point, sink)
+    }
+
+    /// [`Problem::evaluate_at`] compiled for AVX2: the same operations in
+    /// the same order (no fused multiply-add), so the same bits, in wider
+    /// vectors where the whitening and the induced covariance vectorise.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn evaluate_at_avx2(
+        &mut self,
+        rows: &mut dyn RowSource,
+        x: &[f64],
+        point: &[f64],
+        sink: &mut dyn FnMut(WhiteRows),
+    ) -> Result<Vec<GroupSums>, EvalError> {
+        self.evaluate_at_portable(rows, x, point, sink)
+    }
+
+    #[inline(always)]
+    fn evaluate_at_portable(
+        &mut self,
+        rows: &mut dyn RowSource,
+        x: &[f64],
+        point: &[f64],
+        sink: &mut dyn FnMut(WhiteRows),
+    ) -> Result<Vec<GroupSums>, EvalError> {
         let n = self.free.len();
         let mut sums = vec![GroupSums::default(); self.groups.len() + 1];
         let nd = self.data_cols.len();
