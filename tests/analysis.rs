@@ -213,3 +213,27 @@ fn the_rank_one_search_chooses_as_the_reference_search_does() {
         }
     }
 }
+
+#[test]
+fn a_forked_runner_runs_as_a_new_one() {
+    // Monte Carlo's workers are forks of the runner of the noise-free run
+    // (its compiled problems, without recompiling): a trial on a fork is
+    // that trial on a new runner, to the bit, consider and re-execution
+    // included.
+    use calc::engine::pipeline::{Options, Runner};
+    let m = common::reference();
+    let base = Options { seed: Some(3), last: m.stage("fine"), ..Options::default() };
+    let mut first = Runner::new(&m);
+    first.run(&Options { noise_free: true, ..base.clone() }).expect("runs");
+    let trial = Options { trial: 7, ..base };
+    let forked = first.fork().run(&trial).expect("runs");
+    let new = Runner::new(&m).run(&trial).expect("runs");
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(forked.stages.len(), new.stages.len());
+    for (a, b) in forked.stages.iter().zip(&new.stages) {
+        assert_eq!(bits(&a.values), bits(&b.values), "stage {}", a.stage);
+        let cov = |s: &calc::engine::pipeline::StageResult| bits(s.covariance.as_ref().expect("covariance").as_slice());
+        assert_eq!(cov(a), cov(b), "stage {}", a.stage);
+        assert_eq!(a.passes.len(), b.passes.len());
+    }
+}

@@ -201,6 +201,18 @@ pub struct Runner<'m> {
 const SHARED_SERIES: usize = 2;
 
 impl<'m> Runner<'m> {
+    /// A runner with this one's compiled problems and simulation tapes and
+    /// nothing else: its runs are those of a new runner, without compiling
+    /// again (Monte Carlo's workers start from the noise-free run's).
+    pub fn fork(&self) -> Runner<'m> {
+        Runner {
+            problems: self.problems.clone(),
+            considering: self.considering.clone(),
+            tapes: self.tapes.clone(),
+            ..Runner::new(self.model)
+        }
+    }
+
     pub fn new(model: &'m Model) -> Runner<'m> {
         Runner {
             model,

@@ -145,6 +145,45 @@ pub struct Problem {
     scratch: Scratch,
 }
 
+/// A copy of the compiled problem with scratch of its own, and without the
+/// settings of a solve (priors, estimates and their covariance, the
+/// aggregates), which every solve sets: what a second runner of the same
+/// model would compile.
+impl Clone for Problem {
+    fn clone(&self) -> Problem {
+        Problem {
+            free: self.free.clone(),
+            carry: self.carry.clone(),
+            point: self.point.clone(),
+            groups: self.groups.clone(),
+            priors: Vec::new(),
+            bounds: self.bounds.clone(),
+            constraints: self.constraints.clone(),
+            estimates: Vec::new(),
+            estimate_cov: Vec::new(),
+            aggregator: None,
+            est_cols: self.est_cols.clone(),
+            agg_cols: self.agg_cols.clone(),
+            tape: self.tape.clone(),
+            plan: self.plan.clone(),
+            data_cols: self.data_cols.clone(),
+            layout: self.layout.clone(),
+            ws: Workspace::default(),
+            inputs: Vec::new(),
+            out: Vec::new(),
+            jac: Vec::new(),
+            batch: Vec::new(),
+            wr: Vec::new(),
+            wj: Vec::new(),
+            wc: Vec::new(),
+            affine: self.affine,
+            with_raw: false,
+            raw: RawRows::default(),
+            scratch: Scratch::default(),
+        }
+    }
+}
+
 /// The raw rows of one whitened block ([`WhiteRows::raw_r`]).
 #[derive(Debug, Clone, Default)]
 struct RawRows {

@@ -132,7 +132,8 @@ pub fn run_part(model: &Model, opts: &McOptions, shard: Shard) -> Result<McPart,
     }
     let n_stages = last + 1;
     let base = Options { seed: opts.seed, last: Some(last), ..Options::default() };
-    let ideal = Runner::new(model).run(&Options { noise_free: true, ..base.clone() })?;
+    let mut first = Runner::new(model);
+    let ideal = first.run(&Options { noise_free: true, ..base.clone() })?;
     if let Some(s) = ideal.stages.iter().find(|s| s.status == crate::engine::solve::Status::PoorFit) {
         return Err(Diagnostic::error(
             Kind::Solver,
@@ -164,12 +165,7 @@ pub fn run_part(model: &Model, opts: &McOptions, shard: Shard) -> Result<McPart,
         .collect();
     let base = Options { targets, ..base };
     let pool = match opts.threads {
-        Some(t) => Some(
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(t)
-                .build()
-                .map_err(|e| Diagnostic::error(Kind::Io, format!("cannot start {t} threads: {e}")))?,
-        ),
+        Some(t) => Some(pool(t)?),
         None => None,
     };
     // Per free unknown of each stage, in stage order, what its statistics need.
@@ -181,11 +177,11 @@ pub fn run_part(model: &Model, opts: &McOptions, shard: Shard) -> Result<McPart,
     // count.
     // One runner per worker thread, kept across batches: a runner caches
     // the compiled problems and tapes, which rayon's `map_init` would
-    // compile again for every piece it splits the trials into. (A trial
+    // compile again for every piece it splits the trials into; each is a
+    // copy of the noise-free run's, which compiled them already. (A trial
     // does not depend on which runner runs it.)
     let workers = pool.as_ref().map_or_else(rayon::current_num_threads, |p| p.current_num_threads());
-    let runners: Vec<std::sync::Mutex<Runner>> =
-        (0..workers).map(|_| std::sync::Mutex::new(Runner::new(model))).collect();
+    let runners: Vec<std::sync::Mutex<Runner>> = (0..workers).map(|_| std::sync::Mutex::new(first.fork())).collect();
     let mine = shard.blocks(n_blocks(opts.trials));
     let per_batch = (BATCH / block_len(opts.trials)).max(1);
     let mut blocks = Vec::with_capacity(mine.len());
@@ -238,6 +234,27 @@ pub fn run_part(model: &Model, opts: &McOptions, shard: Shard) -> Result<McPart,
         params: plans,
         blocks,
     })
+}
+
+/// A pool of `threads` workers, started the first time a study asks for
+/// that many and kept for the process (as rayon's global pool is): a study
+/// called repeatedly, as from Python or a bench, does not start threads
+/// every time (about 0.2-0.4 ms, as much as 3% of 200 device-level trials).
+fn pool(threads: usize) -> Result<std::sync::Arc<rayon::ThreadPool>, Diagnostic> {
+    use std::sync::{Arc, Mutex, OnceLock};
+    type Pools = Vec<(usize, Arc<rayon::ThreadPool>)>;
+    static POOLS: OnceLock<Mutex<Pools>> = OnceLock::new();
+    let mut pools = POOLS.get_or_init(|| Mutex::new(Vec::new())).lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, p)) = pools.iter().find(|(t, _)| *t == threads) {
+        return Ok(p.clone());
+    }
+    let p = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| Diagnostic::error(Kind::Io, format!("cannot start {threads} threads: {e}")))?;
+    let p = Arc::new(p);
+    pools.push((threads, p.clone()));
+    Ok(p)
 }
 
 /// Trials run together before their results are added up: bounds the
