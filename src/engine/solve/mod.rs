@@ -362,6 +362,24 @@ impl Triangular {
     /// `None` unless the factor certifiably has full rank at `rank_tol`;
     /// then only the SVD can say what the data determine.
     pub fn new(r: &[f64], n: usize, rank_tol: f64) -> Option<Triangular> {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, as just checked.
+            return unsafe { Self::new_avx2(r, n, rank_tol) };
+        }
+        Self::new_portable(r, n, rank_tol)
+    }
+
+    /// [`Triangular::new`] compiled for AVX2, with the same bits (no fused
+    /// multiply-add), as the QR is.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn new_avx2(r: &[f64], n: usize, rank_tol: f64) -> Option<Triangular> {
+        Self::new_portable(r, n, rank_tol)
+    }
+
+    #[inline(always)]
+    fn new_portable(r: &[f64], n: usize, rank_tol: f64) -> Option<Triangular> {
         if (0..n).any(|i| !(r[i * n + i].is_finite() && r[i * n + i] != 0.0)) {
             return None;
         }
