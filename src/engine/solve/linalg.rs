@@ -59,10 +59,9 @@ pub struct Factor {
 /// `G = C' C`, `v = C' r` and `r' r`. A consider analysis needs no more of
 /// the rows, so the solve's own pass over them gives it.
 ///
-/// Rows are kept and summed only when the sums are asked for (or when
-/// they would take more than [`Carried::KEPT`] doubles), in the order they
-/// came: a solve makes them at every point it evaluates and uses those of
-/// the last point it accepts.
+/// Rows are kept and summed only when the sums are asked for (or once
+/// they take more than 1 MB), in the order they came: a solve makes them
+/// at every point it evaluates and uses those of the last it accepts.
 #[derive(Debug, Clone)]
 pub struct Carried {
     pub n: usize,
