@@ -237,3 +237,40 @@ fn a_forked_runner_runs_as_a_new_one() {
         assert_eq!(a.passes.len(), b.passes.len());
     }
 }
+
+#[test]
+fn positions_simulated_into_a_used_table_are_those_of_a_new_one() {
+    // A runner simulates each pass's positions into the vectors of an
+    // earlier pass's table: whatever it held (more rows, other sizes,
+    // other labels), the rows are those of a new table, to the bit.
+    use calc::engine::data::{
+        Row, SimSpec, SimTape, Table, channel_tape, simulate_schedule_into, simulate_schedule_with,
+    };
+    let m = common::reference();
+    let si = m.stage("coarse").expect("stage");
+    let stage = &m.stages[si];
+    let offsets = vec![0.0; m.controls.len()];
+    let spec = |trial: u64| SimSpec {
+        truth: m.simulate.truth.clone(),
+        stream: calc::base::noise::Stream { seed: 9, stage: si as u64, trial, pass: 0 },
+        offsets: offsets.clone(),
+        noisy: true,
+    };
+    let mut sim = SimTape::new(channel_tape(&m, stage, &m.simulate.truth, &offsets).expect("tape"));
+    let want = simulate_schedule_with(&m, stage, &mut sim, &spec(1)).expect("simulates");
+    let bits = |r: &Row| {
+        let b = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        (b(&r.controls), r.time.to_bits(), b(&r.data), b(&r.sigma))
+    };
+    let junk = Row { controls: vec![7.0; 1], time: 3.0, data: vec![1.0; 40], sigma: vec![2.0; 2] };
+    let used = [
+        Table { labels: vec!["x".repeat(50); 30], rows: (0..30).map(|_| junk.clone()).collect() },
+        Table { labels: vec!["y".into(); 2], rows: vec![junk.clone(), junk.clone()] },
+        simulate_schedule_with(&m, stage, &mut sim, &spec(2)).expect("simulates"),
+    ];
+    for mut t in used {
+        simulate_schedule_into(&m, stage, &mut sim, &spec(1), &mut t).expect("simulates");
+        assert_eq!(t.labels, want.labels);
+        assert_eq!(t.rows.iter().map(bits).collect::<Vec<_>>(), want.rows.iter().map(bits).collect::<Vec<_>>());
+    }
+}

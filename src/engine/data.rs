@@ -330,6 +330,21 @@ pub fn simulate_schedule_with(
     sim: &mut SimTape,
     spec: &SimSpec,
 ) -> Result<Table, Diagnostic> {
+    let mut table = Table::default();
+    simulate_schedule_into(model, stage, sim, spec, &mut table)?;
+    Ok(table)
+}
+
+/// [`simulate_schedule_with`] into `table`, whose rows and labels are
+/// overwritten in place (their vectors reused: a Monte Carlo trial does
+/// not allocate the rows of its positions again).
+pub fn simulate_schedule_into(
+    model: &Model,
+    stage: &Stage,
+    sim: &mut SimTape,
+    spec: &SimSpec,
+    table: &mut Table,
+) -> Result<(), Diagnostic> {
     let tape = &sim.tape;
     let StageSource::Schedule { schedule, dwell } = &stage.source else {
         return Err(Diagnostic::bug("simulate_schedule on a stage without a schedule"));
@@ -367,24 +382,27 @@ pub fn simulate_schedule_with(
         .at(stage.span, "simulated here")
         .with_help("shorten the dwell times, lower the channels' rates, or simulate `samples averaged`"));
     }
-    let mut table = Table::default();
     let mut row_index = 0u64;
-    table.rows.reserve(total as usize);
-    table.labels.reserve(total as usize);
-    let controls = |r: &crate::lang::model::ScheduleRow| {
-        let mut ctl = vec![f64::NAN; nc];
+    let total = total as usize;
+    table.rows.truncate(total);
+    table.labels.truncate(total);
+    table.rows.reserve(total - table.rows.len());
+    table.labels.reserve(total - table.labels.len());
+    let controls = |r: &crate::lang::model::ScheduleRow, ctl: &mut Vec<f64>| {
+        ctl.clear();
+        ctl.resize(nc, f64::NAN);
         for (k, c) in sched.columns.iter().enumerate() {
             ctl[*c] = r.values[k];
         }
-        ctl
     };
     // The noise-free values of every position at once, in vector lanes.
     // The data are taken where the controls physically are: nominal plus
     // the offsets `repeat ... adjust` applied.
     let no = tape.n_outputs();
     let mut inputs = Vec::with_capacity(sched.rows.len() * tape.inputs.len());
+    let mut ctl = Vec::with_capacity(nc);
     for r in &sched.rows {
-        let ctl = controls(r);
+        controls(r, &mut ctl);
         inputs.extend(tape.inputs.iter().map(|i| match i {
             Input::Control(c) => ctl[*c] + spec.offsets.get(*c).copied().unwrap_or(0.0),
             _ => f64::NAN,
@@ -394,7 +412,6 @@ pub fn simulate_schedule_with(
     sim.eval(&inputs, sched.rows.len(), &mut values);
     for (ri, r) in sched.rows.iter().enumerate() {
         let dwell = dwell.or(r.dwell);
-        let mut ctl = controls(r);
         let out = &values[ri * no..(ri + 1) * no];
         let reps = reps_of(dwell);
         let per_row = match (mode, dwell) {
@@ -409,12 +426,18 @@ pub fn simulate_schedule_with(
             .with_help("give the stage `on SCHEDULE dwell T`, or the schedule or row a `dwell`"));
         }
         for rep in 0..reps {
-            let mut row = Row {
-                controls: if rep + 1 == reps { std::mem::take(&mut ctl) } else { ctl.clone() },
-                time: 0.0,
-                data: vec![f64::NAN; layout.width],
-                sigma: vec![f64::NAN; layout.width],
-            };
+            let at = row_index as usize;
+            if at == table.rows.len() {
+                table.rows.push(Row::default());
+                table.labels.push(String::new());
+            }
+            let row = &mut table.rows[at];
+            controls(r, &mut row.controls);
+            row.time = 0.0;
+            row.data.clear();
+            row.data.resize(layout.width, f64::NAN);
+            row.sigma.clear();
+            row.sigma.resize(layout.width, f64::NAN);
             let mut k = 0;
             for c in &stage.channels {
                 let n = model.channels[*c].len();
@@ -430,12 +453,18 @@ pub fn simulate_schedule_with(
                 }
                 k += n;
             }
-            table.labels.push(if reps == 1 { r.label.clone() } else { format!("{}#{}", r.label, rep + 1) });
-            table.rows.push(row);
+            let label = &mut table.labels[at];
+            label.clear();
+            if reps == 1 {
+                label.push_str(&r.label);
+            } else {
+                use std::fmt::Write;
+                let _ = write!(label, "{}#{}", r.label, rep + 1);
+            }
             row_index += 1;
         }
     }
-    Ok(table)
+    Ok(())
 }
 
 /// A time-series stage's samples, computed on demand.

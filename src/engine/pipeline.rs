@@ -12,7 +12,7 @@ use crate::base::matrix::Matrix;
 use crate::base::noise::Stream;
 use crate::engine::aggregate::{AggregateValues, Aggregator};
 use crate::engine::data::{
-    RowSource, SeriesKey, SimSpec, SimTape, SimulatedSeries, Table, channel_tape, simulate_schedule_with, tape_offsets,
+    RowSource, SeriesKey, SimSpec, SimTape, SimulatedSeries, Table, channel_tape, simulate_schedule_into, tape_offsets,
 };
 use crate::engine::jacobian::stage_point;
 use crate::engine::problem::{Prior, Problem};
@@ -194,6 +194,9 @@ pub struct Runner<'m> {
     /// reads them instead of simulating the same samples again. Emptied at
     /// the start of every run; at most [`SHARED_SERIES`].
     shared_series: Vec<(SeriesKey, Vec<f64>)>,
+    /// Tables of simulated positions a pass is done with, whose vectors
+    /// the next simulated positions reuse.
+    spare_tables: Vec<Table>,
 }
 
 /// The most series a runner keeps for later stages (each at most
@@ -224,6 +227,7 @@ impl<'m> Runner<'m> {
             simulated: HashMap::new(),
             clean: HashMap::new(),
             shared_series: Vec::new(),
+            spare_tables: Vec::new(),
         }
     }
 
@@ -495,6 +499,9 @@ impl<'m> Runner<'m> {
             };
             let ctx = SolveCtx { si, free: &free, gauge: &gauge, scales: &scales, estimates: &estimates, results };
             let mut choice_aggregates = None;
+            // The positions simulated for this pass, in the vectors of an
+            // earlier pass's (given back below).
+            let mut positions: Option<Table> = None;
             let (mut report, mut verdict, mut rows, choice) = match (data_files, &stage.source) {
                 (None, StageSource::Intervals { set, rows }) => {
                     let (report, verdict, rows, choice, aggs) = self.on_intervals(&ctx, *set, *rows, &values, opts)?;
@@ -517,8 +524,10 @@ impl<'m> Runner<'m> {
                             }
                         },
                         (None, StageSource::Schedule { .. }) => {
+                            let mut table = self.spare_tables.pop().unwrap_or_default();
                             let tape = self.tape(si, offsets)?;
-                            Box::new(simulate_schedule_with(model, stage, tape, &spec)?)
+                            simulate_schedule_into(model, stage, tape, &spec, &mut table)?;
+                            Box::new(&*positions.insert(table))
                         }
                         (None, StageSource::Time { .. }) => {
                             let sim = self.tape(si, offsets)?.clone();
@@ -610,6 +619,10 @@ impl<'m> Runner<'m> {
                     }
                     self.shared_series.push((key, kept));
                 }
+            }
+            drop(rows);
+            if let Some(t) = positions.take() {
+                self.spare_tables.push(t);
             }
             let aggregates = match (opts.keep_rows, &choice_aggregates) {
                 (true, Some(a)) => Some(a.clone()),
