@@ -459,6 +459,24 @@ pub fn certified_rank(a: &[f64], n: usize, tol: f64) -> Option<usize> {
     if a.len() != n * n || a.iter().any(|x| !x.is_finite()) {
         return None;
     }
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, as just checked.
+        return unsafe { certified_rank_avx2(a, n, tol) };
+    }
+    certified_rank_portable(a, n, tol)
+}
+
+/// [`certified_rank`] compiled for AVX2, with the same bits (no fused
+/// multiply-add), as [`householder_avx2`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn certified_rank_avx2(a: &[f64], n: usize, tol: f64) -> Option<usize> {
+    certified_rank_portable(a, n, tol)
+}
+
+#[inline(always)]
+fn certified_rank_portable(a: &[f64], n: usize, tol: f64) -> Option<usize> {
     // Column-major, so that columns are contiguous.
     let mut c = vec![0.0; n * n];
     for i in 0..n {
@@ -466,10 +484,12 @@ pub fn certified_rank(a: &[f64], n: usize, tol: f64) -> Option<usize> {
             c[j * n + i] = a[i * n + j];
         }
     }
+    let mut norms = Vec::with_capacity(n);
     for j in 0..n {
         // Norms of the remaining columns below row j, exactly (no
         // downdating: n is small).
-        let norms: Vec<f64> = (j..n).map(|k| dot(&c[k * n + j..(k + 1) * n], &c[k * n + j..(k + 1) * n])).collect();
+        norms.clear();
+        norms.extend((j..n).map(|k| dot(&c[k * n + j..(k + 1) * n], &c[k * n + j..(k + 1) * n])));
         let rest: f64 = norms.iter().sum();
         if rest.sqrt() <= 0.5 * tol {
             return (inverse_frobenius2(&c, n, j) * (2.0 * tol).powi(2) * (n as f64) < 1.0).then_some(j);
