@@ -987,21 +987,42 @@ impl<'m> Runner<'m> {
         // With `sigma auto` C carries the variance factor, which the
         // unit-weight B does not.
         let unscale = report.variance_factor.map_or(1.0, |f| if f > 0.0 { 1.0 / f } else { 1.0 });
-        use nalgebra::{DMatrix, DVector};
-        let c = DMatrix::from_row_slice(n, n, cov);
-        let bm = DMatrix::from_column_slice(n, m, &sums.b_cols);
-        let pm = DMatrix::from_row_slice(m, m, &p);
-        let g0 = DMatrix::from_row_slice(m, m, &sums.g);
-        let chi2 = considered_chi2(&c * unscale, &bm, g0, &DVector::from_vec(sums.v), sums.rr, &pm);
-        // S = -C B (n by m), then C += S P S'.
-        let sens = &c * &bm * -unscale;
-        let added = &sens * &pm * sens.transpose();
+        // The products of a few small matrices (n by m, m by m), written
+        // out: nalgebra's general ones cost ten times their arithmetic here.
+        let b = |j: usize, k: usize| sums.b_cols[k * n + j];
+        // S = -C B (n by m), the estimates' sensitivity to the considered
+        // parameters.
+        let mut sens = vec![0.0; n * m];
         for i in 0..n {
-            for j in 0..n {
-                cov[i * n + j] += added[(i, j)];
+            let ci = &cov[i * n..(i + 1) * n];
+            for k in 0..m {
+                sens[i * m + k] = -unscale * ci.iter().enumerate().map(|(j, c)| c * b(j, k)).sum::<f64>();
             }
         }
-        Ok((chi2, added.transpose().as_slice().to_vec()))
+        // G = G0 - B' C B = G0 + B' S.
+        let mut g = sums.g.clone();
+        for a in 0..m {
+            for k in 0..m {
+                g[a * m + k] += (0..n).map(|j| b(j, a) * sens[j * m + k]).sum::<f64>();
+            }
+        }
+        let chi2 = considered_chi2(&g, &sums.v, sums.rr, &p);
+        // C += S P S'.
+        let mut sp = vec![0.0; n * m];
+        for i in 0..n {
+            for k in 0..m {
+                sp[i * m + k] = (0..m).map(|l| sens[i * m + l] * p[l * m + k]).sum::<f64>();
+            }
+        }
+        let mut added = vec![0.0; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                let a: f64 = (0..m).map(|k| sp[i * m + k] * sens[j * m + k]).sum();
+                added[i * n + j] = a;
+                cov[i * n + j] += a;
+            }
+        }
+        Ok((chi2, added))
     }
 
     /// The sums `consider` needs ([`crate::engine::solve::Carried`]) by a
@@ -1584,19 +1605,16 @@ fn add_stage_priors(model: &Model, stage: &crate::lang::model::Stage, results: &
 /// freedom stay), to first order about the estimate: with `C` the stage's
 /// covariance (unit-weight), `B = J_x' J_c`, `G = J_c' J_c - B' C B` (what
 /// the data say about the considered parameters beyond the stage's
-/// unknowns) and `v = J_c' r`, the minimum falls by `v' (I + P G)^-1 P v`,
-/// which needs no inverse of `P` (a zero variance holds its parameter).
-fn considered_chi2(
-    c: nalgebra::DMatrix<f64>,
-    b: &nalgebra::DMatrix<f64>,
-    g0: nalgebra::DMatrix<f64>,
-    v: &nalgebra::DVector<f64>,
-    rr: f64,
-    p: &nalgebra::DMatrix<f64>,
-) -> f64 {
-    let g = g0 - b.transpose() * c * b;
-    let lhs = nalgebra::DMatrix::identity(v.len(), v.len()) + p * g;
-    match lhs.lu().solve(&(p * v)) {
+/// unknowns, m by m row-major) and `v = J_c' r`, the minimum falls by
+/// `v' (I + P G)^-1 P v`, which needs no inverse of `P` (a zero variance
+/// holds its parameter).
+fn considered_chi2(g: &[f64], v: &[f64], rr: f64, p: &[f64]) -> f64 {
+    use nalgebra::{DMatrix, DVector};
+    let m = v.len();
+    let p = DMatrix::from_row_slice(m, m, p);
+    let lhs = DMatrix::identity(m, m) + &p * DMatrix::from_row_slice(m, m, g);
+    let v = DVector::from_column_slice(v);
+    match lhs.lu().solve(&(&p * &v)) {
         Some(y) => (rr - v.dot(&y)).max(0.0),
         None => rr,
     }
