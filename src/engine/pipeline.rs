@@ -1000,7 +1000,7 @@ impl<'m> Runner<'m> {
             }
         }
         // G = G0 - B' C B = G0 + B' S.
-        let mut g = sums.g.clone();
+        let mut g = sums.g;
         for a in 0..m {
             for k in 0..m {
                 g[a * m + k] += (0..n).map(|j| b(j, a) * sens[j * m + k]).sum::<f64>();
