@@ -239,6 +239,34 @@ fn a_forked_runner_runs_as_a_new_one() {
 }
 
 #[test]
+fn a_runner_that_ran_a_trial_runs_the_next_as_a_new_one() {
+    // A runner keeps the vectors its series kept their samples in (and the
+    // samples a later stage shares) for the next run to fill: the second
+    // of two trials of the whole reference, noise-free targets included,
+    // is that trial on a new runner, to the bit. At a 10 min step, so that
+    // the system-level series are short but still kept whole.
+    use calc::engine::pipeline::{Options, Runner};
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/space_stable_18pos.cal");
+    let m = calc::lang::loader::load_with(&path, &[("dt".into(), "10 min".into())]).result.expect("loads");
+    let targets: Vec<usize> = ["harmonics", "attitude"].iter().map(|s| m.stage(s).expect("stage")).collect();
+    let trial = |k: u64| Options { seed: Some(5), trial: k, targets: targets.clone(), ..Options::default() };
+    let mut used = Runner::new(&m);
+    used.run(&trial(1)).expect("runs");
+    let again = used.run(&trial(2)).expect("runs");
+    let new = Runner::new(&m).run(&trial(2)).expect("runs");
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(again.stages.len(), m.stages.len());
+    assert_eq!(again.stages.len(), new.stages.len());
+    for (a, b) in again.stages.iter().zip(&new.stages) {
+        assert_eq!(bits(&a.values), bits(&b.values), "stage {}", a.stage);
+        assert_eq!(a.target.as_deref().map(bits), b.target.as_deref().map(bits), "stage {}", a.stage);
+        let cov = |s: &calc::engine::pipeline::StageResult| s.covariance.as_ref().map(|c| bits(c.as_slice()));
+        assert_eq!(cov(a), cov(b), "stage {}", a.stage);
+    }
+    assert!(targets.iter().all(|t| again.stages[*t].target.is_some()), "the system-level stages have targets");
+}
+
+#[test]
 fn positions_simulated_into_a_used_table_are_those_of_a_new_one() {
     // A runner simulates each pass's positions into the vectors of an
     // earlier pass's table: whatever it held (more rows, other sizes,

@@ -131,14 +131,17 @@ fn stages_on_one_stream_simulate_it_once() {
     let l = calc::lang::loader::load_str("shared.cal", &text, std::path::Path::new("."));
     let m = l.result.expect("checks");
     // A runner that has run once, as in Monte Carlo: it knows that its
-    // stages are affine and read their samples once.
+    // stages are affine and read their samples once. Measured on a fork
+    // of it (its compiled problems, none of the vectors it keeps for its
+    // next run's samples), so that the peak counts the samples' memory.
     let mut runner = calc::engine::pipeline::Runner::new(&m);
     let mut measure = |stream: bool| {
         let opts = calc::engine::pipeline::Options { stream_series: stream, ..Default::default() };
         runner.run(&opts).expect("runs");
+        let mut fork = runner.fork();
         let base = LIVE.load(Ordering::Relaxed);
         PEAK.store(base, Ordering::Relaxed);
-        let r = runner.run(&opts).expect("runs");
+        let r = fork.run(&opts).expect("runs");
         assert!(r.ok());
         (PEAK.load(Ordering::Relaxed) - base, r)
     };

@@ -60,6 +60,12 @@ pub trait RowSource {
     fn kept_series(&mut self) -> Vec<(SeriesKey, Vec<f64>)> {
         Vec::new()
     }
+    /// The vectors it kept samples in that [`RowSource::kept_series`] did
+    /// not take, for a later series to fill
+    /// ([`SimulatedSeries::with_buffers`]). Empty for any other source.
+    fn buffers(&mut self) -> Vec<Vec<f64>> {
+        Vec::new()
+    }
 }
 
 /// Materialised rows.
@@ -647,6 +653,23 @@ impl SimulatedSeries {
         }
     }
 
+    /// Keeps its samples in vectors an earlier series kept its own in
+    /// ([`RowSource::buffers`], cleared): a series of the same length fills
+    /// them without allocating, and without the page faults of memory new
+    /// to the process (each fault zeroes a page: a Monte Carlo trial of the
+    /// whole reference took 8 MB of new memory for its two kept series).
+    pub fn with_buffers(mut self, spare: &mut Vec<Vec<f64>>) -> SimulatedSeries {
+        for v in [&mut self.kept, &mut self.clean] {
+            if v.capacity() == 0
+                && let Some(mut b) = spare.pop()
+            {
+                b.clear();
+                *v = b;
+            }
+        }
+        self
+    }
+
     /// Reads the measured values another stage's series of the same
     /// [`SeriesKey`] kept ([`RowSource::kept_series`]) instead of simulating
     /// them: the same values.
@@ -684,6 +707,13 @@ impl RowSource for SimulatedSeries {
             out.push((self.key_as(false), std::mem::take(&mut self.clean)));
         }
         out
+    }
+
+    fn buffers(&mut self) -> Vec<Vec<f64>> {
+        [std::mem::take(&mut self.kept), std::mem::take(&mut self.clean)]
+            .into_iter()
+            .filter(|v| v.capacity() > 0)
+            .collect()
     }
 
     fn label(&self, k: usize) -> String {

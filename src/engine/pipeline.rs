@@ -61,6 +61,12 @@ pub struct Options {
     /// simulating them again); with this, the memory of a run does not
     /// depend on the series' length at all.
     pub stream_series: bool,
+    /// Leave out the sums of the raw (unweighted) residuals where they
+    /// cost a second factor of every row: a stage affine in its unknowns
+    /// does not evaluate its estimate again, and keeps a factor of its raw
+    /// rows for the residual RMS a report shows. Its RMS is then NaN.
+    /// Monte Carlo trials, which report no residuals, set it.
+    pub no_raw_sums: bool,
 }
 
 /// A callback told each stage as it starts; none by default.
@@ -197,11 +203,18 @@ pub struct Runner<'m> {
     /// Tables of simulated positions a pass is done with, whose vectors
     /// the next simulated positions reuse.
     spare_tables: Vec<Table>,
+    /// Vectors simulated series kept their samples in, for the next series
+    /// to fill; at most [`SPARE_SERIES`].
+    spare_series: Vec<Vec<f64>>,
 }
 
 /// The most series a runner keeps for later stages (each at most
 /// [`crate::engine::data::KEPT_BYTES`]).
 const SHARED_SERIES: usize = 2;
+
+/// The most vectors of series samples a runner keeps for reuse: a stage's
+/// noisy samples and those of its noise-free target.
+const SPARE_SERIES: usize = 2;
 
 impl<'m> Runner<'m> {
     /// A runner with this one's compiled problems and simulation tapes and
@@ -228,6 +241,14 @@ impl<'m> Runner<'m> {
             clean: HashMap::new(),
             shared_series: Vec::new(),
             spare_tables: Vec::new(),
+            spare_series: Vec::new(),
+        }
+    }
+
+    /// Keeps `v` for a later series to fill, if there is room.
+    fn recycle(&mut self, v: Vec<f64>) {
+        if self.spare_series.len() < SPARE_SERIES {
+            self.spare_series.push(v);
         }
     }
 
@@ -382,7 +403,9 @@ impl<'m> Runner<'m> {
         }
         let mut results: Vec<StageResult> = Vec::new();
         let mut warnings: Vec<Diagnostic> = Vec::new();
-        self.shared_series.clear();
+        for (_, v) in std::mem::take(&mut self.shared_series) {
+            self.recycle(v);
+        }
         let mut offsets = vec![0.0; model.controls.len()];
         let mut truth_shift = vec![0.0; model.slots.len()];
         let last = opts.last.unwrap_or(model.stages.len() - 1);
@@ -497,7 +520,15 @@ impl<'m> Runner<'m> {
                 offsets: offsets.to_vec(),
                 noisy: !opts.noise_free,
             };
-            let ctx = SolveCtx { si, free: &free, gauge: &gauge, scales: &scales, estimates: &estimates, results };
+            let ctx = SolveCtx {
+                si,
+                free: &free,
+                gauge: &gauge,
+                scales: &scales,
+                estimates: &estimates,
+                results,
+                no_raw_sums: opts.no_raw_sums,
+            };
             let mut choice_aggregates = None;
             // The positions simulated for this pass, in the vectors of an
             // earlier pass's (given back below).
@@ -557,6 +588,7 @@ impl<'m> Runner<'m> {
                                 && matches!(stage.solver.kind(), SolverKind::Lsq | SolverKind::Kalman)
                                 && self.problems.get(&si).is_some_and(|p| p.is_affine());
                             let series = if opts.stream_series || once { series.streaming() } else { series };
+                            let series = series.with_buffers(&mut self.spare_series);
                             // The noise-free target that follows simulates the
                             // values the noise is added to: keep them for it.
                             let clean = target_follows && !opts.stream_series;
@@ -607,18 +639,29 @@ impl<'m> Runner<'m> {
             covariance = report.covariance.clone().and_then(Matrix::square);
             let kept = if opts.keep_rows { Some(collect_rows(stage, rows.as_mut())?) } else { None };
             if shared_later || target_follows {
-                // The noisy samples only for a later stage.
-                for (key, kept) in rows.kept_series().into_iter().filter(|(k, _)| shared_later || !k.is_noisy()) {
-                    self.shared_series.retain(|(k, _)| *k != key);
+                for (key, kept) in rows.kept_series() {
+                    // The noisy samples only for a later stage.
+                    if !shared_later && key.is_noisy() {
+                        self.recycle(kept);
+                        continue;
+                    }
+                    if let Some(at) = self.shared_series.iter().position(|(k, _)| *k == key) {
+                        let (_, v) = self.shared_series.remove(at);
+                        self.recycle(v);
+                    }
                     // At most two (a stage's noisy samples and those of its
                     // noise-free target, for the next stage's two runs):
                     // memory stays bounded whatever `repeat` makes of the
                     // passes.
                     if self.shared_series.len() == SHARED_SERIES {
-                        self.shared_series.remove(0);
+                        let (_, v) = self.shared_series.remove(0);
+                        self.recycle(v);
                     }
                     self.shared_series.push((key, kept));
                 }
+            }
+            for v in rows.buffers() {
+                self.recycle(v);
             }
             drop(rows);
             if let Some(t) = positions.take() {
@@ -823,6 +866,7 @@ impl<'m> Runner<'m> {
         }
         let problem = self.problems.get_mut(&ctx.si).expect("just inserted");
         problem.set_point(values);
+        problem.raw_sums = !ctx.no_raw_sums;
         problem.priors.clear();
         problem.estimates = ctx.estimates.to_vec();
         problem.aggregator = aggregator;
@@ -1357,6 +1401,8 @@ struct SolveCtx<'a> {
     scales: &'a [f64],
     estimates: &'a [(usize, Slot, f64)],
     results: &'a [StageResult],
+    /// [`Options::no_raw_sums`].
+    no_raw_sums: bool,
 }
 
 /// The rows of a stage on intervals: each interval's mean, or with `take`

@@ -89,7 +89,8 @@ pub struct WhiteRows<'a> {
     pub prior: bool,
     /// Each row's raw residual (SI, before whitening), its raw Jacobian
     /// row-major like `j`, and the group it counts in: filled only by
-    /// [`Problem::evaluate_raw`], empty otherwise and for priors.
+    /// [`Problem::evaluate_raw`] (the raw residuals and Jacobian only where
+    /// [`Problem::raw_sums`] is set), empty otherwise and for priors.
     pub raw_r: &'a [f64],
     pub raw_j: &'a [f64],
     pub group: &'a [usize],
@@ -140,6 +141,11 @@ pub struct Problem {
     affine: bool,
     /// [`Problem::evaluate_raw`] is running: rows carry `raw` as well.
     with_raw: bool,
+    /// Whether a solve of this problem wants the sums of its raw
+    /// residuals where they need rows of their own
+    /// ([`Problem::evaluate_raw`]; `Options::no_raw_sums` in the
+    /// pipeline). Set for every solve; on by default.
+    pub raw_sums: bool,
     raw: RawRows,
     /// Per-row scratch for the whitening (no allocation per row).
     scratch: Scratch,
@@ -178,6 +184,7 @@ impl Clone for Problem {
             wc: Vec::new(),
             affine: self.affine,
             with_raw: false,
+            raw_sums: true,
             raw: RawRows::default(),
             scratch: Scratch::default(),
         }
@@ -204,9 +211,14 @@ impl RawRows {
         WhiteRows { r, j, c, prior: false, raw_r: &self.r, raw_j: &self.j, group: &self.group }
     }
 
-    fn push(&mut self, out: &[f64], jac: &[f64], comp: usize, ncols: usize, n: usize, group: usize) {
-        self.r.push(out[comp]);
-        self.j.extend_from_slice(&jac[comp * ncols..comp * ncols + n]);
+    /// The row of component `comp` in `group`; its raw residual and
+    /// Jacobian only if `values`.
+    #[allow(clippy::too_many_arguments)]
+    fn push(&mut self, out: &[f64], jac: &[f64], comp: usize, ncols: usize, n: usize, group: usize, values: bool) {
+        if values {
+            self.r.push(out[comp]);
+            self.j.extend_from_slice(&jac[comp * ncols..comp * ncols + n]);
+        }
         self.group.push(group);
     }
 }
@@ -225,6 +237,8 @@ struct Scratch {
     keep: Vec<bool>,
     /// The largest variance in each one's observation.
     scale: Vec<f64>,
+    /// The row's standard deviations of the data inputs.
+    sd: Vec<f64>,
 }
 
 impl Problem {
@@ -341,6 +355,7 @@ impl Problem {
             wc: Vec::new(),
             affine,
             with_raw: false,
+            raw_sums: true,
             raw: RawRows::default(),
             scratch: Scratch::default(),
         };
@@ -581,7 +596,7 @@ impl Problem {
                     self.raw.clear();
                     if self.with_raw {
                         for c in &sc.comps {
-                            self.raw.push(out, jac, *c, ncols, n, gi);
+                            self.raw.push(out, jac, *c, ncols, n, gi, self.raw_sums);
                         }
                     }
                     sink(self.raw.with_white(&self.wr, &self.wj, &self.wc));
@@ -603,13 +618,14 @@ impl Problem {
                 cov.clear();
                 cov.resize(l * l, 0.0);
                 let first_agg = nx + nd + ne;
+                sc.sd.clear();
+                sc.sd.extend(data_sigmas(&self.data_cols, &row.sigma));
                 for (a, ra) in joint.iter().enumerate() {
                     for (b, rb) in joint.iter().enumerate().take(a + 1) {
-                        let mut c = induced_covariance(
+                        let mut c = induced(
                             &jac[ra * ncols + nx..ra * ncols + nx + nd + ne],
                             &jac[rb * ncols + nx..rb * ncols + nx + nd + ne],
-                            &self.data_cols,
-                            &row.sigma,
+                            &sc.sd,
                             &est_cov,
                         );
                         if let Some(ag) = &self.aggregator {
@@ -703,7 +719,7 @@ impl Problem {
                     sums[*gi].chi2 += self.wr[k] * self.wr[k];
                     sums[*gi].count += 1;
                     if self.with_raw {
-                        self.raw.push(out, jac, *comp, ncols, n, *gi);
+                        self.raw.push(out, jac, *comp, ncols, n, *gi, self.raw_sums);
                     }
                 }
                 if !finite(&self.wr, &self.wj) {
@@ -808,13 +824,25 @@ pub fn estimate_covariance(est_cols: &[(usize, Slot)], stages: &[(usize, Vec<Slo
 /// to the data inputs (`data_cols` index `sigma`, the row's standard
 /// deviations), then the estimate inputs (covariance `est_cov`).
 pub fn induced_covariance(ja: &[f64], jb: &[f64], data_cols: &[usize], sigma: &[f64], est_cov: &[f64]) -> f64 {
-    let nd = data_cols.len();
+    let sd: Vec<f64> = data_sigmas(data_cols, sigma).collect();
+    induced(ja, jb, &sd, est_cov)
+}
+
+/// The standard deviations of the data inputs `data_cols` among a row's
+/// `sigma` (NaN where it has none).
+fn data_sigmas<'a>(data_cols: &'a [usize], sigma: &'a [f64]) -> impl Iterator<Item = f64> + 'a {
+    data_cols.iter().map(|idx| sigma.get(*idx).copied().unwrap_or(f64::NAN))
+}
+
+/// [`induced_covariance`] with the data inputs' standard deviations `sd`
+/// looked up already (once per row, not once per pair of components).
+#[inline(always)]
+fn induced(ja: &[f64], jb: &[f64], sd: &[f64], est_cov: &[f64]) -> f64 {
+    let nd = sd.len();
     let ne = ja.len() - nd;
     let mut c = 0.0;
-    for (d, idx) in data_cols.iter().enumerate() {
-        let (da, db) = (ja[d], jb[d]);
-        if da != 0.0 && db != 0.0 {
-            let sd = sigma.get(*idx).copied().unwrap_or(f64::NAN);
+    for ((da, db), sd) in ja[..nd].iter().zip(&jb[..nd]).zip(sd) {
+        if *da != 0.0 && *db != 0.0 {
             c += da * db * sd * sd;
         }
     }
@@ -1006,6 +1034,10 @@ pub fn cholesky_semidefinite(a: &[f64], n: usize, scale: &[f64], l: &mut Vec<f64
 /// positive; with it, small ones are dropped as [`cholesky_semidefinite`]
 /// says.
 fn factor(a: &[f64], n: usize, scale: Option<&[f64]>, l: &mut Vec<f64>, keep: &mut Vec<bool>) -> bool {
+    if n <= 2 { factor_small(a, n, scale, l, keep) } else { factor_general(a, n, scale, l, keep) }
+}
+
+fn factor_general(a: &[f64], n: usize, scale: Option<&[f64]>, l: &mut Vec<f64>, keep: &mut Vec<bool>) -> bool {
     l.clear();
     l.resize(n * n, 0.0);
     keep.clear();
@@ -1039,6 +1071,56 @@ fn factor(a: &[f64], n: usize, scale: Option<&[f64]>, l: &mut Vec<f64>, keep: &m
     keep.iter().any(|k| *k) || n == 0
 }
 
+/// [`factor`] of a 1 x 1 or 2 x 2 matrix (an observation of one or two
+/// components weighted together, once per row of a time series) written
+/// out: the same operations in the same order, so the same bits, without
+/// the loops' and the vectors' overhead (a third of the whitening of a
+/// two-component row). `small_factors_are_the_general_ones` checks it.
+fn factor_small(a: &[f64], n: usize, scale: Option<&[f64]>, l: &mut Vec<f64>, keep: &mut Vec<bool>) -> bool {
+    debug_assert!(n <= 2);
+    // Whether to keep pivot `s` of component `i`; `None`: not (semi)definite.
+    let pivot = |s: f64, i: usize| match scale {
+        Some(sc) => semidefinite_pivot(s, sc[i]),
+        None => (s.is_finite() && s > 0.0).then_some(true),
+    };
+    let root = |s: f64, kept: bool| if kept { s.sqrt() } else { 1.0 };
+    l.clear();
+    keep.clear();
+    match n {
+        0 => true,
+        1 => match pivot(a[0], 0) {
+            None => {
+                l.push(0.0);
+                keep.push(true);
+                false
+            }
+            Some(k0) => {
+                l.push(root(a[0], k0));
+                keep.push(k0);
+                k0
+            }
+        },
+        _ => {
+            let Some(k0) = pivot(a[0], 0) else {
+                l.extend([0.0; 4]);
+                keep.extend([true, true]);
+                return false;
+            };
+            let l00 = root(a[0], k0);
+            let l10 = if k0 { a[2] / l00 } else { 0.0 };
+            let s = a[3] - l10 * l10;
+            let Some(k1) = pivot(s, 1) else {
+                l.extend([l00, 0.0, l10, 0.0]);
+                keep.extend([k0, true]);
+                return false;
+            };
+            l.extend([l00, 0.0, l10, root(s, k1)]);
+            keep.extend([k0, k1]);
+            k0 || k1
+        }
+    }
+}
+
 /// A pivot `s` of [`cholesky_semidefinite`] for a component whose
 /// observation's largest variance is `scale`: `Some(true)` to keep it,
 /// `Some(false)` where the others determine it (below `DETERMINED` times
@@ -1058,6 +1140,29 @@ fn finite(wr: &[f64], wj: &[f64]) -> bool {
 
 /// Solves `L Y = B` in place for `B` with `cols` columns (row-major).
 fn forward_solve(l: &[f64], n: usize, b: &mut [f64], cols: usize) {
+    if n == 2 {
+        // Both rows in one sweep over the columns: each entry takes the
+        // same operations as below, in the same order.
+        let (d0, l10, d1) = (l[0], l[2], l[3]);
+        let (b0, b1) = b[..2 * cols].split_at_mut(cols);
+        if l10 != 0.0 {
+            for (x0, x1) in b0.iter_mut().zip(b1.iter_mut()) {
+                *x0 /= d0;
+                *x1 -= l10 * *x0;
+                *x1 /= d1;
+            }
+        } else {
+            for (x0, x1) in b0.iter_mut().zip(b1.iter_mut()) {
+                *x0 /= d0;
+                *x1 /= d1;
+            }
+        }
+    } else {
+        forward_solve_general(l, n, b, cols);
+    }
+}
+
+fn forward_solve_general(l: &[f64], n: usize, b: &mut [f64], cols: usize) {
     for i in 0..n {
         let (done, rest) = b.split_at_mut(i * cols);
         let bi = &mut rest[..cols];
@@ -1135,4 +1240,77 @@ fn linear_constraints(
         out.push(LinearConstraint { a: g0, c: c0, kind: c.kind });
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Entries that reach every branch of the factor: ordinary values,
+    /// zeros of both signs, tiny and huge ones, negatives and NaN.
+    fn entry() -> impl Strategy<Value = f64> {
+        prop_oneof![
+            4 => -2.0..2.0f64,
+            1 => Just(0.0),
+            1 => Just(-0.0),
+            1 => Just(1e-300),
+            1 => Just(1e300),
+            1 => Just(f64::NAN),
+            1 => -1e-5..1e-5f64,
+        ]
+    }
+
+    fn bits(v: &[f64]) -> Vec<u64> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    proptest! {
+        // The written-out factor of one or two components is the loops'
+        // one, to the bit, in what it returns, its factor and which
+        // components it keeps (with and without a scale, on matrices that
+        // are and are not semidefinite: a near-singular pair is built as
+        // a v v' plus a small diagonal).
+        #[test]
+        fn small_factors_are_the_general_ones(
+            n in 0usize..=2,
+            e in proptest::collection::vec(entry(), 4),
+            v in proptest::collection::vec(-2.0..2.0f64, 2),
+            singular in any::<bool>(),
+            scale in proptest::option::of(proptest::collection::vec(prop_oneof![0.0..4.0f64, Just(0.0), Just(f64::NAN)], 2)),
+        ) {
+            let a: Vec<f64> = match (n, singular) {
+                (2, true) => vec![v[0] * v[0] + e[0].abs() * 1e-6, v[0] * v[1], v[0] * v[1], v[1] * v[1] + e[3].abs() * 1e-6],
+                (2, false) => vec![e[0], e[1], e[1], e[3]],
+                _ => e[..n * n].to_vec(),
+            };
+            let sc = scale.as_deref();
+            let (mut l1, mut k1, mut l2, mut k2) = (vec![7.0; 3], vec![false; 5], Vec::new(), Vec::new());
+            let small = factor_small(&a, n, sc, &mut l1, &mut k1);
+            let general = factor_general(&a, n, sc, &mut l2, &mut k2);
+            prop_assert_eq!(small, general);
+            prop_assert_eq!(bits(&l1), bits(&l2));
+            prop_assert_eq!(k1, k2);
+        }
+
+        // Two rows solved in one sweep over the columns are the row by row
+        // solve's, to the bit, with and without an off-diagonal entry.
+        #[test]
+        fn two_rows_solve_as_the_general_solve(
+            l in proptest::collection::vec(entry(), 4),
+            zero_off in any::<bool>(),
+            b in proptest::collection::vec(entry(), 0..24),
+        ) {
+            let cols = b.len() / 2;
+            let mut l = l;
+            l[1] = 0.0;
+            if zero_off {
+                l[2] = 0.0;
+            }
+            let (mut b1, mut b2) = (b[..2 * cols].to_vec(), b[..2 * cols].to_vec());
+            forward_solve(&l, 2, &mut b1, cols);
+            forward_solve_general(&l, 2, &mut b2, cols);
+            prop_assert_eq!(bits(&b1), bits(&b2));
+        }
+    }
 }

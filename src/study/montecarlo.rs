@@ -131,7 +131,8 @@ pub fn run_part(model: &Model, opts: &McOptions, shard: Shard) -> Result<McPart,
         .with_help("`calc run` reports the sigmas and correlations of a stage on recorded data"));
     }
     let n_stages = last + 1;
-    let base = Options { seed: opts.seed, last: Some(last), ..Options::default() };
+    // Trials report no residuals: no second factor of the raw rows.
+    let base = Options { seed: opts.seed, last: Some(last), no_raw_sums: true, ..Options::default() };
     let mut first = Runner::new(model);
     let ideal = first.run(&Options { noise_free: true, ..base.clone() })?;
     if let Some(s) = ideal.stages.iter().find(|s| s.status == crate::engine::solve::Status::PoorFit) {

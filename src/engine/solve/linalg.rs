@@ -34,6 +34,33 @@ pub struct Accumulator {
 
 const BLOCK: usize = 512;
 
+thread_local! {
+    /// The row buffer and column copy of accumulators dropped on this
+    /// thread, for the next one: a solve makes an accumulator per
+    /// evaluation, and a new zeroed column copy each time took about 2% of
+    /// a device-level Monte Carlo trial. The column copy keeps its length
+    /// and old values, which a flush overwrites before it reads them.
+    static SPARE: std::cell::RefCell<Vec<Vec<f64>>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The most vectors [`SPARE`] keeps (two accumulators' worth).
+const SPARES: usize = 4;
+
+impl Drop for Accumulator {
+    fn drop(&mut self) {
+        let (buf, cols) = (std::mem::take(&mut self.buf), std::mem::take(&mut self.cols));
+        // A thread being torn down has no pool left: the vectors are freed.
+        let _ = SPARE.try_with(|s| {
+            let mut s = s.borrow_mut();
+            for v in [cols, buf] {
+                if v.capacity() > 0 && s.len() < SPARES {
+                    s.push(v);
+                }
+            }
+        });
+    }
+}
+
 /// The factor of a finished accumulation: `min |J x + r|^2` is
 /// `min |R x + z|^2 + rho^2`.
 #[derive(Debug, Clone)]
@@ -187,16 +214,12 @@ impl Factor {
 
 impl Accumulator {
     pub fn new(n: usize) -> Accumulator {
-        Accumulator {
-            n,
-            r: vec![0.0; (n + 1) * (n + 1)],
-            buf: Vec::new(),
-            buf_rows: 0,
-            cols: Vec::new(),
-            cost: 0.0,
-            rows: 0,
-            data: None,
-        }
+        let (mut buf, cols) = SPARE.with(|s| {
+            let mut s = s.borrow_mut();
+            (s.pop().unwrap_or_default(), s.pop().unwrap_or_default())
+        });
+        buf.clear();
+        Accumulator { n, r: vec![0.0; (n + 1) * (n + 1)], buf, buf_rows: 0, cols, cost: 0.0, rows: 0, data: None }
     }
 
     /// The rows so far are the data's, the rest priors: the factor of the
@@ -337,7 +360,7 @@ impl Accumulator {
         let r = self.leading();
         let z = (0..n).map(|i| self.r[i * w + n]).collect();
         let rho = self.r[n * w + n].abs();
-        Factor { n, r, z, cost: self.cost, rho, rows: self.rows, data: self.data, carried: None }
+        Factor { n, r, z, cost: self.cost, rho, rows: self.rows, data: self.data.take(), carried: None }
     }
 }
 

@@ -18,14 +18,16 @@ use crate::engine::problem::{GroupSums, Problem, WhiteRows};
 pub(crate) struct Linear {
     x0: Vec<f64>,
     /// Per data group: its whitened rows' factor, its raw rows' factor
-    /// and its count.
-    groups: Vec<(Accumulator, Accumulator, usize)>,
+    /// (unless the problem keeps no raw sums, [`Problem::raw_sums`]) and
+    /// its count.
+    groups: Vec<(Accumulator, Option<Accumulator>, usize)>,
 }
 
 impl Linear {
     pub fn new(p: &Problem, x0: &[f64]) -> Linear {
         let n = p.n_free();
-        let groups = (0..p.groups.len()).map(|_| (Accumulator::new(n), Accumulator::new(n), 0)).collect();
+        let groups =
+            (0..p.groups.len()).map(|_| (Accumulator::new(n), p.raw_sums.then(|| Accumulator::new(n)), 0)).collect();
         Linear { x0: x0.to_vec(), groups }
     }
 
@@ -35,13 +37,15 @@ impl Linear {
         for (i, g) in w.group.iter().enumerate() {
             let (white, raw, count) = &mut self.groups[*g];
             white.push(&w.j[i * n..(i + 1) * n], w.r[i]);
-            raw.push(&w.raw_j[i * n..(i + 1) * n], w.raw_r[i]);
+            if let Some(raw) = raw {
+                raw.push(&w.raw_j[i * n..(i + 1) * n], w.raw_r[i]);
+            }
             *count += 1;
         }
     }
 
     pub fn finish(self) -> LinearSums {
-        let groups = self.groups.into_iter().map(|(w, r, c)| (w.finish(), r.finish(), c)).collect();
+        let groups = self.groups.into_iter().map(|(w, r, c)| (w.finish(), r.map(Accumulator::finish), c)).collect();
         LinearSums { x0: self.x0, groups }
     }
 }
@@ -49,7 +53,7 @@ impl Linear {
 /// The finished [`Linear`].
 pub(crate) struct LinearSums {
     x0: Vec<f64>,
-    groups: Vec<(Factor, Factor, usize)>,
+    groups: Vec<(Factor, Option<Factor>, usize)>,
 }
 
 impl LinearSums {
@@ -59,7 +63,11 @@ impl LinearSums {
         let mut sums: Vec<GroupSums> = self
             .groups
             .iter()
-            .map(|(white, raw, count)| GroupSums { chi2: white.cost_at(&dx), raw2: raw.cost_at(&dx), count: *count })
+            .map(|(white, raw, count)| GroupSums {
+                chi2: white.cost_at(&dx),
+                raw2: raw.as_ref().map_or(f64::NAN, |r| r.cost_at(&dx)),
+                count: *count,
+            })
             .collect();
         sums.push(p.prior_sums(x));
         sums
