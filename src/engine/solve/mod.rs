@@ -383,27 +383,10 @@ impl Triangular {
         if (0..n).any(|i| !(r[i * n + i].is_finite() && r[i * n + i] != 0.0)) {
             return None;
         }
-        // Solve R X = I row by row from the bottom (X upper triangular):
-        // row i of X is (e_i - sum_k>i r_ik X_k) / r_ii, whole rows at a
-        // time so that the sums run along contiguous memory.
-        let mut rinv = vec![0.0; n * n];
-        for i in (0..n).rev() {
-            let (head, below) = rinv.split_at_mut((i + 1) * n);
-            let xi = &mut head[i * n..];
-            for k in i + 1..n {
-                let rik = r[i * n + k];
-                if rik != 0.0 {
-                    for (x, y) in xi[k..].iter_mut().zip(&below[(k - i - 1) * n + k..(k - i) * n]) {
-                        *x -= rik * y;
-                    }
-                }
-            }
-            let d = 1.0 / r[i * n + i];
-            xi[i] = d;
-            for x in xi[i + 1..].iter_mut() {
-                *x *= d;
-            }
-        }
+        // Solve R X = I (X upper triangular), in fixed lanes where they
+        // give the same bits.
+        let rinv =
+            if n <= PADDED && r.iter().all(|v| v.is_finite()) { inverse_padded(r, n) } else { inverse_rows(r, n) };
         let t = Triangular { n, rinv };
         // |R~^-1|_F^2 = sum_i d_i^2 var_i, d_i the column norms of R.
         let frob2: f64 = t
@@ -440,6 +423,71 @@ impl Triangular {
         }
         c
     }
+}
+
+/// The widest factor [`inverse_padded`] takes: rows of 16 lanes.
+const PADDED: usize = 16;
+
+/// `R^-1` row by row from the bottom: row i of X is
+/// `(e_i - sum_k>i r_ik X_k) / r_ii`, whole rows at a time so that the
+/// sums run along contiguous memory, each update over the columns from k.
+/// (Inlined, as [`inverse_padded`], into [`Triangular::new`]'s AVX2 build.)
+#[inline(always)]
+fn inverse_rows(r: &[f64], n: usize) -> Vec<f64> {
+    let mut rinv = vec![0.0; n * n];
+    for i in (0..n).rev() {
+        let (head, below) = rinv.split_at_mut((i + 1) * n);
+        let xi = &mut head[i * n..];
+        for k in i + 1..n {
+            let rik = r[i * n + k];
+            if rik != 0.0 {
+                for (x, y) in xi[k..].iter_mut().zip(&below[(k - i - 1) * n + k..(k - i) * n]) {
+                    *x -= rik * y;
+                }
+            }
+        }
+        let d = 1.0 / r[i * n + i];
+        xi[i] = d;
+        for x in xi[i + 1..].iter_mut() {
+            *x *= d;
+        }
+    }
+    rinv
+}
+
+/// [`inverse_rows`] with every row of X held in [`PADDED`] lanes and each
+/// update over all of them: fixed-width vector arithmetic in place of
+/// loops a few columns long (a fifth of the time of the loops at 15
+/// columns). The same bits, for a finite `R`: the lanes left of column k
+/// take `r_ik * 0`, and an entry that is never `-0` (a sum from `+0` of
+/// finite terms, rounded to nearest, is not) is unchanged by subtracting
+/// a zero (`inverses_in_lanes_are_those_of_the_rows` checks it).
+#[inline(always)]
+fn inverse_padded(r: &[f64], n: usize) -> Vec<f64> {
+    debug_assert!(n <= PADDED);
+    let mut x = vec![[0.0f64; PADDED]; n];
+    for i in (0..n).rev() {
+        let (head, below) = x.split_at_mut(i + 1);
+        let xi = &mut head[i];
+        for (k, xk) in (i + 1..n).zip(below.iter()) {
+            let rik = r[i * n + k];
+            if rik != 0.0 {
+                for (a, b) in xi.iter_mut().zip(xk) {
+                    *a -= rik * b;
+                }
+            }
+        }
+        let d = 1.0 / r[i * n + i];
+        xi[i] = d;
+        for v in xi[i + 1..n].iter_mut() {
+            *v *= d;
+        }
+    }
+    let mut rinv = Vec::with_capacity(n * n);
+    for row in &x {
+        rinv.extend_from_slice(&row[..n]);
+    }
+    rinv
 }
 
 /// The decrease of the cost the linearisation predicts for `step`:
@@ -520,6 +568,33 @@ pub(crate) fn stopped(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        // The inverse in fixed lanes is the row by row one, to the bit, on
+        // finite triangular factors of every width it takes, with zeros of
+        // both signs above the diagonal (skipped updates, signed zero
+        // products) and entries of very different sizes.
+        #[test]
+        fn inverses_in_lanes_are_those_of_the_rows(
+            n in 0usize..=PADDED,
+            e in proptest::collection::vec(
+                prop_oneof![4 => -3.0..3.0f64, 1 => Just(0.0), 1 => Just(-0.0), 1 => -1e-150..1e-150f64, 1 => -1e150..1e150f64],
+                PADDED * PADDED,
+            ),
+            diag in proptest::collection::vec(prop_oneof![0.1..5.0f64, -5.0..-0.1f64, Just(1e-200), Just(-1e200)], PADDED),
+        ) {
+            let mut r = vec![0.0; n * n];
+            for i in 0..n {
+                r[i * n + i] = diag[i];
+                for k in i + 1..n {
+                    r[i * n + k] = e[i * PADDED + k];
+                }
+            }
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            prop_assert_eq!(bits(&inverse_padded(&r, n)), bits(&inverse_rows(&r, n)));
+        }
+    }
 
     /// The rank without the singular vectors is the rank with them: full
     /// (the certificate), one short (a zero row and a repeated column:

@@ -271,19 +271,26 @@ impl Plan {
         }
         self.prelude(ws, shared);
         let per = rows.div_ceil(rows.div_ceil(MAX_ROWS));
+        // The chunks of one call share the prelude's values: the first
+        // chunk of each width broadcasts them into its lanes, the later
+        // ones of that width find them there (no chunk writes them).
+        let mut filled = 0;
         for r in (0..rows).step_by(per) {
             let n = per.min(rows - r);
             let (i, o, j) =
                 (&inputs[r * ni..(r + n) * ni], &mut out[r * no..(r + n) * no], &mut jac[r * nj..(r + n) * nj]);
-            match n.div_ceil(B) {
-                1 => self.chunk::<1>(ws, i, n, o, j),
-                2 => self.chunk::<2>(ws, i, n, o, j),
-                3 => self.chunk::<3>(ws, i, n, o, j),
-                4 => self.chunk::<4>(ws, i, n, o, j),
-                5 => self.chunk::<5>(ws, i, n, o, j),
-                6 => self.chunk::<6>(ws, i, n, o, j),
-                7 => self.chunk::<7>(ws, i, n, o, j),
-                _ => self.chunk::<MAX_BLOCKS>(ws, i, n, o, j),
+            let nb = n.div_ceil(B).min(MAX_BLOCKS);
+            let fill = filled != nb;
+            filled = nb;
+            match nb {
+                1 => self.chunk::<1>(ws, i, n, o, j, fill),
+                2 => self.chunk::<2>(ws, i, n, o, j, fill),
+                3 => self.chunk::<3>(ws, i, n, o, j, fill),
+                4 => self.chunk::<4>(ws, i, n, o, j, fill),
+                5 => self.chunk::<5>(ws, i, n, o, j, fill),
+                6 => self.chunk::<6>(ws, i, n, o, j, fill),
+                7 => self.chunk::<7>(ws, i, n, o, j, fill),
+                _ => self.chunk::<MAX_BLOCKS>(ws, i, n, o, j, fill),
             }
         }
     }
@@ -303,14 +310,24 @@ impl Plan {
     }
 
     /// Evaluates `n` rows in registers of `NB` blocks, compiled for AVX2 if
-    /// the CPU has it.
-    fn chunk<const NB: usize>(&self, ws: &mut Workspace, inputs: &[f64], n: usize, out: &mut [f64], jac: &mut [f64]) {
+    /// the CPU has it. With `fill`, the prelude's values the rows read are
+    /// broadcast into the lanes first; without, the last chunk of this
+    /// width, after the same prelude, left them there.
+    fn chunk<const NB: usize>(
+        &self,
+        ws: &mut Workspace,
+        inputs: &[f64],
+        n: usize,
+        out: &mut [f64],
+        jac: &mut [f64],
+        fill: bool,
+    ) {
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2, as just checked.
-            return unsafe { self.chunk_avx2::<NB>(ws, inputs, n, out, jac) };
+            return unsafe { self.chunk_avx2::<NB>(ws, inputs, n, out, jac, fill) };
         }
-        self.chunk_in::<NB>(ws, inputs, n, out, jac)
+        self.chunk_in::<NB>(ws, inputs, n, out, jac, fill)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -322,8 +339,9 @@ impl Plan {
         n: usize,
         out: &mut [f64],
         jac: &mut [f64],
+        fill: bool,
     ) {
-        self.chunk_in::<NB>(ws, inputs, n, out, jac)
+        self.chunk_in::<NB>(ws, inputs, n, out, jac, fill)
     }
 
     #[inline(always)]
@@ -334,6 +352,7 @@ impl Plan {
         n: usize,
         out: &mut [f64],
         jac: &mut [f64],
+        fill: bool,
     ) {
         let mut regs = Regs {
             values: grow::<NB>(&mut ws.values, self.n_values),
@@ -341,8 +360,10 @@ impl Plan {
             tangents: grow::<NB>(&mut ws.tangents, self.n_tangents),
         };
         load_rows(regs.values, &self.row_inputs, inputs, n);
-        for r in &self.frontier {
-            regs.values[*r as usize] = [ws.shared[*r as usize]; NB];
+        if fill {
+            for r in &self.frontier {
+                regs.values[*r as usize] = [ws.shared[*r as usize]; NB];
+            }
         }
         self.values.run(&mut regs, n);
         let no = self.outputs.len();
@@ -801,8 +822,8 @@ mod tests {
         let (mut out, mut jac) = (vec![0.0; 18 * no], vec![0.0; 18 * nj]);
         let (mut out0, mut jac0) = (out.clone(), jac.clone());
         plan.prelude(&mut ws, &[]);
-        plan.chunk::<5>(&mut ws, &inputs, 18, &mut out, &mut jac);
-        plan.chunk_in::<5>(&mut ws, &inputs, 18, &mut out0, &mut jac0);
+        plan.chunk::<5>(&mut ws, &inputs, 18, &mut out, &mut jac, true);
+        plan.chunk_in::<5>(&mut ws, &inputs, 18, &mut out0, &mut jac0, true);
         let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&out), bits(&out0));
         assert_eq!(bits(&jac), bits(&jac0));
