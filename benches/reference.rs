@@ -3,6 +3,8 @@
 //!
 //! * `reference/run` (`calc run`) and `reference/analyze` (`calc analyze`:
 //!   the Cramer-Rao analysis of every stage at the truth);
+//! * `harmonics`: the harmonics stage beside the same stage written out by
+//!   hand, as `calc run` runs it and as a Monte Carlo trial does;
 //! * `time_series/system_level`: the run up to the attitude stage, whose
 //!   time is that of the two system-level stages on 48 h at 1 Hz (172,801
 //!   samples simulated, whitened and factored in one streaming pass per
@@ -163,6 +165,23 @@ fn bench(c: &mut Criterion) {
         "harmonics: calc / hand-written",
         &mut || {
             black_box(run(&model, &upto).expect("runs"));
+        },
+        &mut || {
+            black_box(harmonics::solve(&setup, &truth, &held));
+        },
+        9,
+        1,
+        1,
+    );
+
+    // As a Monte Carlo trial runs the stage: without the factor of the raw
+    // rows (`Options::no_raw_sums`), which only a report's residual RMS
+    // reads and the hand-written pass does not make either.
+    let as_trial = Options { no_raw_sums: true, ..upto.clone() };
+    ratio::interleaved(
+        "harmonics: calc as a trial runs it / hand-written",
+        &mut || {
+            black_box(run(&model, &as_trial).expect("runs"));
         },
         &mut || {
             black_box(harmonics::solve(&setup, &truth, &held));
