@@ -625,7 +625,8 @@ impl Problem {
                         let mut c = induced(
                             &jac[ra * ncols + nx..ra * ncols + nx + nd + ne],
                             &jac[rb * ncols + nx..rb * ncols + nx + nd + ne],
-                            &sc.sd,
+                            sc.sd.iter().copied(),
+                            nd,
                             &est_cov,
                         );
                         if let Some(ag) = &self.aggregator {
@@ -824,8 +825,7 @@ pub fn estimate_covariance(est_cols: &[(usize, Slot)], stages: &[(usize, Vec<Slo
 /// to the data inputs (`data_cols` index `sigma`, the row's standard
 /// deviations), then the estimate inputs (covariance `est_cov`).
 pub fn induced_covariance(ja: &[f64], jb: &[f64], data_cols: &[usize], sigma: &[f64], est_cov: &[f64]) -> f64 {
-    let sd: Vec<f64> = data_sigmas(data_cols, sigma).collect();
-    induced(ja, jb, &sd, est_cov)
+    induced(ja, jb, data_sigmas(data_cols, sigma), data_cols.len(), est_cov)
 }
 
 /// The standard deviations of the data inputs `data_cols` among a row's
@@ -834,11 +834,11 @@ fn data_sigmas<'a>(data_cols: &'a [usize], sigma: &'a [f64]) -> impl Iterator<It
     data_cols.iter().map(|idx| sigma.get(*idx).copied().unwrap_or(f64::NAN))
 }
 
-/// [`induced_covariance`] with the data inputs' standard deviations `sd`
-/// looked up already (once per row, not once per pair of components).
+/// [`induced_covariance`] with the `nd` data inputs' standard deviations
+/// `sd` given (the evaluation looks them up once per row, not once per pair
+/// of components).
 #[inline(always)]
-fn induced(ja: &[f64], jb: &[f64], sd: &[f64], est_cov: &[f64]) -> f64 {
-    let nd = sd.len();
+fn induced(ja: &[f64], jb: &[f64], sd: impl Iterator<Item = f64>, nd: usize, est_cov: &[f64]) -> f64 {
     let ne = ja.len() - nd;
     let mut c = 0.0;
     for ((da, db), sd) in ja[..nd].iter().zip(&jb[..nd]).zip(sd) {
