@@ -2,9 +2,12 @@
 //! coarse and fine stages, simulate and estimate) per second, with one and
 //! with two worker threads.
 //!
-//! `cargo bench --bench mc`; criterion reports the time per batch of
-//! `TRIALS` trials (plus the one noise-free run that sets the bound) and
-//! the throughput in trials/s.
+//! `cargo bench --bench mc`; criterion reports the time per study of
+//! `TRIALS` trials (plus the one noise-free run that sets the bound, the
+//! workers' copies of its runner and the report) and the throughput in
+//! trials/s; `2_threads_2000` is a study ten times as long on two threads,
+//! where that setup is a tenth as large a part (the throughput of a long
+//! study, as `calc mc --trials 20000` runs one).
 
 use calc::study::montecarlo::{McOptions, monte_carlo};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
@@ -32,6 +35,16 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    g.finish();
+    let mut g = c.benchmark_group("mc_device_level_long");
+    g.throughput(Throughput::Elements(10 * TRIALS as u64));
+    g.sample_size(10);
+    g.bench_function("2_threads_2000", |b| {
+        b.iter(|| {
+            let opts = McOptions { trials: 10 * TRIALS, seed: Some(1), threads: Some(2), last, progress: None };
+            monte_carlo(&model, &opts).expect("runs")
+        })
+    });
     g.finish();
 }
 

@@ -4,7 +4,9 @@
 //! * `reference/run` (`calc run`) and `reference/analyze` (`calc analyze`:
 //!   the Cramer-Rao analysis of every stage at the truth);
 //! * `harmonics`: the harmonics stage beside the same stage written out by
-//!   hand, as `calc run` runs it and as a Monte Carlo trial does;
+//!   hand, as `calc run` runs it and as a Monte Carlo trial does, and
+//!   beside the hand-written pass in vector lanes (`hand_written_lanes`:
+//!   the same bits, eight samples at a time);
 //! * `time_series/system_level`: the run up to the attitude stage, whose
 //!   time is that of the two system-level stages on 48 h at 1 Hz (172,801
 //!   samples simulated, whitened and factored in one streaming pass per
@@ -154,11 +156,15 @@ fn bench(c: &mut Criterion) {
             ours.values[*s]
         );
     }
+    // The same pass in vector lanes does the same operations on every
+    // sample: the same bits.
+    assert_eq!(harmonics::solve_lanes(&setup, &truth, &held), harmonics::solve(&setup, &truth, &held));
     let mut g = c.benchmark_group("harmonics");
     g.sample_size(10);
     g.throughput(Throughput::Elements(setup.samples as u64));
     g.bench_function("calc", |b| b.iter(|| black_box(run(&model, &upto).expect("runs"))));
     g.bench_function("hand_written", |b| b.iter(|| black_box(harmonics::solve(&setup, &truth, &held))));
+    g.bench_function("hand_written_lanes", |b| b.iter(|| black_box(harmonics::solve_lanes(&setup, &truth, &held))));
     g.finish();
     ratio::report("harmonics", "calc", "hand_written");
     ratio::interleaved(
@@ -185,6 +191,19 @@ fn bench(c: &mut Criterion) {
         },
         &mut || {
             black_box(harmonics::solve(&setup, &truth, &held));
+        },
+        9,
+        1,
+        1,
+    );
+
+    ratio::interleaved(
+        "harmonics: calc as a trial runs it / hand-written in vector lanes",
+        &mut || {
+            black_box(run(&model, &as_trial).expect("runs"));
+        },
+        &mut || {
+            black_box(harmonics::solve_lanes(&setup, &truth, &held));
         },
         9,
         1,

@@ -60,6 +60,11 @@ impl Matrix {
         &self.data
     }
 
+    /// Every entry, row-major, to change in place.
+    pub fn as_mut_slice(&mut self) -> &mut [f64] {
+        &mut self.data
+    }
+
     /// The diagonal (of the leading square part).
     pub fn diagonal(&self) -> Vec<f64> {
         (0..self.rows.min(self.cols)).map(|i| self.data[i * self.cols + i]).collect()

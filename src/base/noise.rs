@@ -57,7 +57,7 @@ impl Stream {
     /// [`Stream::pair_of`] `k` of `N` rows at once (the same values): the
     /// rows' transforms are independent, so their sines and cosines are
     /// computed in vector lanes and their chains of arithmetic overlap.
-    #[inline]
+    #[inline(always)]
     pub fn pairs_of<const N: usize>(keys: &[u64; N], k: u64) -> [[f64; 2]; N] {
         let (mut r, mut angle) = ([0.0; N], [0.0; N]);
         for l in 0..N {
@@ -72,6 +72,38 @@ impl Stream {
         let (mut s, mut c) = ([0.0; N], [0.0; N]);
         crate::base::trig::sin_cos_lanes(&angle, &mut s, &mut c);
         std::array::from_fn(|l| [r[l] * c[l], r[l] * s[l]])
+    }
+}
+
+/// The normals of one row drawn component by component, as
+/// [`Stream::normal`] gives them: each Box-Muller pair is transformed once
+/// for its two components (a triad's three components cost two transforms,
+/// not three), and the row's key is computed once.
+#[derive(Debug, Clone, Copy)]
+pub struct RowNormals {
+    key: u64,
+    /// The last pair drawn and its index.
+    last: Option<(u64, [f64; 2])>,
+}
+
+impl RowNormals {
+    /// The row whose [`Stream::row_key`] is `key`.
+    pub fn of(key: u64) -> RowNormals {
+        RowNormals { key, last: None }
+    }
+
+    /// [`Stream::normal`] of `component`.
+    pub fn get(&mut self, component: u64) -> f64 {
+        let k = component / 2;
+        let pair = match self.last {
+            Some((at, pair)) if at == k => pair,
+            _ => {
+                let pair = Stream::pair_of(self.key, k);
+                self.last = Some((k, pair));
+                pair
+            }
+        };
+        pair[(component % 2) as usize]
     }
 }
 
@@ -111,6 +143,19 @@ mod tests {
         assert!((x / n).abs() < 0.011);
         assert_eq!(s.normal(42, 1), s.normal(42, 1));
         assert_ne!(s.normal(42, 1), s.normal(42, 2));
+    }
+
+    /// A row's normals drawn in any order of components, repeats included,
+    /// are [`Stream::normal`]'s, bit for bit.
+    #[test]
+    fn row_normals_are_the_stream_normals() {
+        let s = Stream { seed: 5, stage: 1, trial: 3, pass: 0 };
+        for row in [0, 1, 17, 1 << 40] {
+            let mut r = RowNormals::of(Stream::row_key_of(s.key(), row));
+            for c in [0, 1, 2, 2, 5, 4, 3, 0, 9, 8, 8] {
+                assert_eq!(r.get(c).to_bits(), s.normal(row, c).to_bits(), "row {row}, component {c}");
+            }
+        }
     }
 
     /// The sine and cosine branches of one transform are independent

@@ -8,7 +8,7 @@
 //! sample on demand, so that a long time series never sits in memory.
 
 use crate::base::diagnostic::{Diagnostic, Kind};
-use crate::base::noise::Stream;
+use crate::base::noise::{RowNormals, Stream};
 use crate::engine::tape::jac::{Plan, Workspace};
 use crate::engine::tape::{Node, Tape};
 use crate::lang::ir::{Expr, Input, OwnedEnv, Substitution, Val, shared};
@@ -416,6 +416,7 @@ pub fn simulate_schedule_into(
     }
     let mut values = vec![0.0; sched.rows.len() * no];
     sim.eval(&inputs, sched.rows.len(), &mut values);
+    let key = spec.stream.key();
     for (ri, r) in sched.rows.iter().enumerate() {
         let dwell = dwell.or(r.dwell);
         let out = &values[ri * no..(ri + 1) * no];
@@ -445,6 +446,7 @@ pub fn simulate_schedule_into(
             row.sigma.clear();
             row.sigma.resize(layout.width, f64::NAN);
             let mut k = 0;
+            let mut normals = RowNormals::of(Stream::row_key_of(key, row_index));
             for c in &stage.channels {
                 let n = model.channels[*c].len();
                 for j in 0..n {
@@ -452,7 +454,7 @@ pub fn simulate_schedule_into(
                     let mut v = out[k + j];
                     let sig = noise[idx].map(|(s, rate)| s / (rate * per_row).max(1.0).sqrt()).unwrap_or(f64::NAN);
                     if spec.noisy && sig.is_finite() {
-                        v += sig * spec.stream.normal(row_index, idx as u64);
+                        v += sig * normals.get(idx as u64);
                     }
                     row.data[idx] = v;
                     row.sigma[idx] = sig;

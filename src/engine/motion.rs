@@ -12,7 +12,7 @@
 //! during a move and zero during a hold.
 
 use crate::base::diagnostic::{Diagnostic, Kind};
-use crate::base::noise::Stream;
+use crate::base::noise::{RowNormals, Stream};
 use crate::engine::data::ChannelLayout;
 use crate::engine::recording::{MAX_SAMPLES, Samples, sample_sigma};
 use crate::engine::tape::Tape;
@@ -127,6 +127,7 @@ pub fn simulate(model: &Model, r: usize, truth: &[f64], stream: Option<Stream>) 
         return Err(Diagnostic::bug(format!("recording `{}` is not simulated", rec.name)));
     };
     let profile = Profile::new(model, motion.schedule, motion.move_time)?;
+    let stream_key = stream.map(|s| s.key());
     let n = (profile.total * rate).round();
     if n > MAX_SAMPLES as f64 {
         return Err(Diagnostic::error(
@@ -208,13 +209,14 @@ pub fn simulate(model: &Model, r: usize, truth: &[f64], stream: Option<Stream>) 
         }
         tape.eval_f64(&inputs, &mut regs, &mut out);
         let mut o = 0;
+        let mut normals = stream_key.map(|key| RowNormals::of(Stream::row_key_of(key, k as u64)));
         for ((c, cols), sig) in channels.iter_mut().zip(&sigmas) {
             for (j, col) in cols.iter_mut().enumerate() {
                 let mut v = out[o];
-                if let Some(st) = &stream
+                if let Some(normals) = &mut normals
                     && sig[j] > 0.0
                 {
-                    v += sig[j] * st.normal(k as u64, (layout.offsets[*c] + j) as u64);
+                    v += sig[j] * normals.get((layout.offsets[*c] + j) as u64);
                 }
                 col.push(v);
                 o += 1;

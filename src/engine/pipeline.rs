@@ -1033,37 +1033,40 @@ impl<'m> Runner<'m> {
         let unscale = report.variance_factor.map_or(1.0, |f| if f > 0.0 { 1.0 / f } else { 1.0 });
         // The products of a few small matrices (n by m, m by m), written
         // out: nalgebra's general ones cost ten times their arithmetic here.
-        let b = |j: usize, k: usize| sums.b_cols[k * n + j];
+        // Each sum runs over slices in index order (the order of the sums
+        // as first written with index closures, so the same bits, without
+        // a bounds check per term).
+        let b_col = |k: usize| &sums.b_cols[k * n..(k + 1) * n];
         // S = -C B (n by m), the estimates' sensitivity to the considered
         // parameters.
         let mut sens = vec![0.0; n * m];
-        for i in 0..n {
-            let ci = &cov[i * n..(i + 1) * n];
-            for k in 0..m {
-                sens[i * m + k] = -unscale * ci.iter().enumerate().map(|(j, c)| c * b(j, k)).sum::<f64>();
+        for (ci, si) in cov.as_slice().chunks_exact(n).zip(sens.chunks_exact_mut(m)) {
+            for (k, s) in si.iter_mut().enumerate() {
+                *s = -unscale * ci.iter().zip(b_col(k)).map(|(c, b)| c * b).sum::<f64>();
             }
         }
         // G = G0 - B' C B = G0 + B' S.
         let mut g = sums.g;
-        for a in 0..m {
-            for k in 0..m {
-                g[a * m + k] += (0..n).map(|j| b(j, a) * sens[j * m + k]).sum::<f64>();
+        for (a, ga) in g.chunks_exact_mut(m).enumerate() {
+            for (k, gk) in ga.iter_mut().enumerate() {
+                *gk += b_col(a).iter().zip(sens[k..].iter().step_by(m)).map(|(b, s)| b * s).sum::<f64>();
             }
         }
         let chi2 = considered_chi2(&g, &sums.v, sums.rr, &p);
         // C += S P S'.
         let mut sp = vec![0.0; n * m];
-        for i in 0..n {
-            for k in 0..m {
-                sp[i * m + k] = (0..m).map(|l| sens[i * m + l] * p[l * m + k]).sum::<f64>();
+        for (si, spi) in sens.chunks_exact(m).zip(sp.chunks_exact_mut(m)) {
+            for (k, x) in spi.iter_mut().enumerate() {
+                *x = si.iter().zip(p[k..].iter().step_by(m)).map(|(s, p)| s * p).sum::<f64>();
             }
         }
         let mut added = vec![0.0; n * n];
-        for i in 0..n {
-            for j in 0..n {
-                let a: f64 = (0..m).map(|k| sp[i * m + k] * sens[j * m + k]).sum();
-                added[i * n + j] = a;
-                cov[i * n + j] += a;
+        for ((spi, ai), ci) in
+            sp.chunks_exact(m).zip(added.chunks_exact_mut(n)).zip(cov.as_mut_slice().chunks_exact_mut(n))
+        {
+            for ((sj, a), c) in sens.chunks_exact(m).zip(ai.iter_mut()).zip(ci.iter_mut()) {
+                *a = spi.iter().zip(sj).map(|(x, y)| x * y).sum::<f64>();
+                *c += *a;
             }
         }
         Ok((chi2, added))

@@ -239,6 +239,68 @@ struct Scratch {
     scale: Vec<f64>,
     /// The row's standard deviations of the data inputs.
     sd: Vec<f64>,
+    /// An evaluation's inputs the same in every row, and the tape inputs
+    /// each row supplies.
+    shared: Vec<f64>,
+    varying: Vec<Input>,
+    /// Per pair of `joint` components (a, then b <= a), the columns
+    /// through which they can covary ([`PairCols`]).
+    pairs: Vec<PairCols>,
+}
+
+/// The data and estimate columns through which two jointly weighted
+/// components can covary: the data columns both derivatives can be nonzero
+/// in, and the estimate columns each can be nonzero in (both empty when
+/// either is). An entry the plan never writes ([`Plan::structure`]) is zero
+/// in every row, and [`induced`] skips zero products, so summing over these
+/// columns alone makes the same additions in the same order.
+#[derive(Debug, Clone, Default)]
+struct PairCols {
+    data: Vec<usize>,
+    est_a: Vec<usize>,
+    est_b: Vec<usize>,
+}
+
+impl PairCols {
+    /// The columns of components `ra` and `rb` in a plan whose rows have
+    /// `ncols` columns, of which the `nd` data and `ne` estimate columns
+    /// start at `nx`, and can be nonzero where `structure` holds.
+    fn of(structure: &[bool], ncols: usize, nx: usize, nd: usize, ne: usize, ra: usize, rb: usize) -> PairCols {
+        let can = |r: usize, col: usize| structure[r * ncols + nx + col];
+        let data = (0..nd).filter(|d| can(ra, *d) && can(rb, *d)).collect();
+        let (est_a, est_b): (Vec<usize>, Vec<usize>) =
+            ((0..ne).filter(|e| can(ra, nd + e)).collect(), (0..ne).filter(|e| can(rb, nd + e)).collect());
+        if est_a.is_empty() || est_b.is_empty() {
+            return PairCols { data, ..PairCols::default() };
+        }
+        PairCols { data, est_a, est_b }
+    }
+
+    /// [`induced`] over these columns only: the same value, bit for bit.
+    #[inline(always)]
+    fn induced(&self, ja: &[f64], jb: &[f64], sd: &[f64], nd: usize, est_cov: &[f64]) -> f64 {
+        let ne = ja.len() - nd;
+        let mut c = 0.0;
+        for d in &self.data {
+            let (da, db) = (ja[*d], jb[*d]);
+            if da != 0.0 && db != 0.0 {
+                c += da * db * sd[*d] * sd[*d];
+            }
+        }
+        for e in &self.est_a {
+            let de = ja[nd + e];
+            if de == 0.0 {
+                continue;
+            }
+            for f in &self.est_b {
+                let df = jb[nd + f];
+                if df != 0.0 {
+                    c += de * est_cov[e * ne + f] * df;
+                }
+            }
+        }
+        c
+    }
 }
 
 impl Problem {
@@ -514,20 +576,20 @@ impl Problem {
         let total = rows.len();
         // Inputs that are the same in every row, looked up once and given to
         // the plan once per batch; each row supplies the others (`varying`).
-        let shared: Vec<f64> = self
-            .tape
-            .inputs
-            .iter()
-            .filter(|i| !varies_by_row(**i))
-            .map(|i| match *i {
-                Input::Param(s) => point[s],
-                Input::Estimate(st, s) => {
-                    self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s])
-                }
-                _ => f64::NAN,
-            })
-            .collect();
-        let varying: Vec<Input> = self.tape.inputs.iter().copied().filter(|i| varies_by_row(*i)).collect();
+        // Both in vectors kept from the last evaluation (an early return
+        // leaves them to be made again).
+        let mut shared = std::mem::take(&mut self.scratch.shared);
+        shared.clear();
+        shared.extend(self.tape.inputs.iter().filter(|i| !varies_by_row(**i)).map(|i| match *i {
+            Input::Param(s) => point[s],
+            Input::Estimate(st, s) => {
+                self.estimates.iter().find(|e| e.0 == st && e.1 == s).map(|e| e.2).unwrap_or(point[s])
+            }
+            _ => f64::NAN,
+        }));
+        let mut varying = std::mem::take(&mut self.scratch.varying);
+        varying.clear();
+        varying.extend(self.tape.inputs.iter().copied().filter(|i| varies_by_row(*i)));
         let mut start = 0;
         while start < total {
             // Rows are evaluated BATCH at a time (the tape evaluator runs
@@ -608,6 +670,16 @@ impl Problem {
                         sc.joint_group.extend(std::iter::repeat_n(gi, g.len));
                         sc.joint_span.extend(std::iter::repeat_n(at..at + g.len, g.len));
                     }
+                    // Once per problem: a stage whose every group declares
+                    // its sigma has no joint components, and looks again
+                    // (cheaply) at every row.
+                    if !sc.joint.is_empty() {
+                        let structure = self.plan.structure();
+                        sc.pairs = (0..sc.joint.len())
+                            .flat_map(|a| (0..=a).map(move |b| (a, b)))
+                            .map(|(a, b)| PairCols::of(&structure, ncols, nx, nd, ne, sc.joint[a], sc.joint[b]))
+                            .collect();
+                    }
                 }
                 let joint = &sc.joint;
                 if joint.is_empty() {
@@ -622,10 +694,10 @@ impl Problem {
                 sc.sd.extend(data_sigmas(&self.data_cols, &row.sigma));
                 for (a, ra) in joint.iter().enumerate() {
                     for (b, rb) in joint.iter().enumerate().take(a + 1) {
-                        let mut c = induced(
+                        let mut c = sc.pairs[a * (a + 1) / 2 + b].induced(
                             &jac[ra * ncols + nx..ra * ncols + nx + nd + ne],
                             &jac[rb * ncols + nx..rb * ncols + nx + nd + ne],
-                            sc.sd.iter().copied(),
+                            &sc.sd,
                             nd,
                             &est_cov,
                         );
@@ -742,6 +814,7 @@ impl Problem {
             prior_sums.count += p.rows;
             sink(WhiteRows { r: &r, j: &p.sqrt_info, c: &[], prior: true, raw_r: &[], raw_j: &[], group: &[] });
         }
+        (self.scratch.shared, self.scratch.varying) = (shared, varying);
         Ok(sums)
     }
 }
@@ -1311,6 +1384,45 @@ mod tests {
             forward_solve(&l, 2, &mut b1, cols);
             forward_solve_general(&l, 2, &mut b2, cols);
             prop_assert_eq!(bits(&b1), bits(&b2));
+        }
+
+        // The induced covariance over the columns the plan can write is
+        // the one over all columns, to the bit, wherever the others are
+        // zero (as the plan leaves them): for every pair of two
+        // components, including a component with itself, with NaN sigmas
+        // and estimate covariances of every sign.
+        #[test]
+        fn induced_over_the_structure_is_the_dense_one(
+            nd in 0usize..4,
+            ne in 0usize..4,
+            extra in 0usize..3,
+            structure in proptest::collection::vec(any::<bool>(), 2 * 9),
+            values in proptest::collection::vec(entry(), 2 * 9),
+            sd in proptest::collection::vec(entry(), 3),
+            cov in proptest::collection::vec(entry(), 9),
+        ) {
+            // Two components' rows of `nx` leading columns, then the data
+            // and estimate columns.
+            let (nx, ncols) = (extra, extra + nd + ne);
+            let mut s = vec![false; 2 * ncols];
+            let mut jac = vec![0.0; 2 * ncols];
+            for r in 0..2 {
+                for k in 0..nd + ne {
+                    let at = r * ncols + nx + k;
+                    s[at] = structure[r * 9 + k];
+                    if s[at] {
+                        jac[at] = values[r * 9 + k];
+                    }
+                }
+            }
+            let est_cov: Vec<f64> = (0..ne * ne).map(|i| cov[i]).collect();
+            let row = |r: usize| &jac[r * ncols + nx..r * ncols + nx + nd + ne];
+            for (a, b) in [(0, 0), (1, 0), (1, 1)] {
+                let pc = PairCols::of(&s, ncols, nx, nd, ne, a, b);
+                let sparse = pc.induced(row(a), row(b), &sd[..nd], nd, &est_cov);
+                let dense = induced(row(a), row(b), sd[..nd].iter().copied(), nd, &est_cov);
+                prop_assert_eq!(sparse.to_bits(), dense.to_bits());
+            }
         }
     }
 }

@@ -23,7 +23,7 @@
 //!   solver).
 
 use crate::base::diagnostic::{Diagnostic, Kind};
-use crate::base::noise::Stream;
+use crate::base::noise::{RowNormals, Stream};
 use crate::engine::data::{ChannelLayout, Row, Table, fmt_time, row_sigmas, stage_env, stage_expr};
 use crate::engine::recording::Samples as RecordedSamples;
 use crate::engine::solve::ekf::System;
@@ -926,9 +926,10 @@ impl Simulator {
             }
         }
         if self.noisy {
+            let mut normals = RowNormals::of(self.stream.row_key(k as u64));
             for (i, v) in row.data.iter_mut().enumerate() {
                 if v.is_finite() && self.sigma[i].is_finite() {
-                    *v += self.sigma[i] * self.stream.normal(k as u64, i as u64);
+                    *v += self.sigma[i] * normals.get(i as u64);
                 }
             }
         }

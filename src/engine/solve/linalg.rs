@@ -172,15 +172,33 @@ impl Carried {
     fn sum_kept_portable(&mut self) {
         let (n, m) = (self.n, self.m);
         let kept = std::mem::take(&mut self.kept);
-        for row in kept.chunks_exact(n + m + 1) {
-            let (j, rest) = row.split_at(n);
-            let (c, r) = rest.split_at(m);
-            let r = r[0];
-            for (bk, ck) in self.bt.chunks_exact_mut(n).zip(c) {
-                for (b, x) in bk.iter_mut().zip(j) {
-                    *b += x * ck;
+        let w = n + m + 1;
+        // B' four entries at a time, held in registers over all the rows:
+        // each entry's sum still runs over the rows in order, so the bits
+        // are those of a pass row by row, without loading and storing B'
+        // for every row.
+        for (k, bk) in self.bt.chunks_exact_mut(n).enumerate() {
+            let mut quads = bk.chunks_exact_mut(4);
+            for (q, b) in (&mut quads).enumerate() {
+                let mut acc = [b[0], b[1], b[2], b[3]];
+                for row in kept.chunks_exact(w) {
+                    let (x, ck) = (&row[4 * q..4 * q + 4], row[n + k]);
+                    for l in 0..4 {
+                        acc[l] += x[l] * ck;
+                    }
+                }
+                b.copy_from_slice(&acc);
+            }
+            let done = n - quads.into_remainder().len();
+            for (i, b) in bk.iter_mut().enumerate().skip(done) {
+                for row in kept.chunks_exact(w) {
+                    *b += row[i] * row[n + k];
                 }
             }
+        }
+        for row in kept.chunks_exact(w) {
+            let (c, r) = row[n..].split_at(m);
+            let r = r[0];
             self.rr += r * r;
             for ((va, ga), ca) in self.v.iter_mut().zip(self.g.chunks_exact_mut(m)).zip(c) {
                 *va += ca * r;
@@ -205,7 +223,8 @@ impl Factor {
         let n = self.n;
         (0..n)
             .map(|i| {
-                let v = self.z[i] + (i..n).map(|k| self.r[i * n + k] * dx[k]).sum::<f64>();
+                let v =
+                    self.z[i] + self.r[i * n + i..(i + 1) * n].iter().zip(&dx[i..n]).map(|(r, d)| r * d).sum::<f64>();
                 v * v
             })
             .sum()
@@ -654,6 +673,42 @@ mod tests {
                     assert!((mine[i * n + j] - want).abs() < 1e-12, "{m}x{n} ({i}, {j}): {} {want}", mine[i * n + j]);
                 }
             }
+        }
+    }
+
+    /// The carried sums are those of the rows summed one by one, in order
+    /// (the definition), to the bit: for widths with and without a
+    /// remainder after the quads of B', one to three carried columns, and
+    /// rows enough to be summed in two parts (past the 1 MB mark).
+    #[test]
+    fn carried_sums_are_the_row_by_row_sums() {
+        for (n, m, rows) in [(1, 1, 5), (4, 2, 9), (14, 3, 54), (15, 1, 33), (7, 3, 15000)] {
+            let (j, c, r) = (matrix(rows, n, 1 + n as u64), matrix(rows, m, 2 + m as u64), matrix(rows, 1, 3));
+            let mut carried = Carried::new(n, m);
+            for block in 0..rows.div_ceil(64) {
+                let at = block * 64..(block * 64 + 64).min(rows);
+                carried.add_rows(&j[at.start * n..at.end * n], &c[at.start * m..at.end * m], &r[at.clone()]);
+            }
+            let sums = carried.sums();
+            let (mut bt, mut g, mut v, mut rr) = (vec![0.0; m * n], vec![0.0; m * m], vec![0.0; m], 0.0);
+            for i in 0..rows {
+                let (ji, ci, ri) = (&j[i * n..(i + 1) * n], &c[i * m..(i + 1) * m], r[i]);
+                for k in 0..m {
+                    for a in 0..n {
+                        bt[k * n + a] += ji[a] * ci[k];
+                    }
+                    v[k] += ci[k] * ri;
+                    for l in 0..m {
+                        g[k * m + l] += ci[k] * ci[l];
+                    }
+                }
+                rr += ri * ri;
+            }
+            let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&sums.b_cols), bits(&bt), "{n} x {m}, {rows} rows: B");
+            assert_eq!(bits(&sums.g), bits(&g), "{n} x {m}, {rows} rows: G");
+            assert_eq!(bits(&sums.v), bits(&v), "{n} x {m}, {rows} rows: v");
+            assert_eq!(rr.to_bits(), sums.rr.to_bits());
         }
     }
 

@@ -383,25 +383,35 @@ impl Triangular {
         if (0..n).any(|i| !(r[i * n + i].is_finite() && r[i * n + i] != 0.0)) {
             return None;
         }
+        // The squared column norms d_i^2 of R.
+        let d2: Vec<f64> = (0..n).map(|i| (0..=i).map(|k| r[k * n + i] * r[k * n + i]).sum::<f64>()).collect();
+        let fails = |frob2: f64| frob2 * rank_tol * rank_tol * (n as f64) >= 1.0;
+        // The inverse's diagonal is 1 / r_ii (as computed below, exactly),
+        // and a variance only adds to its square: sum_i d_i^2 / r_ii^2 is
+        // at most |R~^-1|_F^2, term by term and in the same roundings (a
+        // sum of terms no smaller is no smaller). Where that bound fails
+        // the certificate already (a factor of short rank, as of the data
+        // alone), the inverse is not needed for the same answer.
+        if fails((0..n).map(|i| (1.0 / r[i * n + i]) * (1.0 / r[i * n + i]) * d2[i]).sum::<f64>()) {
+            return None;
+        }
         // Solve R X = I (X upper triangular), in fixed lanes where they
         // give the same bits.
         let rinv =
             if n <= PADDED && r.iter().all(|v| v.is_finite()) { inverse_padded(r, n) } else { inverse_rows(r, n) };
         let t = Triangular { n, rinv };
         // |R~^-1|_F^2 = sum_i d_i^2 var_i, d_i the column norms of R.
-        let frob2: f64 = t
-            .variances()
-            .iter()
-            .enumerate()
-            .map(|(i, v)| v * (0..=i).map(|k| r[k * n + i] * r[k * n + i]).sum::<f64>())
-            .sum();
-        (frob2.is_finite() && frob2 * rank_tol * rank_tol * (n as f64) < 1.0).then_some(t)
+        let frob2: f64 = t.variances().iter().zip(&d2).map(|(v, d2)| v * d2).sum();
+        (frob2.is_finite() && !fails(frob2)).then_some(t)
     }
 
-    /// `-R^-1 z`.
+    /// `-R^-1 z`. (The sums here run over slices in index order: the
+    /// same sums as over indices, without a bounds check per term.)
     pub fn step(&self, z: &[f64]) -> Vec<f64> {
         let n = self.n;
-        (0..n).map(|i| -(i..n).map(|k| self.rinv[i * n + k] * z[k]).sum::<f64>()).collect()
+        (0..n)
+            .map(|i| -self.rinv[i * n + i..(i + 1) * n].iter().zip(&z[i..n]).map(|(r, z)| r * z).sum::<f64>())
+            .collect()
     }
 
     /// The diagonal of `(R'R)^-1 = R^-1 R^-T`.
@@ -416,7 +426,11 @@ impl Triangular {
         let mut c = vec![0.0; n * n];
         for a in 0..n {
             for b in a..n {
-                let v: f64 = (b..n).map(|k| self.rinv[a * n + k] * self.rinv[b * n + k]).sum();
+                let v: f64 = self.rinv[a * n + b..(a + 1) * n]
+                    .iter()
+                    .zip(&self.rinv[b * n + b..(b + 1) * n])
+                    .map(|(x, y)| x * y)
+                    .sum();
                 c[a * n + b] = v;
                 c[b * n + a] = v;
             }
@@ -593,6 +607,51 @@ mod tests {
             }
             let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             prop_assert_eq!(bits(&inverse_padded(&r, n)), bits(&inverse_rows(&r, n)));
+        }
+
+        // The certificate's early refusal (the bound from the inverse's
+        // diagonal) refuses exactly what the whole certificate refuses, and
+        // what it accepts carries the same inverse: on factors of full and
+        // of short rank (tiny pivots), with thresholds from lenient to
+        // strict and entries that overflow the bound.
+        #[test]
+        fn the_early_refusal_is_the_certificates(
+            n in 1usize..=PADDED + 2,
+            e in proptest::collection::vec(
+                prop_oneof![4 => -3.0..3.0f64, 1 => Just(0.0), 1 => -1e150..1e150f64],
+                (PADDED + 2) * (PADDED + 2),
+            ),
+            diag in proptest::collection::vec(prop_oneof![0.1..5.0f64, -5.0..-0.1f64, 1e-14..1e-6f64, Just(1e-200)], PADDED + 2),
+            fixed in prop_oneof![Just(1e-12), Just(1e-9), Just(1e-6), Just(1e-3), 1e-10..1e-2f64],
+            near in proptest::option::of(0.2..5.0f64),
+        ) {
+            let w = PADDED + 2;
+            let mut r = vec![0.0; n * n];
+            for i in 0..n {
+                r[i * n + i] = diag[i];
+                for k in i + 1..n {
+                    r[i * n + k] = e[i * w + k];
+                }
+            }
+            // The certificate as it was, without the early refusal.
+            let rinv = if n <= PADDED && r.iter().all(|v| v.is_finite()) { inverse_padded(&r, n) } else { inverse_rows(&r, n) };
+            let t = Triangular { n, rinv };
+            let frob2: f64 = t
+                .variances()
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v * (0..=i).map(|k| r[k * n + i] * r[k * n + i]).sum::<f64>())
+                .sum();
+            // A threshold fixed, or set near where this factor's
+            // certificate turns (frob2 tol^2 n = 1 at `near` = 1).
+            let tol = match near {
+                Some(q) if frob2.is_finite() && frob2 > 0.0 => (q / (frob2 * n as f64)).sqrt(),
+                _ => fixed,
+            };
+            let whole = (frob2.is_finite() && frob2 * tol * tol * (n as f64) < 1.0).then_some(t);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let new = Triangular::new(&r, n, tol);
+            prop_assert_eq!(new.as_ref().map(|t| bits(&t.rinv)), whole.as_ref().map(|t| bits(&t.rinv)));
         }
     }
 

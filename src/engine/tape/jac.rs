@@ -193,6 +193,17 @@ impl Plan {
         self.n_free
     }
 
+    /// Which entries of a row's Jacobian (outputs by free inputs, row-major)
+    /// can be nonzero: those that depend on their free input. The others
+    /// are zero in every row.
+    pub fn structure(&self) -> Vec<bool> {
+        let mut s = vec![false; self.outputs.len() * self.n_free];
+        for (_, at) in &self.entries {
+            s[*at as usize] = true;
+        }
+        s
+    }
+
     /// Number of values one row supplies: the length of the tape's input
     /// list.
     pub fn n_inputs(&self) -> usize {
@@ -780,6 +791,20 @@ mod tests {
                 assert_eq!(bits(&jac), bits(&jac1), "{rows} rows: Jacobian given once");
             }
         }
+    }
+
+    /// What the plan can write, by first principles: `x0 * p` (with `p`
+    /// passive) depends on the free `x0` alone, `x1 + x2` on both free
+    /// inputs it reads, and no output on the free input no node reads.
+    #[test]
+    fn the_structure_is_what_the_outputs_read() {
+        use Node::{Input as In, Op2 as Bin};
+        let nodes = vec![In(0), In(1), In(2), In(3), Bin(Op2::Mul, 0, 3), Bin(Op2::Add, 1, 2)];
+        let inputs = vec![Input::Param(0), Input::Param(1), Input::Param(2), Input::Param(3)];
+        let tape = Tape { nodes, inputs, outputs: vec![4, 5], output_lens: vec![2] };
+        let plan = Plan::new(&tape, &[Input::Param(0), Input::Param(1), Input::Param(2), Input::Param(4)]);
+        let want = [[true, false, false, false], [false, true, true, false]].concat();
+        assert_eq!(plan.structure(), want);
     }
 
     /// Adding or subtracting passive values costs the tangent passes

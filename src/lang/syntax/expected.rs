@@ -2,10 +2,9 @@
 //! it expected there (in words: "expected `=`", "an expression") and what
 //! it found.
 
-use super::grammar::{CalParser, ITEM_KEYWORDS, RESERVED, Rule, STAGE_KEYWORDS, rule_name};
+use super::grammar::{ITEM_KEYWORDS, RESERVED, Rule, STAGE_KEYWORDS, parse_rule, rule_name};
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::source::{FileId, Span};
-use pest::Parser as _;
 
 fn error_pos(e: &pest::error::Error<Rule>) -> usize {
     match e.location {
@@ -88,7 +87,7 @@ pub(super) fn syntax_error(
         };
         at = ws;
         tokens.clear();
-        if let Err(cut) = CalParser::parse(Rule::item_entry, &text[offset..ws]) {
+        if let Err(cut) = parse_rule(Rule::item_entry, &text[offset..ws]) {
             let (far, r, t) = farthest(&cut);
             if offset + far == ws {
                 (rules, tokens) = (r, t);

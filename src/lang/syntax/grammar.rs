@@ -5,6 +5,27 @@
 #[grammar = "../grammar/cal.pest"]
 pub(super) struct CalParser;
 
+/// Parses `text` as `rule`, with pest's error detail (the tokens expected
+/// at the farthest failure, which messages such as "expected `=`" read)
+/// only where it fails. The detail costs more than half of a parse (the
+/// reference model's files load in 25 M instructions without it, 47 M
+/// with), and does not change what parses: the text is parsed without it,
+/// and a failure again with it, for the same error with its detail. The
+/// switch is one for the process (off by default); the lock keeps two
+/// failures from turning it off under each other. A parse on another
+/// thread meanwhile only runs slower, with the same result.
+pub(super) fn parse_rule(rule: Rule, text: &str) -> Result<pest::iterators::Pairs<'_, Rule>, pest::error::Error<Rule>> {
+    use pest::Parser as _;
+    static DETAIL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    CalParser::parse(rule, text).or_else(|_| {
+        let _held = DETAIL.lock().unwrap_or_else(|e| e.into_inner());
+        pest::set_error_detail(true);
+        let detailed = CalParser::parse(rule, text);
+        pest::set_error_detail(false);
+        detailed
+    })
+}
+
 /// Words that start a top-level declaration: parsing resumes at a line that
 /// starts with one of them after a syntax error.
 pub(super) const ITEM_KEYWORDS: &[&str] = &[

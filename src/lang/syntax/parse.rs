@@ -8,7 +8,7 @@ use super::MAX_NESTING;
 use super::ast::*;
 use super::build::Builder;
 use super::expected::syntax_error;
-use super::grammar::{CalParser, ITEM_KEYWORDS, Rule};
+use super::grammar::{CalParser, ITEM_KEYWORDS, Rule, parse_rule};
 use crate::base::diagnostic::{Diagnostic, Kind};
 use crate::base::source::{FileId, Span};
 use pest::Parser as _;
@@ -18,8 +18,7 @@ pub fn parse_expr(file: FileId, text: &str) -> Result<Expr, Diagnostic> {
     if let Some(d) = check_nesting(file, text) {
         return Err(d);
     }
-    pest::set_error_detail(true);
-    match CalParser::parse(Rule::expr_entry, text) {
+    match parse_rule(Rule::expr_entry, text) {
         Ok(mut pairs) => {
             let b = Builder::new(file, 0);
             let entry = pairs.next().ok_or_else(|| Diagnostic::bug("empty parse"))?;
@@ -50,9 +49,6 @@ pub fn parse_unit(file: FileId, text: &str) -> Result<UnitExpr, Diagnostic> {
 
 /// Parses one file. Returns the items that parsed and every syntax error.
 pub fn parse(file: FileId, text: &str) -> (File, Vec<Diagnostic>) {
-    // Track the tokens (not only the rules) that were expected at the
-    // farthest failure, so that messages can say "expected `=`".
-    pest::set_error_detail(true);
     let mut items = Vec::new();
     let mut diags = Vec::new();
     if let Some(d) = check_nesting(file, text) {
@@ -64,7 +60,7 @@ pub fn parse(file: FileId, text: &str) -> (File, Vec<Diagnostic>) {
         if pos >= text.len() {
             break;
         }
-        match CalParser::parse(Rule::item_entry, &text[pos..]) {
+        match parse_rule(Rule::item_entry, &text[pos..]) {
             Ok(mut pairs) => {
                 let Some(entry) = pairs.next() else { break };
                 let Some(item) = entry.into_inner().next() else { break };
