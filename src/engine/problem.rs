@@ -242,10 +242,22 @@ struct Scratch {
     /// An evaluation's inputs the same in every row, and the tape inputs
     /// each row supplies.
     shared: Vec<f64>,
-    varying: Vec<Input>,
+    varying: Vec<RowInput>,
     /// Per pair of `joint` components (a, then b <= a), the columns
     /// through which they can covary ([`PairCols`]).
     pairs: Vec<PairCols>,
+}
+
+/// Where a row supplies one of the tape's per-row inputs, resolved once
+/// per evaluation (not matched on the input's kind and looked up in the
+/// channel layout for every row).
+#[derive(Debug, Clone, Copy)]
+enum RowInput {
+    Control(usize),
+    /// The entry of the row's flattened data.
+    Data(usize),
+    Time,
+    Aggregate(usize, usize),
 }
 
 /// The data and estimate columns through which two jointly weighted
@@ -254,11 +266,17 @@ struct Scratch {
 /// either is). An entry the plan never writes ([`Plan::structure`]) is zero
 /// in every row, and [`induced`] skips zero products, so summing over these
 /// columns alone makes the same additions in the same order.
+///
+/// Each column is kept with its offsets in the row's stacked Jacobian (all
+/// components, `ncols` each), so that a row's pair reads its entries
+/// directly.
 #[derive(Debug, Clone, Default)]
 struct PairCols {
-    data: Vec<usize>,
-    est_a: Vec<usize>,
-    est_b: Vec<usize>,
+    /// (offset of a's entry, offset of b's entry, data column).
+    data: Vec<(usize, usize, usize)>,
+    /// (offset, estimate column) of a's and of b's entries.
+    est_a: Vec<(usize, usize)>,
+    est_b: Vec<(usize, usize)>,
 }
 
 impl PairCols {
@@ -266,34 +284,36 @@ impl PairCols {
     /// `ncols` columns, of which the `nd` data and `ne` estimate columns
     /// start at `nx`, and can be nonzero where `structure` holds.
     fn of(structure: &[bool], ncols: usize, nx: usize, nd: usize, ne: usize, ra: usize, rb: usize) -> PairCols {
-        let can = |r: usize, col: usize| structure[r * ncols + nx + col];
-        let data = (0..nd).filter(|d| can(ra, *d) && can(rb, *d)).collect();
-        let (est_a, est_b): (Vec<usize>, Vec<usize>) =
-            ((0..ne).filter(|e| can(ra, nd + e)).collect(), (0..ne).filter(|e| can(rb, nd + e)).collect());
+        let at = |r: usize, col: usize| r * ncols + nx + col;
+        let can = |r: usize, col: usize| structure[at(r, col)];
+        let data = (0..nd).filter(|d| can(ra, *d) && can(rb, *d)).map(|d| (at(ra, d), at(rb, d), d)).collect();
+        let est = |r: usize| (0..ne).filter(|e| can(r, nd + e)).map(|e| (at(r, nd + e), e)).collect::<Vec<_>>();
+        let (est_a, est_b) = (est(ra), est(rb));
         if est_a.is_empty() || est_b.is_empty() {
             return PairCols { data, ..PairCols::default() };
         }
         PairCols { data, est_a, est_b }
     }
 
-    /// [`induced`] over these columns only: the same value, bit for bit.
+    /// [`induced`] over these columns only, from the row's stacked
+    /// Jacobian `jac` (`ne` estimate columns, covariance `est_cov`): the
+    /// same value, bit for bit.
     #[inline(always)]
-    fn induced(&self, ja: &[f64], jb: &[f64], sd: &[f64], nd: usize, est_cov: &[f64]) -> f64 {
-        let ne = ja.len() - nd;
+    fn induced(&self, jac: &[f64], sd: &[f64], ne: usize, est_cov: &[f64]) -> f64 {
         let mut c = 0.0;
-        for d in &self.data {
-            let (da, db) = (ja[*d], jb[*d]);
+        for (ia, ib, d) in &self.data {
+            let (da, db) = (jac[*ia], jac[*ib]);
             if da != 0.0 && db != 0.0 {
                 c += da * db * sd[*d] * sd[*d];
             }
         }
-        for e in &self.est_a {
-            let de = ja[nd + e];
+        for (ia, e) in &self.est_a {
+            let de = jac[*ia];
             if de == 0.0 {
                 continue;
             }
-            for f in &self.est_b {
-                let df = jb[nd + f];
+            for (ib, f) in &self.est_b {
+                let df = jac[*ib];
                 if df != 0.0 {
                     c += de * est_cov[e * ne + f] * df;
                 }
@@ -589,7 +609,35 @@ impl Problem {
         }));
         let mut varying = std::mem::take(&mut self.scratch.varying);
         varying.clear();
-        varying.extend(self.tape.inputs.iter().copied().filter(|i| varies_by_row(*i)));
+        varying.extend(self.tape.inputs.iter().filter_map(|i| match *i {
+            Input::Control(c) => Some(RowInput::Control(c)),
+            Input::Channel(c, k) => Some(RowInput::Data(self.layout.offsets[c] + k)),
+            Input::Time => Some(RowInput::Time),
+            Input::Aggregate(a, j) => Some(RowInput::Aggregate(a, j)),
+            Input::Param(_) | Input::Estimate(..) | Input::Sigma(_) => None,
+        }));
+        let nv = varying.len();
+        // Groups with a declared sigma are weighted on their own; the
+        // others together (`joint`, set up once per problem).
+        let any_sigma = self.groups.iter().any(|g| g.sigma.is_some());
+        let sc = &mut self.scratch;
+        if sc.joint.is_empty() {
+            for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_none()) {
+                let at = sc.joint.len();
+                sc.joint.extend(g.start..g.start + g.len);
+                sc.joint_group.extend(std::iter::repeat_n(gi, g.len));
+                sc.joint_span.extend(std::iter::repeat_n(at..at + g.len, g.len));
+            }
+            // A stage whose every group declares its sigma has no joint
+            // components, and looks again (cheaply) at every evaluation.
+            if !sc.joint.is_empty() {
+                let structure = self.plan.structure();
+                sc.pairs = (0..sc.joint.len())
+                    .flat_map(|a| (0..=a).map(move |b| (a, b)))
+                    .map(|(a, b)| PairCols::of(&structure, ncols, nx, nd, ne, sc.joint[a], sc.joint[b]))
+                    .collect();
+            }
+        }
         let mut start = 0;
         while start < total {
             // Rows are evaluated BATCH at a time (the tape evaluator runs
@@ -598,19 +646,18 @@ impl Problem {
             if self.batch.len() < m {
                 self.batch.resize_with(m, Row::default);
             }
-            self.inputs.clear();
+            self.inputs.resize(m * nv, f64::NAN);
             for (k, row) in self.batch[..m].iter_mut().enumerate() {
                 rows.fill(start + k, row);
-                for i in &varying {
-                    self.inputs.push(match *i {
-                        Input::Control(c) => row.controls.get(c).copied().unwrap_or(f64::NAN),
-                        Input::Channel(c, k) => row.data.get(self.layout.offsets[c] + k).copied().unwrap_or(f64::NAN),
-                        Input::Time => row.time,
-                        Input::Aggregate(a, j) => {
+                for (v, i) in self.inputs[k * nv..(k + 1) * nv].iter_mut().zip(&varying) {
+                    *v = match *i {
+                        RowInput::Control(c) => row.controls.get(c).copied().unwrap_or(f64::NAN),
+                        RowInput::Data(at) => row.data.get(at).copied().unwrap_or(f64::NAN),
+                        RowInput::Time => row.time,
+                        RowInput::Aggregate(a, j) => {
                             self.aggregator.as_ref().map_or(f64::NAN, |ag| ag.value(a, start + k, j))
                         }
-                        Input::Param(_) | Input::Estimate(..) | Input::Sigma(_) => f64::NAN,
-                    });
+                    };
                 }
             }
             self.out.resize(m * n_out, 0.0);
@@ -629,7 +676,7 @@ impl Problem {
                 // estimates' covariances induce through the observations (so
                 // observations sharing inputs are weighted as correlated).
                 let sc = &mut self.scratch;
-                for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_some()) {
+                for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| any_sigma && g.sigma.is_some()) {
                     let (so, sl) = g.sigma.unwrap_or((0, 1));
                     let l = g.len;
                     sc.cov.clear();
@@ -663,44 +710,22 @@ impl Problem {
                     }
                     sink(self.raw.with_white(&self.wr, &self.wj, &self.wc));
                 }
-                if sc.joint.is_empty() {
-                    for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_none()) {
-                        let at = sc.joint.len();
-                        sc.joint.extend(g.start..g.start + g.len);
-                        sc.joint_group.extend(std::iter::repeat_n(gi, g.len));
-                        sc.joint_span.extend(std::iter::repeat_n(at..at + g.len, g.len));
-                    }
-                    // Once per problem: a stage whose every group declares
-                    // its sigma has no joint components, and looks again
-                    // (cheaply) at every row.
-                    if !sc.joint.is_empty() {
-                        let structure = self.plan.structure();
-                        sc.pairs = (0..sc.joint.len())
-                            .flat_map(|a| (0..=a).map(move |b| (a, b)))
-                            .map(|(a, b)| PairCols::of(&structure, ncols, nx, nd, ne, sc.joint[a], sc.joint[b]))
-                            .collect();
-                    }
-                }
                 let joint = &sc.joint;
                 if joint.is_empty() {
                     continue;
                 }
                 let l = joint.len();
+                // Every entry is written below (both triangles).
                 let cov = &mut sc.cov;
-                cov.clear();
                 cov.resize(l * l, 0.0);
                 let first_agg = nx + nd + ne;
-                sc.sd.clear();
-                sc.sd.extend(data_sigmas(&self.data_cols, &row.sigma));
+                sc.sd.resize(nd, f64::NAN);
+                for (s, v) in sc.sd.iter_mut().zip(data_sigmas(&self.data_cols, &row.sigma)) {
+                    *s = v;
+                }
                 for (a, ra) in joint.iter().enumerate() {
                     for (b, rb) in joint.iter().enumerate().take(a + 1) {
-                        let mut c = sc.pairs[a * (a + 1) / 2 + b].induced(
-                            &jac[ra * ncols + nx..ra * ncols + nx + nd + ne],
-                            &jac[rb * ncols + nx..rb * ncols + nx + nd + ne],
-                            &sc.sd,
-                            nd,
-                            &est_cov,
-                        );
+                        let mut c = sc.pairs[a * (a + 1) / 2 + b].induced(jac, &sc.sd, ne, &est_cov);
                         if let Some(ag) = &self.aggregator {
                             c += aggregate_covariance(
                                 ag,
@@ -784,15 +809,15 @@ impl Problem {
                     }
                 }
                 // Per-group sums: each whitened component to the group it comes from.
-                let kept = joint.iter().zip(&sc.joint_group).zip(&sc.keep).filter(|(_, k)| **k).map(|(c, _)| c);
                 self.raw.clear();
-                for (k, (comp, gi)) in kept.enumerate() {
-                    let raw = out[*comp];
-                    sums[*gi].raw2 += raw * raw;
-                    sums[*gi].chi2 += self.wr[k] * self.wr[k];
-                    sums[*gi].count += 1;
+                for (k, a) in (0..l).filter(|a| sc.keep[*a]).enumerate() {
+                    let (comp, gi) = (joint[a], sc.joint_group[a]);
+                    let raw = out[comp];
+                    sums[gi].raw2 += raw * raw;
+                    sums[gi].chi2 += self.wr[k] * self.wr[k];
+                    sums[gi].count += 1;
                     if self.with_raw {
-                        self.raw.push(out, jac, *comp, ncols, n, *gi, self.raw_sums);
+                        self.raw.push(out, jac, comp, ncols, n, gi, self.raw_sums);
                     }
                 }
                 if !finite(&self.wr, &self.wj) {
@@ -1203,12 +1228,22 @@ fn semidefinite_pivot(s: f64, scale: f64) -> Option<bool> {
     if !s.is_finite() || tol.is_nan() || tol <= 0.0 || s < -tol { None } else { Some(s > tol) }
 }
 
-/// Whether every entry is finite: a count of the entries whose exponent is
-/// all ones (infinite or NaN), which vectorises where `all` would branch.
+/// Whether every entry is finite: `v * 0` is a zero for a finite `v` and
+/// NaN for an infinite or NaN one, so their sum is 0 exactly when all are
+/// finite, in any order (four lanes, which vectorise where `all` would
+/// branch on every entry; a row has a few dozen).
 fn finite(wr: &[f64], wj: &[f64]) -> bool {
-    const EXP: u64 = 0x7ff0_0000_0000_0000;
-    let bad = |s: &[f64]| s.iter().map(|v| u32::from(v.to_bits() & EXP == EXP)).sum::<u32>();
-    bad(wr) + bad(wj) == 0
+    fn nan_sum(s: &[f64]) -> f64 {
+        let mut lanes = [0.0; 4];
+        let mut chunks = s.chunks_exact(4);
+        for c in &mut chunks {
+            for (l, v) in lanes.iter_mut().zip(c) {
+                *l += v * 0.0;
+            }
+        }
+        chunks.remainder().iter().fold(lanes[0] + lanes[1] + lanes[2] + lanes[3], |t, v| t + v * 0.0)
+    }
+    nan_sum(wr) + nan_sum(wj) == 0.0
 }
 
 /// Solves `L Y = B` in place for `B` with `cols` columns (row-major).
@@ -1419,7 +1454,7 @@ mod tests {
             let row = |r: usize| &jac[r * ncols + nx..r * ncols + nx + nd + ne];
             for (a, b) in [(0, 0), (1, 0), (1, 1)] {
                 let pc = PairCols::of(&s, ncols, nx, nd, ne, a, b);
-                let sparse = pc.induced(row(a), row(b), &sd[..nd], nd, &est_cov);
+                let sparse = pc.induced(&jac, &sd[..nd], ne, &est_cov);
                 let dense = induced(row(a), row(b), sd[..nd].iter().copied(), nd, &est_cov);
                 prop_assert_eq!(sparse.to_bits(), dense.to_bits());
             }

@@ -12,6 +12,7 @@
 
 use super::eval::{Code, specialize, step};
 use crate::base::trig;
+use crate::lang::ir::{Op1, Op2};
 use num_dual::Dual64;
 
 /// Lanes per block (one AVX register, two SSE registers).
@@ -125,7 +126,16 @@ impl Program {
             let args = &self.args[*first as usize..*end as usize];
             match *kernel {
                 Kernel::Value(code) => specialize!(code, c => value(c, args, regs.values)),
-                Kernel::Partials(code) => partials(code, args, regs, n),
+                Kernel::Partials(code) => match code {
+                    // The ones the arithmetic of a model is made of, as
+                    // literals: whole blocks, which vectorise.
+                    Code::U(Op1::Sqrt) => partial_blocks(Code::U(Op1::Sqrt), args, regs),
+                    Code::U(Op1::Recip) => partial_blocks(Code::U(Op1::Recip), args, regs),
+                    Code::AA(Op2::Div) => partial_blocks(Code::AA(Op2::Div), args, regs),
+                    Code::AP(Op2::Div) => partial_blocks(Code::AP(Op2::Div), args, regs),
+                    Code::PA(Op2::Div) => partial_blocks(Code::PA(Op2::Div), args, regs),
+                    code => partials(code, args, regs, n),
+                },
                 Kernel::SinCos => sines(args, regs, false),
                 Kernel::SinCosPartials => sines(args, regs, true),
                 Kernel::Dual(code) => specialize!(code, c => dual(c, args, regs)),
@@ -202,6 +212,41 @@ fn partials<const NB: usize>(code: Code, args: &[Args], regs: &mut Regs<NB>, n: 
                 *lane(pb, l) = step(code, Dual64::new(x, 0.0), Dual64::new(y, 1.0), x, y).eps;
             }
             pad(pb, n);
+        }
+    }
+}
+
+/// [`partials`] on whole blocks, for a literal `code` whose inlined
+/// [`step`] folds to a few IEEE operations (the compiler then vectorises
+/// them: the same operations, lane by lane, so the same bits). Padding
+/// lanes hold the last row's operands, so they get its values, as [`pad`]
+/// would give them.
+#[inline(always)]
+fn partial_blocks<const NB: usize>(code: Code, args: &[Args], regs: &mut Regs<NB>) {
+    let binary = !matches!(code, Code::U(_));
+    for a in args {
+        let (lo, r) = split(regs.values, a.out);
+        let (x, y) = (&lo[a.a as usize], &lo[a.b as usize]);
+        let (pa, pb) = regs.partials[a.p as usize..].split_at_mut(1);
+        let (pa, pb) = (&mut pa[0], pb.first_mut().filter(|_| binary));
+        for i in 0..NB {
+            let (x, y) = (x[i], y[i]);
+            let (mut v, mut d) = ([0.0; B], [0.0; B]);
+            for l in 0..B {
+                v[l] = step(code, x[l], y[l], x[l], y[l]);
+                d[l] = step(code, Dual64::new(x[l], 1.0), Dual64::new(y[l], 0.0), x[l], y[l]).eps;
+            }
+            (r[i], pa[i]) = (Block(v), Block(d));
+        }
+        if let Some(pb) = pb {
+            for i in 0..NB {
+                let (x, y) = (x[i], y[i]);
+                let mut d = [0.0; B];
+                for l in 0..B {
+                    d[l] = step(code, Dual64::new(x[l], 0.0), Dual64::new(y[l], 1.0), x[l], y[l]).eps;
+                }
+                pb[i] = Block(d);
+            }
         }
     }
 }
@@ -289,6 +334,51 @@ fn sum<const NB: usize>(args: &[Args], regs: &mut Regs<NB>) {
                 v[l] = pa[l] * ta[l] + pb[l] * tb[l];
             }
             r[i] = Block(v);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The whole-block kernel of a literal code gives what the lane-by-lane
+    /// one gives, bit for bit, padding lanes included: the same IEEE
+    /// operations on the same operands (first principles; operands include
+    /// signed zeros, a negative, an infinity and a NaN).
+    #[test]
+    fn partial_blocks_are_the_lane_by_lane_partials() {
+        const NB: usize = 2;
+        let xs = [2.0, 0.25, -0.0, 0.0, -3.0, f64::INFINITY, 1e-300, 7.5];
+        let ys = [3.0, -0.5, 0.0, 1.0, f64::NAN, 2.0, 1e300, -7.5];
+        let codes =
+            [Code::U(Op1::Sqrt), Code::U(Op1::Recip), Code::AA(Op2::Div), Code::AP(Op2::Div), Code::PA(Op2::Div)];
+        let bits =
+            |r: &[[Block; NB]]| r.iter().flat_map(|b| b.iter().flat_map(|v| v.0.map(f64::to_bits))).collect::<Vec<_>>();
+        for code in codes {
+            for n in 1..=NB * B {
+                // The operands' padding lanes repeat row n - 1, as everywhere.
+                let lanes = |v: &[f64]| {
+                    let mut r = [Block([0.0; B]); NB];
+                    for l in 0..NB * B {
+                        *lane(&mut r, l) = v[l.min(n - 1)];
+                    }
+                    r
+                };
+                let args = [Args { out: 2, a: 0, b: 1, p: 0, ..Args::default() }];
+                let run = |blocks: bool| {
+                    let mut values = vec![lanes(&xs), lanes(&ys), [Block([0.0; B]); NB]];
+                    let mut parts = vec![[Block([0.0; B]); NB]; 2];
+                    let mut regs = Regs { values: &mut values, partials: &mut parts, tangents: &mut [] };
+                    if blocks {
+                        partial_blocks(code, &args, &mut regs);
+                    } else {
+                        partials(code, &args, &mut regs, n);
+                    }
+                    (bits(&values[2..]), bits(&parts))
+                };
+                assert_eq!(run(true), run(false), "{code:?}, {n} rows");
+            }
         }
     }
 }
