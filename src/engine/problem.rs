@@ -233,6 +233,8 @@ struct Scratch {
     /// The group of each, and where that group's components are in `joint`.
     joint_group: Vec<usize>,
     joint_span: Vec<std::ops::Range<usize>>,
+    /// Every observation weighted jointly has one component.
+    singletons: bool,
     /// Which of them have noise of their own (see [`cholesky_semidefinite`]).
     keep: Vec<bool>,
     /// The largest variance in each one's observation.
@@ -277,6 +279,10 @@ struct PairCols {
     /// (offset, estimate column) of a's and of b's entries.
     est_a: Vec<(usize, usize)>,
     est_b: Vec<(usize, usize)>,
+    /// The two components' rows in the stacked Jacobian, and where their
+    /// covariance goes in the joint covariance (row-major, both triangles).
+    rows: (usize, usize),
+    at: (usize, usize),
 }
 
 impl PairCols {
@@ -292,7 +298,7 @@ impl PairCols {
         if est_a.is_empty() || est_b.is_empty() {
             return PairCols { data, ..PairCols::default() };
         }
-        PairCols { data, est_a, est_b }
+        PairCols { data, est_a, est_b, ..PairCols::default() }
     }
 
     /// [`induced`] over these columns only, from the row's stacked
@@ -630,11 +636,17 @@ impl Problem {
             }
             // A stage whose every group declares its sigma has no joint
             // components, and looks again (cheaply) at every evaluation.
+            sc.singletons = sc.joint_span.iter().all(|s| s.len() == 1);
             if !sc.joint.is_empty() {
                 let structure = self.plan.structure();
-                sc.pairs = (0..sc.joint.len())
+                let l = sc.joint.len();
+                sc.pairs = (0..l)
                     .flat_map(|a| (0..=a).map(move |b| (a, b)))
-                    .map(|(a, b)| PairCols::of(&structure, ncols, nx, nd, ne, sc.joint[a], sc.joint[b]))
+                    .map(|(a, b)| {
+                        let rows = (sc.joint[a], sc.joint[b]);
+                        let pair = PairCols::of(&structure, ncols, nx, nd, ne, rows.0, rows.1);
+                        PairCols { rows, at: (a * l + b, b * l + a), ..pair }
+                    })
                     .collect();
             }
         }
@@ -723,28 +735,34 @@ impl Problem {
                 for (s, v) in sc.sd.iter_mut().zip(data_sigmas(&self.data_cols, &row.sigma)) {
                     *s = v;
                 }
-                for (a, ra) in joint.iter().enumerate() {
-                    for (b, rb) in joint.iter().enumerate().take(a + 1) {
-                        let mut c = sc.pairs[a * (a + 1) / 2 + b].induced(jac, &sc.sd, ne, &est_cov);
-                        if let Some(ag) = &self.aggregator {
-                            c += aggregate_covariance(
-                                ag,
-                                &self.agg_cols,
-                                start + k,
-                                &jac[ra * ncols + first_agg..(ra + 1) * ncols],
-                                &jac[rb * ncols + first_agg..(rb + 1) * ncols],
-                            );
-                        }
-                        cov[a * l + b] = c;
-                        cov[b * l + a] = c;
+                for pair in &sc.pairs {
+                    let mut c = pair.induced(jac, &sc.sd, ne, &est_cov);
+                    if let Some(ag) = &self.aggregator {
+                        let (ra, rb) = pair.rows;
+                        c += aggregate_covariance(
+                            ag,
+                            &self.agg_cols,
+                            start + k,
+                            &jac[ra * ncols + first_agg..(ra + 1) * ncols],
+                            &jac[rb * ncols + first_agg..(rb + 1) * ncols],
+                        );
                     }
+                    cov[pair.at.0] = c;
+                    cov[pair.at.1] = c;
                 }
                 // Each component's yardstick: the largest variance in its
                 // observation (one unit).
                 sc.scale.clear();
-                for (a, span) in sc.joint_span.iter().enumerate() {
-                    let m = span.clone().fold(0.0f64, |m, b| m.max(cov[b * l + b]));
-                    sc.scale.push(if m > 0.0 { m } else { cov[a * l + a] });
+                if sc.singletons {
+                    // One component each: its own variance, whatever it is
+                    // (what the fold below gives then, zeros and NaN
+                    // included).
+                    sc.scale.extend((0..l).map(|a| cov[a * l + a]));
+                } else {
+                    for (a, span) in sc.joint_span.iter().enumerate() {
+                        let m = span.clone().fold(0.0f64, |m, b| m.max(cov[b * l + b]));
+                        sc.scale.push(if m > 0.0 { m } else { cov[a * l + a] });
+                    }
                 }
                 let no_noise_here = || {
                     let name =
