@@ -283,6 +283,11 @@ struct PairCols {
     /// covariance goes in the joint covariance (row-major, both triangles).
     rows: (usize, usize),
     at: (usize, usize),
+    /// Where most data columns are shared: the offsets of a's and b's
+    /// first data entry and their number, to sum over all of them in
+    /// order (a column the structure leaves out holds zeros, which the sum
+    /// skips: the same additions) without a lookup per column.
+    dense: Option<(usize, usize, usize)>,
 }
 
 impl PairCols {
@@ -292,13 +297,14 @@ impl PairCols {
     fn of(structure: &[bool], ncols: usize, nx: usize, nd: usize, ne: usize, ra: usize, rb: usize) -> PairCols {
         let at = |r: usize, col: usize| r * ncols + nx + col;
         let can = |r: usize, col: usize| structure[at(r, col)];
-        let data = (0..nd).filter(|d| can(ra, *d) && can(rb, *d)).map(|d| (at(ra, d), at(rb, d), d)).collect();
+        let data: Vec<_> = (0..nd).filter(|d| can(ra, *d) && can(rb, *d)).map(|d| (at(ra, d), at(rb, d), d)).collect();
         let est = |r: usize| (0..ne).filter(|e| can(r, nd + e)).map(|e| (at(r, nd + e), e)).collect::<Vec<_>>();
         let (est_a, est_b) = (est(ra), est(rb));
+        let dense = (!data.is_empty() && 2 * data.len() >= nd).then(|| (at(ra, 0), at(rb, 0), nd));
         if est_a.is_empty() || est_b.is_empty() {
-            return PairCols { data, ..PairCols::default() };
+            return PairCols { data, dense, ..PairCols::default() };
         }
-        PairCols { data, est_a, est_b, ..PairCols::default() }
+        PairCols { data, est_a, est_b, dense, ..PairCols::default() }
     }
 
     /// [`induced`] over these columns only, from the row's stacked
@@ -307,10 +313,18 @@ impl PairCols {
     #[inline(always)]
     fn induced(&self, jac: &[f64], sd: &[f64], ne: usize, est_cov: &[f64]) -> f64 {
         let mut c = 0.0;
-        for (ia, ib, d) in &self.data {
-            let (da, db) = (jac[*ia], jac[*ib]);
-            if da != 0.0 && db != 0.0 {
-                c += da * db * sd[*d] * sd[*d];
+        if let Some((a0, b0, nd)) = self.dense {
+            for ((da, db), s) in jac[a0..a0 + nd].iter().zip(&jac[b0..b0 + nd]).zip(sd) {
+                if *da != 0.0 && *db != 0.0 {
+                    c += da * db * s * s;
+                }
+            }
+        } else {
+            for (ia, ib, d) in &self.data {
+                let (da, db) = (jac[*ia], jac[*ib]);
+                if da != 0.0 && db != 0.0 {
+                    c += da * db * sd[*d] * sd[*d];
+                }
             }
         }
         for (ia, e) in &self.est_a {
