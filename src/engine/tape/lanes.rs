@@ -189,16 +189,28 @@ fn value<const NB: usize>(code: Code, args: &[Args], values: &mut [[Block; NB]])
     }
 }
 
+/// The operands, result and partials (the second only for a binary
+/// operation) of one application of a partials kernel.
+#[allow(clippy::type_complexity)]
+#[inline(always)]
+fn partial_regs<'r, const NB: usize>(
+    regs: &'r mut Regs<NB>,
+    a: &Args,
+    binary: bool,
+) -> (&'r [Block; NB], &'r [Block; NB], &'r mut [Block; NB], &'r mut [Block; NB], Option<&'r mut [Block; NB]>) {
+    let (lo, r) = split(regs.values, a.out);
+    let (x, y) = (&lo[a.a as usize], &lo[a.b as usize]);
+    let (pa, pb) = regs.partials[a.p as usize..].split_at_mut(1);
+    (x, y, r, &mut pa[0], pb.first_mut().filter(|_| binary))
+}
+
 /// Values and partials of the operations that are not re-evaluated in the
 /// tangent passes (transcendental or rare), on rows only.
 #[inline(always)]
 fn partials<const NB: usize>(code: Code, args: &[Args], regs: &mut Regs<NB>, n: usize) {
     let binary = !matches!(code, Code::U(_));
     for a in args {
-        let (lo, r) = split(regs.values, a.out);
-        let (x, y) = (&lo[a.a as usize], &lo[a.b as usize]);
-        let (pa, pb) = regs.partials[a.p as usize..].split_at_mut(1);
-        let (pa, pb) = (&mut pa[0], pb.first_mut().filter(|_| binary));
+        let (x, y, r, pa, pb) = partial_regs(regs, a, binary);
         for l in 0..n {
             let (x, y) = (x[l / B][l % B], y[l / B][l % B]);
             *lane(r, l) = step(code, x, y, x, y);
@@ -225,10 +237,7 @@ fn partials<const NB: usize>(code: Code, args: &[Args], regs: &mut Regs<NB>, n: 
 fn partial_blocks<const NB: usize>(code: Code, args: &[Args], regs: &mut Regs<NB>) {
     let binary = !matches!(code, Code::U(_));
     for a in args {
-        let (lo, r) = split(regs.values, a.out);
-        let (x, y) = (&lo[a.a as usize], &lo[a.b as usize]);
-        let (pa, pb) = regs.partials[a.p as usize..].split_at_mut(1);
-        let (pa, pb) = (&mut pa[0], pb.first_mut().filter(|_| binary));
+        let (x, y, r, pa, pb) = partial_regs(regs, a, binary);
         for i in 0..NB {
             let (x, y) = (x[i], y[i]);
             let (mut v, mut d) = ([0.0; B], [0.0; B]);
