@@ -827,12 +827,12 @@ impl SimulatedSeries {
         row.data.clear();
         row.data.resize(self.layout.width, f64::NAN);
         row.sigma.clone_from(&self.noise);
-        let mut v = self.kept[k * width..(k + 1) * width].iter();
+        // The channels' components follow each other in a kept sample.
+        let mut at = k * width;
         for (c, n) in &self.channels {
             let o = self.layout.offsets[*c];
-            for (d, x) in row.data[o..o + n].iter_mut().zip(&mut v) {
-                *d = *x;
-            }
+            row.data[o..o + n].copy_from_slice(&self.kept[at..at + n]);
+            at += n;
         }
     }
 
