@@ -639,7 +639,6 @@ impl Problem {
         let nv = varying.len();
         // Groups with a declared sigma are weighted on their own; the
         // others together (`joint`, set up once per problem).
-        let any_sigma = self.groups.iter().any(|g| g.sigma.is_some());
         let sc = &mut self.scratch;
         if sc.joint.is_empty() {
             for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_none()) {
@@ -702,7 +701,7 @@ impl Problem {
                 // estimates' covariances induce through the observations (so
                 // observations sharing inputs are weighted as correlated).
                 let sc = &mut self.scratch;
-                for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| any_sigma && g.sigma.is_some()) {
+                for (gi, g) in self.groups.iter().enumerate().filter(|(_, g)| g.sigma.is_some()) {
                     let (so, sl) = g.sigma.unwrap_or((0, 1));
                     let l = g.len;
                     sc.cov.clear();
